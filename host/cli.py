@@ -1,0 +1,67 @@
+"""The ``armloop`` command line.
+
+Each subcommand lives in its own module under :mod:`host.commands` and exposes
+``register(subparsers)``, which adds its parser and sets ``func`` to a callable
+``func(args) -> int``. User errors (:class:`host.errors.ArmloopError`) print one
+clear line and exit non-zero; nothing else is caught.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+import host.commands
+from host import __version__
+from host.errors import ArmloopError
+
+DESCRIPTION = """\
+armloop: plan robot-arm trajectories, generate fixed-point firmware for an
+Arduino-class board, and prove the firmware computes what the model says.
+
+Start with:  armloop seed-check          (the model against the seed article's figures)
+             armloop plan examples/seed_arm.toml --from 0,0 --to 90,0 --deg --profile trapezoid
+             armloop demo                (the whole pipeline, with plots and a report)
+Every subcommand has --help with an example."""
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="armloop", description=DESCRIPTION, formatter_class=_Formatter
+    )
+    parser.add_argument("--version", action="version", version=f"armloop {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for info in sorted(pkgutil.iter_modules(host.commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"host.commands.{info.name}")
+        if hasattr(module, "register"):
+            module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except ArmloopError as exc:
+        print(f"armloop: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("armloop: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
