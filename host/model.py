@@ -141,7 +141,7 @@ class Plant:
     step: float = 1e-4  # s, internal integration step
     quantize_encoders: bool = True
     saturate_torque: bool = True
-    supply_limit: float = 0.0  # N·m of total |torque| the supply delivers at full voltage (0 = stiff)
+    supply_limit: float = 0.0  # N·m of total |torque| the supply delivers (0 = stiff supply)
     supply_sag: float = 0.0  # fraction of torque lost per unit of total demand above the limit
 
 
@@ -378,7 +378,10 @@ def _read_joint(source: str, table: Any, index: int) -> Joint:
     dr.done()
 
     en = r.sub("encoder", required=True)
-    encoder = Encoder(kind=en.get("kind", str, "quadrature", check=_kind), bits=en.get("bits", int, check=_bits))
+    encoder = Encoder(
+        kind=en.get("kind", str, "quadrature", check=_kind),
+        bits=en.get("bits", int, check=_bits),
+    )
     en.done()
 
     ga = r.sub("gains", required=True)
@@ -474,7 +477,9 @@ def model_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> ArmMod
     pl.done()
     if plant.step > control.dt:
         raise ModelError(
-            source, "plant.step", f"{plant.step} s is coarser than the control period {control.dt} s"
+            source,
+            "plant.step",
+            f"{plant.step} s is coarser than the control period {control.dt} s",
         )
     r.done()
     return ArmModel(name, gravity, joints, tip, control, plant, source)

@@ -1,0 +1,80 @@
+"""Benchmarks printed by ``armloop bench``: measured here, never guessed.
+
+Each section is a function returning a dict of figures; sections register with
+:func:`section`. Host timings are the median of repeated runs (these machines are
+shared and noisy: compare figures as ratios measured in one run, not across runs).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+Section = Callable[[bool], dict[str, Any]]
+_SECTIONS: dict[str, tuple[str, Section]] = {}
+
+
+def section(name: str, title: str) -> Callable[[Section], Section]:
+    """Register a benchmark section; the function takes ``quick`` and returns figures."""
+
+    def register(fn: Section) -> Section:
+        _SECTIONS[name] = (title, fn)
+        return fn
+
+    return register
+
+
+def sections() -> dict[str, tuple[str, Section]]:
+    _load_builtin()
+    return dict(_SECTIONS)
+
+
+def _load_builtin() -> None:
+    import importlib
+
+    for mod in ("host.bench", "codegen.bench"):
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            if exc.name != mod:
+                raise
+
+
+def median_time(fn: Callable[[], Any], repeat: int, number: int = 1) -> float:
+    """Median wall time of ``number`` calls of ``fn`` over ``repeat`` rounds, per call (s)."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - t0) / number)
+    return statistics.median(times)
+
+
+@section("planning", "trajectory planning and sampling (host)")
+def bench_planning(quick: bool) -> dict[str, Any]:
+    from host.trajectory.sync import plan_joint_move
+
+    rng = np.random.default_rng(1)
+    q0 = rng.uniform(-1.0, 1.0, 6)
+    q1 = rng.uniform(-1.0, 1.0, 6)
+    v, a, j = np.full(6, 1.0), np.full(6, 2.0), np.full(6, 10.0)
+    repeat = 5 if quick else 15
+    plan_s = median_time(lambda: plan_joint_move(q0, q1, v, a, j, profile="scurve"), repeat, 20)
+    jt = plan_joint_move(q0, q1, v, a, j, profile="scurve")
+    pp_s = median_time(jt.to_pieces, repeat, 5)
+    pp = jt.to_pieces()
+    n = 10**5 if quick else 10**6
+    t = np.linspace(0.0, pp.duration, n)
+    sample_s = median_time(lambda: pp.sample(t), 3)
+    return {
+        "scurve_6joint_plan_us": plan_s * 1e6,
+        "scurve_6joint_to_pieces_us": pp_s * 1e6,
+        "pieces": len(pp.pieces),
+        "samples": n,
+        "sample_ns_per_sample": sample_s / n * 1e9,
+    }

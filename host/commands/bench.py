@@ -1,0 +1,49 @@
+"""``armloop bench``: measured costs and budgets (host timings, AVR cycles, bytes)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from host.bench import sections
+from host.commands._common import add_subcommand, print_json
+from host.errors import ArmloopError
+
+
+def register(sub) -> None:
+    p = add_subcommand(
+        sub,
+        "bench",
+        help="measure planning, sampling and firmware costs",
+        description="Run the benchmarks and print the measured figures. Host timings are "
+        "medians over repeats on this machine (compare them as ratios within one run); "
+        "AVR figures are cycle counts on the emulated ATmega328P at 16 MHz.",
+        example="armloop bench --json > bench.json",
+    )
+    p.add_argument("--only", metavar="SECTION", action="append",
+                   help="run only this section (repeatable)")
+    p.add_argument("--quick", action="store_true", help="fewer repeats and samples")
+    p.add_argument("--json", action="store_true", help="figures as JSON, keyed by section")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    available = sections()
+    chosen = args.only or list(available)
+    for name in chosen:
+        if name not in available:
+            raise ArmloopError(f"--only: unknown section {name!r}; choose from "
+                               f"{', '.join(available)}")
+    results = {}
+    for name in chosen:
+        title, fn = available[name]
+        if not args.json:
+            print(f"[{name}] {title} ...", file=sys.stderr, flush=True)
+        results[name] = fn(args.quick)
+        if not args.json:
+            for key, value in results[name].items():
+                shown = f"{value:.4g}" if isinstance(value, float) else value
+                print(f"  {key:<40} {shown}")
+    if args.json:
+        print_json(results)
+    return 0
