@@ -26,22 +26,47 @@ FEEDFORWARD_FORMS = ("full", "simplified", "gravity")
 
 @dataclass(frozen=True)
 class _Bodies:
+    """The model's constant arrays, built once per model."""
+
     link: np.ndarray  # (B,) index of the link each body rides on
     mass: np.ndarray  # (B,) kg
     offset: np.ndarray  # (B,) m from that link's joint, along the link
-    inertia: np.ndarray  # (B,) kg·m² about the body's own centre
     mask: np.ndarray  # (B, n) True where joint k moves body b (k <= link)
+    both: np.ndarray  # (B, n, n) mask[b, k] and mask[b, l]
+    kmax: np.ndarray  # (n, n) max(k, l)
+    lengths: np.ndarray  # (n,) m
+    rotational: np.ndarray  # (n, n) Σ I_b Jw_bᵀ Jw_b, kg·m² (constant for a planar chain)
+    drive_inertia: np.ndarray  # (n,) J, kg·m²
+    viscous: np.ndarray  # (n,) b, N·m·s/rad
+
+
+_CACHE: dict[int, tuple[ArmModel, _Bodies]] = {}
 
 
 def _bodies(model: ArmModel) -> _Bodies:
+    hit = _CACHE.get(id(model))
+    if hit is not None and hit[0] is model:
+        return hit[1]
     n = model.n
-    link = list(range(n)) + [n - 1]
-    mass = [j.link.mass for j in model.joints] + [model.tip.mass]
-    offset = [j.link.com for j in model.joints] + [model.joints[-1].link.length]
-    inertia = [j.link.inertia for j in model.joints] + [0.0]
-    link_arr = np.array(link)
-    mask = np.arange(n)[None, :] <= link_arr[:, None]
-    return _Bodies(link_arr, np.array(mass), np.array(offset), np.array(inertia), mask)
+    link = np.array(list(range(n)) + [n - 1])
+    mass = np.array([j.link.mass for j in model.joints] + [model.tip.mass])
+    offset = np.array([j.link.com for j in model.joints] + [model.joints[-1].link.length])
+    inertia = np.array([j.link.inertia for j in model.joints] + [0.0])
+    mask = np.arange(n)[None, :] <= link[:, None]
+    jw = mask.astype(float)
+    b = _Bodies(
+        link=link, mass=mass, offset=offset, mask=mask,
+        both=mask[:, :, None] & mask[:, None, :],
+        kmax=np.maximum(np.arange(n)[:, None], np.arange(n)[None, :]),
+        lengths=model.lengths,
+        rotational=np.einsum("b,bk,bl->kl", inertia, jw, jw),
+        drive_inertia=np.array([j.drive.inertia for j in model.joints]),
+        viscous=np.array([j.drive.viscous for j in model.joints]),
+    )
+    if len(_CACHE) > 64:
+        _CACHE.clear()
+    _CACHE[id(model)] = (model, b)
+    return b
 
 
 def _joint_array(model: ArmModel, value, what: str) -> np.ndarray:
@@ -59,7 +84,7 @@ def _kinematics(model: ArmModel, q: np.ndarray):
     b = _bodies(model)
     phi = np.cumsum(q, axis=-1)
     u = np.stack([np.cos(phi), np.sin(phi)], axis=-1)  # (..., n, 2) link directions
-    seg = model.lengths[:, None] * u
+    seg = b.lengths[:, None] * u
     o = np.cumsum(seg, axis=-2) - seg  # origin of joint k = sum of links before k
     p = o[..., b.link, :] + b.offset[:, None] * u[..., b.link, :]
     return o, p, b
@@ -72,24 +97,22 @@ def _rot90(v: np.ndarray) -> np.ndarray:
 
 def _jacobians(model: ArmModel, q: np.ndarray):
     """Linear Jacobians Jv (..., B, 2, n) of the body points, their pose derivatives
-    dJv (..., B, 2, n, n) with dJv[..., k, l] = ∂Jv[..., k]/∂q_l, and the bodies."""
+    dJv (..., B, 2, n, n) with dJv[..., k, l] = ∂Jv[..., k]/∂q_l, the bodies, the joint
+    origins and the body points."""
     o, p, b = _kinematics(model, q)
-    n = model.n
     rel = p[..., :, None, :] - o[..., None, :, :]  # (..., B, n, 2): p_b − o_k
     jv = np.where(b.mask[..., None], _rot90(rel), 0.0)  # (..., B, n, 2)
     jv = np.swapaxes(jv, -1, -2)  # (..., B, 2, n)
     # ∂(z×(p_b − o_k))/∂q_l = z×z×(p_b − o_max(k,l)) = −(p_b − o_max(k,l)) for k, l <= link(b)
-    kmax = np.maximum(np.arange(n)[:, None], np.arange(n)[None, :])  # (n, n)
-    rel_kl = rel[..., :, kmax, :]  # (..., B, n, n, 2)
-    both = b.mask[:, :, None] & b.mask[:, None, :]  # (B, n, n)
-    djv = np.where(both[..., None], -rel_kl, 0.0)
+    rel_kl = rel[..., :, b.kmax, :]  # (..., B, n, n, 2)
+    djv = np.where(b.both[..., None], -rel_kl, 0.0)
     djv = np.moveaxis(djv, -1, -3)  # (..., B, 2, n, n)
-    return jv, djv, b
+    return jv, djv, b, o, p
 
 
 def _drive(model: ArmModel) -> tuple[np.ndarray, np.ndarray]:
-    return (np.array([j.drive.inertia for j in model.joints]),
-            np.array([j.drive.viscous for j in model.joints]))
+    b = _bodies(model)
+    return b.drive_inertia, b.viscous
 
 
 def gravity_torque(model: ArmModel, q) -> np.ndarray:
@@ -99,6 +122,10 @@ def gravity_torque(model: ArmModel, q) -> np.ndarray:
     """
     q = _joint_array(model, q, "gravity_torque q")
     o, p, b = _kinematics(model, q)
+    return _gravity(model, o, p, b)
+
+
+def _gravity(model: ArmModel, o: np.ndarray, p: np.ndarray, b: _Bodies) -> np.ndarray:
     lever = p[..., :, None, 0] - o[..., None, :, 0]  # (..., B, n)
     return model.gravity * np.sum(np.where(b.mask, b.mass[:, None] * lever, 0.0), axis=-2)
 
@@ -106,19 +133,27 @@ def gravity_torque(model: ArmModel, q) -> np.ndarray:
 def mass_matrix(model: ArmModel, q, include_drive: bool = True) -> np.ndarray:
     """M(q) (kg·m²), (..., n, n): Σ m_b Jv_bᵀ Jv_b + I_b Jw_bᵀ Jw_b (+ diag(J) with the drives)."""
     q = _joint_array(model, q, "mass_matrix q")
-    jv, _, b = _jacobians(model, q)
+    jv, _, b, _, _ = _jacobians(model, q)
+    return _mass(model, jv, b, include_drive)
+
+
+def _mass(model: ArmModel, jv: np.ndarray, b: _Bodies, include_drive: bool) -> np.ndarray:
     m = np.einsum("b,...bik,...bil->...kl", b.mass, jv, jv)
-    jw = b.mask.astype(float)
-    m = m + np.einsum("b,bk,bl->kl", b.inertia, jw, jw)
+    m = 0.5 * (m + np.swapaxes(m, -1, -2))  # exactly symmetric despite rounding order
+    m = m + b.rotational
     if include_drive:
-        m = m + np.diag(_drive(model)[0])
+        m = m + np.diag(b.drive_inertia)
     return m
 
 
 def mass_matrix_derivative(model: ArmModel, q) -> np.ndarray:
     """∂M/∂q, (..., n, n, n) with [..., i, k, j] = ∂M_kj/∂q_i (the drives add nothing)."""
     q = _joint_array(model, q, "mass_matrix_derivative q")
-    jv, djv, b = _jacobians(model, q)
+    jv, djv, b, _, _ = _jacobians(model, q)
+    return _mass_derivative(jv, djv, b)
+
+
+def _mass_derivative(jv: np.ndarray, djv: np.ndarray, b: _Bodies) -> np.ndarray:
     half = np.einsum("b,...bxki,...bxj->...ikj", b.mass, djv, jv)
     return half + np.swapaxes(half, -1, -2)
 
@@ -130,7 +165,12 @@ def coriolis_matrix(model: ArmModel, q, qd) -> np.ndarray:
     """
     q = _joint_array(model, q, "coriolis_matrix q")
     qd = _joint_array(model, qd, "coriolis_matrix qd")
-    dm = mass_matrix_derivative(model, q)  # [i, k, j]
+    jv, djv, b, _, _ = _jacobians(model, q)
+    return _coriolis(_mass_derivative(jv, djv, b), qd)
+
+
+def _coriolis(dm: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """C from ∂M/∂q laid out [..., i, k, j] = ∂M_kj/∂q_i."""
     gamma = 0.5 * (
         dm  # ∂M_kj/∂q_i at [i, k, j]
         + np.swapaxes(dm, -3, -1)  # ∂M_ki/∂q_j at [i, k, j] = dm[j, k, i]
@@ -157,10 +197,16 @@ def inverse_dynamics(model: ArmModel, q, qd, qdd, form: str = "full") -> np.ndar
     inertia, viscous = _drive(model)
     if form == "simplified":
         return inertia * qdd + viscous * qd + gravity_torque(model, q)
-    m = mass_matrix(model, q)
-    c = coriolis_matrix(model, q, qd)
+    m, c, g = _rigid_terms(model, q, qd)
     return (np.einsum("...kj,...j->...k", m, qdd) + np.einsum("...kj,...j->...k", c, qd)
-            + viscous * qd + gravity_torque(model, q))
+            + viscous * qd + g)
+
+
+def _rigid_terms(model: ArmModel, q: np.ndarray, qd: np.ndarray):
+    """M (drives included), C and g from one pass over the kinematics."""
+    jv, djv, b, o, p = _jacobians(model, q)
+    return (_mass(model, jv, b, True), _coriolis(_mass_derivative(jv, djv, b), qd),
+            _gravity(model, o, p, b))
 
 
 def forward_dynamics(model: ArmModel, q, qd, tau, form: str = "full") -> np.ndarray:
@@ -171,12 +217,10 @@ def forward_dynamics(model: ArmModel, q, qd, tau, form: str = "full") -> np.ndar
     qd = _joint_array(model, qd, "forward_dynamics qd")
     tau = _joint_array(model, tau, "forward_dynamics tau")
     inertia, viscous = _drive(model)
-    rest = tau - viscous * qd - gravity_torque(model, q)
     if form == "simplified":
-        return rest / inertia
-    m = mass_matrix(model, q)
-    c = coriolis_matrix(model, q, qd)
-    rhs = rest - np.einsum("...kj,...j->...k", c, qd)
+        return (tau - viscous * qd - gravity_torque(model, q)) / inertia
+    m, c, g = _rigid_terms(model, q, qd)
+    rhs = tau - viscous * qd - g - np.einsum("...kj,...j->...k", c, qd)
     return np.linalg.solve(m, rhs[..., None])[..., 0]
 
 
