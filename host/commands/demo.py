@@ -1,0 +1,38 @@
+"""``armloop demo``: the main job, end to end, with plots and a Markdown report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from host.commands._common import add_subcommand
+from host.model import load_model
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "examples" / "seed_arm.toml"
+
+
+def register(sub) -> None:
+    p = add_subcommand(
+        sub,
+        "demo",
+        help="run the pipeline end to end and write a report",
+        description="Run armloop end to end on an arm (the seed arm by default): reproduce "
+        "the seed article's figures, plan its moves with every profile, compare joint- and "
+        "task-space paths, simulate the closed loop with the arm's non-idealities, analyse "
+        "the loop, and write PNG plots and report.md.",
+        example="armloop demo --out out/demo && xdg-open out/demo/report.md",
+    )
+    p.add_argument("model", nargs="?", default=str(DEFAULT_MODEL), metavar="ARM.toml",
+                   help="arm description (default: examples/seed_arm.toml)")
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from host.demo import run_demo
+
+    model = load_model(args.model)
+    report = run_demo(model, Path(args.out), quiet=args.quiet)
+    print(f"report: {report}")
+    return 0
