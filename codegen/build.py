@@ -1,0 +1,224 @@
+"""Builds of the firmware's C: AVR ELF/hex (avr-gcc), native shared library and
+sanitized executable (host gcc), and the simavr runner.
+
+Every build lands in ``<build dir>/<name>-<key>/`` where the key hashes the
+compiler, the flags and the content of every source and header involved, so an
+unchanged build is reused. The build folder is ``$ARMLOOP_BUILD_DIR`` or
+``build/`` at the top of the checkout. Builds are written to a temporary folder
+and renamed into place, so an interrupted build never leaves a half cache entry.
+A missing tool raises :class:`ToolMissing` naming it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from codegen.trig import render_table_c
+from host.errors import ArmloopError
+
+ROOT = Path(__file__).resolve().parent.parent
+FIRMWARE_SRC = ROOT / "firmware" / "src"
+FIRMWARE_TEST = ROOT / "firmware" / "test"
+HIL_DIR = ROOT / "hil"
+SIMAVR_INCLUDE = Path("/usr/include/simavr")
+
+AVR_FLAGS = ("-mmcu=atmega328p", "-DF_CPU=16000000UL", "-Os", "-Wall", "-Wextra", "-Werror",
+             "-std=c11")
+NATIVE_LIB_FLAGS = ("-std=c11", "-fPIC", "-shared", "-O2", "-Wall", "-Wextra", "-Werror")
+SANITIZE_FLAGS = ("-std=c11", "-O1", "-g", "-fsanitize=address,undefined",
+                  "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-Wall", "-Wextra",
+                  "-Werror")
+RUNNER_FLAGS = ("-O2", "-Wall", "-Wextra", "-Werror")
+RUNNER_LIBS = ("-lsimavrparts", "-lsimavr", "-lelf")
+
+#: The firmware sources that hold the integer code under test.
+CORE_SOURCES = ("pieces.c", "trig.c")
+
+ATMEGA328P_FLASH = 32 * 1024 - 512  # bytes, less the bootloader
+ATMEGA328P_RAM = 2048
+
+
+class ToolMissing(ArmloopError):
+    """A compiler or simulator this build needs is not installed."""
+
+    def __init__(self, tool: str, hint: str = "") -> None:
+        self.tool = tool
+        super().__init__(f"{tool} not found on PATH{': ' + hint if hint else ''}")
+
+
+class BuildError(ArmloopError):
+    """The compiler rejected the sources; the message carries its output."""
+
+
+@dataclass(frozen=True)
+class AvrBuild:
+    """An AVR program: ELF and Intel hex; flash = .text + .data, RAM = .data + .bss (bytes)."""
+
+    elf: Path
+    hex: Path
+    flash: int
+    ram: int
+    cached: bool
+
+
+def build_dir() -> Path:
+    return Path(os.environ.get("ARMLOOP_BUILD_DIR", ROOT / "build"))
+
+
+def require(tool: str, hint: str = "") -> str:
+    """Path of ``tool`` on PATH, or :class:`ToolMissing`."""
+    path = shutil.which(tool)
+    if path is None:
+        raise ToolMissing(tool, hint)
+    return path
+
+
+def _tool_identity(path: str) -> str:
+    st = os.stat(path)
+    return f"{path}:{st.st_size}:{st.st_mtime_ns}"
+
+
+def _key(parts: Sequence[str], files: Sequence[Path], extra: Sequence[str] = ()) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p.encode() + b"\0")
+    for f in sorted(set(files)):
+        h.update(str(f).encode() + b"\0" + f.read_bytes() + b"\0")
+    for e in extra:
+        h.update(e.encode() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def _headers() -> list[Path]:
+    return sorted(FIRMWARE_SRC.glob("*.h")) + sorted(FIRMWARE_TEST.glob("*.h"))
+
+
+def _cached(name: str, key: str, build) -> tuple[Path, bool]:
+    """Return the cache folder for (name, key), running ``build(tmp)`` if it is absent."""
+    out = build_dir() / f"{name}-{key}"
+    if (out / ".complete").exists():
+        return out, True
+    build_dir().mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=build_dir()))
+    try:
+        build(tmp)
+        (tmp / ".complete").write_text("ok\n")
+        try:
+            tmp.rename(out)
+        except OSError:  # built concurrently by someone else: keep theirs
+            if not (out / ".complete").exists():
+                raise
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out, False
+
+
+def _run(cmd: Sequence[str]) -> str:
+    proc = subprocess.run(list(cmd), capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise BuildError(f"{Path(cmd[0]).name} failed ({proc.returncode}):\n"
+                         f"  {' '.join(map(str, cmd))}\n{proc.stderr.strip()}")
+    return proc.stdout
+
+
+def _write_generated(folder: Path) -> None:
+    gen = folder / "gen"
+    gen.mkdir(exist_ok=True)
+    (gen / "trig_table.inc").write_text(render_table_c())
+
+
+def _sources(test_sources: Sequence[str]) -> list[Path]:
+    return [FIRMWARE_SRC / s for s in CORE_SOURCES] + [FIRMWARE_TEST / s for s in test_sources]
+
+
+def build_avr(name: str = "avr_bench", test_sources: Sequence[str] = ("avr_bench.c",),
+              flags: Sequence[str] = ()) -> AvrBuild:
+    """Compile the core sources plus ``test_sources`` for the ATmega328P (elf + hex + size)."""
+    gcc = require("avr-gcc", "install gcc-avr and avr-libc")
+    objcopy = require("avr-objcopy", "install binutils-avr")
+    size = require("avr-size", "install binutils-avr")
+    srcs = _sources(test_sources)
+    all_flags = [*AVR_FLAGS, *flags]
+    key = _key(["avr", _tool_identity(gcc), *all_flags], srcs + _headers(), [render_table_c()])
+
+    def build(tmp: Path) -> None:
+        _write_generated(tmp)
+        elf = tmp / f"{name}.elf"
+        _run([gcc, *all_flags, f"-I{FIRMWARE_SRC}", f"-I{tmp / 'gen'}", *map(str, srcs),
+              "-o", str(elf)])
+        _run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
+        (tmp / "size.txt").write_text(_run([size, "-A", str(elf)]))
+
+    out, cached = _cached(name, key, build)
+    sections = _parse_size((out / "size.txt").read_text())
+    flash = sections.get(".text", 0) + sections.get(".data", 0)
+    ram = sections.get(".data", 0) + sections.get(".bss", 0) + sections.get(".noinit", 0)
+    return AvrBuild(out / f"{name}.elf", out / f"{name}.hex", flash, ram, cached)
+
+
+def _parse_size(text: str) -> dict[str, int]:
+    out = {}
+    for line in text.splitlines():
+        m = re.match(r"^(\.\S+)\s+(\d+)\s+\d+", line)
+        if m:
+            out[m.group(1)] = int(m.group(2))
+    return out
+
+
+def build_native_lib(sanitize: bool = False) -> Path:
+    """Shared library of the core sources + ``native_api.c`` for ctypes (host gcc)."""
+    if sanitize:
+        raise ValueError("sanitized builds are executables: use build_native_exe()")
+    gcc = require("gcc", "install the host C compiler")
+    srcs = _sources(["native_api.c"])
+    key = _key(["native-lib", _tool_identity(gcc), *NATIVE_LIB_FLAGS], srcs + _headers(),
+               [render_table_c()])
+
+    def build(tmp: Path) -> None:
+        _write_generated(tmp)
+        _run([gcc, *NATIVE_LIB_FLAGS, f"-I{FIRMWARE_SRC}", f"-I{FIRMWARE_TEST}",
+              f"-I{tmp / 'gen'}", *map(str, srcs), "-o", str(tmp / "libarmloop_native.so")])
+
+    out, _ = _cached("native-lib", key, build)
+    return out / "libarmloop_native.so"
+
+
+def build_native_exe() -> Path:
+    """ASan/UBSan executable of the core sources + ``native_api.c`` + ``native_main.c``."""
+    gcc = require("gcc", "install the host C compiler")
+    srcs = _sources(["native_api.c", "native_main.c"])
+    key = _key(["native-asan", _tool_identity(gcc), *SANITIZE_FLAGS], srcs + _headers(),
+               [render_table_c()])
+
+    def build(tmp: Path) -> None:
+        _write_generated(tmp)
+        _run([gcc, *SANITIZE_FLAGS, f"-I{FIRMWARE_SRC}", f"-I{FIRMWARE_TEST}",
+              f"-I{tmp / 'gen'}", *map(str, srcs), "-o", str(tmp / "native_asan")])
+
+    out, _ = _cached("native-asan", key, build)
+    return out / "native_asan"
+
+
+def build_simavr_runner() -> Path:
+    """The cycle-counting simavr runner (``hil/cycles.c``), linked against libsimavr."""
+    gcc = require("gcc", "install the host C compiler")
+    if not (SIMAVR_INCLUDE / "sim_avr.h").exists():
+        raise ToolMissing("simavr headers (/usr/include/simavr)", "install libsimavr-dev")
+    src = HIL_DIR / "cycles.c"
+    key = _key(["simavr-runner", _tool_identity(gcc), *RUNNER_FLAGS, *RUNNER_LIBS], [src])
+
+    def build(tmp: Path) -> None:
+        _run([gcc, *RUNNER_FLAGS, "-isystem", str(SIMAVR_INCLUDE), str(src), "-o",
+              str(tmp / "cycles"), *RUNNER_LIBS])
+
+    out, _ = _cached("simavr-runner", key, build)
+    return out / "cycles"
