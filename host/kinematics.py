@@ -213,6 +213,7 @@ def ik_dls(
     q_max: np.ndarray | None = None,
     q_ref: np.ndarray | None = None,
     ref_gain: float = 0.5,
+    ref_tol: float = 1e-9,
     tol: float = 1e-10,
     max_iter: int = 200,
     damping: float = 1e-3,
@@ -226,7 +227,8 @@ def ik_dls(
     step, and every iterate is clipped into the limits, so the answer always respects
     them. ``q_ref`` (optional) pulls the redundant motion towards a reference posture
     in the Jacobian's null space (gain ``ref_gain`` per iteration) without moving the
-    tip. Converged when |e| <= ``tol`` (m). Raises :class:`PlanningError` when the target
+    tip; with it the iteration also runs until the null-space step is below ``ref_tol``
+    (rad). Converged when |e| <= ``tol`` (m). Raises :class:`PlanningError` when the target
     is unreachable or the iteration does not converge within ``max_iter``.
     """
     lengths = np.asarray(lengths, dtype=float)
@@ -238,14 +240,14 @@ def ik_dls(
     q = np.clip(np.asarray(q_seed, dtype=float).copy(), lo, hi)
     reach = float(lengths.sum())
     lam = damping * reach
-    e = p - forward(lengths, q)
+    tip, jac = _tip_and_jacobian(lengths, q)
+    e = p - tip
     err = float(np.linalg.norm(e))
     it = 0
     while it < max_iter:
         if err <= tol and q_ref is None:
             break
         it += 1
-        jac = jacobian(lengths, q)
         free = np.ones(n, dtype=bool)
         for _ in range(n):  # drop joints pushed against their limits, then re-solve
             jf = jac * free
@@ -257,12 +259,13 @@ def ik_dls(
                 break
             free &= ~blocked
         q_new = np.clip(q + dq, lo, hi)
-        e_new = p - forward(lengths, q_new)
+        tip_new, jac_new = _tip_and_jacobian(lengths, q_new)
+        e_new = p - tip_new
         err_new = float(np.linalg.norm(e_new))
         if err_new < err or (q_ref is not None and err_new <= max(err, tol)):
-            q, e, err = q_new, e_new, err_new
+            q, e, err, jac = q_new, e_new, err_new, jac_new
             lam = max(lam * 0.3, 1e-12 * reach)
-            if q_ref is not None and err <= tol and float(np.max(np.abs(dq))) < 1e-10:
+            if q_ref is not None and err <= tol and float(np.max(np.abs(dq))) < ref_tol:
                 break
         else:
             lam = lam * 10.0
@@ -275,6 +278,14 @@ def ik_dls(
             + (" (joint limits may block it)" if q_min is not None or q_max is not None else "")
         )
     return DLSResult(q, it, err)
+
+
+def _tip_and_jacobian(lengths: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tip position (2,) and Jacobian (2, n) of one pose: the lean inner loop of DLS."""
+    th = np.cumsum(q)
+    cx, cy = lengths * np.cos(th), lengths * np.sin(th)
+    rx, ry = np.cumsum(cx[::-1])[::-1], np.cumsum(cy[::-1])[::-1]  # joint i → tip
+    return np.array([rx[0], ry[0]]), np.array([-ry, rx])
 
 
 def _null_project(jac: np.ndarray, v: np.ndarray) -> np.ndarray:
