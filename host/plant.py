@@ -439,6 +439,23 @@ class ArmPlant:
         self._inv_cache[key] = inv
         return inv
 
+    def acceleration(self, tau, disturbance=None) -> np.ndarray:
+        """Accelerations (rad/s²) of every coordinate (motors first if split, then links)
+        at the current state under applied torque ``tau``, every coordinate slipping
+        (dry friction opposing the current velocity), rigid terms at the current state."""
+        n, lo = self.n, self.lo
+        ql, vl = self.pos[lo:lo + n], self.vel[lo:lo + n]
+        m_link, hv = self.rigid.evaluate(ql, vl)
+        mg = self._mass(m_link)
+        dist = [0.0] * n if disturbance is None else [float(x) for x in disturbance]
+        saved = self._stuck[:], self._dir[:]
+        self._stuck = [False] * len(self.pos)
+        self._dir = [math.copysign(1.0, v) if v else 0.0 for v in self.vel[:n]]
+        r = self._friction(self.vel, self._forces(self.pos, self.vel, [float(x) for x in tau],
+                                                  hv, dist))
+        self._stuck, self._dir = saved
+        return np.linalg.solve(np.array(mg), np.array(r))
+
     def advance(self, tau, steps: int, disturbance=None, blocked=None, log=None) -> None:
         """Integrate ``steps`` internal steps with the applied joint torque ``tau`` held
         (N·m, already through :meth:`applied_torque`). ``disturbance``: external link
