@@ -91,6 +91,9 @@ def test_seed_line_on_the_line_and_within_limits(seed_line):
                                                         -0.061177 - 0.244889), abs=1e-6)
     # a grid of ~1 mm with cubic Hermite pieces: the tip stays within a micrometre
     assert seed_line.max_deviation < 1e-6
+    t, tip = seed_line.tip_path(501)
+    assert t[-1] == pytest.approx(seed_line.duration) and tip.shape == (501, 2)
+    assert float(np.max(segment_distance(tip, seed_line.p_start, seed_line.p_end))) < 1e-6
 
 
 def test_seed_line_is_limit_bound_not_needlessly_slow(seed_line):
