@@ -174,10 +174,11 @@ def fd_run_batch(diffs: np.ndarray, degree: np.ndarray, steps: int
 
     ``diffs`` (n, MAX_DEGREE + 1) int64, ``degree`` (n,) → (setpoints (n, steps) int32 values
     as int64, D0 before each step (n, steps) int64, final state (n, MAX_DEGREE + 1) int64).
-    Differences above a vector's degree are not touched, as in the C.
+    Differences above a vector's degree are zeroed, as ``pieces_fd_load`` does.
     """
     d = np.array(diffs, dtype=np.int64).view(np.uint64).copy()
     deg = np.asarray(degree)
+    d[np.arange(d.shape[1])[None, :] > deg[:, None]] = 0
     n = d.shape[0]
     sp = np.empty((n, steps), dtype=np.int64)
     d0 = np.empty((n, steps), dtype=np.int64)
@@ -317,6 +318,8 @@ def _check_range(pp: PiecewisePolynomial, counts_per_rad: float, limit: float, w
 
 
 def _rate_and_scale(counts_per_rad: float, rate_hz: float) -> tuple[Fraction, Fraction]:
+    if not np.isfinite(rate_hz) or rate_hz <= 0:
+        raise PlanningError(f"control rate must be positive, got {rate_hz} Hz")
     if not np.isfinite(counts_per_rad) or counts_per_rad == 0:
         raise PlanningError(f"counts per rad must be finite and non-zero, got {counts_per_rad}")
     return Fraction(1) / Fraction(rate_hz), Fraction(float(counts_per_rad))
