@@ -10,6 +10,15 @@
 
 #include <stdint.h>
 
+#if defined(__AVR__)
+/* An empty asm that pins two 16-bit halves in registers: without it avr-gcc folds
+ * the halves back into 32-bit operands and calls __mulsi3 instead of its fast
+ * 16x16 -> 32 helpers. No code is emitted. */
+#define FX_PIN_HALVES(hi, lo) __asm__("" : "+r"(hi), "+r"(lo))
+#else
+#define FX_PIN_HALVES(hi, lo) ((void)0)
+#endif
+
 static inline int16_t fx_add_wrap16(int16_t a, int16_t b)
 {
     return (int16_t)(uint16_t)((uint16_t)a + (uint16_t)b);
@@ -68,6 +77,7 @@ static inline int32_t fx_mulhi_s32_u16(int32_t a, uint16_t u)
 {
     int16_t hi = (int16_t)(a >> 16);
     uint16_t lo = (uint16_t)a;
+    FX_PIN_HALVES(hi, lo);
     return (int32_t)hi * (int32_t)u + (int32_t)(((uint32_t)lo * u) >> 16);
 }
 

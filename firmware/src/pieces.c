@@ -15,17 +15,62 @@ void pieces_fd_load(pieces_fd_t *p, const int64_t *diffs, uint8_t degree)
     p->degree = degree;
 }
 
-int32_t pieces_fd_step(pieces_fd_t *p)
+#if defined(__AVR__)
+#include <string.h>
+
+/* d[i] += d[i+1] for i < n, byte-serial with carry: 60 cycles per difference.
+ * avr-gcc would call __adddi3 per difference and save eight call-saved registers. */
+static inline void fd_advance(uint64_t *d, uint8_t n)
 {
-    /* The upper 32 bits of D0: counts in Q8, a byte move on the AVR. */
-    int32_t out = (int32_t)(uint32_t)(p->d[0] >> 32);
-    uint64_t *d = p->d;
-    uint8_t n = p->degree;
-    /* Unsigned additions wrap modulo 2^64: defined, and equal to the reference. */
+    uint8_t *x = (uint8_t *)d;
+    const uint8_t *z = (const uint8_t *)(d + 1);
+    uint8_t a, b;
+    if (n == 0) {
+        return;
+    }
+    __asm__ __volatile__(
+        "1:\n\t"
+        "clc\n\t"
+        ".rept 8\n\t"
+        "ld %[a], X\n\t"
+        "ld %[b], Z+\n\t"
+        "adc %[a], %[b]\n\t"
+        "st X+, %[a]\n\t"
+        ".endr\n\t"
+        "dec %[n]\n\t"
+        "brne 1b\n\t"
+        : [x] "+x"(x), [z] "+z"(z), [n] "+r"(n), [a] "=&r"(a), [b] "=&r"(b)
+        :
+        : "memory");
+}
+
+static inline int32_t fd_high_word(const uint64_t *d0)
+{
+    uint32_t hi; /* the AVR is little-endian: bytes 4..7 are D0 >> 32 */
+    memcpy(&hi, (const uint8_t *)d0 + 4, sizeof hi);
+    return (int32_t)hi;
+}
+#else
+/* Unsigned additions wrap modulo 2^64: defined, and equal to the reference. */
+static inline void fd_advance(uint64_t *d, uint8_t n)
+{
     while (n--) {
         d[0] += d[1];
         d++;
     }
+}
+
+static inline int32_t fd_high_word(const uint64_t *d0)
+{
+    return (int32_t)(uint32_t)(*d0 >> 32);
+}
+#endif
+
+int32_t pieces_fd_step(pieces_fd_t *p)
+{
+    /* The upper 32 bits of D0: counts in Q8. */
+    int32_t out = fd_high_word(&p->d[0]);
+    fd_advance(p->d, p->degree);
     return out;
 }
 
