@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
@@ -194,12 +195,16 @@ class SimResult:
         for i in range(self.model.n):
             cols += [self.q[:, i], self.q_meas[:, i], self.q_des[:, i], self.tau[:, i]]
         data = np.column_stack(cols)
+        tmp = f"{path}.tmp{os.getpid()}"
         try:
-            with open(path, "w", newline="", encoding="utf-8") as fh:
+            with open(tmp, "w", newline="", encoding="utf-8") as fh:
                 w = csv.writer(fh)
                 w.writerow(header)
                 w.writerows([f"{x:.9g}" for x in row] for row in data)
+            os.replace(tmp, path)  # atomic: a reader never sees half a file
         except OSError as exc:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
             raise ArmloopError(f"cannot write {path}: {exc.strerror}") from None
 
 
@@ -385,9 +390,9 @@ def trapezoid_reference(model: ArmModel, q0, q1) -> PiecewisePolynomial:
 HEADLINE_MOVE_DEG = ((0.0, 0.0), (90.0, 0.0))
 # Sizes used by the headline when the model leaves a non-ideality at zero (plausible for
 # a small geared hobby arm): Coulomb 0.05 N·m, static 0.08 N·m, backlash 0.2°,
-# joint spring 50 N·m/rad with 0.02 N·m·s/rad, supply 3 N·m with 20 %/N·m sag.
+# joint spring 500 N·m/rad (~40 Hz) with 0.02 N·m·s/rad, supply 3 N·m with 20 %/N·m sag.
 HEADLINE_SIZES = {"coulomb": 0.05, "static": 0.08, "backlash": math.radians(0.2),
-                  "stiffness": 50.0, "spring_damping": 0.02}
+                  "stiffness": 500.0, "spring_damping": 0.02}
 HEADLINE_SUPPLY = (3.0, 0.2)
 
 
