@@ -201,3 +201,9 @@ def measure(max_cycles: int = DEFAULT_MAX_CYCLES) -> dict[str, Any]:
             "fd_degree5_6_joints_cpu_share": round(six.max / tick, 4) if six else None,
         },
     }
+
+
+if __name__ == "__main__":  # python -m hil.cycles
+    import json
+
+    print(json.dumps(measure(), indent=2))
