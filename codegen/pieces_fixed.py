@@ -32,7 +32,7 @@ import numpy as np
 
 from codegen.fixed import mulhi_s32_u16, mulhi_s32_u16_np, wrap, wrap_np
 from host.errors import PlanningError
-from host.trajectory.pieces import PiecewisePolynomial
+from host.trajectory.pieces import PiecewisePolynomial, polyval_derivs
 
 FD_FRAC_BITS = 40
 SETPOINT_FRAC_BITS = 8  # the int32 setpoint is D0 >> (FD_FRAC_BITS - SETPOINT_FRAC_BITS)
@@ -307,14 +307,21 @@ def _forward_differences(values: list[Fraction]) -> list[Fraction]:
 
 def _check_range(pp: PiecewisePolynomial, counts_per_rad: float, limit: float, what: str
                  ) -> None:
-    t = np.linspace(0.0, pp.duration, max(64, 8 * len(pp.pieces) * (pp.degree + 1)))
-    peak = float(np.max(np.abs(pp.sample(t).q))) * abs(counts_per_rad) if t.size else 0.0
+    """Refuse trajectories that come within a factor 2 of the format's range.
+
+    Each piece is sampled at 8·(d + 1) + 2 equally spaced points; the factor 2 covers
+    the overshoot between such samples (under 1 % for Chebyshev and random
+    polynomials of degree <= 5, checked numerically).
+    """
+    peak = 0.0
     for p in pp.pieces:
-        peak = max(peak, float(np.max(np.abs(p.coeffs[:, 0]))) * abs(counts_per_rad))
-    if peak >= limit:
+        tau = np.linspace(0.0, p.duration, 8 * (p.degree + 1) + 2)
+        peak = max(peak, float(np.max(np.abs(polyval_derivs(p.coeffs, tau, 0)))))
+    peak *= abs(counts_per_rad)
+    if not np.isfinite(peak) or peak >= limit / 2:
         raise PlanningError(
             f"trajectory reaches {peak:.0f} counts; the {what} format holds |position| "
-            f"< {limit:.0f} counts — use fewer counts per rad or a smaller motion")
+            f"< {limit / 2:.0f} counts here — use fewer counts per rad or a smaller motion")
 
 
 def _rate_and_scale(counts_per_rad: float, rate_hz: float) -> tuple[Fraction, Fraction]:
