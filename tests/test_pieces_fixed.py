@@ -212,3 +212,13 @@ def test_horner_known():
     assert pf.horner_eval([256, 512, 768], 32768) == 256 + 256 + 192
     assert pf.horner_eval([5], 12345) == 5
     assert pf.horner_eval([0, -1], 1) == -1  # floor of -1/65536
+
+
+def test_range_check_sees_a_peak_inside_a_piece():
+    # Zero at both ends, 5e6 counts in the middle: beyond the format's safe range.
+    a = 5e6 / CPR_12BIT
+    pp = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 4 * a, -4 * a]]))])
+    with pytest.raises(PlanningError, match="counts"):
+        pf.quantize_trajectory(pp, CPR_12BIT, 1000.0)
+    small = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 4.0, -4.0]]))])
+    assert pf.quantize_trajectory(small, CPR_12BIT, 1000.0)[0].ticks == 1001
