@@ -61,7 +61,7 @@ def test_plant_acceleration_is_host_dynamics(v, form):
 def test_free_swing_conserves_energy(seed):
     """No friction, no control: released horizontal, the arm swings through ~1.8 J of
     kinetic energy; total energy must stay within 1e-5 of that (the scheme's measured
-    drift is ~2e-6 J over 1 s at the 0.1 ms step)."""
+    drift is 3.2e-6 J over 1 s at the 0.1 ms step)."""
     plant = ArmPlant(seed, (), step=1e-4, q0=[0.0, 0.0])
     log: list = []
     plant.advance([0.0, 0.0], 10000, log=log)
