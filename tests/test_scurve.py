@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from host.errors import PlanningError
 from host.trajectory.pieces import polyval_derivs
@@ -103,6 +104,15 @@ def test_velocity_limit_not_reached() -> None:
     assert p.v_peak < 1.0 and len(p.pieces()) == 6
 
 
+@pytest.mark.parametrize("d, case", [(0.15, 3), (0.17, 2), (0.2, 2), (0.69, 2), (0.71, 1)])
+def test_either_side_of_the_case_boundaries(d: float, case: int) -> None:
+    # V 1, A 2, J 10: A is reached from D = 2A³/J² = 0.16 on, V from D = 0.7 on.
+    p = plan_scurve(0.0, d, 1.0, 2.0, 10.0)
+    assert (p.t_a > 0.0) == (case <= 2) and (p.t_v > 0.0) == (case == 1)
+    assert_within_limits(p, 1.0, 2.0, 10.0)
+    assert p.duration == pytest.approx(numeric_min_time(d, 1.0, 2.0, 10.0), rel=1e-9)
+
+
 def test_neither_limit_reached() -> None:
     # 0.01 rad: D < 2A³/J², pure jerk phases, t_j = ∛(D/(2J)).
     p = plan_scurve(0.0, 0.01, 1.0, 2.0, 10.0)
@@ -182,6 +192,21 @@ def test_time_optimal_properties(q0: float, dq: float, v: float, a: float, j: fl
     # trapezoid's (which ignores J).
     assert p.duration == pytest.approx(numeric_min_time(d, v, a, j), rel=1e-9)
     assert p.duration >= trapezoid_min_time(d, v, a) * (1 - 1e-12)
+
+
+@settings(derandomize=True, max_examples=100, deadline=None)
+@given(v_limits, a_limits, j_limits, st.floats(0.5, 2.0), st.booleans())
+def test_near_case_boundaries(v: float, a: float, j: float, r: float, at_v: bool) -> None:
+    # Moves placed around the distance where A (or V) starts to be reached, where a
+    # wrong case choice would break a limit or lose time.
+    t_j, t_a = (a / j, v / a - a / j) if v * j >= a * a else (math.sqrt(v / j), 0.0)
+    edge = v * (2.0 * t_j + t_a) if at_v or v * j < a * a else 2.0 * a**3 / j**2
+    d = r * edge
+    p = plan_scurve(0.0, d, v, a, j)
+    assert_within_limits(p, v, a, j)
+    assert_endpoints(p, j)
+    _check_phase_structure(p)
+    assert p.duration == pytest.approx(numeric_min_time(d, v, a, j), rel=1e-9)
 
 
 @settings(derandomize=True, max_examples=100, deadline=None)

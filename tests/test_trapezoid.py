@@ -257,6 +257,17 @@ def test_time_optimal_properties(q0: float, dq: float, v: float, a: float) -> No
     assert max_distance(p.duration * (1 - 1e-6), v, a) < d
 
 
+@settings(derandomize=True, max_examples=100, deadline=None)
+@given(v_limits, a_limits, st.floats(0.5, 2.0))
+def test_near_the_triangle_boundary(v: float, a: float, r: float) -> None:
+    d = r * v * v / a  # around the distance where V starts to be reached
+    p = plan_trapezoid(0.0, d, v, a)
+    assert_within_limits(p, v, a)
+    assert p.triangular == (d <= v * v / a)
+    assert max_distance(p.duration, v, a) == pytest.approx(d, rel=1e-9)
+    assert max_distance(p.duration * (1 - 1e-6), v, a) < d
+
+
 @settings(derandomize=True, max_examples=150, deadline=None)
 @given(q0s, moves, v_limits, a_limits, stretch)
 def test_stretched_properties(q0: float, dq: float, v: float, a: float, k: float) -> None:
