@@ -78,3 +78,18 @@ def bench_planning(quick: bool) -> dict[str, Any]:
         "samples": n,
         "sample_ns_per_sample": sample_s / n * 1e9,
     }
+
+
+@section("avr_kernels", "fixed-point kernels on the emulated ATmega328P (simavr)")
+def bench_avr_kernels(quick: bool) -> dict[str, Any]:
+    """Cycle counts of piece evaluation and the sine lookup, measured on simavr."""
+    from hil.cycles import measure
+
+    m = measure()
+    out: dict[str, Any] = {"target": m["target"]}
+    for name, span in m["cycles"].items():
+        out[f"{name}_cycles"] = span["max"]
+    out["bench_flash_bytes"] = m["flash_bytes"]
+    out["bench_ram_bytes"] = m["ram_bytes"]
+    out["mismatches_vs_integer_reference"] = sum(m["mismatches"].values())
+    return out
