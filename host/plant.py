@@ -6,16 +6,16 @@ default 0.1 ms). Method (details in ``docs/simulation.md``):
 * classical RK4 over each step for positions and velocities, with the applied torque,
   viscous friction, dry friction, the joint spring and the backlash contact evaluated
   at every stage;
-* the configuration-dependent rigid-body terms M(q), C(q, q̇)q̇ and g(q) evaluated once
-  per step at the predicted mid-step state and held over the four stages (second
-  order in h, which is ≥ 1000× shorter than any rigid-body time constant);
+* the configuration-dependent rigid-body terms M(q), C(q, q̇)q̇ and g(q) evaluated every
+  RIGID_INTERVAL (0.5 ms) at the predicted middle of that interval and held (a midpoint
+  rule, second order; the arm's own time constants are > 10 ms);
 * dry friction by a Karnopp stick/slip switch decided at the start of every step: a
   coordinate at rest stays stuck while the torque needed to hold it is below the
   breakaway level, and a slipping coordinate whose velocity changes sign within a step
   is stopped there. Sticking is exact (zero velocity, no creep), which a regularised
   friction law would only approach at a much finer step.
 
-M, C and g come from :mod:`host.dynamics`. Calling it every step would cost ~0.5 ms
+M, C and g come from :mod:`host.dynamics`. Calling it that often would cost 0.1–0.5 ms
 per call, so the plant fits the planar chain's exact structure once (M is affine in
 the cosines of relative link angles, g in the cosines of absolute angles), checks the
 fit against :mod:`host.dynamics` at random poses and velocities to 1e-9, then evaluates
@@ -467,6 +467,10 @@ class ArmPlant:
         blk = [False] * n if blocked is None else [bool(x) for x in blocked]
         nn = len(self.pos)
         half = 0.5 * hstep
+        s6 = hstep / 6.0
+        moded = self._any_dry or any(blk)
+        if not moded:
+            self._stuck = [False] * nn
         for _ in range(steps):
             pos, vel = self.pos, self.vel
             if self._since_rigid == 0:
@@ -482,53 +486,55 @@ class ArmPlant:
                 self._inv_cache = {}
             self._since_rigid = (self._since_rigid + 1) % self.rigid_every
             mg, hv = self._mg, self._hv
-            # Modes: blocked links and dry coordinates at rest start the step stuck.
             stuck = self._stuck
-            for i in range(nn):
-                stuck[i] = False
-            for i in range(n):
-                if blk[i]:
-                    stuck[lo + i] = True
-                    vel[lo + i] = 0.0
-                if self._dry[i]:
-                    if vel[i] == 0.0:
-                        stuck[i] = True
-                    else:
-                        self._dir[i] = 1.0 if vel[i] > 0 else -1.0
-            inv = self._free_inverse(mg)
-            cand = [i for i in range(n) if self._dry[i] and stuck[i]]
-            if cand:
-                r = self._friction(vel, self._forces(pos, vel, tau, hv, dist))
-                acc = [sum(map(mul, row, r)) for row in inv]
-                released = False
-                for i in cand:
-                    hold = r[i] - sum(map(mul, mg[i], acc))
-                    if abs(hold) > self._fs[i]:
-                        stuck[i] = False
-                        self._dir[i] = 1.0 if hold > 0 else -1.0
-                        released = True
-                if released:
-                    inv = self._free_inverse(mg)
+            if not moded:
+                inv = self._free_inverse(mg)  # nothing can stick: every coordinate free
+            else:
+                # Modes: blocked links and dry coordinates at rest start the step stuck.
+                for i in range(nn):
+                    stuck[i] = False
+                for i in range(n):
+                    if blk[i]:
+                        stuck[lo + i] = True
+                        vel[lo + i] = 0.0
+                    if self._dry[i]:
+                        if vel[i] == 0.0:
+                            stuck[i] = True
+                        else:
+                            self._dir[i] = 1.0 if vel[i] > 0 else -1.0
+                inv = self._free_inverse(mg)
+                cand = [i for i in range(n) if self._dry[i] and stuck[i]]
+                if cand:
+                    r = self._friction(vel, self._forces(pos, vel, tau, hv, dist))
+                    acc = [sum(map(mul, row, r)) for row in inv]
+                    released = False
+                    for i in cand:
+                        hold = r[i] - sum(map(mul, mg[i], acc))
+                        if abs(hold) > self._fs[i]:
+                            stuck[i] = False
+                            self._dir[i] = 1.0 if hold > 0 else -1.0
+                            released = True
+                    if released:
+                        inv = self._free_inverse(mg)
 
             def accel(p, v, inv=inv, hv=hv):
                 r = self._friction(v, self._forces(p, v, tau, hv, dist))
                 return [sum(map(mul, row, r)) for row in inv]
 
             a1 = accel(pos, vel)
-            p2 = [pos[i] + half * vel[i] for i in range(nn)]
-            v2 = [vel[i] + half * a1[i] for i in range(nn)]
+            p2 = [x + half * v for x, v in zip(pos, vel, strict=True)]
+            v2 = [v + half * a for v, a in zip(vel, a1, strict=True)]
             a2 = accel(p2, v2)
-            p3 = [pos[i] + half * v2[i] for i in range(nn)]
-            v3 = [vel[i] + half * a2[i] for i in range(nn)]
+            p3 = [x + half * v for x, v in zip(pos, v2, strict=True)]
+            v3 = [v + half * a for v, a in zip(vel, a2, strict=True)]
             a3 = accel(p3, v3)
-            p4 = [pos[i] + hstep * v3[i] for i in range(nn)]
-            v4 = [vel[i] + hstep * a3[i] for i in range(nn)]
+            p4 = [x + hstep * v for x, v in zip(pos, v3, strict=True)]
+            v4 = [v + hstep * a for v, a in zip(vel, a3, strict=True)]
             a4 = accel(p4, v4)
-            s6 = hstep / 6.0
-            new_pos = [pos[i] + s6 * (vel[i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i])
-                       for i in range(nn)]
-            new_vel = [vel[i] + s6 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
-                       for i in range(nn)]
+            new_pos = [x + s6 * (va + 2.0 * (vb + vc) + vd)
+                       for x, va, vb, vc, vd in zip(pos, vel, v2, v3, v4, strict=True)]
+            new_vel = [v + s6 * (aa + 2.0 * (ab + ac) + ad)
+                       for v, aa, ab, ac, ad in zip(vel, a1, a2, a3, a4, strict=True)]
             for i in range(n):
                 if self._dry[i] and not stuck[i] and new_vel[i] * self._dir[i] < 0.0:
                     new_vel[i] = 0.0  # crossed zero inside the step: friction holds it there
