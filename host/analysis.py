@@ -6,10 +6,12 @@ Each joint is linearised at a pose as the plant
 
 with ``J`` the joint's diagonal entry of the mass matrix (``form="full"``) or the drive
 inertia alone (``form="simplified"``, the seed's single-joint model), ``b`` the drive's
-viscous friction and ``k`` the gravity stiffness ∂g_i/∂q_i at the pose (only with
-``gravity_stiffness=True``; with gravity compensation evaluated at the measured pose the
-feedforward cancels it, so it is off by default). Gravity itself is a constant torque at
-a pose and does not enter the loop gain.
+viscous friction and ``k`` the gravity stiffness ∂g_i/∂q_i at the pose. The gravity
+feedforward is evaluated at the desired pose (host/closed_loop.py, the firmware), so it
+does not cancel how gravity changes when the joint deviates: k stays in the loop
+(``gravity_stiffness=True``, the default; it would cancel only if the feedforward used
+the measured pose). Gravity itself is a constant torque at a pose and does not enter the
+loop gain. The simplified form is the seed's single joint: drive inertia, k = 0.
 
 The PID differentiates the measurement, so breaking the loop at the measurement the
 controller seen by the loop is ``C(s) = kp + ki/s + kd·s·F(s)``, ``F(s) = 1/(1 + s/ωc)``
@@ -139,12 +141,12 @@ def default_pose(model: ArmModel) -> np.ndarray:
 
 
 def linear_plant(model: ArmModel, joint: int, q: np.ndarray | None = None,
-                 form: str = "full", gravity_stiffness: bool = False) -> LinearPlant:
+                 form: str = "full", gravity_stiffness: bool = True) -> LinearPlant:
     """Linearise joint ``joint`` at pose ``q`` (rad; default :func:`default_pose`).
 
     ``form="full"``: J = M_ii(q) of the whole arm including the drive's reflected inertia;
-    ``form="simplified"``: J = drive inertia (the seed's single-joint model).
-    ``gravity_stiffness``: include k = ∂g_i/∂q_i (central difference, h = 1e-6 rad).
+    ``form="simplified"``: J = drive inertia, k = 0 (the seed's single-joint model).
+    ``gravity_stiffness``: include k = ∂g_i/∂q_i (full form; central difference, h = 1e-6 rad).
     """
     jt = model.joints[joint]
     q = default_pose(model) if q is None else np.asarray(q, dtype=float)
@@ -157,7 +159,7 @@ def linear_plant(model: ArmModel, joint: int, q: np.ndarray | None = None,
     else:
         raise ArmloopError(f"plant form must be 'full' or 'simplified', got {form!r}")
     k = 0.0
-    if gravity_stiffness:
+    if gravity_stiffness and form == "full":
         from host.dynamics import gravity_torque
 
         h = 1e-6
@@ -378,18 +380,21 @@ def _low_freq_phase(n_integrators: int) -> float:
 
 
 def loop_margins(loop: Loop, w_min: float, w_max: float, n_integrators: int,
-                 points: int = 4000, stable: bool | None = None) -> Margins:
+                 points: int = 4000, stable: bool | None = None,
+                 negative_dc: bool = False) -> Margins:
     """Gain/phase crossovers of ``loop`` over [w_min, w_max] rad/s (log grid, then bisection).
 
     ``n_integrators``: poles at s = 0 of the loop; anchors the phase unwrapping at low
-    frequency (−90° each). ``stable``: whether the closed loop is stable, if known (else
+    frequency (−90° each; −180° more for ``negative_dc``, a plant with k < 0, which gravity
+    makes open-loop unstable: its margins are then only a reading, the closed-loop poles
+    decide). ``stable``: whether the closed loop is stable, if known (else
     taken as phase margin > 0); it decides which phase crossover gives the gain margin.
     """
     w = np.geomspace(w_min, w_max, points)
     values = loop(w)
     mag = np.abs(values)
     phase = np.degrees(np.unwrap(np.angle(values)))
-    anchor = _low_freq_phase(n_integrators)
+    anchor = _low_freq_phase(n_integrators) - (180.0 if negative_dc else 0.0)
     phase = phase + 360.0 * round((anchor - phase[0]) / 360.0)
 
     def phase_at(wq: float, w_ref: float, ph_ref: float) -> float:
@@ -465,7 +470,8 @@ def continuous_margins(plant: LinearPlant, gains: LoopGains, delay: float = 0.0,
         w_max = 1e5 if delay == 0 else 1.5 * math.pi / delay
     stable = continuous_stable(plant, gains) if delay == 0 else None
     return loop_margins(continuous_loop(plant, gains, delay), _w_min(plant, gains), w_max,
-                        _n_integrators(plant, gains), stable=stable)
+                        _n_integrators(plant, gains), stable=stable,
+                        negative_dc=plant.stiffness < 0)
 
 
 def discrete_margins(plant: LinearPlant, gains: LoopGains, dt: float, delay_fraction: float,
@@ -475,7 +481,7 @@ def discrete_margins(plant: LinearPlant, gains: LoopGains, dt: float, delay_frac
     w_max = math.pi / dt * (1.0 - 1e-6)
     stable = discrete_stable(plant, gains, dt, delay_fraction, integral, alpha)
     return loop_margins(loop, _w_min(plant, gains), w_max, _n_integrators(plant, gains),
-                        points=6000, stable=stable)
+                        points=6000, stable=stable, negative_dc=plant.stiffness < 0)
 
 
 # ----------------------------------------------------------------------------- stability
@@ -621,7 +627,7 @@ def rate_row(plant: LinearPlant, gains: LoopGains, rate_hz: float, delay_fractio
 
 def analyze_joint(model: ArmModel, joint: int, q: np.ndarray | None = None,
                   rates: Sequence[float] = DEFAULT_RATES, form: str = "full",
-                  gravity_stiffness: bool = False, delay_fraction: float | None = None,
+                  gravity_stiffness: bool = True, delay_fraction: float | None = None,
                   integral: str = "backward") -> JointAnalysis:
     """Linear analysis of one joint at pose ``q`` for each control rate.
 
@@ -655,7 +661,7 @@ def analyze_joint(model: ArmModel, joint: int, q: np.ndarray | None = None,
 
 def analyze(model: ArmModel, q: np.ndarray | None = None,
             rates: Sequence[float] = DEFAULT_RATES, form: str = "full",
-            gravity_stiffness: bool = False, delay_fraction: float | None = None,
+            gravity_stiffness: bool = True, delay_fraction: float | None = None,
             joints: Sequence[int] | None = None, integral: str = "backward"
             ) -> list[JointAnalysis]:
     """:func:`analyze_joint` for every joint (or those in ``joints``)."""
@@ -687,13 +693,15 @@ def bode_plot(analyses: Sequence[JointAnalysis], path: str, points: int = 800) -
         w_lo = wc / 300.0 if math.isfinite(wc) else _w_min(ja.plant, ja.gains) * 10
         w_hi = max(r.rate_hz for r in ja.rows) * math.pi if ja.rows else 1e4
         w = np.geomspace(w_lo, w_hi, points)
-        n_int = _n_integrators(ja.plant, ja.gains)
+        # low-frequency phase anchor (deg), as in loop_margins
+        n_int = (_low_freq_phase(_n_integrators(ja.plant, ja.gains))
+                 - (180.0 if ja.plant.stiffness < 0 else 0.0))
 
         def draw(loop: Loop, wq: np.ndarray, label: str, style: dict, margins: Margins,
                  ax_m=ax_m, ax_p=ax_p, n_int=n_int) -> None:
             v = loop(wq)
             ph = np.degrees(np.unwrap(np.angle(v)))
-            ph = ph + 360.0 * round((_low_freq_phase(n_int) - ph[0]) / 360.0)
+            ph = ph + 360.0 * round((n_int - ph[0]) / 360.0)
             line, = ax_m.semilogx(wq, 20 * np.log10(np.abs(v)), label=label, **style)
             ax_p.semilogx(wq, ph, **{**style, "color": line.get_color()})
             if math.isfinite(margins.crossover):

@@ -42,9 +42,9 @@ def register(sub) -> None:
     p.add_argument("--form", choices=("full", "simplified"), default="full",
                    help="J = M_ii(q) of the whole arm (full) or the drive inertia alone "
                    "(simplified, the seed's single-joint model)")
-    p.add_argument("--gravity-stiffness", action="store_true",
-                   help="include ∂g/∂q as a spring (when gravity feedforward uses the desired "
-                   "rather than the measured pose)")
+    p.add_argument("--no-gravity-stiffness", dest="gravity_stiffness", action="store_false",
+                   help="leave out ∂g/∂q (kept by default: the gravity feedforward uses the "
+                   "desired pose, so it does not cancel it)")
     p.add_argument("--delay-fraction", type=float, default=None, metavar="D",
                    help="computation delay in control periods, 0..1 (default: the model's "
                    "computation_delay / dt)")
