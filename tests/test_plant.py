@@ -235,3 +235,71 @@ def test_supply_sag_when_joints_draw_together(seed):
     r = simulate(model, [0.0, 0.0], 0.05, both, ("supply",), q0=[0.0, 0.0], delay=0.0)
     assert np.allclose(r.tau[1:], 3.0)
     assert np.allclose(r.tick_tau, 5.0)  # the controller believes it commanded 5
+
+
+# ----------------------------------------------------------------------------- mechanics
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(st.integers(1, 6), st.integers(0, 2**32 - 1))
+def test_small_inverse_matches_numpy(n, seed_value):
+    from host.plant import _inverse
+
+    rng = np.random.default_rng(seed_value)
+    a = rng.normal(size=(n, n))
+    a = a @ a.T + n * np.eye(n)  # a mass matrix: symmetric positive definite
+    assert np.allclose(_inverse(a.tolist()), np.linalg.inv(a), rtol=1e-10, atol=1e-12)
+
+
+def test_three_joint_chain_matches_host_dynamics():
+    """The fitted rigid terms beyond two joints (three relative-angle cosines)."""
+    from tests.conftest import build_model
+
+    def add_wrist(d):
+        wrist = dict(d["joint"][1], name="wrist", link={"length": 0.08, "mass": 0.05})
+        d["joint"].append(wrist)
+
+    model = build_model(add_wrist)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        q, qd, tau = rng.uniform(-2, 2, (3, 3))
+        plant = ArmPlant(model, ("viscous",), q0=q, qd0=qd)
+        assert np.allclose(plant.acceleration(tau), dynamics.forward_dynamics(model, q, qd, tau),
+                           rtol=1e-9, atol=1e-9)
+
+
+def test_static_friction_holds_a_light_load_and_releases_a_heavy_one(seed):
+    """No control, breakaway 0.5 N·m on both joints. Near vertical (80°, 0°) gravity asks
+    0.31 N·m of the shoulder: the arm stays exactly where it is. Horizontal it asks
+    1.79 N·m: the arm falls."""
+    def sticky(s):
+        return replace(s, joints=tuple(replace(j, plant=replace(j.plant, coulomb=0.3, static=0.5))
+                                       for j in s.joints))
+
+    model = sticky(seed)
+    near_vertical = np.array([math.radians(80.0), 0.0])
+    assert np.all(np.abs(dynamics.gravity_torque(model, near_vertical)) < 0.5)
+    plant = ArmPlant(model, ("coulomb", "static"), q0=near_vertical, step=2.5e-4)
+    plant.advance([0.0, 0.0], 2000)
+    assert np.array_equal(plant.q, near_vertical) and np.all(plant.qd == 0.0)
+    plant = ArmPlant(model, ("coulomb", "static"), q0=[0.0, 0.0], step=2.5e-4)
+    plant.advance([0.0, 0.0], 400)
+    assert plant.q[0] < -0.05
+
+
+def test_disturbance_is_an_external_link_torque(seed):
+    """PD + gravity holding a pose against a constant +0.5 N·m on the shoulder settles
+    where kp·(q_des − q) + g(q_des) + d = g(q) — about d/kp = 0.025 rad past the target,
+    the rest from gravity's own stiffness; PID + gravity removes the offset."""
+    q0 = np.array([0.3, 0.2])
+    push = np.array([0.5, 0.0])
+    r = simulate(seed, q0, 3.0, "pd+gravity", ("viscous",), q0=q0, disturbance=push,
+                 step=5e-4)
+    q_end = r.q[-1]
+    balance = (20.0 * (q0 - q_end) + dynamics.gravity_torque(seed, q0) + push
+               - dynamics.gravity_torque(seed, q_end))
+    assert np.abs(balance).max() < 1e-4
+    assert q_end[0] - q0[0] == pytest.approx(0.5 / 20.0, rel=0.05)
+    r = simulate(seed, q0, 3.0, "pid+gravity", ("viscous",), q0=q0,
+                 disturbance=lambda t: push, step=5e-4)
+    assert abs(r.q[-1, 0] - q0[0]) < 1e-4
