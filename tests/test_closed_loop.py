@@ -288,3 +288,14 @@ def test_trapezoid_reference_matches_the_seed(seed):
     assert traj.duration == pytest.approx(2.0708, abs=1e-4)
     s = traj.sample([0.25, 0.5, 1.0])
     assert np.degrees(s.q[:, 0]) == pytest.approx([3.5810, 14.3239, 42.9718], abs=1e-4)
+
+
+def test_sim_command_headline(capsys):
+    """The table's shape on the command line (coarse 1 ms step, short run: format only;
+    the figures are checked above)."""
+    rc = main(["sim", str(SEED_ARM), "--headline", "--step", "1e-3", "--duration", "2.5"])
+    out = capsys.readouterr().out.splitlines()
+    assert rc == 0
+    assert out[1].split()[:3] == ["run", "peak", "err°"]
+    assert [line.split()[0] for line in out[2:9]] == ["step"] + ["full"] * 6
+    assert out[-1] == "one encoder count = 0.0879°"
