@@ -54,6 +54,11 @@ def register(sub) -> None:
                    help="computation delay (default the arm's)")
     p.add_argument("--step", type=float, metavar="S",
                    help="plant internal step (default the arm's plant.step)")
+    p.add_argument("--form", choices=("full", "simplified"), default="full",
+                   help="plant dynamics: the coupled chain or the seed's per-joint "
+                   "J·q̈ = τ − b·q̇ − g(q) (default full)")
+    p.add_argument("--feedforward-form", choices=("full", "simplified"), default="full",
+                   help="model the computed-torque feedforward uses (default full)")
     p.add_argument("--csv", metavar="FILE", help="write the fine-step log to FILE")
     p.add_argument("--plot", metavar="FILE.png", help="plot position, error and torque")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -100,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
     ref, ref_end = _reference(model, q0, q1, args.profile)
     duration = args.duration if args.duration is not None else ref_end + 1.0
     result = simulate(model, ref, duration, args.controller, enabled, rate_hz=args.rate,
-                      delay=args.delay, q0=q0, step=args.step)
+                      delay=args.delay, q0=q0, form=args.form,
+                      controller_form=args.feedforward_form, step=args.step)
     if args.csv:
         result.to_csv(args.csv)
     if args.plot:
@@ -111,11 +117,11 @@ def run(args: argparse.Namespace) -> int:
                     "duration": duration, "reference_end": ref_end,
                     "metrics": result.metrics_dict()})
         return 0
-    plant = ArmPlant(model, enabled, step=args.step, q0=q0)
+    plant = ArmPlant(model, enabled, form=args.form, step=args.step, q0=q0)
     control = result.model.control
     delay = control.computation_delay if args.delay is None else args.delay
     print(f"{model.name}: {args.profile} move, {args.controller}, "
-          f"{control.rate_hz:g} Hz, delay {delay * 1e3:g} ms")
+          f"{control.rate_hz:g} Hz, delay {delay * 1e3:g} ms, {args.form} dynamics")
     print(f"non-idealities: {', '.join(sorted(enabled)) or 'none'}")
     res = plant.resonance_hz()
     if np.any(np.isfinite(res)):
