@@ -101,7 +101,9 @@ def _pulse_response(J: float, b: float, t0: float, t1: float, t: np.ndarray) -> 
 
 
 @settings(derandomize=True, max_examples=40, deadline=None)
-@given(d=st.floats(0.0, 1.0), J=st.floats(0.005, 1.0), b=st.floats(0.0, 2.0),
+@given(d=st.floats(0.0, 1.0), J=st.floats(0.005, 1.0),
+       # the closed-form reference divides by b: exactly 0 or not vanishingly small
+       b=st.one_of(st.just(0.0), st.floats(1e-3, 2.0)),
        rate=st.sampled_from([50.0, 200.0, 1000.0]))
 def test_fractional_delay_matches_continuous_pulse(d, J, b, rate):
     """u[0] = 1 applied d·T after sample 0 and held one period: y[k] equals the plant's
