@@ -104,6 +104,25 @@ class JointPlant:
 
 
 @dataclass(frozen=True)
+class Motor:
+    """DC motor and gearbox behind the drive (used for torque -> PWM duty).
+
+    At stall, duty d (-1..1) gives joint torque gear_ratio·torque_constant·d·V/R, so the
+    duty for torque τ is τ / (gear_ratio·torque_constant) · R / V, clamped to ±1.
+    """
+
+    supply_voltage: float  # V
+    torque_constant: float  # N·m/A, at the motor shaft
+    winding_resistance: float  # Ω
+    gear_ratio: float  # motor turns per joint turn
+
+    @property
+    def stall_torque(self) -> float:
+        """Joint torque (N·m) at full duty and zero speed."""
+        return self.gear_ratio * self.torque_constant * self.supply_voltage / self.winding_resistance
+
+
+@dataclass(frozen=True)
 class Joint:
     name: str
     link: Link
@@ -112,6 +131,7 @@ class Joint:
     encoder: Encoder
     gains: Gains
     plant: JointPlant
+    motor: Motor | None = None  # None: full duty is the drive's torque_limit
 
 
 @dataclass(frozen=True)
@@ -418,8 +438,18 @@ def _read_joint(source: str, table: Any, index: int) -> Joint:
         raise ModelError(
             source, pl.key("static"), f"static friction {plant.static} < coulomb {plant.coulomb}"
         )
+    motor = None
+    if "motor" in r.table:
+        mo = r.sub("motor")
+        motor = Motor(
+            supply_voltage=mo.get("supply_voltage", float, check=_positive),
+            torque_constant=mo.get("torque_constant", float, check=_positive),
+            winding_resistance=mo.get("winding_resistance", float, check=_positive),
+            gear_ratio=mo.get("gear_ratio", float, 1.0, check=_positive),
+        )
+        mo.done()
     r.done()
-    return Joint(name, link, limits, drive, encoder, gains, plant)
+    return Joint(name, link, limits, drive, encoder, gains, plant, motor)
 
 
 def model_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> ArmModel:
