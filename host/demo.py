@@ -112,10 +112,71 @@ def step_paths(model: ArmModel, out: Path, report: Report) -> str:
     return f"midpoints {gap * 1000:.1f} mm apart"
 
 
+def step_closed_loop(model: ArmModel, out: Path, report: Report) -> str:
+    from host.closed_loop import headline_model, headline_table, simulate, trapezoid_reference
+    from host.commands.sim import plot as plot_sim
+
+    rows = headline_table(model)
+    m = headline_model(model)
+    q0 = np.zeros(m.n)
+    q1 = np.zeros(m.n)
+    q1[0] = math.radians(90.0)
+    traj = trapezoid_reference(m, q0, q1)
+    base = ("viscous", "coulomb", "quantization")
+    for name, ref in (("step", q1), ("full_stack", traj)):
+        r = simulate(m, ref, traj.duration + 1.0, "pid+computed-torque", base, q0=q0)
+        plot_sim(r, str(out / f"closed_loop_{name}.png"))
+    count = math.degrees(model.joints[0].encoder.resolution)
+    report.section("Closed loop: the target written straight in, against the full stack")
+    report.add("The seed's 90° shoulder move on the simulated arm (full dynamics, viscous and "
+               "Coulomb friction, encoder quantisation), PID with computed-torque feedforward. "
+               f"One encoder count is {count:.4f}°.", "")
+    table = []
+    for row in rows:
+        j = row.metrics[0]
+        settle = "never" if not math.isfinite(j.settling_time) else f"{j.settling_time:.3f}"
+        table.append([row.label, f"{math.degrees(j.peak_error):.4f}",
+                      f"{math.degrees(j.overshoot):.4f}", settle,
+                      f"{math.degrees(j.residual_vibration):.4f}", f"{j.peak_torque:.3f}"])
+    report.table(["run", "peak error (°)", "overshoot (°)", "settles (s)",
+                  "residual p-p (°)", "peak torque (N·m)"], table)
+    report.add("", "![step](closed_loop_step.png)", "", "![full stack](closed_loop_full_stack.png)")
+    full = rows[1].metrics[0]
+    step = rows[0].metrics[0]
+    return (f"step overshoot {math.degrees(step.overshoot):.2f}°, full stack "
+            f"{math.degrees(full.overshoot):.4f}° ({full.overshoot / math.radians(count):.2f} "
+            "counts)")
+
+
+def step_analysis(model: ArmModel, out: Path, report: Report) -> str:
+    from host.analysis import analyze, bode_plot
+
+    analyses = analyze(model)
+    bode_plot(analyses, str(out / "bode.png"))
+    report.section("Loop analysis: phase margin with the sampling delay")
+    report.add("Each joint linearised at the zero pose; the 1.5-period rule beside the exact "
+               "sampled loop (ZOH plant, the firmware's PID, the computation delay).", "")
+    rows = []
+    for ja in analyses:
+        for r in ja.rows:
+            rows.append([ja.joint, f"{r.rate_hz:g}",
+                         f"{r.rule.phase_margin:.1f}", f"{r.discrete.phase_margin:.1f}",
+                         f"{r.discrete.gain_margin:.2f}", "yes" if r.discrete_stable else "NO",
+                         r.warning or ""])
+    report.table(["joint", "rate (Hz)", "PM 1.5T rule (°)", "PM sampled (°)", "GM sampled",
+                  "stable", "note"], rows)
+    report.add("", "![Bode plot](bode.png)")
+    here = [r for ja in analyses for r in ja.rows if r.rate_hz == model.control.rate_hz]
+    pm = ", ".join(f"{r.discrete.phase_margin:.1f}°" for r in here)
+    return f"sampled phase margin at {model.control.rate_hz:g} Hz: {pm or 'n/a'}"
+
+
 STEPS: list[tuple[str, Step]] = [
     ("seed figures", step_seed_figures),
     ("plan the seed's moves", step_profiles),
     ("joint- vs task-space paths", step_paths),
+    ("closed-loop simulation", step_closed_loop),
+    ("loop analysis", step_analysis),
 ]
 
 
