@@ -93,3 +93,25 @@ def bench_avr_kernels(quick: bool) -> dict[str, Any]:
     out["bench_ram_bytes"] = m["ram_bytes"]
     out["mismatches_vs_integer_reference"] = sum(m["mismatches"].values())
     return out
+
+
+@section("link", "serial link: wire bytes per second of motion at 250000 baud")
+def bench_link(quick: bool) -> dict[str, Any]:
+    """Link utilisation per direction for real planned moves, and host encode cost."""
+    from host.link.messages import link_budget
+
+    budget = link_budget()
+    out: dict[str, Any] = {}
+    for case in budget["cases"]:
+        name = case["name"]
+        out[name] = {
+            "to_board_bytes_per_s": round(case["host_to_board_bytes_per_s"], 1),
+            "to_board_utilisation": round(case["host_to_board_utilisation"], 4),
+            "to_host_bytes_per_s": round(case["board_to_host_bytes_per_s"], 1),
+            "to_host_utilisation": round(case["board_to_host_utilisation"], 4),
+            "pieces": case["pieces"],
+        }
+    for key, value in budget.items():
+        if key != "cases" and not isinstance(value, (list, dict)):
+            out[key] = value
+    return out

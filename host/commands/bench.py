@@ -41,9 +41,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"[{name}] {title} ...", file=sys.stderr, flush=True)
         results[name] = fn(args.quick)
         if not args.json:
-            for key, value in results[name].items():
-                shown = f"{value:.4g}" if isinstance(value, float) else value
-                print(f"  {key:<40} {shown}")
+            _print_figures(results[name], "  ")
     if args.json:
         print_json(results)
     return 0
+
+
+def _print_figures(figures: dict, indent: str) -> None:
+    for key, value in figures.items():
+        if isinstance(value, dict):
+            print(f"{indent}{key}")
+            _print_figures(value, indent + "  ")
+        else:
+            shown = f"{value:.4g}" if isinstance(value, float) else value
+            print(f"{indent}{key:<44} {shown}", flush=True)
