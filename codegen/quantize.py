@@ -203,7 +203,7 @@ def _pow2_fit(value: float, candidates: range) -> int:
 
 
 def quantize(model: ArmModel) -> Formats:
-    """Choose every format and constant for ``model``; :class:`UnrepresentableModel` if impossible."""
+    """Every format and constant for ``model``; raises :class:`UnrepresentableModel`."""
     rate = model.control.rate_hz
     dt = model.control.dt
     top, pre, cs = timer1_setting(rate)

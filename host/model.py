@@ -119,7 +119,8 @@ class Motor:
     @property
     def stall_torque(self) -> float:
         """Joint torque (N·m) at full duty and zero speed."""
-        return self.gear_ratio * self.torque_constant * self.supply_voltage / self.winding_resistance
+        return (self.gear_ratio * self.torque_constant * self.supply_voltage
+                / self.winding_resistance)
 
 
 @dataclass(frozen=True)
