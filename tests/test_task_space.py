@@ -74,9 +74,13 @@ def _check_plan(plan, model, dev=1e-4):
     np.testing.assert_allclose(tip[-1], plan.p_end, atol=1e-9)
     # continuous in joint space: never more than the refinement step between knots
     assert float(np.max(np.abs(np.diff(plan.q, axis=0)))) <= STEP + 1e-12
-    # the knots sit on the line, the pieces pass through the knot poses
+    # the knots sit on the line; the merged pieces pass within the merge tolerance of
+    # every knot pose (2e-5 m at the tip, i.e. 2e-5 / reach rad at any joint)
     np.testing.assert_allclose(forward(model.lengths, plan.q), plan.tip, atol=1e-9)
-    np.testing.assert_allclose(traj.sample(plan.t).q, plan.q, atol=1e-9)
+    np.testing.assert_allclose(traj.sample(plan.t).q, plan.q, rtol=0,
+                               atol=2e-5 / model.reach + 1e-12)
+    # merging leaves far fewer pieces than knots: the link carries them
+    assert len(traj.pieces) <= max(1, (plan.t.size - 1) // 2)
 
 
 # ----------------------------------------------------------------------------- the seed's line
@@ -89,11 +93,13 @@ def test_seed_line_on_the_line_and_within_limits(seed_line):
     np.testing.assert_allclose(seed_line.q[-1], Q_END, atol=1e-9)
     assert seed_line.length == pytest.approx(math.hypot(0.318094 - 0.212028,
                                                         -0.061177 - 0.244889), abs=1e-6)
-    # a grid of ~1 mm with cubic Hermite pieces: the tip stays within a micrometre
-    assert seed_line.max_deviation < 1e-6
+    # ~1 mm knots merged into longer cubic pieces within 2e-5 m of every knot: the tip
+    # stays within 0.02 mm of the line, on 25-odd pieces instead of 300-odd
+    assert seed_line.max_deviation < 2e-5
+    assert len(seed_line.trajectory.pieces) <= 40
     t, tip = seed_line.tip_path(501)
     assert t[-1] == pytest.approx(seed_line.duration) and tip.shape == (501, 2)
-    assert float(np.max(segment_distance(tip, seed_line.p_start, seed_line.p_end))) < 1e-6
+    assert float(np.max(segment_distance(tip, seed_line.p_start, seed_line.p_end))) < 2e-5
 
 
 def test_seed_line_is_limit_bound_not_needlessly_slow(seed_line):

@@ -31,7 +31,7 @@ from host.kinematics import (
     wrap_near,
 )
 from host.model import ArmModel
-from host.trajectory.pieces import Piece, PiecewisePolynomial
+from host.trajectory.pieces import Piece, PiecewisePolynomial, polyval_derivs
 
 
 @dataclass(frozen=True)
@@ -309,6 +309,35 @@ def _hermite_pieces(t: np.ndarray, q: np.ndarray, qd: np.ndarray) -> list[Piece]
     return pieces
 
 
+def _merge_knots(t: np.ndarray, q: np.ndarray, qd: np.ndarray, v_max: np.ndarray,
+                 a_max: np.ndarray, tol_q: float, max_span: int) -> list[Piece]:
+    """Fewer, longer Hermite pieces through a subset of the knots.
+
+    Greedy: each piece reaches the farthest knot (at most ``max_span`` knots on) for
+    which the single cubic stays within ``tol_q`` rad of every skipped knot and within
+    the true joint limits. Fewer pieces mean fewer bytes on the link; every piece still
+    starts from the exact knot values.
+    """
+    pieces: list[Piece] = []
+    i, last = 0, t.size - 1
+    while i < last:
+        best_j = i + 1
+        best = _hermite_pieces(t[[i, best_j]], q[[i, best_j]], qd[[i, best_j]])[0]
+        for j in range(i + 2, min(last, i + max_span) + 1):
+            cand = _hermite_pieces(t[[i, j]], q[[i, j]], qd[[i, j]])[0]
+            inner = t[i + 1 : j] - t[i]
+            err = np.abs(polyval_derivs(cand.coeffs, inner, 0).T - q[i + 1 : j])
+            if float(err.max()) > tol_q:
+                break
+            pv, pa = piece_peaks(PiecewisePolynomial([cand]))
+            if np.any(pv[0] > v_max) or np.any(pa[0] > a_max):
+                break
+            best_j, best = j, cand
+        pieces.append(best)
+        i = best_j
+    return pieces
+
+
 def piece_peaks(traj: PiecewisePolynomial) -> tuple[np.ndarray, np.ndarray]:
     """Exact maxima of |qd| (rad/s) and |qdd| (rad/s²) on each cubic piece: (P, n) each.
 
@@ -354,6 +383,8 @@ def plan_line(
     limit_scale: float = 0.98,
     singular_warning: float | None = None,
     samples_per_piece: int = 8,
+    merge_tolerance: float = 2e-5,
+    max_merge: int = 16,
     max_retime_passes: int = 40,
 ) -> LinePlan:
     """Plan a straight tip line from pose ``q_start`` (rad) to ``p_end`` (m) or ``q_end``.
@@ -456,6 +487,10 @@ def plan_line(
             "could not re-time the straight line within the joint limits "
             f"(peak {worst:.3f} × limit after {max_retime_passes} passes); try a finer max_step"
         )
+    if merge_tolerance > 0.0:
+        traj = PiecewisePolynomial(_merge_knots(t, q, qd, model.v_max, model.a_max,
+                                                merge_tolerance / model.reach, max_merge))
+        pv, pa = piece_peaks(traj)
     peak_v, peak_a = pv.max(axis=0), pa.max(axis=0)
 
     tau = np.linspace(0.0, 1.0, samples_per_piece + 1)[1:-1]
