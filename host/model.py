@@ -123,6 +123,25 @@ class Motor:
                 / self.winding_resistance)
 
 
+PinRef = int | str  # an Arduino pin number (13) or name ("A0"); the board resolves it
+
+
+@dataclass(frozen=True)
+class Pins:
+    """Wiring of one joint to the board (``armloop build`` checks it against the board).
+
+    Quadrature encoders use ``encoder_a``/``encoder_b`` (pin-change interrupts), a
+    potentiometer uses ``analog``; the H-bridge takes ``pwm`` (duty) and ``dir``.
+    Each is None when not wired.
+    """
+
+    encoder_a: PinRef | None = None
+    encoder_b: PinRef | None = None
+    analog: PinRef | None = None
+    pwm: PinRef | None = None
+    dir: PinRef | None = None
+
+
 @dataclass(frozen=True)
 class Joint:
     name: str
@@ -133,6 +152,7 @@ class Joint:
     gains: Gains
     plant: JointPlant
     motor: Motor | None = None  # None: full duty is the drive's torque_limit
+    pins: Pins | None = None  # None: no wiring given (the firmware builds without pins)
 
 
 @dataclass(frozen=True)
@@ -449,8 +469,48 @@ def _read_joint(source: str, table: Any, index: int) -> Joint:
             gear_ratio=mo.get("gear_ratio", float, 1.0, check=_positive),
         )
         mo.done()
+    pins = _read_pins(r, encoder.kind) if "pins" in r.table else None
     r.done()
-    return Joint(name, link, limits, drive, encoder, gains, plant, motor)
+    return Joint(name, link, limits, drive, encoder, gains, plant, motor, pins)
+
+
+def _pin(v: Any) -> str | None:
+    if isinstance(v, bool) or not isinstance(v, int | str):
+        return f"must be a pin number or name (13, \"A0\"), got {_tname(v)} {v!r}"
+    if isinstance(v, int) and not 0 <= v <= 99:
+        return f"must be a pin number from 0 to 99, got {v}"
+    if isinstance(v, str) and not (v[:1] in "AD" and v[1:].isdigit()):
+        return f"must be a pin name like \"A0\" or \"D7\", got {v!r}"
+    return None
+
+
+def _read_pins(r: _Reader, kind: str) -> Pins:
+    pi = r.sub("pins")
+    values = {}
+    for key in ("encoder_a", "encoder_b", "analog", "pwm", "dir"):
+        pi.used.add(key)
+        if key in pi.table:
+            v = pi.table[key]
+            if (problem := _pin(v)) is not None:
+                raise ModelError(pi.source, pi.key(key), problem)
+            values[key] = v.upper() if isinstance(v, str) else v
+    pi.done()
+    pins = Pins(**values)
+    if kind == "quadrature":
+        if pins.analog is not None:
+            raise ModelError(pi.source, pi.key("analog"), "a quadrature encoder has no analog pin")
+        if (pins.encoder_a is None) != (pins.encoder_b is None):
+            missing = "encoder_b" if pins.encoder_b is None else "encoder_a"
+            raise ModelError(pi.source, pi.key(missing), "a quadrature encoder needs both A and B")
+    else:
+        for key in ("encoder_a", "encoder_b"):
+            if getattr(pins, key) is not None:
+                raise ModelError(pi.source, pi.key(key), f"a potentiometer uses 'analog', "
+                                 f"not {key}")
+    if (pins.pwm is None) != (pins.dir is None):
+        missing = "dir" if pins.dir is None else "pwm"
+        raise ModelError(pi.source, pi.key(missing), "the H-bridge needs both pwm and dir")
+    return pins
 
 
 def model_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> ArmModel:
@@ -474,6 +534,16 @@ def model_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> ArmMod
     for i, nm in enumerate(names):
         if nm in names[:i]:
             raise ModelError(source, f"joint[{i}].name", f"duplicate joint name {nm!r}")
+    seen_pins: dict[PinRef, str] = {}
+    for i, jt in enumerate(joints):
+        for key, v in asdict(jt.pins).items() if jt.pins else ():
+            if v is None:
+                continue
+            ref = int(v[1:]) if isinstance(v, str) and v.startswith("D") else v
+            where = f"joint[{i}].pins.{key}"
+            if ref in seen_pins:
+                raise ModelError(source, where, f"pin {v} is already {seen_pins[ref]}")
+            seen_pins[ref] = where
 
     tp = r.sub("tip")
     tip = Tip(
