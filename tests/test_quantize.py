@@ -1,0 +1,136 @@
+"""Fixed-point formats: known choices for the example arms, gain stages, refusals."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from codegen.quantize import (
+    INT32_MAX,
+    UnrepresentableModel,
+    gravity_coefficients,
+    make_gain,
+    quantize,
+    timer1_setting,
+)
+from host.dynamics import gravity_torque
+from host.model import load_model
+from tests.conftest import EXAMPLES, build_model
+
+SIX = EXAMPLES / "six_joint_arm.toml"
+
+
+def test_seed_arm_formats(seed_model):
+    f = quantize(seed_model)
+    assert (f.torque_bits, f.integral_bits, f.velocity_bits, f.accel_bits) == (19, 27, 24, 32)
+    assert (f.timer1_top, f.timer1_prescaler, f.timer1_cs_bits) == (9999, 8, 0b010)
+    j = f.joints[0]
+    assert j.torque_limit == 8 * 2**19
+    assert j.i_limit == 3 * 2**27
+    assert j.alpha == 0  # no derivative cut-off in the seed arm
+    assert j.angle_shift == 4  # 12-bit encoder: Q8 counts >> 4 = binary angle
+    # 270° range, 4096 counts per turn, Q8, margin 2
+    assert j.e_max == math.ceil(math.radians(270) * 4096 / (2 * math.pi) * 2 * 256)
+    assert f.model_hash == seed_model.model_hash()
+
+
+def test_six_joint_arm_formats():
+    f = quantize(load_model(SIX))
+    assert f.n == 6 and f.rate_hz == 1000
+    assert (f.timer1_top, f.timer1_prescaler, f.timer1_cs_bits) == (15999, 1, 0b001)
+    assert [j.bits for j in f.joints] == [14, 14, 12, 12, 12, 10]
+    assert [j.angle_shift for j in f.joints] == [6, 6, 4, 4, 4, 2]
+    assert all(j.alpha > 0 for j in f.joints[1::2])  # 80 Hz cut-off on odd joints
+    assert all(j.alpha == 0 for j in f.joints[0::2])
+
+
+@pytest.mark.parametrize("rate,top,pre", [(200, 9999, 8), (250, 63999, 1), (1000, 15999, 1),
+                                          (50, 39999, 8), (10, 24999, 64)])
+def test_timer1_known_rates(rate, top, pre):
+    t, p, _ = timer1_setting(rate)
+    assert (t, p) == (top, pre)
+    assert 16e6 / (p * (t + 1)) == rate
+
+
+def test_every_range_fits_int32_with_margin(seed_model):
+    for model in (seed_model, load_model(SIX)):
+        f = quantize(model)
+        for j in f.joints:
+            for g in (j.kp, j.ki, j.kd, j.inertia, j.velocity, j.gravity, j.duty):
+                if g.p > 0:
+                    assert g.x_max * 2**g.p <= INT32_MAX
+                assert g.k == 0 or 2**15 <= g.k < 2**16
+            assert j.i_limit + j.ki.y_max <= INT32_MAX / 2
+            worst = (j.kp.y_max + j.i_limit / 256 + j.kd.y_max + j.inertia.y_max
+                     + j.velocity.y_max + sum(k.gravity.y_max for k in f.joints))
+            assert worst <= INT32_MAX
+
+
+@settings(derandomize=True, max_examples=300)
+@given(ratio=st.floats(1e-8, 1e4), frac=st.floats(-1.0, 1.0))
+def test_gain_stage_is_exact_floor_and_close(ratio, frac):
+    g = make_gain("test", ratio, 1 << 14)
+    assert abs(g.value - ratio) <= ratio * 2**-16  # k >= 2^15: rounding <= 1/2 of 2^-15
+    x = int(frac * g.x_max)
+    want = math.floor(x * g.k * 2**g.p / 2**16) if g.p >= 0 else (x * g.k) // 2**(16 - g.p)
+    assert g.apply(x) == want
+
+
+def test_gain_known_cases():
+    g = make_gain("t", 1.0, 1000)
+    assert (g.k, g.p) == (32768, 1) and g.apply(-3) == -3 and g.apply(999) == 999
+    g = make_gain("t", 0.75, 1000)
+    assert (g.k, g.p) == (49152, 0) and g.apply(4) == 3 and g.apply(-1) == -1
+    assert make_gain("t", 0.0, 5).apply(4) == 0
+
+
+def test_gravity_coefficients_give_the_float_gravity(seed_model):
+    rng = np.random.default_rng(3)
+    for model in (seed_model, load_model(SIX)):
+        g = np.array(gravity_coefficients(model))
+        for _ in range(20):
+            q = rng.uniform(model.q_min, model.q_max)
+            phi = np.cumsum(q)
+            mine = np.cumsum((g * np.cos(phi))[::-1])[::-1]
+            np.testing.assert_allclose(mine, gravity_torque(model, q), rtol=1e-12, atol=1e-12)
+
+
+def test_seed_gravity_coefficient_is_the_seed_sum(seed_model):
+    # shoulder horizontal: g·(m1 L1/2 + m2 L1 + m2 L2/2 + m_tip (L1 + L2)) = 1.7903 N·m
+    assert sum(gravity_coefficients(seed_model)) == pytest.approx(1.7903, abs=5e-5)
+
+
+def _set(path, value):
+    def mutate(d):
+        t = d
+        for k in path[:-1]:
+            t = t[k]
+        t[path[-1]] = value
+    return mutate
+
+
+def test_rate_timer1_cannot_make_is_refused():
+    with pytest.raises(UnrepresentableModel, match="rate_hz = 300.*divides 16 MHz"):
+        quantize(build_model(_set(["control", "rate_hz"], 300.0)))
+
+
+def test_rate_beyond_the_cycle_budget_is_refused():
+    with pytest.raises(UnrepresentableModel, match=r"rate_hz = 8000.*highest rate"):
+        quantize(build_model(_set(["control", "rate_hz"], 8000.0)))
+
+
+def test_gain_that_overflows_is_refused():
+    m = build_model(_set(["joint", 0, "gains", "kp"], 1e9))
+    with pytest.raises(UnrepresentableModel, match="shoulder"):
+        quantize(m)
+
+
+def test_tiny_torque_range_errors_name_the_joint():
+    # a huge kd makes the derivative term's range too large for 8 fractional torque bits
+    m = build_model(_set(["joint", 1, "gains", "kd"], 5e6))
+    with pytest.raises(UnrepresentableModel, match="elbow"):
+        quantize(m)
