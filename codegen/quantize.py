@@ -39,12 +39,15 @@ POSITION_FRAC_BITS = 8  # q_des and the error: counts Q8
 DERIV_FRAC_BITS = 8  # derivative state: counts/tick Q8
 FD_FRAC_BITS = 40  # forward differences of the pieces (codegen/pieces_fixed.py)
 TIMER1_PRESCALERS = ((1, 0b001), (8, 0b010), (64, 0b011), (256, 0b100), (1024, 0b101))
-#: Cycles of the generated control step per joint and per call on the ATmega328P, worst
-#: case measured on simavr (codegen/bench.py); used to refuse rates the chip cannot run.
-STEP_CYCLES_PER_JOINT = 1300
-STEP_CYCLES_BASE = 200
-#: Share of a tick the control step may take (the rest: pieces, link, HAL, ISR entry).
-STEP_CPU_SHARE = 0.5
+#: Cycles of the generated control step on the ATmega328P: a bound on the worst case
+#: measured on simavr by codegen/bench.py (1,693 / 3,406 / 6,531 / 9,639 cycles for
+#: 1 / 2 / 4 / 6 joints); used to refuse rates the chip cannot run. tests/test_render.py
+#: checks that the measured figures stay within it.
+STEP_CYCLES_PER_JOINT = 1650
+STEP_CYCLES_BASE = 100
+#: Share of a tick the control step may take; the rest is for the piece evaluation
+#: (6 joints, degree 5: 13 %), the link, the HAL and the ISR entry.
+STEP_CPU_SHARE = 0.65
 
 
 class UnrepresentableModel(ArmloopError):

@@ -128,3 +128,23 @@ def test_generated_c_compiles_host_and_avr(arm, tmp_path):
                           text=True, check=True).stdout
     text = sum(int(m.group(1)) for m in re.finditer(r"^\.text\S*\s+(\d+)", size, re.M))
     assert 0 < text < ATMEGA328P_FLASH // 2  # leaves the Uno room for the runtime
+
+
+def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
+    """Tier 4 for the control step: the real AVR code on the emulated chip, 0 mismatches,
+    and its worst cycles within the estimate quantize() uses to refuse rates."""
+    from codegen.build import SIMAVR_INCLUDE, ToolMissing
+    from codegen.quantize import STEP_CYCLES_BASE, STEP_CYCLES_PER_JOINT
+
+    if not shutil.which("avr-gcc") or not (SIMAVR_INCLUDE / "sim_avr.h").exists():
+        pytest.skip("avr-gcc or simavr is not installed")
+    from codegen.bench import measure_control_step
+
+    for n in (1, 6):
+        try:
+            r = measure_control_step(n)
+        except ToolMissing as exc:
+            pytest.skip(str(exc))
+        assert r["vectors"] == 48 and r["mismatches_vs_integer_reference"] == 0
+        assert r["fixed_step_cycles_max"] <= STEP_CYCLES_BASE + STEP_CYCLES_PER_JOINT * n
+        assert r["float_to_fixed_ratio"] > 2  # what the fixed-point design buys

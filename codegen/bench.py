@@ -1,0 +1,185 @@
+"""``armloop bench`` section "avr": the generated control step on the emulated ATmega328P.
+
+For 1, 2, 4 and 6 joints (the first joints of ``examples/six_joint_arm.toml``) the
+control step is generated, compiled for the ATmega328P with a bench program holding
+vectors in flash (``templates/avr_control_bench.c.j2``) and run on simavr
+(``hil.cycles.run_elf``). Reported per joint count: worst and mean cycles of the
+integer step, of the float version of the same algorithm and of the gravity term,
+their ratio, flash and RAM of the step's objects and of the bench program, and the
+mismatches of the chip's integer outputs against the integer reference (0 expected).
+"""
+
+from __future__ import annotations
+
+import copy
+import struct
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from codegen import build as cb
+from codegen.quantize import F_CPU, quantize
+from codegen.render import _env, context, render
+from host.bench import section
+from host.model import ArmModel, model_from_dict
+
+ROOT = Path(__file__).resolve().parent.parent
+SIX_JOINT_ARM = ROOT / "examples" / "six_joint_arm.toml"
+JOINT_COUNTS = (1, 2, 4, 6)
+SEQUENCES = 12
+STEPS = 4
+
+
+def sub_arm(n: int) -> ArmModel:
+    """The first ``n`` joints of the six-joint example arm (same rate, tip and plant)."""
+    data = tomllib.loads(SIX_JOINT_ARM.read_text())
+    data = copy.deepcopy(data)
+    data["joint"] = data["joint"][:n]
+    data["name"] = f"six-joint-arm-first-{n}"
+    return model_from_dict(data, f"{SIX_JOINT_ARM}[:{n}]")
+
+
+def _c_float(v: float) -> str:
+    return f"{v:.9e}f"
+
+
+def render_bench(model: ArmModel, seed: int = 1):
+    """(files, vectors): the generated sources plus ``avr_control_bench.c`` and its vectors."""
+    from hil.native_control import control_vectors
+
+    f = quantize(model)
+    vec = control_vectors(model, SEQUENCES, seed, STEPS)
+    vec.mode[:] = np.where(np.arange(vec.mode.size) % 5 == 4, vec.mode, 2)  # mostly TRACK
+    vec.ff[:] = np.where(np.arange(vec.ff.size) % 7 == 6, vec.ff, 3)  # mostly all terms
+    ctx = context(f, model)
+    rows = np.concatenate([vec.q_meas, vec.q_des, vec.qd_des, vec.qdd_des], axis=1)
+    ctx.update(
+        seqs=SEQUENCES, steps=STEPS,
+        state0=[", ".join(f"{int(v)}L" for v in r) for r in vec.state0],
+        ticks=[", ".join(f"{int(v)}L" for v in r) for r in rows],
+        modes=[f"{int(m)}, {int(x)}" for m, x in zip(vec.mode, vec.ff, strict=True)],
+        to_rad=", ".join(_c_float(1.0 / j.counts_per_rad) for j in f.joints),
+        to_rad_s=", ".join(_c_float(f.rate_hz / (j.counts_per_rad * 2**f.velocity_bits))
+                           for j in f.joints),
+        to_rad_s2=", ".join(_c_float(f.rate_hz**2 / (j.counts_per_rad * 2**f.accel_bits))
+                            for j in f.joints),
+    )
+    files = render(model)
+    files["avr_control_bench.c"] = _env().get_template("avr_control_bench.c.j2").render(ctx)
+    return files, vec
+
+
+def _avr_build(name: str, files: dict[str, str]) -> tuple[Path, dict[str, int]]:
+    gcc = cb.require("avr-gcc", "install gcc-avr and avr-libc")
+    size = cb.require("avr-size", "install binutils-avr")
+    statics = [cb.FIRMWARE_SRC / s for s in ("fixed.h", "trig.h", "trig.c")]
+    key = cb._key(["avr-control-bench", cb._tool_identity(gcc), *cb.AVR_FLAGS], statics,
+                  [files[k] for k in sorted(files)])
+
+    def build(tmp: Path) -> None:
+        gen = tmp / "gen"
+        gen.mkdir()
+        for fname, text in files.items():
+            (gen / fname).write_text(text)
+        inc = [f"-I{gen}", f"-I{cb.FIRMWARE_SRC}"]
+        objs = {}
+        for src in ("armloop_control.c", "armloop_control_float.c", "avr_control_bench.c"):
+            obj = tmp / (src[:-2] + ".o")
+            cb._run([gcc, *cb.AVR_FLAGS, *inc, "-c", str(gen / src), "-o", str(obj)])
+            objs[src] = obj
+        trig = tmp / "trig.o"
+        cb._run([gcc, *cb.AVR_FLAGS, *inc, "-c", str(cb.FIRMWARE_SRC / "trig.c"), "-o",
+                 str(trig)])
+        elf = tmp / "bench.elf"
+        cb._run([gcc, *cb.AVR_FLAGS, *map(str, objs.values()), str(trig), "-o", str(elf),
+                 "-lm"])
+        lines = []
+        for label, path in (("control", objs["armloop_control.c"]), ("trig", trig),
+                            ("float", objs["armloop_control_float.c"]), ("elf", elf)):
+            sec = cb._parse_size(cb._run([size, "-A", str(path)]))
+            text = sum(v for k, v in sec.items() if k.startswith(".text"))
+            data = sum(v for k, v in sec.items() if k.startswith(".data"))
+            bss = sum(v for k, v in sec.items() if k.startswith(".bss"))
+            rodata = sum(v for k, v in sec.items() if k.startswith(".rodata"))
+            lines.append(f"{label} {text + data + rodata} {data + bss}")
+        (tmp / "sizes.txt").write_text("\n".join(lines) + "\n")
+
+    out, _ = cb._cached(name, key, build)
+    sizes = {}
+    for line in (out / "sizes.txt").read_text().splitlines():
+        label, flash, ram = line.split()
+        sizes[f"{label}_flash_bytes"] = int(flash)
+        sizes[f"{label}_ram_bytes"] = int(ram)
+    return out / "bench.elf", sizes
+
+
+def _mismatches(model: ArmModel, vec, uart: bytes) -> int:
+    from hil.native_control import reference_control
+
+    f = quantize(model)
+    n = f.n
+    ref = reference_control(f, vec)
+    pos, bad = 0, 0
+    tick = 10 * n
+    for q in range(SEQUENCES):
+        for k in range(STEPS):
+            r = q * STEPS + k
+            duty = struct.unpack_from(f"<{n}h", uart, pos)
+            torque = struct.unpack_from(f"<{n}i", uart, pos + 2 * n)
+            ff = struct.unpack_from(f"<{n}i", uart, pos + 6 * n)
+            pos += tick
+            bad += (list(duty) != list(ref.duty[r]) or list(torque) != list(ref.torque[r])
+                    or list(ff) != list(ref.ff[r]))
+        state = struct.unpack_from(f"<{3 * n}i", uart, pos)
+        pos += 12 * n
+        bad += list(state) != list(ref.state[q])
+    if uart[pos:pos + 1] != b"E":
+        raise RuntimeError(f"control bench output malformed at byte {pos} of {len(uart)}")
+    return bad
+
+
+def measure_control_step(n: int) -> dict[str, Any]:
+    """Build and run the control-step bench for ``n`` joints on simavr; figures as a dict."""
+    from hil.cycles import SimavrError, run_elf
+
+    model = sub_arm(n)
+    files, vec = render_bench(model)
+    elf, sizes = _avr_build(f"avr-control-{n}", files)
+    run = run_elf(elf)
+    if run.status != "done" or run.exit_code != 0:
+        raise SimavrError(f"control bench ({n} joints) did not finish: {run.status}")
+    fixed, flt, grav = run.spans[1], run.spans[2], run.spans[3]
+    overhead = run.spans[0].max if 0 in run.spans else 0
+    tick = F_CPU // round(model.control.rate_hz)
+    return {
+        "vectors": fixed.count,
+        "mismatches_vs_integer_reference": _mismatches(model, vec, run.uart),
+        "fixed_step_cycles_max": fixed.max - overhead,
+        "fixed_step_cycles_mean": round(fixed.mean - overhead, 1),
+        "float_step_cycles_max": flt.max - overhead,
+        "float_step_cycles_mean": round(flt.mean - overhead, 1),
+        "gravity_cycles_max": grav.max - overhead,
+        "float_to_fixed_ratio": round((flt.max - overhead) / (fixed.max - overhead), 2),
+        "fixed_step_share_of_1khz_tick": round((fixed.max - overhead) / tick, 4),
+        "float_step_share_of_1khz_tick": round((flt.max - overhead) / tick, 4),
+        **sizes,
+    }
+
+
+@section("avr", "generated control step on the emulated ATmega328P (simavr), fixed vs float")
+def bench_avr(quick: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {"target": "simavr atmega328p @ 16 MHz",
+                           "arm": str(SIX_JOINT_ARM.relative_to(ROOT))}
+    for n in JOINT_COUNTS:
+        out[f"joints_{n}"] = measure_control_step(n)
+    out["isr"] = ("the whole-tick ISR figure comes from the firmware runtime's bench; this "
+                  "section measures the generated control step the ISR calls")
+    return out
+
+
+if __name__ == "__main__":  # python -m codegen.bench
+    import json
+
+    print(json.dumps(bench_avr(False), indent=2))
