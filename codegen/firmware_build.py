@@ -1,0 +1,517 @@
+"""Build the whole firmware for a board: generated sources + the static runtime.
+
+``build_firmware(model, board)`` renders the model's control code (``codegen.render``)
+and the runtime header ``armloop_runtime.h`` (pins, pin-change groups, PWM timers,
+limits, deceleration, queue depth: all from the model and the board file
+``firmware/boards/<board>.toml``), compiles everything with avr-gcc
+``-Wall -Wextra -Werror -Os``, writes ELF + Intel hex, reads ``avr-size`` and raises
+:class:`BudgetError` when flash or static RAM exceed the board's budget.
+
+``check_isr_code(elf)`` walks the call graph of the control tick in the disassembly
+and lists every float or division routine it reaches; ``measure_isr(joints)`` builds
+an N-joint variant and runs it on simavr (``hil/runtime_sim.py``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import shutil
+import tempfile
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from codegen.build import (
+    FIRMWARE_SRC,
+    FIRMWARE_TEST,
+    ROOT,
+    BuildError,
+    _cached,
+    _key,
+    _parse_size,
+    _run,
+    _tool_identity,
+    require,
+)
+from codegen.quantize import quantize
+from codegen.render import render
+from host.errors import ArmloopError
+from host.model import ArmModel, Joint, PinRef
+
+BOARDS_DIR = ROOT / "firmware" / "boards"
+RUNTIME_DIR = FIRMWARE_SRC / "runtime"
+#: Static sources of the firmware besides the runtime folder.
+CORE_SOURCES = ("pieces.c", "trig.c")
+#: Generated sources compiled into the firmware (the float version is for the host only).
+GENERATED_C = ("armloop_control.c",)
+FIRMWARE_FLAGS = ("-Os", "-Wall", "-Wextra", "-Werror", "-std=c11", "-ffunction-sections",
+                  "-fdata-sections", "-Wl,--gc-sections")
+SLOT_OVERHEAD = 7  # bytes of a queue slot besides its pieces: start_tick, ticks, flags
+PIECE_BYTES = 49  # pieces_fd_t: six uint64 differences and the degree
+QUEUE_RAM_SHARE = 0.45  # of the board's RAM, at most, for the piece queue
+QUEUE_MAX_DEPTH = 16
+LIMIT_MARGIN_DEG = 2.0  # measured position beyond a limit by more than this: fault
+#: Routines that must never run in the control tick: float arithmetic and division.
+FORBIDDEN_IN_ISR = re.compile(
+    r"^(__(u?divmod|u?div|u?mod)\w*|__fp\w*|__\w+sf\d?\w*|__\w*sf[23]|"
+    r"(sin|cos|tan|sqrt|atan2?|exp|log|pow|floor|ceil|fabs|round)f?|malloc|free|calloc|realloc)$"
+)
+FORBIDDEN_ANYWHERE = ("malloc", "free", "calloc", "realloc")
+
+
+class BoardError(ArmloopError):
+    """Unknown board or a broken board file."""
+
+
+class PinConflict(ArmloopError):
+    """The model's pins do not fit the board (reserved, missing feature, used twice)."""
+
+
+class BudgetError(ArmloopError):
+    """The firmware does not fit the board's flash or RAM budget."""
+
+
+# ----------------------------------------------------------------------------- boards
+
+
+@dataclass(frozen=True)
+class BoardPin:
+    number: int
+    name: str  # as printed on the board: "13", "A0"
+    port: str | None  # "B".."L", None: analog input only
+    bit: int | None
+    pcint: tuple[int, int] | None  # (PCMSK index, bit)
+    pwm: str | None  # "OC0A" ...
+    adc: int | None
+    use: str | None  # owned by something else (UART)
+
+    @property
+    def label(self) -> str:
+        where = f" (P{self.port}{self.bit})" if self.port else ""
+        return f"pin {self.name}{where}"
+
+
+@dataclass(frozen=True)
+class Board:
+    name: str
+    description: str
+    mcu: str
+    f_cpu: int
+    flash: int  # bytes available to the application
+    ram: int
+    stack_reserve: int
+    control_timer: int
+    pwm_timers: tuple[int, ...]
+    pins: dict[int, BoardPin] = field(repr=False)
+
+    @property
+    def ram_budget(self) -> int:
+        """Static RAM (.data + .bss) allowed: the RAM less the stack reserve."""
+        return self.ram - self.stack_reserve
+
+    def pin(self, ref: PinRef, what: str) -> BoardPin:
+        """The board pin for a model reference (13, "A0", "D13")."""
+        if isinstance(ref, str):
+            if ref.startswith("D"):
+                ref = int(ref[1:])
+            else:
+                for p in self.pins.values():
+                    if p.name == ref:
+                        return p
+                raise PinConflict(f"{what}: the {self.name} has no pin {ref}")
+        if ref not in self.pins:
+            raise PinConflict(f"{what}: the {self.name} has no pin {ref} "
+                              f"(pins 0-{max(self.pins)})")
+        return self.pins[ref]
+
+
+def board_names() -> list[str]:
+    return sorted(p.stem for p in BOARDS_DIR.glob("*.toml"))
+
+
+def load_board(name: str) -> Board:
+    """The board described by ``firmware/boards/<name>.toml``; :class:`BoardError` if none."""
+    path = BOARDS_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise BoardError(f"unknown board {name!r}: choose one of {', '.join(board_names())}")
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
+    pins = {}
+    for key, p in data["pin"].items():
+        n = int(key)
+        pc = p.get("pcint")
+        pins[n] = BoardPin(n, p.get("name", str(n)), p.get("port"), p.get("bit"),
+                           tuple(pc) if pc else None, p.get("pwm"), p.get("adc"), p.get("use"))
+    return Board(data["name"], data["description"], data["mcu"], data["f_cpu"], data["flash"],
+                 data["ram"], data["stack_reserve"], data["control_timer"],
+                 tuple(data["pwm_timers"]), pins)
+
+
+# ----------------------------------------------------------------------------- wiring
+
+
+@dataclass(frozen=True)
+class JointWiring:
+    """One joint's resolved pins (None: not wired; the runtime then uses a RAM sink)."""
+
+    kind: str
+    encoder_a: BoardPin | None = None
+    encoder_b: BoardPin | None = None
+    analog: BoardPin | None = None
+    pwm: BoardPin | None = None
+    dir: BoardPin | None = None
+
+
+def resolve_pins(model: ArmModel, board: Board) -> list[JointWiring]:
+    """Check every joint's pins against the board; :class:`PinConflict` naming the pins."""
+    used: dict[int, str] = {}
+    out = []
+    for i, j in enumerate(model.joints):
+        out.append(_resolve_joint(i, j, board, used))
+    return out
+
+
+def _resolve_joint(i: int, j: Joint, board: Board, used: dict[int, str]) -> JointWiring:
+    if j.pins is None:
+        return JointWiring(j.encoder.kind)
+    got: dict[str, BoardPin] = {}
+    for role in ("encoder_a", "encoder_b", "analog", "pwm", "dir"):
+        ref = getattr(j.pins, role)
+        if ref is None:
+            continue
+        what = f"joint '{j.name}' pins.{role}"
+        p = board.pin(ref, what)
+        if p.use:
+            raise PinConflict(f"{what}: {p.label} is the {board.name}'s {p.use}; "
+                              "choose another pin")
+        if p.number in used:
+            raise PinConflict(f"{what}: {p.label} is already {used[p.number]}")
+        if role == "pwm":
+            if p.pwm is None:
+                pwm_pins = ", ".join(q.name for q in board.pins.values()
+                                     if q.pwm and int(q.pwm[2]) in board.pwm_timers)
+                raise PinConflict(f"{what}: {p.label} has no PWM output; on the {board.name} "
+                                  f"use one of {pwm_pins}")
+            if int(p.pwm[2]) == board.control_timer:
+                raise PinConflict(
+                    f"{what}: {p.label} is {p.pwm} of Timer{board.control_timer}, the control "
+                    "timer, which cannot also make PWM; choose a pin of another timer")
+        if role in ("encoder_a", "encoder_b") and p.pcint is None:
+            ok = ", ".join(q.name for q in board.pins.values() if q.pcint and not q.use)
+            raise PinConflict(f"{what}: {p.label} has no pin-change interrupt; on the "
+                              f"{board.name} encoders need one of {ok}")
+        if role == "analog" and p.adc is None:
+            raise PinConflict(f"{what}: {p.label} is not an analog input")
+        if role in ("pwm", "dir", "encoder_a", "encoder_b") and p.port is None:
+            raise PinConflict(f"{what}: {p.label} is an analog input only")
+        used[p.number] = f"joint '{j.name}' pins.{role}"
+        got[role] = p
+    a, b = got.get("encoder_a"), got.get("encoder_b")
+    if a and b and a.port != b.port:
+        raise PinConflict(
+            f"joint '{j.name}': encoder {a.label} and {b.label} are on different ports; "
+            "A and B must share a port so one read sees both")
+    return JointWiring(j.encoder.kind, **got)
+
+
+# ----------------------------------------------------------------------------- runtime header
+
+
+def queue_depth(model: ArmModel, board: Board) -> int:
+    """Piece slots: the largest power of two whose slots fit the queue's share of RAM."""
+    slot = model.n * PIECE_BYTES + SLOT_OVERHEAD
+    depth = 1
+    while depth * 2 <= QUEUE_MAX_DEPTH and depth * 2 * slot <= QUEUE_RAM_SHARE * board.ram:
+        depth *= 2
+    return depth
+
+
+def _ocr(pwm: str) -> str:
+    timer, ch = int(pwm[2]), pwm[3]
+    return f"OCR{timer}{ch}" if timer in (0, 2) else f"OCR{timer}{ch}L"
+
+
+def render_runtime_header(model: ArmModel, board: Board) -> str:
+    """``armloop_runtime.h``: every board- and model-specific constant of the runtime."""
+    wiring = resolve_pins(model, board)
+    f = quantize(model)
+    rate = model.control.rate_hz
+    L = [
+        "/* armloop_runtime.h -- GENERATED by armloop build (codegen/firmware_build.py), "
+        "do not edit.",
+        f" * Model: {model.name}  hash {model.model_hash()}",
+        f" * Board: {board.name} ({board.description}) */",
+        "#ifndef ARMLOOP_RUNTIME_CONFIG_H",
+        "#define ARMLOOP_RUNTIME_CONFIG_H",
+        "",
+        "#include <avr/io.h>",
+        "",
+        f'#define RT_BOARD_NAME "{board.name}"',
+        f"#define RT_QUEUE_DEPTH {queue_depth(model, board)}",
+        "",
+    ]
+    # sensors: every joint gets a quadrature slot unless it is a wired potentiometer
+    quad: list[tuple[int, JointWiring]] = []
+    pots: list[tuple[int, JointWiring]] = []
+    for i, w in enumerate(wiring):
+        (pots if w.analog is not None else quad).append((i, w))
+    L += [f"#define RT_N_QUAD {len(quad)}", f"#define RT_N_POT {len(pots)}"]
+    groups: dict[int, list[str]] = {0: [], 1: [], 2: []}
+    masks = [0, 0, 0]
+    all_q, pullups, reads = [], {}, []
+    for q, (i, w) in enumerate(quad):
+        reads.append(f"(m)[{i}] = hal_quad_count[{q}];")
+        if w.encoder_a is None:
+            continue
+        a, b = w.encoder_a, w.encoder_b
+        x = f"X({q}, PIN{a.port}, {a.bit}, {b.bit})"
+        groups[a.pcint[0]].append(x)
+        all_q.append(x)
+        for p in (a, b):
+            masks[p.pcint[0]] |= 1 << p.pcint[1]
+            pullups[p.port] = pullups.get(p.port, 0) | 1 << p.bit
+    pcicr = sum(1 << g for g in range(3) if masks[g])
+    L += [f"#define RT_PCICR_BITS 0x{pcicr:02x}"]
+    L += [f"#define RT_PCMSK{g}_BITS 0x{masks[g]:02x}" for g in range(3)]
+    L += [f"#define RT_PCINT{g}_DECODE(X) {' '.join(groups[g])}".rstrip() for g in range(3)]
+    L += [f"#define RT_QUAD_ALL(X) {' '.join(all_q)}".rstrip()]
+    didr = [0, 0]
+    chans = []
+    for k, (i, w) in enumerate(pots):
+        bits = model.joints[i].encoder.bits
+        sh = f"<< {bits - 10}" if bits >= 10 else f">> {10 - bits}"
+        reads.append(f"(m)[{i}] = ((int32_t)hal_pot_raw[{k}] - 512) {sh};")
+        chans.append(str(w.analog.adc))
+        didr[w.analog.adc // 8] |= 1 << (w.analog.adc % 8)
+    L += [f"#define RT_POT_CHANNELS {{ {', '.join(chans)} }}" if chans else
+          "#define RT_POT_CHANNELS { 0 }",
+          f"#define RT_DIDR0_BITS 0x{didr[0]:02x}", f"#define RT_DIDR2_BITS 0x{didr[1]:02x}"]
+    init = [f"PORT{port} |= 0x{bits:02x};" for port, bits in sorted(pullups.items())]
+    L += [f"#define RT_SENSOR_PINS_INIT() do {{ {' '.join(init)} }} while (0)"]
+    reads.sort(key=lambda s: int(s.split("[")[1].split("]")[0]))
+    L += ["/* m[j] = position of joint j, counts (interrupts off) */",
+          "#define RT_READ_SENSORS(m) do { " + " ".join(reads) + " } while (0)", ""]
+
+    # actuators
+    drives, ddr, com = [], {}, {}
+    for i, w in enumerate(wiring):
+        if w.pwm is None:
+            drives.append(f"HAL_DRIVE((d)[{i}], hal_pwm_sink[{2 * i}], hal_pwm_sink[{2 * i + 1}],"
+                          " 0);")
+            continue
+        drives.append(f"HAL_DRIVE((d)[{i}], {_ocr(w.pwm.pwm)}, PORT{w.dir.port}, {w.dir.bit});")
+        for p in (w.pwm, w.dir):
+            ddr[p.port] = ddr.get(p.port, 0) | 1 << p.bit
+        t = int(w.pwm.pwm[2])
+        com.setdefault(t, []).append(w.pwm.pwm[3])
+    pwm_init = [f"DDR{port} |= 0x{bits:02x};" for port, bits in sorted(ddr.items())]
+    for t, chs in sorted(com.items()):
+        coms = " | ".join(f"_BV(COM{t}{c}1)" for c in sorted(chs))
+        zero = " ".join(f"OCR{t}{c} = 0;" for c in sorted(chs))
+        # phase-correct 8-bit PWM (TOP 0xFF), no prescaler: F_CPU / 510 = 31.4 kHz
+        pwm_init.append(f"{zero} TCCR{t}A = _BV(WGM{t}0) | {coms}; TCCR{t}B = _BV(CS{t}0);")
+    L += ["#define RT_PWM_INIT() do { " + " ".join(pwm_init) + " } while (0)",
+          "#define RT_WRITE_ACTUATORS(d) do { " + " ".join(drives) + " } while (0)", ""]
+
+    # limits and deceleration
+    clamps, checks, decel = [], [], []
+    for i, j in enumerate(model.joints):
+        cpr = j.encoder.counts / (2 * math.pi)
+        lo8, hi8 = math.ceil(j.limits.q_min * cpr * 256), math.floor(j.limits.q_max * cpr * 256)
+        margin = max(4, math.ceil(math.radians(LIMIT_MARGIN_DEG) * cpr))
+        lo, hi = math.floor(j.limits.q_min * cpr) - margin, math.ceil(j.limits.q_max * cpr) + margin
+        clamps.append(f"if ((q)[{i}] < {lo8}L) (q)[{i}] = {lo8}L; "
+                      f"else if ((q)[{i}] > {hi8}L) (q)[{i}] = {hi8}L;")
+        checks.append(f"if ((m)[{i}] < {lo}L || (m)[{i}] > {hi}L) bad = {i + 1};")
+        decel.append(f"{round(j.limits.a_max * cpr * 2**40 / rate**2)}LL")
+    checks.reverse()  # the lowest violating joint is reported
+    L += ["/* trajectory setpoints clamped into the position limits (counts Q8) */",
+          "#define RT_CLAMP_SETPOINTS(q) do { " + " ".join(clamps) + " } while (0)",
+          f"/* measured beyond a limit by more than {LIMIT_MARGIN_DEG:g} deg (counts): "
+          "bad = joint + 1 */",
+          "#define RT_LIMIT_CHECK(m, bad) do { " + " ".join(checks) + " } while (0)",
+          "/* a_max per joint, counts per tick^2 Q40: the STOP deceleration */",
+          f"#define RT_DECEL_Q40 {{ {', '.join(decel)} }}",
+          f"#define RT_TICK_CYCLES {f.cycles_per_tick}UL",
+          "", "#endif", ""]
+    return "\n".join(L)
+
+
+# ----------------------------------------------------------------------------- build
+
+
+@dataclass(frozen=True)
+class FirmwareBuild:
+    """A built firmware: ELF, hex, sizes against the board's budget (bytes)."""
+
+    board: str
+    elf: Path
+    hex: Path
+    flash: int
+    ram: int
+    flash_budget: int
+    ram_budget: int
+    queue_depth: int
+    out_dir: Path
+    cached: bool
+
+    def as_dict(self) -> dict:
+        return {
+            "board": self.board, "elf": str(self.elf), "hex": str(self.hex),
+            "flash_bytes": self.flash, "flash_budget": self.flash_budget,
+            "flash_share": round(self.flash / self.flash_budget, 4),
+            "ram_bytes": self.ram, "ram_budget": self.ram_budget,
+            "ram_share": round(self.ram / self.ram_budget, 4),
+            "queue_depth": self.queue_depth,
+        }
+
+
+def generated_files(model: ArmModel, board: Board) -> dict[str, str]:
+    """Every generated file for this model and board: name -> text."""
+    files = render(model)
+    files["armloop_runtime.h"] = render_runtime_header(model, board)
+    return files
+
+
+def static_sources() -> list[Path]:
+    return sorted(RUNTIME_DIR.glob("*.c")) + [FIRMWARE_SRC / s for s in CORE_SOURCES]
+
+
+def _static_headers() -> list[Path]:
+    return sorted(RUNTIME_DIR.glob("*.h")) + sorted(FIRMWARE_SRC.glob("*.h"))
+
+
+def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | None = None,
+                   extra_sources: Sequence[Path] = (), extra_flags: Sequence[str] = (),
+                   name: str = "armloop", extra_files: dict[str, str] | None = None
+                   ) -> FirmwareBuild:
+    """Generate and compile the firmware; :class:`BudgetError` if it does not fit.
+
+    Without ``out_dir`` the build lives in the build cache (reused when nothing
+    changed); with it, the generated sources, ELF, hex and size report are written
+    there (each file atomically). ``extra_sources``, ``extra_flags`` and
+    ``extra_files`` (more generated files) serve test variants.
+    """
+    if isinstance(board, str):
+        board = load_board(board)
+    gcc = require("avr-gcc", "install gcc-avr and avr-libc")
+    objcopy = require("avr-objcopy", "install binutils-avr")
+    size = require("avr-size", "install binutils-avr")
+    files = generated_files(model, board) | (extra_files or {})
+    srcs = static_sources() + [Path(p) for p in extra_sources]
+    flags = [f"-mmcu={board.mcu}", f"-DF_CPU={board.f_cpu}UL", *FIRMWARE_FLAGS, *extra_flags]
+    headers = _static_headers() + (sorted(FIRMWARE_TEST.glob("*.h")) if extra_sources else [])
+    key = _key(["firmware", board.name, _tool_identity(gcc), *flags], srcs + headers,
+               [f"{k}\0{v}" for k, v in sorted(files.items())])
+
+    def build(tmp: Path) -> None:
+        gen = tmp / "gen"
+        gen.mkdir()
+        for fname, text in files.items():
+            (gen / fname).write_text(text, encoding="utf-8")
+        elf = tmp / f"{name}.elf"
+        _run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
+              f"-I{FIRMWARE_TEST}", *map(str, srcs), *(str(gen / g) for g in GENERATED_C),
+              "-o", str(elf)])
+        _run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
+        (tmp / "size.txt").write_text(_run([size, "-A", str(elf)]))
+
+    folder, cached = _cached(f"fw-{name}-{board.name}", key, build)
+    if out_dir is not None:
+        folder = _publish(folder, Path(out_dir))
+    sections = _parse_size((folder / "size.txt").read_text())
+    flash = sections.get(".text", 0) + sections.get(".data", 0)
+    ram = sections.get(".data", 0) + sections.get(".bss", 0) + sections.get(".noinit", 0)
+    fw = FirmwareBuild(board.name, folder / f"{name}.elf", folder / f"{name}.hex", flash, ram,
+                       board.flash, board.ram_budget, queue_depth(model, board), folder, cached)
+    problems = []
+    if flash > board.flash:
+        problems.append(f"flash {flash} bytes > {board.flash} available")
+    if ram > board.ram_budget:
+        problems.append(f"static RAM {ram} bytes > {board.ram_budget} ({board.ram} less "
+                        f"{board.stack_reserve} kept for the stack)")
+    if problems:
+        raise BudgetError(f"the firmware for '{model.name}' does not fit the {board.name}: "
+                          + "; ".join(problems) + " (fewer joints, or a bigger board: "
+                          + ", ".join(board_names()) + ")")
+    return fw
+
+
+def _publish(folder: Path, out: Path) -> Path:
+    """Copy a cached build into ``out`` (generated sources flat beside the ELF), atomically."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ArmloopError(f"cannot create output folder {out}: {exc.strerror}") from None
+    items = [p for p in (folder / "gen").iterdir()] + [
+        p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")]
+    for src in items:
+        fd, tmp = tempfile.mkstemp(prefix=f".{src.name}.", dir=out)
+        os.close(fd)
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, out / src.name)
+    return out
+
+
+# ----------------------------------------------------------------------------- ISR checks
+
+
+def _functions(disassembly: str) -> dict[str, set[str]]:
+    """Function name -> names it calls or jumps to (direct calls only)."""
+    graph: dict[str, set[str]] = {}
+    cur = None
+    for line in disassembly.splitlines():
+        m = re.match(r"^[0-9a-f]+ <([^>]+)>:$", line)
+        if m:
+            cur = m.group(1)
+            graph[cur] = set()
+            continue
+        if cur is None:
+            continue
+        m = re.search(r"\s(r?call|r?jmp)\s+[^<]*<([^>+]+)", line)
+        if m and m.group(2) != cur:
+            graph[cur].add(m.group(2))
+        if re.search(r"\s(e?icall|e?ijmp)\b", line):
+            graph[cur].add("<indirect call>")
+    return graph
+
+
+def check_isr_code(elf: Path, root: str = "rt_tick") -> dict:
+    """Routines reachable from the control tick, and the forbidden ones among them.
+
+    Returns ``{"reachable": [...], "forbidden": [...], "indirect": bool,
+    "allocators": [...]}``; ``allocators`` lists malloc & co. present anywhere.
+    """
+    objdump = require("avr-objdump", "install binutils-avr")
+    nm = require("avr-nm", "install binutils-avr")
+    graph = _functions(_run([objdump, "-d", str(elf)]))
+    if root not in graph:
+        raise BuildError(f"{elf.name} has no function {root}")
+    seen, todo = set(), [root]
+    while todo:
+        f = todo.pop()
+        if f in seen:
+            continue
+        seen.add(f)
+        todo.extend(graph.get(f, ()))
+    symbols = {ln.split()[-1] for ln in _run([nm, str(elf)]).splitlines() if ln.strip()}
+    return {
+        "reachable": sorted(seen - {"<indirect call>"}),
+        "forbidden": sorted(f for f in seen if FORBIDDEN_IN_ISR.match(f)),
+        "indirect": "<indirect call>" in seen,
+        "allocators": sorted(s for s in symbols if s in FORBIDDEN_ANYWHERE),
+    }
+
+
+def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5) -> dict:
+    """Worst and last ISR cycles of an N-joint firmware running degree-``degree`` pieces.
+
+    Builds an N-joint variant of the runtime (no pins: the HAL writes a RAM sink at the
+    same cost), runs a move on simavr and returns cycles (simavr's marker span and the
+    chip's own Timer1 stamp), flash and RAM. For ``armloop bench``'s "avr" section.
+    """
+    from hil.runtime_sim import measure_isr as _measure
+
+    return _measure(joints, rate_hz=rate_hz, degree=degree)

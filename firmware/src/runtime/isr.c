@@ -1,0 +1,231 @@
+/* The control tick: Timer1 compare A, at the model's rate.
+ *
+ *   sensors -> piece evaluation (pieces_fd_step) -> control step -> actuators
+ *
+ * The sensors are read with interrupts off (one consistent snapshot); then the
+ * tick's own interrupt is masked and interrupts are re-enabled, so the encoders'
+ * pin changes, the ADC and the UART are served during the computation and no edge
+ * or byte waits for a whole tick. The actuators are written with interrupts off
+ * again. A tick still running at the next compare match is an overrun: counted,
+ * and the late tick runs as soon as this one returns.
+ *
+ * Timing: TCNT1 at entry and at exit gives the tick's cycles on the chip (in
+ * units of the Timer1 prescaler, counted from the compare match, so interrupt
+ * latency is included). For simavr, the vector writes span id RT_SPAN_TICK to
+ * GPIOR0 as its first instruction and to GPIOR1 just before reti, so the cycle
+ * runner measures the whole interrupt, register saves included. */
+#include <string.h>
+
+#include <avr/interrupt.h>
+#include <avr/io.h>
+
+#include "fd_bits.h"
+#include "hal.h"
+#include "pieces.h"
+#include "queue.h"
+#include "runtime.h"
+#include "safety.h"
+#include "timer.h"
+
+#define RT_SPAN_TICK 1
+
+/* -DRT_PROFILE: simavr spans 2..5 around the stages of the tick (benches only). */
+#ifdef RT_PROFILE
+#define RT_MARK_BEGIN(id) (GPIOR0 = (id))
+#define RT_MARK_END(id) (GPIOR1 = (id))
+#else
+#define RT_MARK_BEGIN(id) ((void)0)
+#define RT_MARK_END(id) ((void)0)
+#endif
+
+volatile uint32_t rt_tick_count;
+static volatile uint32_t isr_cycles_last;
+static volatile uint32_t isr_cycles_worst;
+
+static armloop_inputs_t in;
+static armloop_outputs_t out;
+
+/* One tick of the front piece for every joint: q, and qd/qdd read before the step. */
+static void run_pieces(void)
+{
+    uint8_t j;
+    rt_slot_t *s = rt_queue_front();
+    if (s == 0) { /* cannot happen in RUN; hold rather than trust it */
+        safety_fault(RT_FAULT_UNDERRUN, 0xFFu);
+        return;
+    }
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        pieces_fd_t *p = &s->joint[j];
+        in.qd_des[j] = RT_FD_BITS(&p->d[1], ARMLOOP_QD_SHIFT);
+        in.qdd_des[j] = RT_FD_BITS(&p->d[2], ARMLOOP_QDD_SHIFT);
+        in.q_des[j] = pieces_fd_step(p);
+    }
+    if (--rt_s.piece_left == 0) {
+        safety_piece_done(s, in.q_des);
+    }
+}
+
+void rt_tick(void)
+{
+    uint16_t t0 = timer_count();
+    uint16_t t1;
+    uint8_t f0, f1;
+
+    HAL_READ_SENSORS(in.q_meas);
+    timer_tick_irq_off();
+    sei();
+
+    rt_tick_count++;
+    RT_MARK_BEGIN(2);
+    safety_begin_tick(in.q_meas);
+    RT_MARK_END(2);
+    RT_MARK_BEGIN(3);
+
+    switch (rt_s.state) {
+    case RT_STATE_RUN:
+        run_pieces();
+        break;
+    case RT_STATE_STOPPING:
+        safety_stop_step(&in);
+        break;
+    default:
+        break;
+    }
+    if (rt_s.state == RT_STATE_RUN || rt_s.state == RT_STATE_STOPPING) {
+        RT_CLAMP_SETPOINTS(in.q_des);
+        in.mode = ARMLOOP_MODE_TRACK;
+        in.ff = ARMLOOP_FF_GRAVITY | ARMLOOP_FF_DYNAMICS;
+    } else {
+        /* HOLD, FAULT, LIMP (and a RUN/STOPPING that just ended): the held pose */
+        memcpy(in.q_des, rt_s.hold_q8, sizeof in.q_des);
+        memset(in.qd_des, 0, sizeof in.qd_des);
+        memset(in.qdd_des, 0, sizeof in.qdd_des);
+        in.mode = rt_s.state == RT_STATE_LIMP ? ARMLOOP_MODE_LIMP : ARMLOOP_MODE_HOLD;
+        in.ff = ARMLOOP_FF_GRAVITY;
+    }
+    memcpy(rt_s.setpoint_q8, in.q_des, sizeof in.q_des);
+    RT_MARK_END(3);
+
+    RT_MARK_BEGIN(4);
+    armloop_control_step(&rt_s.ctl, &in, &out);
+    RT_MARK_END(4);
+    RT_MARK_BEGIN(5);
+    safety_limit_outputs(&out);
+
+    cli();
+    HAL_WRITE_ACTUATORS(out.duty);
+    timer_tick_irq_on();
+
+    /* Exit stamp; a compare match between the reads would pair a pre-wrap count
+     * with a set flag, so read the count again when the flag changed. */
+    f0 = timer_tick_pending();
+    t1 = timer_count();
+    f1 = timer_tick_pending();
+    if (f1 != f0) {
+        t1 = timer_count();
+    }
+    safety_overrun(f1 != 0);
+    {
+        uint32_t c = timer_cycles(t0, t1, f1 != 0);
+        isr_cycles_last = c;
+        if (c > isr_cycles_worst) {
+            isr_cycles_worst = c;
+        }
+    }
+    RT_MARK_END(5);
+}
+
+/* The vector: span marker first, the call-clobbered registers saved by hand around
+ * a plain call of rt_tick (which saves what it uses of the rest), marker, reti. */
+ISR(TIMER1_COMPA_vect, ISR_NAKED)
+{
+    __asm__ __volatile__(
+        "push r24\n\t"
+        "ldi r24, %[id]\n\t"
+        "out %[g0], r24\n\t"
+        "in r24, __SREG__\n\t"
+        "push r24\n\t"
+#ifdef __AVR_HAVE_RAMPZ__
+        "in r24, __RAMPZ__\n\t"
+        "push r24\n\t"
+#endif
+        "push r0\n\t"
+        "push r1\n\t"
+        "clr __zero_reg__\n\t"
+        "push r18\n\t"
+        "push r19\n\t"
+        "push r20\n\t"
+        "push r21\n\t"
+        "push r22\n\t"
+        "push r23\n\t"
+        "push r25\n\t"
+        "push r26\n\t"
+        "push r27\n\t"
+        "push r30\n\t"
+        "push r31\n\t"
+        "call rt_tick\n\t"
+        "pop r31\n\t"
+        "pop r30\n\t"
+        "pop r27\n\t"
+        "pop r26\n\t"
+        "pop r25\n\t"
+        "pop r23\n\t"
+        "pop r22\n\t"
+        "pop r21\n\t"
+        "pop r20\n\t"
+        "pop r19\n\t"
+        "pop r18\n\t"
+        "pop r1\n\t"
+        "pop r0\n\t"
+#ifdef __AVR_HAVE_RAMPZ__
+        "pop r24\n\t"
+        "out __RAMPZ__, r24\n\t"
+#endif
+        "pop r24\n\t"
+        "out __SREG__, r24\n\t"
+        "ldi r24, %[id]\n\t"
+        "out %[g1], r24\n\t"
+        "pop r24\n\t"
+        "reti\n\t"
+        :
+        : [id] "M"(RT_SPAN_TICK), [g0] "I"(_SFR_IO_ADDR(GPIOR0)), [g1] "I"(_SFR_IO_ADDR(GPIOR1)));
+}
+
+void rt_get_status(rt_status_t *st)
+{
+    uint8_t j;
+    uint8_t sreg = SREG;
+    cli();
+    st->tick = rt_tick_count;
+    st->traj_next = 0;
+    if (rt_s.state == RT_STATE_RUN) {
+        const rt_slot_t *s = rt_queue_front();
+        if (s) {
+            st->traj_next = s->start_tick + (uint16_t)(s->ticks - rt_s.piece_left);
+        }
+    }
+    st->isr_cycles_last = isr_cycles_last;
+    st->isr_cycles_worst = isr_cycles_worst;
+    st->overruns = rt_s.overruns;
+    st->state = rt_s.state;
+    st->fault = rt_s.fault;
+    st->fault_joint = rt_s.fault_joint;
+    st->queue_used = rt_queue_used();
+    st->reset_cause = rt_s.reset_cause;
+    st->encoder_errors = hal_encoder_errors;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        st->setpoint_q8[j] = rt_s.setpoint_q8[j];
+        st->q_meas[j] = in.q_meas[j];
+        st->duty[j] = out.duty[j];
+        st->torque[j] = out.torque[j];
+    }
+    SREG = sreg;
+}
+
+void rt_reset_worst(void)
+{
+    uint8_t sreg = SREG;
+    cli();
+    isr_cycles_worst = 0;
+    SREG = sreg;
+}

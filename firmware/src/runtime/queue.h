@@ -1,0 +1,50 @@
+/* The piece queue: a single-producer/single-consumer ring shared with the ISR.
+ *
+ * Producer: the main loop (link layer) fills the slot rt_queue_back() returns and
+ * publishes it with rt_queue_commit(). Consumer: the control ISR runs the slot at
+ * rt_queue_front() in place and frees it with rt_queue_pop().
+ *
+ * Atomic-update rule: head is written only by the producer and tail only by the
+ * consumer; each is one byte, so every read and write of it is atomic on the AVR,
+ * and each side publishes its index only after its slot writes are complete (the
+ * index is volatile and a compiler barrier orders the stores). The indices count
+ * freely modulo 256 and RT_QUEUE_DEPTH is a power of two dividing 256, so
+ * used = head - tail (uint8) and the slot is index & (depth - 1): no division.
+ * The ISR never waits: an empty queue is an underrun, handled by safety. */
+#ifndef ARMLOOP_RUNTIME_QUEUE_H
+#define ARMLOOP_RUNTIME_QUEUE_H
+
+#include <stdint.h>
+
+#include "armloop_model.h"
+#include "armloop_runtime.h"
+#include "pieces.h"
+
+#if (RT_QUEUE_DEPTH & (RT_QUEUE_DEPTH - 1)) != 0 || RT_QUEUE_DEPTH < 1 || RT_QUEUE_DEPTH > 128
+#error "RT_QUEUE_DEPTH must be a power of two between 1 and 128"
+#endif
+
+#define RT_PIECE_LAST 0x01u
+
+typedef struct {
+    pieces_fd_t joint[ARMLOOP_N_JOINTS]; /* evaluated in place by the ISR */
+    uint32_t start_tick;                 /* trajectory tick of the first output */
+    uint16_t ticks;                      /* outputs, >= 1 */
+    uint8_t flags;                       /* RT_PIECE_LAST */
+} rt_slot_t;
+
+/* Producer side (main loop). */
+rt_slot_t *rt_queue_back(void); /* the free slot to fill, or 0 when full */
+void rt_queue_commit(void);     /* publish the slot rt_queue_back() returned */
+uint8_t rt_queue_free(void);    /* free slots (credits) */
+
+/* Both sides. */
+uint8_t rt_queue_used(void);
+
+/* Consumer side (ISR only). */
+rt_slot_t *rt_queue_front(void); /* the oldest committed slot, or 0 when empty */
+rt_slot_t *rt_queue_next(void);  /* the committed slot after the front, or 0 */
+void rt_queue_pop(void);         /* free the front slot */
+void rt_queue_flush(void);       /* free every committed slot */
+
+#endif

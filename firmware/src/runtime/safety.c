@@ -1,0 +1,350 @@
+/* The tick's state machine and limits: see safety.h and docs/firmware.md. */
+#include "safety.h"
+
+#include <string.h>
+
+#include <avr/interrupt.h>
+#include <avr/pgmspace.h>
+#include <util/atomic.h>
+
+#include "fixed.h"
+#include "fd_bits.h"
+#include "hal.h"
+#include "runtime.h"
+
+rt_safety_t rt_s;
+
+/* One-byte requests: written by the main loop, taken and cleared by the ISR. The
+ * ISR cannot be interrupted by the main loop, so a take-and-clear never loses a
+ * request written before it, and a one-byte store is atomic. */
+static volatile uint8_t req_start, req_stop, req_estop, req_limp, req_clear, req_link_lost;
+
+/* Deceleration per joint, counts/tick^2 in Q40 (a_max of the model). */
+static const int64_t decel_q40[ARMLOOP_N_JOINTS] PROGMEM = RT_DECEL_Q40;
+
+#define ALL_JOINTS ((uint8_t)((1u << ARMLOOP_N_JOINTS) - 1u))
+
+static int32_t fd_q8(const pieces_fd_t *p)
+{
+    return (int32_t)(uint32_t)(p->d[0] >> 32);
+}
+
+static void hold_here(void)
+{
+    memcpy(rt_s.hold_q8, rt_s.setpoint_q8, sizeof rt_s.hold_q8);
+}
+
+void safety_fault(uint8_t code, uint8_t joint)
+{
+    if (rt_s.fault == RT_FAULT_NONE) {
+        rt_s.fault = code;
+        rt_s.fault_joint = joint;
+    }
+    if (rt_s.state != RT_STATE_LIMP) {
+        hold_here();
+        rt_s.state = RT_STATE_FAULT;
+    }
+    rt_queue_flush();
+}
+
+/* Begin decelerating every joint from position d0 and velocity d1 (Q40 per tick). */
+static void begin_stop(const pieces_fd_t *from, uint8_t fault)
+{
+    uint8_t j;
+    rt_s.stop_moving = 0;
+    rt_s.stop_negative = 0;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        pieces_fd_t *p = &rt_s.stop[j];
+        int64_t a;
+        uint64_t v = from ? from[j].d[1] : 0u;
+        memcpy_P(&a, &decel_q40[j], sizeof a);
+        p->d[0] = from ? from[j].d[0] : (uint64_t)rt_s.setpoint_q8[j] << 32;
+        p->d[1] = v;
+        p->d[3] = p->d[4] = p->d[5] = 0u;
+        p->degree = 2;
+        if ((int64_t)v < 0) {
+            p->d[2] = (uint64_t)a;
+            rt_s.stop_negative = (uint8_t)(rt_s.stop_negative | (1u << j));
+        } else {
+            p->d[2] = (uint64_t)-a;
+        }
+        if (v != 0u) {
+            rt_s.stop_moving = (uint8_t)(rt_s.stop_moving | (1u << j));
+        } else {
+            rt_s.hold_q8[j] = fd_q8(p);
+        }
+    }
+    rt_s.fault_after_stop = fault;
+    rt_s.state = RT_STATE_STOPPING;
+    rt_queue_flush();
+}
+
+static void stop_now_or_latch(uint8_t fault)
+{
+    if (rt_s.state == RT_STATE_RUN) {
+        rt_slot_t *s = rt_queue_front();
+        begin_stop(s ? s->joint : 0, fault);
+    } else if (rt_s.state == RT_STATE_STOPPING) {
+        if (fault != RT_FAULT_NONE && rt_s.fault_after_stop == RT_FAULT_NONE) {
+            rt_s.fault_after_stop = fault;
+        }
+    } else if (fault != RT_FAULT_NONE) {
+        if (rt_s.fault == RT_FAULT_NONE) {
+            rt_s.fault = fault;
+            rt_s.fault_joint = 0xFFu;
+        }
+        if (rt_s.state == RT_STATE_HOLD) {
+            rt_s.state = RT_STATE_FAULT;
+        }
+        rt_queue_flush();
+    } else {
+        rt_queue_flush();
+    }
+}
+
+static void hold_measured(const int32_t *q_meas)
+{
+    uint8_t j;
+    armloop_control_reset(&rt_s.ctl, q_meas);
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        rt_s.hold_q8[j] = fx_shl_wrap32(q_meas[j], 8);
+    }
+    memcpy(rt_s.setpoint_q8, rt_s.hold_q8, sizeof rt_s.hold_q8);
+}
+
+static uint8_t at_start(const rt_slot_t *s)
+{
+    uint8_t j;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        int32_t d = fx_sub_wrap32(fd_q8(&s->joint[j]), rt_s.hold_q8[j]);
+        if (d > 256 || d < -256) { /* more than one count away */
+            return 0;
+        }
+    }
+    return 1;
+}
+
+void safety_begin_tick(const int32_t *q_meas)
+{
+    uint8_t bad;
+
+    if (!rt_s.booted) {
+        if (!hal_sensors_ready()) {
+            return; /* LIMP until every sensor has a reading */
+        }
+        rt_s.booted = 1;
+        hold_measured(q_meas);
+        rt_s.state = RT_STATE_HOLD;
+        if (rt_s.reset_cause & _BV(WDRF)) {
+            safety_fault(RT_FAULT_WATCHDOG_RESET, 0xFFu);
+        }
+    }
+
+    if (req_estop) {
+        req_estop = 0;
+        if (rt_s.state == RT_STATE_STOPPING) {
+            rt_s.state = RT_STATE_HOLD; /* the pose commanded this instant is held */
+        }
+        safety_fault(RT_FAULT_ESTOP, 0xFFu);
+    }
+    if (req_limp) {
+        req_limp = 0;
+        rt_queue_flush();
+        rt_s.state = RT_STATE_LIMP;
+    }
+    if (req_link_lost) {
+        req_link_lost = 0;
+        stop_now_or_latch(RT_FAULT_LINK_LOSS);
+    }
+    if (req_stop) {
+        req_stop = 0;
+        stop_now_or_latch(RT_FAULT_NONE);
+    }
+    if (req_clear) {
+        req_clear = 0;
+        if (rt_s.state == RT_STATE_LIMP) {
+            hold_measured(q_meas);
+            rt_s.state = RT_STATE_HOLD;
+        } else if (rt_s.state == RT_STATE_FAULT) {
+            rt_s.state = RT_STATE_HOLD;
+        }
+        if (rt_s.state == RT_STATE_HOLD) {
+            rt_s.fault = RT_FAULT_NONE;
+            rt_s.fault_joint = 0xFFu;
+        }
+    }
+    if (req_start) {
+        req_start = 0;
+        if (rt_s.state == RT_STATE_HOLD) {
+            rt_slot_t *s = rt_queue_front();
+            if (s && at_start(s)) {
+                rt_s.piece_left = s->ticks;
+                rt_s.state = RT_STATE_RUN;
+            }
+        }
+    }
+
+    if (rt_s.state == RT_STATE_LIMP) {
+        return;
+    }
+    bad = 0;
+    RT_LIMIT_CHECK(q_meas, bad);
+    if (bad && rt_s.fault != RT_FAULT_POSITION_LIMIT) {
+        safety_fault(RT_FAULT_POSITION_LIMIT, (uint8_t)(bad - 1u));
+    }
+    if (hal_encoder_errors != rt_s.encoder_errors_seen) {
+        rt_s.encoder_errors_seen = hal_encoder_errors;
+        safety_fault(RT_FAULT_ENCODER, 0xFFu);
+    }
+}
+
+void safety_piece_done(rt_slot_t *s, const int32_t *q_out)
+{
+    rt_slot_t *next;
+    if (s->flags & RT_PIECE_LAST) {
+        memcpy(rt_s.hold_q8, q_out, sizeof rt_s.hold_q8);
+        rt_queue_pop();
+        rt_s.state = RT_STATE_HOLD;
+        return;
+    }
+    next = rt_queue_next();
+    if (next) {
+        rt_queue_pop();
+        rt_s.piece_left = next->ticks;
+        return;
+    }
+    /* Underrun: the piece's state is now the next tick's position and velocity. */
+    begin_stop(s->joint, RT_FAULT_UNDERRUN);
+}
+
+void safety_stop_step(armloop_inputs_t *in)
+{
+    uint8_t j;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        uint8_t bit = (uint8_t)(1u << j);
+        pieces_fd_t *p = &rt_s.stop[j];
+        if (rt_s.stop_moving & bit) {
+            uint8_t neg;
+            in->qd_des[j] = RT_FD_BITS(&p->d[1], ARMLOOP_QD_SHIFT);
+            in->qdd_des[j] = RT_FD_BITS(&p->d[2], ARMLOOP_QDD_SHIFT);
+            in->q_des[j] = pieces_fd_step(p);
+            /* at rest once the velocity reaches zero or changes sign */
+            neg = (uint8_t)((int64_t)p->d[1] < 0);
+            if (p->d[1] == 0u || neg != (uint8_t)((rt_s.stop_negative & bit) != 0)) {
+                rt_s.stop_moving = (uint8_t)(rt_s.stop_moving & ~bit);
+                rt_s.hold_q8[j] = in->q_des[j];
+            }
+        } else {
+            in->q_des[j] = rt_s.hold_q8[j];
+            in->qd_des[j] = 0;
+            in->qdd_des[j] = 0;
+        }
+    }
+    if (rt_s.stop_moving == 0) {
+        rt_s.state = RT_STATE_HOLD;
+        if (rt_s.fault_after_stop != RT_FAULT_NONE) {
+            safety_fault(rt_s.fault_after_stop, 0xFFu);
+            rt_s.fault_after_stop = RT_FAULT_NONE;
+            memcpy(rt_s.hold_q8, in->q_des, sizeof rt_s.hold_q8);
+        }
+    }
+}
+
+void safety_limit_outputs(armloop_outputs_t *out)
+{
+    uint8_t j;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        if (rt_s.state == RT_STATE_LIMP) {
+            out->duty[j] = 0;
+            out->torque[j] = 0;
+        } else if (out->duty[j] > ARMLOOP_PWM_TOP) {
+            out->duty[j] = ARMLOOP_PWM_TOP;
+        } else if (out->duty[j] < -ARMLOOP_PWM_TOP) {
+            out->duty[j] = -ARMLOOP_PWM_TOP;
+        }
+    }
+}
+
+void safety_overrun(uint8_t overran)
+{
+    if (!overran) {
+        rt_s.overrun_run = 0;
+        return;
+    }
+    if (rt_s.overruns != 0xFFFFu) {
+        rt_s.overruns++;
+    }
+    if (++rt_s.overrun_run >= RT_OVERRUN_FAULT_TICKS) {
+        rt_s.overrun_run = 0;
+        if (rt_s.fault != RT_FAULT_OVERRUN) {
+            safety_fault(RT_FAULT_OVERRUN, 0xFFu);
+        }
+    }
+}
+
+void rt_safety_init(uint8_t reset_cause)
+{
+    memset(&rt_s, 0, sizeof rt_s);
+    rt_s.state = RT_STATE_LIMP;
+    rt_s.fault_joint = 0xFFu;
+    rt_s.reset_cause = reset_cause;
+}
+
+/* ---- commands from the main loop ---- */
+
+uint8_t rt_cmd_start(void)
+{
+    uint8_t r = RT_OK;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    {
+        rt_slot_t *s;
+        if (rt_s.state != RT_STATE_HOLD) {
+            r = RT_BAD_STATE;
+        } else if ((s = rt_queue_front()) == 0 || !at_start(s)) {
+            r = RT_NOT_AT_START;
+        } else {
+            req_start = 1;
+        }
+    }
+    return r;
+}
+
+uint8_t rt_cmd_stop(void)
+{
+    req_stop = 1;
+    return RT_OK;
+}
+
+void rt_cmd_estop(void)
+{
+    req_estop = 1;
+}
+
+uint8_t rt_cmd_limp(uint32_t confirm)
+{
+    if (confirm != RT_LIMP_CONFIRM) {
+        return RT_BAD_CONFIRM;
+    }
+    req_limp = 1;
+    return RT_OK;
+}
+
+uint8_t rt_cmd_clear_fault(uint8_t code)
+{
+    uint8_t st, fault;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    {
+        st = rt_s.state;
+        fault = rt_s.fault;
+    }
+    if (st == RT_STATE_LIMP ? code != RT_FAULT_NONE : (st != RT_STATE_FAULT || code != fault)) {
+        return RT_BAD_STATE;
+    }
+    req_clear = 1;
+    return RT_OK;
+}
+
+void rt_cmd_link_lost(void)
+{
+    req_link_lost = 1;
+}

@@ -1,0 +1,54 @@
+/* Safety: the state machine of the control tick (boot hold, stop, faults, limp) and
+ * the limits. Only the control ISR calls these; the main loop talks to it through
+ * the rt_cmd_* requests of runtime.h. Rules (docs/firmware.md):
+ *   - at boot, once every sensor has a reading, hold the measured pose
+ *     (controller reset on it, gravity feed-forward); LIMP only before that;
+ *   - a fault holds the last commanded pose the same way, and latches;
+ *   - STOP, an underrun and a lost link decelerate at a_max to rest first;
+ *   - LIMP (no torque) only on an explicit, confirmed command;
+ *   - trajectory setpoints are clamped into the position limits; a measured position
+ *     beyond a limit by more than the margin latches POSITION_LIMIT. */
+#ifndef ARMLOOP_RUNTIME_SAFETY_H
+#define ARMLOOP_RUNTIME_SAFETY_H
+
+#include <stdint.h>
+
+#include "armloop_model.h"
+#include "pieces.h"
+#include "queue.h"
+
+typedef struct {
+    armloop_state_t ctl;                   /* the generated controller's state */
+    int32_t hold_q8[ARMLOOP_N_JOINTS];     /* the pose held in HOLD / FAULT / after stops */
+    int32_t setpoint_q8[ARMLOOP_N_JOINTS]; /* last commanded position */
+    pieces_fd_t stop[ARMLOOP_N_JOINTS];    /* deceleration pieces while STOPPING */
+    uint16_t piece_left;                   /* ticks left in the front piece (RUN) */
+    uint16_t overruns;
+    uint8_t overrun_run;                   /* consecutive overrunning ticks */
+    uint8_t state;
+    uint8_t fault;
+    uint8_t fault_joint;
+    uint8_t fault_after_stop;              /* fault to latch when STOPPING ends */
+    uint8_t stop_moving;                   /* bit j: joint j still decelerating */
+    uint8_t stop_negative;                 /* bit j: joint j was moving toward negative */
+    uint8_t booted;
+    uint8_t reset_cause;
+    uint8_t encoder_errors_seen;
+} rt_safety_t;
+
+extern rt_safety_t rt_s;
+
+/* Start of a tick, sensors read: boot, pending commands, fault checks. */
+void safety_begin_tick(const int32_t *q_meas);
+/* The running piece has produced its last output: next piece, hold or underrun. */
+void safety_piece_done(rt_slot_t *s, const int32_t *q_out);
+/* STOPPING: one tick of every joint's deceleration into in->q_des/qd_des/qdd_des. */
+void safety_stop_step(armloop_inputs_t *in);
+/* After the control step: limp cuts torque; duty bounded by the PWM range. */
+void safety_limit_outputs(armloop_outputs_t *out);
+/* Latch a fault and hold the last commanded pose (flushes the queue). */
+void safety_fault(uint8_t code, uint8_t joint);
+/* Record the overrun outcome of this tick. */
+void safety_overrun(uint8_t overran);
+
+#endif

@@ -1,0 +1,308 @@
+"""The firmware runtime on the emulated ATmega328P (simavr, 16 MHz).
+
+:func:`run` runs a firmware ELF under ``hil/runtime_sim.c`` (the cycle runner plus
+stimulus: analog inputs, quadrature pulses, and a final peek at data-space bytes).
+:func:`build_probe` builds the whole firmware of a model with the test link hook
+``firmware/test/runtime_probe.c``, which runs a scenario and reports over UART0;
+:func:`parse_probe` decodes its records. :func:`measure_isr` builds an N-joint
+variant, runs a degree-5 move and returns the ISR cycles, flash and RAM.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from codegen.build import (
+    HIL_DIR,
+    RUNNER_FLAGS,
+    RUNNER_LIBS,
+    SIMAVR_INCLUDE,
+    ToolMissing,
+    _cached,
+    _key,
+    _run,
+    _tool_identity,
+    require,
+)
+from codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_firmware
+from codegen.pieces_fixed import FixedPiece, quantize_trajectory
+from hil.cycles import F_CPU, SimavrError, Span, _parse_report
+from host.model import ArmModel, model_from_dict
+from host.trajectory.pieces import Piece, PiecewisePolynomial
+
+SPAN_TICK = 1  # firmware/src/runtime/isr.c: RT_SPAN_TICK
+CYCLE_BUDGET_PER_JOINT = 1000
+CPU_SHARE_BUDGET = 0.40
+STATES = {0: "LIMP", 1: "HOLD", 2: "RUN", 3: "STOPPING", 4: "FAULT"}
+
+
+@dataclass(frozen=True)
+class RuntimeRun:
+    status: str
+    exit_code: int
+    cycles: int
+    unmatched: int
+    spans: dict[int, Span]
+    uart: bytes
+    peeks: dict[int, int] = field(default_factory=dict)
+
+
+def build_runner() -> Path:
+    """The simavr runner with stimulus (``hil/runtime_sim.c``)."""
+    gcc = require("gcc", "install the host C compiler")
+    if not (SIMAVR_INCLUDE / "sim_avr.h").exists():
+        raise ToolMissing("simavr headers (/usr/include/simavr)", "install libsimavr-dev")
+    src = HIL_DIR / "runtime_sim.c"
+    key = _key(["runtime-sim", _tool_identity(gcc), *RUNNER_FLAGS, *RUNNER_LIBS], [src])
+
+    def build(tmp: Path) -> None:
+        _run([gcc, *RUNNER_FLAGS, "-isystem", str(SIMAVR_INCLUDE), str(src), "-o",
+              str(tmp / "runtime_sim"), *RUNNER_LIBS])
+
+    out, _ = _cached("runtime-sim", key, build)
+    return out / "runtime_sim"
+
+
+def run(elf: Path, max_cycles: int, adc: dict[int, int] | None = None,
+        quad: Sequence[tuple[str, int, int, int, int, int]] = (),
+        peek: Sequence[int] = ()) -> RuntimeRun:
+    """Run ``elf`` until it writes GPIOR2 or reaches ``max_cycles``.
+
+    ``adc``: channel -> millivolts (AVcc = 5000 mV). ``quad``: (port, bit A, bit B,
+    steps, period cycles, first cycle), steps negative for backwards. ``peek``:
+    data-space addresses whose bytes are reported at the end.
+    """
+    runner = build_runner()
+    args = []
+    for ch, mv in (adc or {}).items():
+        args += ["adc", str(ch), str(mv)]
+    for q in quad:
+        args += ["quad", *map(str, q)]
+    for a in peek:
+        args += ["peek", str(a)]
+    with tempfile.TemporaryDirectory(prefix="armloop-rt-") as tmp:
+        uart, report = Path(tmp) / "uart.bin", Path(tmp) / "report.txt"
+        proc = subprocess.run([str(runner), str(elf), str(uart), str(report), str(max_cycles),
+                               *args], capture_output=True, text=True, timeout=300)
+        if proc.returncode == 2 or not report.exists():
+            raise SimavrError(f"runtime_sim failed: {proc.stderr.strip()}")
+        text = report.read_text()
+        base = _parse_report(text, uart.read_bytes())
+    peeks = {int(f[1]): int(f[2]) for f in (ln.split() for ln in text.splitlines())
+             if f and f[0] == "peek"}
+    return RuntimeRun(base.status, base.exit_code, base.cycles, base.unmatched, base.spans,
+                      base.uart, peeks)
+
+
+# ----------------------------------------------------------------------------- probe
+
+
+@dataclass(frozen=True)
+class ProbeStatus:
+    tick: int
+    cycles_last: int
+    cycles_worst: int
+    overruns: int
+    state: str
+    fault: int
+    fault_joint: int
+    queue_used: int
+    reset_cause: int
+    encoder_errors: int
+    setpoint_q8: tuple[int, ...]
+    q_meas: tuple[int, ...]
+    duty: tuple[int, ...]
+    torque: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class ProbeRecords:
+    trace: list[tuple[int, str, int, tuple[int, ...]]]  # tick, state, traj_next, setpoints
+    status: ProbeStatus
+    start_result: int | None
+
+
+def parse_probe(uart: bytes, n: int) -> ProbeRecords:
+    """Decode the probe's UART records for an ``n``-joint firmware."""
+    trace, status, start = [], None, None
+    pos = 0
+    try:
+        while True:
+            tag = uart[pos:pos + 1]
+            pos += 1
+            if tag == b"T":
+                tick, state, traj = struct.unpack_from("<IBI", uart, pos)
+                sp = struct.unpack_from(f"<{n}i", uart, pos + 9)
+                pos += 9 + 4 * n
+                trace.append((tick, STATES.get(state, str(state)), traj, sp))
+            elif tag == b"R":
+                start = uart[pos]
+                pos += 1
+            elif tag == b"S":
+                head = struct.unpack_from("<IIIHBBBBBB", uart, pos)
+                pos += 20
+                sp = struct.unpack_from(f"<{n}i", uart, pos)
+                qm = struct.unpack_from(f"<{n}i", uart, pos + 4 * n)
+                du = struct.unpack_from(f"<{n}h", uart, pos + 8 * n)
+                tq = struct.unpack_from(f"<{n}i", uart, pos + 10 * n)
+                pos += 14 * n
+                status = ProbeStatus(head[0], head[1], head[2], head[3],
+                                     STATES.get(head[4], str(head[4])), *head[5:], sp, qm, du, tq)
+            elif tag == b"E":
+                break
+            else:
+                raise SimavrError(f"unexpected probe byte {tag!r} at offset {pos - 1}")
+    except (struct.error, IndexError) as e:
+        raise SimavrError(f"truncated probe output ({len(uart)} bytes): {e}") from None
+    if status is None:
+        raise SimavrError("probe output has no status record")
+    return ProbeRecords(trace, status, start)
+
+
+def render_move(pieces: Sequence[FixedPiece], n: int) -> str:
+    """``probe_move.inc``: the pieces as a PROGMEM table for the probe."""
+    rows = []
+    for k, p in enumerate(pieces):
+        last = 1 if k == len(pieces) - 1 else 0
+        joints = []
+        for d in p.diffs:
+            vals = list(d) + [0] * (6 - len(d))
+            joints.append("{" + ", ".join(f"{v}LL" if v != -(1 << 63) else "INT64_MIN"
+                                          for v in vals) + "}")
+        rows.append(f"    {{{p.start_tick}UL, {p.ticks}u, {p.degree}u, {last}u, "
+                    f"{{{', '.join(joints)}}}}},")
+    assert all(len(p.diffs) == n for p in pieces)
+    return ("static const probe_piece_t probe_pieces[] PROGMEM = {\n" + "\n".join(rows)
+            + "\n};\n")
+
+
+def build_probe(model: ArmModel, ticks: int, move: Sequence[FixedPiece] | None = None,
+                trace: bool = False, board: str = "uno", defines: dict[str, int] | None = None,
+                ) -> FirmwareBuild:
+    """The model's firmware for ``board`` with the probe as its link hook."""
+    flags = [f"-DPROBE_TICKS={ticks}UL"]
+    files = {}
+    if move is not None:
+        flags.append("-DPROBE_MOVE")
+        files["probe_move.inc"] = render_move(move, model.n)
+    if trace:
+        flags.append("-DPROBE_TRACE")
+    flags += [f"-D{k}={v}UL" for k, v in sorted((defines or {}).items())]
+    return build_firmware(model, board, extra_sources=[FIRMWARE_TEST / "runtime_probe.c"],
+                          extra_flags=flags, name="probe", extra_files=files)
+
+
+def run_probe(fw: FirmwareBuild, n: int, seconds: float, **stimulus) -> tuple[RuntimeRun,
+                                                                             ProbeRecords]:
+    """Run a probe build for at most ``seconds`` of emulated time; it must finish."""
+    r = run(fw.elf, int(seconds * F_CPU), **stimulus)
+    if r.status != "done":
+        raise SimavrError(f"probe did not finish: {r.status} after {r.cycles} cycles")
+    return r, parse_probe(r.uart, n)
+
+
+# ----------------------------------------------------------------------------- benches
+
+
+def bench_model(joints: int, rate_hz: float = 1000.0) -> ArmModel:
+    """An N-joint arm like the seed's (same links, drives and gains), no pins."""
+    joint = {
+        "link": {"length": 0.15, "mass": 0.1},
+        "limits": {"position_min_deg": -150.0, "position_max_deg": 150.0, "v_max": 2.0,
+                   "a_max": 4.0, "j_max": 20.0},
+        "drive": {"inertia": 0.02, "viscous": 0.05, "torque_limit": 8.0},
+        "encoder": {"kind": "quadrature", "bits": 12},
+        "gains": {"kp": 20.0, "ki": 40.0, "kd": 1.0, "i_limit": 3.0,
+                  "derivative_cutoff_hz": 50.0},
+    }
+    return model_from_dict({
+        "name": f"bench-{joints}",
+        "tip": {"gripper_mass": 0.05},
+        "control": {"rate_hz": rate_hz},
+        "joint": [dict(joint, name=f"j{i}") for i in range(joints)],
+    })
+
+
+def poly_move(model: ArmModel, delta: Sequence[float], duration: float, degree: int = 5
+              ) -> list[FixedPiece]:
+    """Rest-to-rest move from 0 by ``delta`` (rad) as fixed pieces of the given degree.
+
+    Degree 5: the quintic smoothstep; degree 3: the cubic one; others: the cubic
+    padded to that degree. Long pieces split by the quantizer's error budget.
+    """
+    s = {5: [0, 0, 0, 10, -15, 6], 3: [0, 0, 3, -2]}[5 if degree == 5 else 3]
+    coeffs = np.array([[dq * c / duration**k for k, c in enumerate(s)] for dq in delta])
+    pp = PiecewisePolynomial([Piece(duration, coeffs)])
+    cpr = model.joints[0].encoder.counts / (2 * math.pi)
+    return quantize_trajectory(pp, cpr, model.control.rate_hz)
+
+
+STAGES = {2: "safety", 3: "setpoints", 4: "control_step", 5: "outputs"}
+
+
+def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5,
+                duration: float = 1.0, stages: bool = False) -> dict[str, Any]:
+    """Worst/last ISR cycles of an N-joint firmware over a whole degree-``degree`` move.
+
+    ``worst_cycles``: simavr's span of the Timer1 vector, first instruction to
+    ``reti``; ``chip_worst_cycles``: the firmware's own Timer1 stamp (from the
+    compare match, so interrupt latency included, in prescaler units). Flash and
+    RAM are of the N-joint firmware for the Uno. ``stages`` adds a second run of a
+    build with ``RT_PROFILE`` markers: worst and mean cycles of each stage of the tick
+    (safety, setpoints = piece evaluation, control_step, outputs).
+    """
+    model = bench_model(joints, rate_hz)
+    move = poly_move(model, [0.5 * (-1) ** i for i in range(joints)], duration, degree)
+    total = sum(p.ticks for p in move)
+    ticks = total + 40
+    fw = build_probe(model, ticks, move)
+    r, rec = run_probe(fw, joints, ticks / rate_hz + 1.0)
+    span = r.spans.get(SPAN_TICK)
+    if span is None:
+        raise SimavrError("the control tick never ran")
+    tick_cycles = round(F_CPU / rate_hz)
+    st = rec.status
+    out = {
+        "joints": joints,
+        "rate_hz": rate_hz,
+        "piece_degree": max(p.degree for p in move),
+        "pieces": len(move),
+        "ticks": span.count,
+        "worst_cycles": span.max,
+        "mean_cycles": round(span.mean, 1),
+        "min_cycles": span.min,
+        "last_cycles": st.cycles_last,
+        "chip_worst_cycles": st.cycles_worst,
+        "cycles_per_joint": round(span.max / joints, 1),
+        "tick_cycles": tick_cycles,
+        "cpu_share": round(span.max / tick_cycles, 4),
+        "overruns": st.overruns,
+        "final_state": st.state,
+        "start_result": rec.start_result,
+        "flash_bytes": fw.flash,
+        "ram_bytes": fw.ram,
+        "flash_budget": fw.flash_budget,
+        "ram_budget": fw.ram_budget,
+        "queue_depth": fw.queue_depth,
+    }
+    if stages:
+        pfw = build_probe(model, ticks, move, defines={"RT_PROFILE": 1})
+        pr, _ = run_probe(pfw, joints, ticks / rate_hz + 1.0)
+        out["stages"] = {name: {"worst": pr.spans[i].max, "mean": round(pr.spans[i].mean, 1)}
+                         for i, name in STAGES.items() if i in pr.spans}
+    return out
+
+
+if __name__ == "__main__":  # python -m hil.runtime_sim
+    import json
+
+    print(json.dumps([measure_isr(n) for n in (1, 2, 4, 6)], indent=2))
