@@ -478,17 +478,15 @@ def _functions(disassembly: str) -> dict[str, set[str]]:
     return graph
 
 
-def check_isr_code(elf: Path, root: str = "rt_tick") -> dict:
-    """Routines reachable from the control tick, and the forbidden ones among them.
+def isr_findings(disassembly: str, symbols: set[str], root: str = "rt_tick") -> dict:
+    """Routines reachable from ``root`` in an ``avr-objdump -d`` listing, and the bad ones.
 
     Returns ``{"reachable": [...], "forbidden": [...], "indirect": bool,
-    "allocators": [...]}``; ``allocators`` lists malloc & co. present anywhere.
+    "allocators": [...]}``; ``allocators`` lists malloc & co. among ``symbols``.
     """
-    objdump = require("avr-objdump", "install binutils-avr")
-    nm = require("avr-nm", "install binutils-avr")
-    graph = _functions(_run([objdump, "-d", str(elf)]))
+    graph = _functions(disassembly)
     if root not in graph:
-        raise BuildError(f"{elf.name} has no function {root}")
+        raise BuildError(f"the program has no function {root}")
     seen, todo = set(), [root]
     while todo:
         f = todo.pop()
@@ -496,13 +494,20 @@ def check_isr_code(elf: Path, root: str = "rt_tick") -> dict:
             continue
         seen.add(f)
         todo.extend(graph.get(f, ()))
-    symbols = {ln.split()[-1] for ln in _run([nm, str(elf)]).splitlines() if ln.strip()}
     return {
         "reachable": sorted(seen - {"<indirect call>"}),
         "forbidden": sorted(f for f in seen if FORBIDDEN_IN_ISR.match(f)),
         "indirect": "<indirect call>" in seen,
         "allocators": sorted(s for s in symbols if s in FORBIDDEN_ANYWHERE),
     }
+
+
+def check_isr_code(elf: Path, root: str = "rt_tick") -> dict:
+    """:func:`isr_findings` of a firmware ELF (avr-objdump and avr-nm)."""
+    objdump = require("avr-objdump", "install binutils-avr")
+    nm = require("avr-nm", "install binutils-avr")
+    symbols = {ln.split()[-1] for ln in _run([nm, str(elf)]).splitlines() if ln.strip()}
+    return isr_findings(_run([objdump, "-d", str(elf)]), symbols, root)
 
 
 def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5) -> dict:

@@ -5,7 +5,8 @@
  *     adc CH MV                       analog input CH held at MV millivolts (AVcc 5000)
  *     quad PORT A B STEPS PERIOD AT   quadrature on PORT bits A/B: |STEPS| 4x steps
  *                                     (negative: backwards), one per PERIOD cycles,
- *                                     the first at cycle AT; A leads B going forward
+ *                                     the first at cycle AT; A leads B going forward;
+ *                                     both inputs rest high before it
  *     peek ADDR                       report the data-space byte at ADDR at the end
  *
  * Markers: GPIOR0 opens span id, GPIOR1 closes it, GPIOR2 ends the run (exit code).
@@ -38,6 +39,9 @@ typedef struct {
 } span_t;
 
 typedef struct {
+    avr_t *avr;
+    char port;
+    int bit_a, bit_b;
     avr_irq_t *a, *b;
     long steps_left;
     int dir;
@@ -102,6 +106,19 @@ static void on_uart(struct avr_irq_t *irq, uint32_t value, void *param)
 static const int gray_a[4] = {0, 1, 1, 0};
 static const int gray_b[4] = {0, 0, 1, 1};
 
+/* Tell simavr the inputs are driven from outside: otherwise it re-applies the
+ * firmware's pull-ups at every write of the port register and the lines read high. */
+static void quad_drive(stim_quad_t *q)
+{
+    avr_ioport_external_t ext;
+    ext.name = (unsigned long)q->port;
+    ext.mask = (1u << q->bit_a) | (1u << q->bit_b);
+    ext.value = (unsigned)((gray_a[q->state] << q->bit_a) | (gray_b[q->state] << q->bit_b));
+    avr_ioctl(q->avr, AVR_IOCTL_IOPORT_SET_EXTERNAL(q->port), &ext);
+    avr_raise_irq(q->a, (uint32_t)gray_a[q->state]);
+    avr_raise_irq(q->b, (uint32_t)gray_b[q->state]);
+}
+
 static avr_cycle_count_t quad_step(struct avr_t *avr, avr_cycle_count_t when, void *param)
 {
     stim_quad_t *q = param;
@@ -110,8 +127,7 @@ static avr_cycle_count_t quad_step(struct avr_t *avr, avr_cycle_count_t when, vo
         return 0;
     }
     q->state = (q->state + (q->dir > 0 ? 1 : 3)) & 3;
-    avr_raise_irq(q->a, (uint32_t)gray_a[q->state]);
-    avr_raise_irq(q->b, (uint32_t)gray_b[q->state]);
+    quad_drive(q);
     q->steps_left--;
     return q->steps_left > 0 ? when + q->period : 0;
 }
@@ -184,8 +200,13 @@ int main(int argc, char **argv)
             q->dir = steps < 0 ? -1 : 1;
             q->steps_left = steps < 0 ? -steps : steps;
             q->period = strtoull(argv[i + 5], NULL, 10);
-            avr_raise_irq(q->a, 0);
-            avr_raise_irq(q->b, 0);
+            /* rest at A = B = 1, as an idle encoder on pull-ups */
+            q->avr = avr;
+            q->port = port;
+            q->bit_a = atoi(argv[i + 2]);
+            q->bit_b = atoi(argv[i + 3]);
+            q->state = 2;
+            quad_drive(q);
             avr_cycle_timer_register(avr, strtoull(argv[i + 6], NULL, 10), quad_step, q);
             i += 7;
         } else if (!strcmp(argv[i], "peek") && i + 1 < argc && n_peek < MAX_PEEK) {

@@ -253,26 +253,44 @@ def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5,
                 duration: float = 1.0, stages: bool = False) -> dict[str, Any]:
     """Worst/last ISR cycles of an N-joint firmware over a whole degree-``degree`` move.
 
+    The arm is :func:`bench_model` (no pins: the HAL reads and writes RAM at the
+    same cost). See :func:`measure_model` for the fields.
+    """
+    out = measure_model(bench_model(joints, rate_hz), degree, duration, stages)
+    out["joints"] = joints
+    return out
+
+
+def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
+                  stages: bool = False) -> dict[str, Any]:
+    """Run a rest-to-rest move of every joint through the model's Uno firmware on simavr.
+
     ``worst_cycles``: simavr's span of the Timer1 vector, first instruction to
-    ``reti``; ``chip_worst_cycles``: the firmware's own Timer1 stamp (from the
-    compare match, so interrupt latency included, in prescaler units). Flash and
-    RAM are of the N-joint firmware for the Uno. ``stages`` adds a second run of a
-    build with ``RT_PROFILE`` markers: worst and mean cycles of each stage of the tick
+    ``reti``, over every tick of the run (boot, hold, the move, hold again);
+    ``chip_worst_cycles``: the firmware's own Timer1 stamp (from the compare match,
+    so interrupt latency included, in prescaler units). Flash and RAM are of the
+    firmware with the test hook. ``stages`` adds a second run of a build with
+    ``RT_PROFILE`` markers: worst and mean cycles of each stage of the tick
     (safety, setpoints = piece evaluation, control_step, outputs).
     """
-    model = bench_model(joints, rate_hz)
-    move = poly_move(model, [0.5 * (-1) ** i for i in range(joints)], duration, degree)
+    rate_hz = model.control.rate_hz
+    delta = []
+    for i, j in enumerate(model.joints):
+        room = j.limits.q_max if i % 2 == 0 else -j.limits.q_min
+        delta.append((1 if i % 2 == 0 else -1) * max(0.0, min(0.5, 0.5 * room)))
+    move = poly_move(model, delta, duration, degree)
     total = sum(p.ticks for p in move)
     ticks = total + 40
     fw = build_probe(model, ticks, move)
-    r, rec = run_probe(fw, joints, ticks / rate_hz + 1.0)
+    r, rec = run_probe(fw, model.n, ticks / rate_hz + 1.0)
     span = r.spans.get(SPAN_TICK)
     if span is None:
         raise SimavrError("the control tick never ran")
     tick_cycles = round(F_CPU / rate_hz)
     st = rec.status
     out = {
-        "joints": joints,
+        "target": "simavr atmega328p @ 16 MHz",
+        "joints": model.n,
         "rate_hz": rate_hz,
         "piece_degree": max(p.degree for p in move),
         "pieces": len(move),
@@ -282,7 +300,7 @@ def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5,
         "min_cycles": span.min,
         "last_cycles": st.cycles_last,
         "chip_worst_cycles": st.cycles_worst,
-        "cycles_per_joint": round(span.max / joints, 1),
+        "cycles_per_joint": round(span.max / model.n, 1),
         "tick_cycles": tick_cycles,
         "cpu_share": round(span.max / tick_cycles, 4),
         "overruns": st.overruns,
@@ -296,7 +314,7 @@ def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5,
     }
     if stages:
         pfw = build_probe(model, ticks, move, defines={"RT_PROFILE": 1})
-        pr, _ = run_probe(pfw, joints, ticks / rate_hz + 1.0)
+        pr, _ = run_probe(pfw, model.n, ticks / rate_hz + 1.0)
         out["stages"] = {name: {"worst": pr.spans[i].max, "mean": round(pr.spans[i].mean, 1)}
                          for i, name in STAGES.items() if i in pr.spans}
     return out

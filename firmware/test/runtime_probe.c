@@ -10,6 +10,7 @@
  *   PROBE_STOP_AT t    call rt_cmd_stop() at tick t
  *   PROBE_ESTOP_AT t   call rt_cmd_estop() at tick t
  *   PROBE_LIMP_AT t    call rt_cmd_limp(RT_LIMP_CONFIRM) at tick t
+ *   PROBE_NO_LAST      queue the move without its LAST flag (underrun at its end)
  *
  * Records: 'T' u32 tick, u8 state, u32 traj_next, i32 setpoint_q8[n];
  * 'S' status (see write_status);
@@ -87,7 +88,11 @@ static void feed(void)
         }
         s->start_tick = p.start_tick;
         s->ticks = p.ticks;
+#ifdef PROBE_NO_LAST
+        s->flags = 0; /* the move never ends at rest: an underrun follows */
+#else
         s->flags = p.flags;
+#endif
         rt_queue_commit();
         next_piece++;
     }

@@ -1,0 +1,252 @@
+"""The firmware runtime on the emulated ATmega328P (simavr): boot, tick rate, boot
+hold with gravity feed-forward, sensors, moves bit-exact against the integer
+reference, stop / estop / limp / underrun, and the control tick's cycles."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from codegen.build import ToolMissing
+from codegen.firmware_build import check_isr_code, isr_findings
+from codegen.pieces_fixed import evaluate_ticks
+from codegen.quantize import gravity_coefficients, quantize
+from hil.cycles import F_CPU
+from host.model import Pins, load_model
+
+try:
+    from hil.runtime_sim import (
+        bench_model,
+        build_probe,
+        build_runner,
+        measure_isr,
+        poly_move,
+        run_probe,
+    )
+
+    build_runner()
+except ToolMissing as exc:  # pragma: no cover - depends on the machine
+    pytest.skip(f"simavr rig unavailable: {exc}", allow_module_level=True)
+
+# data-space addresses on the ATmega328P
+OCR0A, OCR0B, PORTB, PORTD = 0x47, 0x48, 0x25, 0x2B
+
+
+@pytest.fixture(scope="module")
+def seed():
+    return load_model("examples/seed_arm.toml")
+
+
+def _gravity_nm(model, q):
+    """Float gravity torque of each joint at pose q (rad), from the same G_m as codegen."""
+    g = gravity_coefficients(model)
+    phi = np.cumsum(q)
+    return [sum(g[m] * math.cos(phi[m]) for m in range(k, model.n)) for k in range(model.n)]
+
+
+def test_boot_ticks_at_the_model_rate(seed):
+    ticks = 30
+    fw = build_probe(seed, ticks)
+    r, rec = run_probe(fw, seed.n, 1.0)
+    period = F_CPU / seed.control.rate_hz  # 80000 cycles at 200 Hz
+    assert rec.status.tick == ticks
+    # tick N is due N periods after Timer1 starts; boot and the final report add < 1 period
+    assert ticks * period <= r.cycles < (ticks + 1) * period
+    assert r.spans[1].count in (ticks, ticks + 1)
+    assert rec.status.overruns == 0
+    assert rec.status.reset_cause & 0x01  # power-on reset seen (simavr sets PORF)
+
+
+def test_tick_rate_at_1khz():
+    model = bench_model(1, 1000.0)
+    fw = build_probe(model, 200)
+    r, rec = run_probe(fw, 1, 1.0)
+    assert 200 * 16000 <= r.cycles < 201 * 16000
+
+
+def test_boot_holds_the_measured_pose_with_gravity(seed):
+    """Quadrature counts start at 0: shoulder horizontal, elbow straight, the worst load."""
+    fw = build_probe(seed, 20)
+    r, rec = run_probe(fw, seed.n, 1.0, peek=[OCR0A, OCR0B, PORTB, PORTD])
+    st = rec.status
+    assert st.state == "HOLD" and st.fault == 0
+    assert st.q_meas == (0, 0) and st.setpoint_q8 == (0, 0)
+    f = quantize(seed)
+    want = _gravity_nm(seed, [0.0, 0.0])
+    for k in range(seed.n):
+        tau = st.torque[k] / 2**f.torque_bits
+        # table cosine error 6.3e-5 of G plus one torque LSB per link
+        assert tau == pytest.approx(want[k], abs=1e-3)
+        duty = want[k] / seed.joints[k].motor.stall_torque * 255
+        assert abs(st.duty[k] - duty) <= 1.0
+    # the pins: shoulder PWM on OC0B, elbow on OC0A; direction high for positive duty
+    assert r.peeks[OCR0B] == abs(st.duty[0]) and r.peeks[OCR0A] == abs(st.duty[1])
+    assert bool(r.peeks[PORTD] & 0x80) == (st.duty[0] >= 0)
+    assert bool(r.peeks[PORTB] & 0x01) == (st.duty[1] >= 0)
+
+
+def test_boot_holds_a_potentiometer_pose(seed):
+    """Elbow on a 10-bit potentiometer at A2 reading 640: 128 counts = 45 degrees."""
+    elbow = seed.joints[1]
+    elbow = dataclasses.replace(
+        elbow, encoder=dataclasses.replace(elbow.encoder, kind="potentiometer", bits=10),
+        pins=Pins(analog="A2", pwm=6, dir=8))
+    model = dataclasses.replace(seed, joints=(seed.joints[0], elbow))
+    fw = build_probe(model, 20)
+    # simavr converts mV * 1023 / AVcc: 3129 mV -> 640
+    _, rec = run_probe(fw, 2, 1.0, adc={2: 3129})
+    st = rec.status
+    assert st.state == "HOLD"
+    assert st.q_meas == (0, 128)
+    assert st.setpoint_q8 == (0, 128 * 256)
+    f = quantize(model)
+    want = _gravity_nm(model, [0.0, math.pi / 4])
+    for k in range(2):
+        assert st.torque[k] / 2**f.torque_bits == pytest.approx(want[k], abs=1e-3)
+
+
+def test_quadrature_decoding(seed):
+    """Pin-change decoding: 100 steps forward on the shoulder, 37 back on the elbow."""
+    fw = build_probe(seed, 12)
+    # shoulder A/B = PD2/PD4, elbow A/B = PC0/PC1; a step every 1000 cycles after boot
+    _, rec = run_probe(fw, 2, 1.0, quad=[("D", 2, 4, 100, 1000, 50_000),
+                                         ("C", 0, 1, -37, 1500, 60_000)])
+    assert rec.status.q_meas == (100, -37)
+    assert rec.status.encoder_errors == 0
+    assert rec.status.fault == 0
+
+
+def test_quadrature_edges_too_fast_are_counted_and_latch_a_fault(seed):
+    """An edge every 300 cycles is followed exactly; every 200, edges are missed, and
+    each missed edge shows as an invalid transition: counted, fault ENCODER (7)."""
+    fw = build_probe(seed, 12)
+    _, ok = run_probe(fw, 2, 1.0, quad=[("D", 2, 4, 1000, 300, 100_000)])
+    assert ok.status.q_meas[0] == 1000 and ok.status.encoder_errors == 0
+    _, bad = run_probe(fw, 2, 1.0, quad=[("D", 2, 4, 1000, 200, 100_000)])
+    assert bad.status.encoder_errors > 0 and bad.status.fault == 7
+    assert bad.status.state == "FAULT" and any(d != 0 for d in bad.status.duty)
+
+
+def _reference_q8(move):
+    d0 = evaluate_ticks(move)
+    return (d0 >> 32).astype(np.int64)
+
+
+def test_move_setpoints_equal_the_integer_reference(seed):
+    move = poly_move(seed, [0.6, -0.8], 1.5, degree=5)
+    total = sum(p.ticks for p in move)
+    fw = build_probe(seed, total + 20, move, trace=True)
+    _, rec = run_probe(fw, 2, 3.0)
+    assert rec.start_result == 0
+    ref = _reference_q8(move)
+    run = [(traj, sp) for _, state, traj, sp in rec.trace if state == "RUN"]
+    assert len(run) >= total - 2  # at 200 Hz the probe sees every tick
+    for traj, sp in run:
+        assert sp == tuple(ref[traj - 1]), traj
+    st = rec.status
+    assert st.state == "HOLD" and st.fault == 0 and st.queue_used == 0
+    assert st.setpoint_q8 == tuple(ref[-1])
+
+
+def test_stop_decelerates_to_rest_and_holds(seed):
+    move = poly_move(seed, [0.8, 0.8], 2.0, degree=5)
+    fw = build_probe(seed, 300, move, trace=True, defines={"PROBE_STOP_AT": 150})
+    _, rec = run_probe(fw, 2, 3.0)
+    states = [s for _, s, _, _ in rec.trace]
+    assert "STOPPING" in states
+    stopping = [sp for _, s, _, sp in rec.trace if s == "STOPPING"]
+    # the joints keep moving forward while stopping, never back
+    for k in range(2):
+        seq = [sp[k] for sp in stopping]
+        assert all(b >= a for a, b in zip(seq, seq[1:], strict=False))
+    st = rec.status
+    assert st.state == "HOLD" and st.fault == 0 and st.queue_used == 0
+    ref = _reference_q8(move)
+    assert all(st.setpoint_q8[k] < ref[-1][k] for k in range(2))  # stopped short of the end
+    held = [sp for _, s, _, sp in rec.trace if s == "HOLD"][-5:]
+    assert all(sp == st.setpoint_q8 for sp in held)
+    # v at the stop over a_max, at 200 Hz: the stop takes a few ticks, not the rest of the move
+    assert len(stopping) < 0.5 * 200
+
+
+def test_estop_holds_with_torque_and_latches(seed):
+    move = poly_move(seed, [0.8, 0.8], 2.0, degree=5)
+    fw = build_probe(seed, 200, move, defines={"PROBE_ESTOP_AT": 120})
+    _, rec = run_probe(fw, 2, 3.0)
+    st = rec.status
+    assert st.state == "FAULT" and st.fault == 6 and st.queue_used == 0
+    assert any(d != 0 for d in st.duty)  # holding against gravity, never limp
+
+
+def test_limp_only_on_command(seed):
+    fw = build_probe(seed, 40, defines={"PROBE_LIMP_AT": 20})
+    r, rec = run_probe(fw, 2, 1.0, peek=[OCR0A, OCR0B])
+    assert rec.status.state == "LIMP"
+    assert rec.status.duty == (0, 0) and r.peeks[OCR0A] == 0 and r.peeks[OCR0B] == 0
+
+
+def test_underrun_stops_and_latches(seed):
+    move = poly_move(seed, [0.3, 0.3], 0.5, degree=3)
+    total = sum(p.ticks for p in move)
+    fw = build_probe(seed, total + 60, move, defines={"PROBE_NO_LAST": 1})
+    _, rec = run_probe(fw, 2, 3.0)
+    st = rec.status
+    assert st.state == "FAULT" and st.fault == 1
+    assert any(d != 0 for d in st.duty)
+
+
+def test_isr_has_no_float_division_or_allocation(seed):
+    fw = build_probe(seed, 10)
+    found = check_isr_code(fw.elf)
+    assert "armloop_control_step" in found["reachable"]
+    assert "pieces_fd_step" in found["reachable"]
+    assert found["forbidden"] == [] and not found["indirect"]
+    assert found["allocators"] == []
+
+
+def test_isr_check_finds_what_it_must():
+    listing = """
+00000100 <rt_tick>:
+ 100:	0e 94 40 00 	call	0x200	; 0x200 <helper>
+00000200 <helper>:
+ 200:	0e 94 00 03 	call	0x300	; 0x300 <__udivmodsi4>
+ 204:	0c 94 00 04 	jmp	0x400	; 0x400 <__addsf3>
+00000300 <__udivmodsi4>:
+ 300:	08 95       	ret
+00000400 <__addsf3>:
+ 400:	09 95       	icall
+00000500 <unrelated>:
+ 500:	0e 94 00 06 	call	0x600	; 0x600 <__divmodhi4>
+"""
+    f = isr_findings(listing, {"malloc", "rt_tick"})
+    assert f["reachable"] == ["__addsf3", "__udivmodsi4", "helper", "rt_tick"]
+    assert f["forbidden"] == ["__addsf3", "__udivmodsi4"]
+    assert f["indirect"] and f["allocators"] == ["malloc"]
+
+
+@pytest.fixture(scope="module")
+def cycles():
+    return {n: measure_isr(n, stages=(n == 6)) for n in (1, 2, 4, 6)}
+
+
+def test_isr_cycles_for_1_2_4_6_joints(cycles):
+    for m in cycles.values():
+        assert m["start_result"] == 0 and m["final_state"] == "HOLD"
+        assert m["piece_degree"] == 5 and m["ticks"] > 1000
+        assert m["overruns"] == 0
+        assert m["worst_cycles"] < m["tick_cycles"]
+        # the chip's own stamp starts at the compare match and stops before the epilogue
+        assert 0 < m["worst_cycles"] - m["chip_worst_cycles"] < 300
+        assert m["ram_bytes"] <= m["ram_budget"] and m["flash_bytes"] <= m["flash_budget"]
+    worst = [cycles[n]["worst_cycles"] for n in (1, 2, 4, 6)]
+    assert worst == sorted(worst)
+
+
+def test_runtime_share_of_the_tick_per_joint(cycles):
+    """Everything but the generated control step stays within 1,000 cycles per joint."""
+    m = cycles[6]
+    runtime = m["worst_cycles"] - m["stages"]["control_step"]["worst"]
+    assert runtime <= 1000 * 6
