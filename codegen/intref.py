@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from codegen.fixed import mulhi_s32_u16, mulhi_s32_u16_np, wrap, wrap_np
+from codegen.pieces_fixed import DEFAULT_BUDGET_COUNTS
 from codegen.quantize import (
     DERIV_FRAC_BITS,
     INTEGRAL_EXTRA_BITS,
@@ -283,7 +284,8 @@ def error_budgets(model: ArmModel, f: Formats) -> dict:
     coefficient's rounding per link — the floor of each joint's binary angle (one unit per
     joint up to m), the table's error, the product's floor. Computed torque adds the
     inertia and velocity stages' coefficient rounding at their input clamps and one LSB
-    each. Inputs are compared at the SI values they represent exactly
+    each. Pieces: the setpoint within the forward-difference budget plus the Q8 floor
+    (encoder counts). Inputs are compared at the SI values they represent exactly
     (:func:`si_of_inputs`).
     """
     lsb = f.torque_lsb
@@ -296,7 +298,9 @@ def error_budgets(model: ArmModel, f: Formats) -> dict:
     grav = [sum(per_link[k:]) for k in range(f.n)]
     ct = [grav[k] + _stage_error(jf.inertia, jf.qdd_max, lsb)
           + _stage_error(jf.velocity, jf.qd_max, lsb) for k, jf in enumerate(f.joints)]
-    return {"gravity": grav, "computed_torque": ct, "pieces_counts": 1}
+    # forward-difference pieces: the stage-1 split budget, plus the floor of D0 >> 32
+    pieces = DEFAULT_BUDGET_COUNTS + 2.0**-POSITION_FRAC_BITS
+    return {"gravity": grav, "computed_torque": ct, "pieces_counts": pieces}
 
 
 # ----------------------------------------------------------------------------- closed loop

@@ -142,8 +142,9 @@ def render_report(model: ArmModel, f: Formats) -> str:
     for i, j in enumerate(model.joints):
         lines.append(f"| {j.name} | {b['gravity'][i]:.3e} | {b['computed_torque'][i]:.3e} | "
                      f"{0.005 * j.drive.torque_limit:.3e} |")
-    lines += ["", f"Piece evaluation: within {b['pieces_counts']} encoder count of the float "
-              "trajectory (stage 1 bound, 1/16 count, plus the Q8 floor).", ""]
+    lines += ["", f"Piece evaluation: the setpoint within {b['pieces_counts']:.4f} encoder "
+              "counts of the float trajectory (forward-difference budget plus the Q8 floor).",
+              ""]
     return "\n".join(lines)
 
 

@@ -102,7 +102,8 @@ def test_pieces_within_one_count_over_a_whole_move(arm):
         t = np.arange(d0.size) / f.rate_hz
         q_float = pp.sample(t).q[:, k] * cpr[k]
         q8 = d0 >> 32  # the setpoint the control step receives
-        assert np.max(np.abs(q8 / 256.0 - q_float)) <= 1.0
+        err = np.max(np.abs(q8 / 256.0 - q_float))
+        assert err <= ir.error_budgets(arm, f)["pieces_counts"] + 1e-9 <= 1.0
 
 
 def _joint(pp, k):
