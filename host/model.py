@@ -479,7 +479,7 @@ def _pin(v: Any) -> str | None:
         return f"must be a pin number or name (13, \"A0\"), got {_tname(v)} {v!r}"
     if isinstance(v, int) and not 0 <= v <= 99:
         return f"must be a pin number from 0 to 99, got {v}"
-    if isinstance(v, str) and not (v[:1] in "AD" and v[1:].isdigit()):
+    if isinstance(v, str) and not (v[:1].upper() in ("A", "D") and v[1:].isdigit()):
         return f"must be a pin name like \"A0\" or \"D7\", got {v!r}"
     return None
 
