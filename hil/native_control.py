@@ -363,9 +363,6 @@ def check_target(target: ControlTarget, model: ArmModel, vectors: int = 100_000,
     torque = rng.integers(-lim - lim // 8, lim + lim // 8 + 1)
     edge = rng.random(nv) < 0.1
     torque = np.where(edge, rng.integers(-2**31, 2**31, nv), torque)
-    # the duty stage's input is the clamped torque: keep to its range except for the test
-    # of the C helper itself, whose contract is any torque within ±torque_limit
-    torque = np.clip(torque, -lim, lim)
     d_got = target.duty(joint, torque)
     d_ref = np.array([torque_to_duty(f, int(j), int(t)) for j, t in zip(joint, torque,
                                                                         strict=True)])
