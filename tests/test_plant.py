@@ -257,6 +257,7 @@ def test_three_joint_chain_matches_host_dynamics():
 
     def add_wrist(d):
         wrist = dict(d["joint"][1], name="wrist", link={"length": 0.08, "mass": 0.05})
+        wrist.pop("pins", None)  # a third joint has no wiring on the seed arm's Uno
         d["joint"].append(wrist)
 
     model = build_model(add_wrist)

@@ -41,6 +41,7 @@ def _three_link(data):
     wrist = copy.deepcopy(data["joint"][1])
     wrist["name"] = "wrist"
     wrist["link"]["length"] = 0.08
+    wrist.pop("pins", None)  # the seed arm's Uno wiring covers two joints only
     data["joint"].append(wrist)
 
 
