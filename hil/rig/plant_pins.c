@@ -1,0 +1,353 @@
+/* The arm at the pins; see plant_pins.h. */
+#include "plant_pins.h"
+
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "avr_adc.h"
+#include "avr_ioport.h"
+#include "sim_cycle_timers.h"
+#include "sim_io.h"
+#include "sim_irq.h"
+
+#define MAX_JOINTS 8
+#define VCC_MV 5000u
+
+typedef struct {
+    uint8_t ocr, tccra, tccrb, com_shift; /* data addresses of the 8-bit PWM channel */
+    int has_pwm;
+    char dir_port;
+    uint8_t dir_bit;
+    int has_enc;
+    char a_port, b_port;
+    uint8_t a_bit, b_bit;
+    int pot; /* ADC channel, -1 if none */
+    /* encoder generator */
+    int32_t count, target;
+    uint8_t phase;        /* 0..3 along 00 -> 10 -> 11 -> 01 (A leads B: count rises) */
+    uint32_t spacing;     /* cycles between edges in this period */
+    int timer_on;
+    avr_irq_t *a_irq, *b_irq;
+    avr_t *avr;
+} joint_t;
+
+static joint_t joints[MAX_JOINTS];
+static int n_joints;
+static int lockstep;
+static uint32_t edge_cycles = 64;
+static int waiting;
+static uint64_t exchanges;
+static uint64_t window; /* cycles until the next tick, set at each tick end */
+static avr_irq_t *adc_irq;
+
+static const struct {
+    const char *name;
+    uint8_t ocr, tccra, tccrb, com_shift;
+} pwm_channels[] = {
+    {"OC0A", 0x47, 0x44, 0x45, 6},
+    {"OC0B", 0x48, 0x44, 0x45, 4},
+    {"OC2A", 0xB3, 0xB0, 0xB1, 6},
+    {"OC2B", 0xB4, 0xB0, 0xB1, 4},
+};
+
+static uint8_t port_addr(char port)
+{
+    switch (port) {
+    case 'B':
+        return 0x25;
+    case 'C':
+        return 0x28;
+    case 'D':
+        return 0x2B;
+    default:
+        return 0;
+    }
+}
+
+static int parse_pin(const char *s, char *port, uint8_t *bit)
+{
+    if (strlen(s) < 2 || port_addr(s[0]) == 0 || s[1] < '0' || s[1] > '7') {
+        return -1;
+    }
+    *port = s[0];
+    *bit = (uint8_t)(s[1] - '0');
+    return 0;
+}
+
+static int parse_joint(const char *spec)
+{
+    char buf[256], *tok, *save = NULL;
+    joint_t *j;
+    if (n_joints == MAX_JOINTS || strlen(spec) >= sizeof buf) {
+        fprintf(stderr, "rig: at most %d joints\n", MAX_JOINTS);
+        return -1;
+    }
+    j = &joints[n_joints];
+    memset(j, 0, sizeof *j);
+    j->pot = -1;
+    strcpy(buf, spec);
+    for (tok = strtok_r(buf, ",", &save); tok; tok = strtok_r(NULL, ",", &save)) {
+        char *eq = strchr(tok, '=');
+        const char *key = tok, *val;
+        size_t c;
+        if (eq == NULL) {
+            goto bad;
+        }
+        *eq = 0;
+        val = eq + 1;
+        if (!strcmp(key, "pwm")) {
+            for (c = 0; c < sizeof pwm_channels / sizeof pwm_channels[0]; c++) {
+                if (!strcmp(val, pwm_channels[c].name)) {
+                    j->ocr = pwm_channels[c].ocr;
+                    j->tccra = pwm_channels[c].tccra;
+                    j->tccrb = pwm_channels[c].tccrb;
+                    j->com_shift = pwm_channels[c].com_shift;
+                    j->has_pwm = 1;
+                }
+            }
+            if (!j->has_pwm) {
+                goto bad;
+            }
+        } else if (!strcmp(key, "dir")) {
+            if (parse_pin(val, &j->dir_port, &j->dir_bit)) {
+                goto bad;
+            }
+        } else if (!strcmp(key, "enc")) {
+            if (strlen(val) != 5 || val[2] != ':' || parse_pin(val, &j->a_port, &j->a_bit) ||
+                parse_pin(val + 3, &j->b_port, &j->b_bit)) {
+                goto bad;
+            }
+            j->has_enc = 1;
+        } else if (!strcmp(key, "pot")) {
+            j->pot = atoi(val);
+            if (j->pot < 0 || j->pot > 7) {
+                goto bad;
+            }
+        } else {
+            goto bad;
+        }
+    }
+    if (j->has_pwm != (j->dir_port != 0) || j->has_enc == (j->pot >= 0)) {
+        goto bad;
+    }
+    n_joints++;
+    return 0;
+bad:
+    fprintf(stderr, "rig: bad --joint %s (pwm=OCnX,dir=Pb,enc=Pa:Pb | pot=CH)\n", spec);
+    return -1;
+}
+
+int plant_option(const char *arg, const char *value, int *index)
+{
+    if (!strcmp(arg, "--joint") && value) {
+        if (parse_joint(value)) {
+            exit(2);
+        }
+        (*index)++;
+        return 1;
+    }
+    if (!strcmp(arg, "--lockstep")) {
+        lockstep = 1;
+        return 1;
+    }
+    if (!strcmp(arg, "--edge-cycles") && value) {
+        edge_cycles = (uint32_t)strtoul(value, NULL, 10);
+        if (edge_cycles < 1) {
+            edge_cycles = 1;
+        }
+        (*index)++;
+        return 1;
+    }
+    return 0;
+}
+
+int plant_joints(void)
+{
+    return n_joints;
+}
+
+static const uint8_t phase_ab[4] = {0x0, 0x2, 0x3, 0x1}; /* (A << 1) | B */
+
+static void drive_phase(joint_t *j)
+{
+    uint8_t ab = phase_ab[j->phase];
+    avr_raise_irq(j->a_irq, (ab >> 1) & 1u);
+    avr_raise_irq(j->b_irq, ab & 1u);
+}
+
+/* One edge toward the target; one input changes per edge, as on a real encoder. */
+static avr_cycle_count_t edge_timer(avr_t *avr, avr_cycle_count_t when, void *param)
+{
+    joint_t *j = (joint_t *)param;
+    (void)avr;
+    if (j->count == j->target) {
+        j->timer_on = 0;
+        return 0;
+    }
+    if (j->target > j->count) {
+        j->phase = (uint8_t)((j->phase + 1u) & 3u);
+        j->count++;
+    } else {
+        j->phase = (uint8_t)((j->phase + 3u) & 3u);
+        j->count--;
+    }
+    drive_phase(j);
+    if (j->count == j->target) {
+        j->timer_on = 0;
+        return 0;
+    }
+    return when + j->spacing;
+}
+
+static void set_target(avr_t *avr, joint_t *j, int32_t target)
+{
+    uint64_t d;
+    j->target = target;
+    d = (uint64_t)llabs((long long)target - j->count);
+    if (d == 0) {
+        return;
+    }
+    /* finish the edges by 90% of the time to the next tick, no closer than edge_cycles */
+    j->spacing = window && d ? (uint32_t)(window * 9 / 10 / d) : edge_cycles;
+    if (j->spacing < edge_cycles) {
+        j->spacing = edge_cycles;
+    }
+    if (j->timer_on) {
+        avr_cycle_timer_cancel(avr, edge_timer, j);
+    }
+    j->timer_on = 1;
+    avr_cycle_timer_register(avr, 1, edge_timer, j);
+}
+
+static void set_pot(joint_t *j, int32_t raw)
+{
+    uint32_t mv;
+    if (raw < 0) {
+        raw = 0;
+    }
+    if (raw > 1023) {
+        raw = 1023;
+    }
+    /* simavr converts mV * 1023 / AVcc (truncated): the smallest mV giving raw */
+    mv = ((uint32_t)raw * VCC_MV + 1022u) / 1023u;
+    avr_raise_irq(adc_irq + ADC_IRQ_ADC0 + j->pot, mv);
+}
+
+int plant_init(avr_t *avr)
+{
+    int i;
+    avr->vcc = avr->avcc = avr->aref = VCC_MV;
+    adc_irq = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, 0);
+    for (i = 0; i < n_joints; i++) {
+        joint_t *j = &joints[i];
+        j->avr = avr;
+        if (j->has_enc) {
+            j->a_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(j->a_port), j->a_bit);
+            j->b_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(j->b_port), j->b_bit);
+            if (j->a_irq == NULL || j->b_irq == NULL) {
+                fprintf(stderr, "rig: no IRQ for the encoder pins of joint %d\n", i);
+                return -1;
+            }
+        } else if (adc_irq == NULL) {
+            fprintf(stderr, "rig: no ADC on this core\n");
+            return -1;
+        }
+    }
+    plant_reset(avr);
+    return 0;
+}
+
+/* After a reset the encoders keep their count (the arm did not move); the pins
+ * are driven again with the current phase since the port modules were reset. */
+void plant_reset(avr_t *avr)
+{
+    int i;
+    (void)avr;
+    waiting = 0;
+    for (i = 0; i < n_joints; i++) {
+        joint_t *j = &joints[i];
+        j->timer_on = 0; /* avr_reset dropped every cycle timer */
+        j->target = j->count;
+        if (j->has_enc) {
+            drive_phase(j);
+        } else {
+            set_pot(j, 512);
+        }
+    }
+}
+
+void plant_set_next_tick(uint64_t cycles_left)
+{
+    window = cycles_left;
+}
+
+void plant_tick_end(avr_t *avr, uint64_t t)
+{
+    (void)avr;
+    (void)t;
+    if (lockstep && n_joints > 0) {
+        waiting = 1;
+    }
+}
+
+int plant_waiting(void)
+{
+    return waiting;
+}
+
+void plant_emit_io(avr_t *avr, uint64_t t, char *buf, int size)
+{
+    int i, n;
+    char ocr[96] = "", dir[48] = "", on[64] = "", duty[96] = "";
+    for (i = 0; i < n_joints; i++) {
+        joint_t *j = &joints[i];
+        int o = 0, d = 0, active = 0, signed_duty;
+        const char *sep = i ? "," : "";
+        if (j->has_pwm) {
+            uint8_t com = (uint8_t)((avr->data[j->tccra] >> j->com_shift) & 3u);
+            o = avr->data[j->ocr];
+            active = (com == 2u || com == 3u) && (avr->data[j->tccrb] & 7u) != 0;
+            if (com == 3u) {
+                o = 255 - o; /* inverting output */
+            }
+            d = (avr->data[port_addr(j->dir_port)] >> j->dir_bit) & 1;
+        }
+        signed_duty = active ? (d ? o : -o) : 0;
+        snprintf(ocr + strlen(ocr), sizeof ocr - strlen(ocr), "%s%d", sep, o);
+        snprintf(dir + strlen(dir), sizeof dir - strlen(dir), "%s%d", sep, d);
+        snprintf(on + strlen(on), sizeof on - strlen(on), "%s%s", sep, active ? "true" : "false");
+        snprintf(duty + strlen(duty), sizeof duty - strlen(duty), "%s%d", sep, signed_duty);
+    }
+    n = snprintf(buf, (size_t)size,
+                 "{\"event\":\"io\",\"n\":%llu,\"cycle\":%llu,\"window\":%llu,\"ocr\":[%s],"
+                 "\"dir\":[%s],\"on\":[%s],\"duty\":[%s]}",
+                 (unsigned long long)exchanges, (unsigned long long)t,
+                 (unsigned long long)window, ocr, dir, on, duty);
+    (void)n;
+    exchanges++;
+}
+
+int plant_command(avr_t *avr, const char *cmd, const char *arg)
+{
+    if (!strcmp(cmd, "sensors")) {
+        int i;
+        const char *p = arg ? arg : "";
+        for (i = 0; i < n_joints; i++) {
+            char *end;
+            long v = strtol(p, &end, 10);
+            if (end == p) {
+                break;
+            }
+            p = end;
+            if (joints[i].has_enc) {
+                set_target(avr, &joints[i], (int32_t)v);
+            } else {
+                set_pot(&joints[i], (int32_t)v);
+            }
+        }
+        waiting = 0;
+        return 1;
+    }
+    return 0;
+}

@@ -1,0 +1,40 @@
+/* The arm at the pins of the emulated board: the rig reads each joint's actuator
+ * outputs (8-bit PWM compare register and its timer's mode, direction pin) and drives
+ * its sensor inputs (quadrature A/B edges through the IO port IRQs, or an ADC
+ * channel for a potentiometer).
+ *
+ * Options (rig command line):
+ *   --joint pwm=OC0B,dir=D7,enc=D2:D4    one per joint, in joint order; enc=PA:PB
+ *   --joint pwm=OC0A,dir=B0,pot=3        (pins as port letter + bit) or pot=ADC channel
+ *   --lockstep                           exchange with the plant after every tick
+ *   --edge-cycles N                      shortest time between two encoder edges (64)
+ *
+ * Lockstep: when the tick span closes, the rig stops the chip, emits
+ *   {"event":"io","n":K,"cycle":C,"ocr":[..],"dir":[..],"on":[..],"duty":[..]}
+ * and waits on stdin for the sensor values at the end of the coming period:
+ *   sensors V0 V1 ...     counts for encoder joints, raw ADC 0..1023 for pot joints
+ * Encoder edges toward the new counts are spread over the time left before the next
+ * tick (at least --edge-cycles apart; what does not fit carries on into the next
+ * period). Outside lockstep "outputs" emits the io event and "sensors" sets targets. */
+#ifndef ARMLOOP_RIG_PLANT_PINS_H
+#define ARMLOOP_RIG_PLANT_PINS_H
+
+#include <stdint.h>
+
+#include "sim_avr.h"
+
+int plant_option(const char *arg, const char *value, int *index);
+int plant_init(avr_t *avr);
+void plant_reset(avr_t *avr);
+int plant_joints(void);
+/* The tick span closed at cycle t (called from inside the core). */
+void plant_tick_end(avr_t *avr, uint64_t t);
+/* An exchange is due: the rig emits the io event and waits for "sensors". */
+int plant_waiting(void);
+void plant_emit_io(avr_t *avr, uint64_t t, char *buf, int size);
+/* A command for the plant; returns 1 if it was one. */
+int plant_command(avr_t *avr, const char *cmd, const char *arg);
+/* Cycle of the next tick start as the rig expects it, for spreading edges. */
+void plant_set_next_tick(uint64_t cycle);
+
+#endif
