@@ -104,11 +104,11 @@ def _result(port: str, hex_path: Path, rc: int, log: str, t0: float, emulated: b
 
 
 def flash_port(hex_file: str | Path, port: str, baud: int = UNO_BAUD, mcu: str = UNO_MCU,
-               timeout: float = AVRDUDE_TIMEOUT) -> FlashResult:
+               programmer: str = PROGRAMMER, timeout: float = AVRDUDE_TIMEOUT) -> FlashResult:
     """Write and verify ``hex_file`` on the board at ``port`` (a real Uno: 115200 baud)."""
     hex_path = _check_hex(hex_file)
     t0 = time.monotonic()
-    rc, log = _avrdude(avrdude_command(hex_path, port, baud, mcu), timeout)
+    rc, log = _avrdude(avrdude_command(hex_path, port, baud, mcu, programmer), timeout)
     return _result(port, hex_path, rc, log, t0, emulated=False)
 
 
