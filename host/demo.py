@@ -171,12 +171,54 @@ def step_analysis(model: ArmModel, out: Path, report: Report) -> str:
     return f"sampled phase margin at {model.control.rate_hz:g} Hz: {pm or 'n/a'}"
 
 
+def step_firmware(model: ArmModel, out: Path, report: Report) -> str:
+    from codegen.firmware_build import build_firmware, check_isr_code, load_board
+    from hil.runtime_sim import measure_model
+
+    board = load_board("uno")
+    fw = build_firmware(model, board, out / "firmware")
+    isr_code = check_isr_code(fw.elf)
+    isr = measure_model(model)
+    report.section("Generated firmware for an Arduino Uno")
+    clean = not (isr_code["forbidden"] or isr_code["indirect"] or isr_code["allocators"])
+    report.add(f"Generated from the model and built with avr-gcc (`-Wall -Wextra -Werror`): "
+               f"`{Path(fw.elf).name}`, `{Path(fw.hex).name}` in `firmware/`.", "")
+    report.table(["figure", "value"], [
+        ["flash", f"{fw.flash} / {fw.flash_budget} bytes"],
+        ["RAM (static)", f"{fw.ram} / {fw.ram_budget} bytes"],
+        ["piece queue", f"{fw.queue_depth} slots"],
+        ["control tick", "no float, no division, no allocation" if clean else "**PROBLEM**"],
+        ["worst tick on simavr", f"{isr['worst_cycles']} cycles ({isr['cpu_share']:.1%} of a "
+                                 f"{isr['rate_hz']:g} Hz tick)"],
+        ["overruns", str(isr["overruns"])],
+    ])
+    return (f"flash {fw.flash} B, RAM {fw.ram} B, worst tick {isr['worst_cycles']} cycles "
+            f"({isr['cpu_share']:.1%})")
+
+
+def step_native_equivalence(model: ArmModel, out: Path, report: Report) -> str:
+    from hil.native_control import NativeControl, check_target
+
+    vectors = 20_000
+    result = check_target(NativeControl(model), model, vectors)
+    report.section("Native tier: generated C against the integer reference")
+    report.add(f"The generated C built as a host library and driven with {vectors} random and "
+               "edge vectors per function (`armloop hil ARM.toml --target native` runs more).",
+               "")
+    report.table(["function", "vectors", "mismatches"],
+                 [[fn, str(r["vectors"]), str(r["mismatches"])] for fn, r in result.items()])
+    bad = sum(r["mismatches"] for r in result.values())
+    return f"{sum(r['vectors'] for r in result.values())} vectors, {bad} mismatches"
+
+
 STEPS: list[tuple[str, Step]] = [
     ("seed figures", step_seed_figures),
     ("plan the seed's moves", step_profiles),
     ("joint- vs task-space paths", step_paths),
     ("closed-loop simulation", step_closed_loop),
     ("loop analysis", step_analysis),
+    ("generate and build the firmware", step_firmware),
+    ("native equivalence", step_native_equivalence),
 ]
 
 

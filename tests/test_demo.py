@@ -1,0 +1,22 @@
+"""The README's main job: ``armloop demo`` runs end to end and writes its report."""
+
+from __future__ import annotations
+
+from host.cli import main
+
+
+def test_demo_writes_report_and_plots(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--quiet", "--out", str(out)]) == 0
+    report = (out / "report.md").read_text()
+    for heading in ("seed article's figures", "three profiles", "task-space interpolation",
+                    "Closed loop", "Loop analysis", "Generated firmware", "Native tier"):
+        assert heading in report, heading
+    assert "**FAIL**" not in report and "**PROBLEM**" not in report
+    for png in ("move_trapezoid.png", "move_quintic.png", "move_scurve.png",
+                "paths_joint_vs_task.png", "closed_loop_step.png", "closed_loop_full_stack.png",
+                "bode.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG", png
+        assert f"({png})" in report, png
+    assert (out / "firmware" / "armloop.hex").exists()
+    assert "report:" in capsys.readouterr().out
