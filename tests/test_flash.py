@@ -39,7 +39,8 @@ def _hex_bytes(path: Path) -> int:
 
 def _banner(flash: Path) -> bytes:
     """Boot the emulated Uno from ``flash`` and read the first line its program prints."""
-    opts = RigOptions(reset_on_open=True, realtime=True)  # Optiboot waits 1 s, as on a Uno
+    # powered up when the port opens (no output from before); Optiboot waits 1 s as on a Uno
+    opts = RigOptions(reset_on_open=True, realtime=True, hold=True)
     with SimavrRig(board=True, flash_file=flash, options=opts) as rig:
         with serial.Serial(rig.pty, 250000, timeout=TIMEOUT) as port:
             # opening the port resets into Optiboot; it times out into the program

@@ -12,7 +12,7 @@
  * stdout, one JSON object per line ("event" names it); everything libsimavr prints
  * goes to stderr. Commands come on stdin, one per line:
  *   reset            external reset (EXTRF), what the Uno's DTR line does
- *   hold             keep the chip in reset until the next "reset"
+ *   hold             keep the chip in reset until the next "reset" (or port open)
  *   stats            emit a "stats" event now
  *   pace realtime|free
  *   quit             save the flash, report and exit 0
@@ -628,12 +628,33 @@ static int check_hang(uint64_t t)
     return -1;
 }
 
+/* A client opened the pty since the last look (inotify IN_OPEN on its node). */
+static int port_opened(int ino)
+{
+    char buf[4096] __attribute__((aligned(__alignof__(struct inotify_event))));
+    ssize_t len;
+    int opened = 0;
+    char *p;
+    if (ino < 0) {
+        return 0;
+    }
+    len = read(ino, buf, sizeof buf);
+    for (p = buf; len > 0 && p < buf + len;) {
+        struct inotify_event *ev = (struct inotify_event *)p;
+        if (ev->mask & IN_OPEN) {
+            opened = 1;
+        }
+        p += sizeof *ev + ev->len;
+    }
+    return opened;
+}
+
 static int run(int ino)
 {
     uint64_t next_house = 0;
     for (;;) {
         uint64_t t;
-        int state, rc;
+        int state, rc, opened;
         if (reset_hold) {
             if (poll_stdin(20) < 0) {
                 exit_requested = 1;
@@ -642,9 +663,11 @@ static int run(int ino)
                 save_flash(0);
                 return fail(RC_OK, "ok", "\"reason\":\"quit\"");
             }
-            if (reset_requested) {
+            opened = port_opened(ino);
+            if (reset_requested || opened) {
+                external_reset(reset_requested ? "command" : "port-opened");
                 reset_requested = 0;
-                external_reset("command");
+                reset_hold = 0;
                 pace_restart();
             }
             continue;
@@ -701,22 +724,10 @@ static int run(int ino)
         if (rc >= 0) {
             return rc;
         }
-        if (ino >= 0) {
-            char buf[4096] __attribute__((aligned(__alignof__(struct inotify_event))));
-            ssize_t len = read(ino, buf, sizeof buf);
-            int opened = 0;
-            char *p;
-            for (p = buf; len > 0 && p < buf + len;) {
-                struct inotify_event *ev = (struct inotify_event *)p;
-                if (ev->mask & IN_OPEN) {
-                    opened = 1;
-                }
-                p += sizeof *ev + ev->len;
-            }
-            if (opened) {
-                external_reset("port-opened");
-                pace_restart();
-            }
+        if (port_opened(ino)) {
+            reset_hold = 0;
+            external_reset("port-opened");
+            pace_restart();
         }
         if (poll_stdin(0) < 0) {
             exit_requested = 1;
