@@ -167,3 +167,35 @@ def test_rig_options_argv():
     opts = RigOptions(realtime=True, hang_periods=5, joints=("pwm=OC0B,dir=D7,enc=D2:D4",))
     assert opts.argv() == ["--realtime", "--hang-periods", "5", "--joint",
                            "pwm=OC0B,dir=D7,enc=D2:D4"]
+
+
+# ----------------------------------------------------------------------------- the pins
+
+
+def test_real_runtime_at_the_pins_pushes_back_against_a_displacement():
+    """The seed arm's firmware in lockstep: the rig reads its PWM/direction pins and
+    drives its encoders; moved off its held pose, each joint is driven back."""
+    fb = pytest.importorskip("codegen.firmware_build")
+    from host.model import load_model
+    from tests.conftest import SEED_ARM
+
+    fw = fb.build_firmware(load_model(SEED_ARM), "uno")
+    # the seed arm's wiring on the Uno (examples/seed_arm.toml, firmware/boards/uno.toml)
+    joints = ("pwm=OC0B,dir=D7,enc=D2:D4", "pwm=OC0A,dir=B0,enc=C0:C1")
+    with SimavrRig(fw.elf, hang_periods=50, joints=joints, lockstep=True) as rig:
+        held = moved = None
+        for k in range(40):
+            ev = rig.wait_event("io", TIMEOUT)
+            assert ev["n"] == k and all(ev["on"])
+            if k == 19:
+                held = ev["duty"]
+            if k == 39:
+                moved = ev["duty"]
+            step = 0 if k < 20 else 200  # counts: joint 0 forward, joint 1 backward
+            rig.send(f"sensors {step} {-step}")
+        report = rig.quit()
+    assert report.ok and report.tick["count"] >= 40
+    # at rest only the gravity feed-forward drives (both up: direction pins high)
+    assert held[0] > 0 and held[1] > 0
+    # displaced, proportional action reverses joint 0 and raises joint 1
+    assert moved[0] < 0 < held[1] < moved[1]
