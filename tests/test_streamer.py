@@ -1,0 +1,536 @@
+"""Unit tests of the streamer (host/link/streamer.py) against a test double of the board.
+
+The double (:class:`BoardDouble`) plays the protocol of docs/protocol.md over a pty
+pair (the streamer opens the slave with pyserial) with knobs to lose frames and ACKs,
+delay ACKs, report faults, lie about credits and reset. It is NOT the firmware: the
+end-to-end tests run the real native board program. Pieces are "executed" by counting
+ticks; nothing is evaluated.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from host.link.framing import FrameDecoder
+from host.link.messages import (
+    PROTOCOL_VERSION,
+    Ack,
+    AckStatus,
+    Banner,
+    BoardHeartbeat,
+    ClearFault,
+    Fault,
+    FaultCode,
+    Hello,
+    Joints,
+    Nak,
+    NakReason,
+    Piece,
+    Start,
+    State,
+    Status,
+    Stop,
+    decode_message,
+    model_hash_prefix,
+    rate_mhz,
+    seq_relation,
+)
+from host.model import ArmModel
+
+
+@dataclass
+class Knobs:
+    lose_rx: set[int] = field(default_factory=set)  # seqs lost once on the way in
+    lose_ack: set[int] = field(default_factory=set)  # seqs whose first ACK is lost
+    ack_delay: float = 0.0  # s before each ACK goes out
+    reset_after: int | None = None  # reboot after processing this seq
+    no_session_after: int | None = None  # forget the session (NAK NO_SESSION) after this seq
+    fault_after: int | None = None  # latch this fault code after the START
+    fault_code: int = FaultCode.TRACKING
+    credit_lie: int = 0  # credits in STATUS above the truth (a stale report)
+    silent_after: int | None = None  # stop sending anything after this seq
+    boot_fault: int = 0  # fault latched at boot (state FAULT)
+
+
+class BoardDouble(threading.Thread):
+    """The board side of a pty pair; ``port`` is the path the host opens."""
+
+    def __init__(self, model: ArmModel, queue_depth: int = 4, boot_id: int = 1000,
+                 speed: float = 20.0, knobs: Knobs | None = None,
+                 banner_overrides: dict | None = None, pose_q8: list[int] | None = None):
+        super().__init__(daemon=True)
+        self.model = model
+        self.n = model.n
+        self.rate = model.control.rate_hz
+        self.depth = queue_depth
+        self.boot_id = boot_id
+        self.speed = speed
+        self.k = knobs or Knobs()
+        self.banner_overrides = banner_overrides or {}
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.port = os.ttyname(slave)
+        self._slave = slave
+        self.decoder = FrameDecoder()
+        self.session: int | None = None
+        self.expected = 1
+        self.gap_naked_for: int | None = None
+        self.state = State.FAULT if self.k.boot_fault else State.HOLD
+        self.fault = self.k.boot_fault
+        self.queue: list[list[Piece]] = []
+        self.slot: list[Piece] = []
+        self.running: list[Piece] | None = None
+        self.run_left = 0
+        self.tx = 0
+        self.tick = 0
+        self.hold_q8 = list(pose_q8 or [0] * self.n)
+        self.accepted: list[tuple[int, int]] = []  # (seq, type) processed
+        self.pieces_received: list[tuple[int, int]] = []  # (start_tick, joint_first)
+        self.executed: list[int] = []  # start ticks of pieces run to the end
+        self.dups = 0
+        self.rx_seen: list[tuple[int, int, int]] = []  # (seq, type, flags) of sequenced frames
+        self._delayed: list[tuple[float, bytes]] = []
+        self._halt = threading.Event()
+        self._silent = False
+        self._started_seq: int | None = None
+
+    # -- plumbing -----------------------------------------------------------------------
+
+    def __enter__(self) -> BoardDouble:
+        self.start()
+        self._send(self._banner(0))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._halt.set()
+        self.join(2.0)
+        os.close(self.master)
+        os.close(self._slave)
+
+    def _send(self, msg, delay: float = 0.0) -> None:
+        if self._silent:
+            return
+        self.tx = (self.tx + 1) % 65536
+        data = msg.encode(seq=self.tx)
+        if delay:
+            self._delayed.append((time.monotonic() + delay, data))
+        else:
+            os.write(self.master, data)
+
+    def _banner(self, session: int) -> Banner:
+        fields = dict(version=PROTOCOL_VERSION, session=session, boot_id=self.boot_id,
+                      model_hash=model_hash_prefix(self.model), board=2,
+                      rate_mhz=rate_mhz(self.rate), n_joints=self.n,
+                      queue_depth=self.depth, max_payload=58, state=int(self.state),
+                      reset_cause=1)
+        fields.update(self.banner_overrides)
+        return Banner(**fields)
+
+    def credits(self) -> int:
+        return max(self.depth - len(self.queue) - (1 if self.slot else 0), 0)
+
+    def run(self) -> None:
+        t0 = time.monotonic()
+        last_joints = last_status = last_tx = t0
+        while not self._halt.is_set():
+            r, _, _ = select.select([self.master], [], [], 0.002)
+            if r:
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:
+                    data = b""
+                for frame in self.decoder.feed(data):
+                    self._on_frame(frame)
+            now = time.monotonic()
+            for item in [d for d in self._delayed if d[0] <= now]:
+                self._delayed.remove(item)
+                if not self._silent:
+                    os.write(self.master, item[1])
+            target = int((now - t0) * self.rate * self.speed)
+            while self.tick < target:
+                self._tick()
+            if now - last_joints >= 0.02:
+                self._send(Joints(self.tick, 0, tuple((q, q, 0) for q in self.hold_q8)))
+                last_joints = now
+            if now - last_status >= 0.1:
+                self._send(Status(self.tick, int(self.state), int(self.fault),
+                                  len(self.queue), self.credits() + self.k.credit_lie))
+                last_status = last_tx = now
+            if now - last_tx >= 0.1:
+                self._send(BoardHeartbeat(self.boot_id, self.tick, int(self.state)))
+                last_tx = now
+
+    # -- the board's behaviour ----------------------------------------------------------
+
+    def _tick(self) -> None:
+        self.tick += 1
+        if self.state != State.RUN:
+            return
+        if self.running is None:
+            if not self.queue:
+                self._latch(FaultCode.UNDERRUN)
+                return
+            self.running = self.queue.pop(0)
+            self.run_left = self.running[0].ticks
+        self.run_left -= 1
+        if self.run_left == 0:
+            p = self.running
+            self.executed.append(p[0].start_tick)
+            self.running = None
+            if p[0].last:
+                self.state = State.HOLD
+            elif not self.queue:
+                self._latch(FaultCode.UNDERRUN)
+        if (self.k.fault_after is not None and self._started_seq is not None
+                and self.state == State.RUN):
+            self._latch(self.k.fault_code)
+            self.k.fault_after = None
+
+    def _latch(self, code: int) -> None:
+        self.state, self.fault = State.FAULT, code
+        self.queue.clear()
+        self.running = None
+        self._send(Fault(code, 0xFF, int(self.state), self.tick, 0))
+
+    def _on_frame(self, frame) -> None:
+        msg = decode_message(frame)
+        if isinstance(msg, Hello):
+            self.session, self.expected, self.slot = msg.session, 1, []
+            self.gap_naked_for = None
+            self._send(self._banner(msg.session))
+            return
+        if not msg.SEQUENCED:
+            return
+        seq = frame.header.seq
+        self.rx_seen.append((seq, frame.header.type, frame.header.flags))
+        if seq in self.k.lose_rx:
+            self.k.lose_rx.discard(seq)
+            return
+        if self.session is None:
+            self._send(Nak(self.expected, NakReason.NO_SESSION, self.credits()))
+            return
+        rel = seq_relation(seq, self.expected)
+        if rel == "gap":
+            if self.gap_naked_for != self.expected:
+                self.gap_naked_for = self.expected
+                self._send(Nak(self.expected, NakReason.GAP, self.credits()))
+            return
+        if rel == "duplicate":
+            self.dups += 1
+            self._send(Ack((self.expected - 1) % 65536, self.credits(), 0, int(self.state)))
+            return
+        status = self._process(msg)
+        if status is None:  # QUEUE_FULL: not consumed
+            self._send(Nak(self.expected, NakReason.QUEUE_FULL, self.credits()))
+            return
+        self.accepted.append((seq, frame.header.type))
+        self.expected = (self.expected + 1) % 65536
+        if seq in self.k.lose_ack:
+            self.k.lose_ack.discard(seq)
+        else:
+            self._send(Ack(seq, self.credits(), status, int(self.state)),
+                       delay=self.k.ack_delay)
+        if self.k.reset_after == seq:
+            self.boot_id += 1
+            self.session, self.expected, self.queue, self.state = None, 1, [], State.HOLD
+            self._send(self._banner(0))
+        if self.k.no_session_after == seq:
+            self.session = None
+        if self.k.silent_after == seq:
+            self._silent = True
+
+    def _process(self, msg) -> int | None:
+        if isinstance(msg, Piece):
+            if msg.joint_first == 0:
+                if self.credits() < 1:
+                    return None
+                self.slot = []
+            self.slot.append(msg)
+            self.pieces_received.append((msg.start_tick, msg.joint_first))
+            if sum(len(m.diffs) for m in self.slot) == self.n:
+                self.queue.append(self.slot)
+                self.slot = []
+            return AckStatus.OK
+        if isinstance(msg, Start):
+            if self.state != State.HOLD or not self.queue:
+                return AckStatus.BAD_STATE
+            first = self.queue[0][0]
+            if any(abs((d[0] >> 32) - h) > 256 for d, h in zip(first.diffs, self.hold_q8,
+                                                               strict=False)):
+                return AckStatus.NOT_AT_START
+            self.state = State.RUN
+            self._started_seq = self.expected
+            return AckStatus.OK
+        if isinstance(msg, Stop):
+            self.queue.clear()
+            self.state = State.HOLD
+            return AckStatus.OK
+        if isinstance(msg, ClearFault):
+            if msg.code != self.fault:
+                return AckStatus.BAD_STATE
+            self.fault, self.state = 0, State.HOLD
+            return AckStatus.OK
+        return AckStatus.OK
+
+
+# ----------------------------------------------------------------------------- tests
+
+from codegen.pieces_fixed import quantize_trajectory  # noqa: E402
+from host.link.messages import RTO_MIN_S, HandshakeError, MsgType  # noqa: E402
+from host.link.streamer import (  # noqa: E402
+    BoardFaultError,
+    BoardLink,
+    BoardResetError,
+    LinkError,
+    LinkLostError,
+    MoveRefusedError,
+    RtoEstimator,
+    TelemetryLog,
+    stream_move,
+)
+from host.trajectory.planner import plan_move  # noqa: E402
+from host.trajectory.waypoints import plan_waypoints_for_model  # noqa: E402
+
+
+def seed_pieces(model):
+    mv = plan_move(model, np.zeros(2), np.radians([90.0, 0.0]), profile="trapezoid")
+    return quantize_trajectory(mv.trajectory, model.joints[0].encoder.counts / (2 * np.pi),
+                               model.control.rate_hz)
+
+
+def many_pieces(model):
+    """Eight waypoints: 21 pieces (more than the double's queue holds)."""
+    poses = np.radians([[0, 0], [20, 10], [0, 30], [30, 0], [10, 10], [40, 20], [0, 0],
+                        [15, -15]])
+    wp = plan_waypoints_for_model(model, poses)
+    return quantize_trajectory(wp.trajectory, model.joints[0].encoder.counts / (2 * np.pi),
+                               model.control.rate_hz)
+
+
+def piece_frames(pieces):
+    from host.link.messages import move_messages
+
+    return [(m.start_tick, m.joint_first) for m in move_messages(pieces)]
+
+
+def connect(board, model, **kw):
+    return BoardLink.open(board.port, model, "seed_arm.toml", **kw)
+
+
+# -- the adaptive timeout ------------------------------------------------------------
+
+
+def test_rto_known_values():
+    r = RtoEstimator()
+    assert r.rto == pytest.approx(0.1)  # before the first sample
+    r.sample(0.040)
+    assert (r.srtt, r.rttvar) == (pytest.approx(0.040), pytest.approx(0.020))
+    assert r.rto == pytest.approx(0.040 + 4 * 0.020)
+    r.sample(0.080)
+    # RTTVAR = 3/4·0.020 + 1/4·|0.040 − 0.080| = 0.025; SRTT = 7/8·0.040 + 1/8·0.080 = 0.045
+    assert (r.srtt, r.rttvar) == (pytest.approx(0.045), pytest.approx(0.025))
+    assert r.rto == pytest.approx(0.145)
+    r.backoff()
+    r.backoff()
+    assert r.rto == pytest.approx(0.58)
+    r.backoff()
+    assert r.rto == pytest.approx(1.0)  # capped
+    r.sample(0.045)
+    assert r.backoffs == 0
+
+
+def test_rto_floor_is_25_ms_for_a_fast_link():
+    r = RtoEstimator()
+    for _ in range(50):
+        r.sample(0.0005)
+    assert r.rto == pytest.approx(RTO_MIN_S) and RTO_MIN_S == 0.025
+
+
+# -- handshake -----------------------------------------------------------------------
+
+
+def test_handshake_and_banner(seed_model):
+    with BoardDouble(seed_model, boot_id=4242) as board:
+        link = connect(board, seed_model)
+        try:
+            assert link.banner.boot_id == 4242
+            assert link.banner.session == link.session != 0
+            assert link.credits == board.depth
+        finally:
+            link.close()
+
+
+@pytest.mark.parametrize("override, words", [
+    ({"version": 2}, ["protocol v2", "this host v1", "rebuild the firmware", "flash"]),
+    ({"model_hash": bytes(16)}, ["generated from model 0000", "seed_arm.toml hashes to",
+                                 "regenerate the firmware from seed_arm.toml", "flash"]),
+    ({"n_joints": 3}, ["drives 3 joints", "has 2", "regenerate"]),
+    ({"rate_mhz": 100000}, ["100 Hz", "at 200 Hz", "regenerate"]),
+])
+def test_handshake_refuses_a_mismatched_board(seed_model, override, words):
+    with BoardDouble(seed_model, banner_overrides=override) as board:
+        with pytest.raises(HandshakeError) as exc:
+            connect(board, seed_model)
+    for w in words:
+        assert w in str(exc.value)
+
+
+def test_handshake_times_out_clearly(seed_model):
+    import os as _os
+    import tty as _tty
+
+    m, s = _os.openpty()
+    _tty.setraw(s)
+    try:
+        with pytest.raises(LinkError, match="no BANNER arrived.*firmware flashed"):
+            BoardLink.open(_os.ttyname(s), seed_model, handshake_timeout=0.6)
+    finally:
+        _os.close(m)
+        _os.close(s)
+
+
+# -- streaming -------------------------------------------------------------------------
+
+
+def run_stream(model, pieces, knobs=None, **board_kw):
+    board = BoardDouble(model, knobs=knobs, **board_kw)
+    with board:
+        link = connect(board, model, telemetry=TelemetryLog.for_model(model))
+        try:
+            result = stream_move(link, pieces, timeout=20.0)
+        finally:
+            link.close()
+    return board, link, result
+
+
+def test_stream_delivers_every_piece_once_in_order(seed_model):
+    pieces = seed_pieces(seed_model)
+    board, link, result = run_stream(seed_model, pieces)
+    assert board.pieces_received == piece_frames(pieces)
+    assert board.executed == [p.start_tick for p in pieces]
+    assert result.final_state == "HOLD"
+    assert link.stats.retransmissions == 0 and board.dups == 0
+    assert [t for _, t in board.accepted] == [MsgType.PIECE] * 3 + [MsgType.START]
+    assert link.telemetry.rows and "shoulder.q_des" in link.telemetry.rows[0]
+
+
+def test_credits_bound_the_pieces_in_flight(seed_model):
+    pieces = many_pieces(seed_model)
+    assert len(pieces) > 8
+    board, link, _ = run_stream(seed_model, pieces, queue_depth=2, speed=4.0)
+    assert board.pieces_received == piece_frames(pieces)
+    assert board.executed == [p.start_tick for p in pieces]
+    assert "QUEUE_FULL" not in link.stats.naks
+
+
+def test_queue_full_is_repaired(seed_model):
+    """A STATUS with one credit too many makes the host open a slot the board lacks."""
+    pieces = many_pieces(seed_model)
+    board, link, _ = run_stream(seed_model, pieces, Knobs(credit_lie=1), queue_depth=2,
+                                speed=4.0)
+    assert link.stats.naks.get("QUEUE_FULL", 0) >= 1
+    assert board.pieces_received == piece_frames(pieces)
+    assert board.executed == [p.start_tick for p in pieces]
+
+
+def test_retransmit_after_a_lost_ack(seed_model):
+    """START's ACK is lost (a later ACK would cover it, but none comes)."""
+    pieces = seed_pieces(seed_model)
+    board, link, _ = run_stream(seed_model, pieces, Knobs(lose_ack={4}))
+    assert link.stats.timeouts >= 1 and link.stats.retransmissions >= 1
+    assert board.dups >= 1  # the board saw the retransmission and dropped it
+    assert any(seq == 4 and flags & 1 for seq, _, flags in board.rx_seen)  # flagged RETX
+    assert board.pieces_received == piece_frames(pieces)
+    assert board.executed == [p.start_tick for p in pieces]
+
+
+def test_nak_gap_goes_back(seed_model):
+    pieces = seed_pieces(seed_model)
+    board, link, _ = run_stream(seed_model, pieces, Knobs(lose_rx={1}))
+    assert link.stats.naks.get("GAP") == 1
+    assert board.pieces_received == piece_frames(pieces)
+    assert board.executed == [p.start_tick for p in pieces]
+
+
+def test_duplicates_never_run_twice(seed_model):
+    """Every ACK of the pieces and of START lost once: all are resent, none taken twice."""
+    pieces = seed_pieces(seed_model)
+    board, link, _ = run_stream(seed_model, pieces, Knobs(lose_ack={1, 2, 3, 4}))
+    assert board.dups >= 2
+    assert board.pieces_received == piece_frames(pieces)
+    assert [t for _, t in board.accepted] == [MsgType.PIECE] * 3 + [MsgType.START]
+    assert board.executed == [p.start_tick for p in pieces]
+
+
+def test_timeout_adapts_to_a_slow_link(seed_model):
+    pieces = seed_pieces(seed_model)
+    board, link, _ = run_stream(seed_model, pieces, Knobs(ack_delay=0.06))
+    assert link.rto.samples >= 1
+    assert link.rto.srtt >= 0.06  # every ACK came at least 60 ms after its frame
+    assert link.rto.rto >= link.rto.srtt
+    assert board.pieces_received == piece_frames(pieces)
+
+
+def test_fast_link_timeout_stays_at_the_floor(seed_model):
+    board, link, _ = run_stream(seed_model, seed_pieces(seed_model))
+    assert link.rto.rto >= RTO_MIN_S
+
+
+def test_board_reset_mid_stream_is_reported(seed_model):
+    with pytest.raises(BoardResetError, match="boot id 1000, then a new BANNER with boot "
+                                              "id 1001"):
+        run_stream(seed_model, seed_pieces(seed_model), Knobs(reset_after=2))
+
+
+def test_no_session_means_a_reset(seed_model):
+    with pytest.raises(BoardResetError, match="NO_SESSION"):
+        run_stream(seed_model, seed_pieces(seed_model), Knobs(no_session_after=1))
+
+
+def test_fault_report_fails_the_move(seed_model):
+    with pytest.raises(BoardFaultError, match="TRACKING") as exc:
+        run_stream(seed_model, seed_pieces(seed_model), Knobs(fault_after=0))
+    assert exc.value.code == FaultCode.TRACKING
+    assert exc.value.exit_code != 0
+
+
+def test_silent_board_is_a_lost_link(seed_model):
+    with pytest.raises(LinkLostError, match="link is lost"):
+        run_stream(seed_model, seed_pieces(seed_model), Knobs(silent_after=2))
+
+
+def test_move_from_elsewhere_is_refused_before_streaming(seed_model):
+    pieces = seed_pieces(seed_model)
+    with pytest.raises(MoveRefusedError, match="board holds shoulder 10.0"):
+        run_stream(seed_model, pieces, pose_q8=[round(4096 / 36 * 256), 0])
+
+
+def test_latched_fault_needs_clear_fault(seed_model):
+    with BoardDouble(seed_model, knobs=Knobs(boot_fault=FaultCode.TRACKING)) as board:
+        link = connect(board, seed_model)
+        try:
+            with pytest.raises(BoardFaultError, match="--clear-fault"):
+                link.prepare()
+            link.prepare(clear_fault=True)
+            assert board.fault == 0 and link.state == State.HOLD
+        finally:
+            link.close()
+
+
+def test_leftover_link_loss_is_cleared(seed_model):
+    with BoardDouble(seed_model, knobs=Knobs(boot_fault=FaultCode.LINK_LOSS)) as board:
+        link = connect(board, seed_model)
+        try:
+            link.prepare()
+            stream_move(link, seed_pieces(seed_model), timeout=20.0)
+        finally:
+            link.close()
+    assert board.executed
