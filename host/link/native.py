@@ -47,8 +47,12 @@ def build_dir() -> Path:
     return Path(os.environ.get("ARMLOOP_BUILD_DIR", ROOT / "build"))
 
 
+#: The frame codec; the link layer beside it (uart.c, linklayer.c) needs the firmware.
+CODEC = ("cobs", "crc16", "frame")
+
+
 def _sources() -> list[Path]:
-    return sorted(LINK_SRC.glob("*.c"))
+    return [LINK_SRC / f"{name}.c" for name in CODEC]
 
 
 def _compiler(name: str) -> str:
@@ -97,7 +101,7 @@ def _run(cmd: Sequence[str]) -> str:
 
 
 def _headers() -> list[Path]:
-    return sorted(LINK_SRC.glob("*.h"))
+    return [LINK_SRC / f"{name}.h" for name in CODEC]
 
 
 def build_shared() -> Path:

@@ -1,0 +1,654 @@
+/* The board's side of the link protocol: see linklayer.h and docs/protocol.md. */
+#include "linklayer.h"
+
+#include <string.h>
+
+#include "frame.h"
+#include "pieces.h"
+#include "queue.h"
+#include "runtime.h"
+#include "uart.h"
+
+#if defined(__AVR__)
+#include <avr/eeprom.h>
+#include <avr/pgmspace.h>
+#include <util/atomic.h>
+
+#include "timer.h"
+#define LINK_HASH_BYTE(p) pgm_read_byte(p)
+#else
+#ifndef PROGMEM
+#define PROGMEM
+#endif
+#define LINK_HASH_BYTE(p) (*(p))
+#endif
+
+#define SEQ_NONE 0xFFFFFFFFUL
+#define ACK_WIRE 13u /* an ACK frame on the wire */
+/* Room the answers to one received frame may need: PIL_RESULT + ACK. */
+#define ANSWER_ROOM (LINK_MAX_WIRE + ACK_WIRE)
+/* Poll result of the piece handler: the frame is not consumed (NAK QUEUE_FULL). */
+#define PIECE_NO_SLOT 0xFFu
+
+/* Control rate in mHz from Timer1's exact setting (the model's rate, rounded). */
+#define LINK_RATE_MHZ                                                                     \
+    ((uint32_t)((2000ULL * ARMLOOP_F_CPU /                                                \
+                     ((unsigned long long)ARMLOOP_TIMER1_PRESCALER * (ARMLOOP_TIMER1_TOP + 1ULL)) + \
+                 1ULL) / 2ULL))
+
+static const char model_hash_hex[] PROGMEM = ARMLOOP_MODEL_HASH;
+
+static link_decoder_t dec;
+static uint8_t msg[LINK_MAX_PAYLOAD];
+static rt_status_t st;              /* the last status read */
+static uint16_t tx_seq;             /* board frames sent */
+static uint32_t boot_id;
+
+/* session */
+static uint8_t session_open;
+static uint16_t session_id;
+static uint16_t expected;      /* next sequence number */
+static uint8_t last_status;    /* ACK status of expected - 1 */
+static uint8_t gap_naked;      /* NAK(GAP) already sent for this value of expected */
+static uint8_t hello_pending;  /* BANNER waits until the runtime took the stop */
+static uint32_t hello_tick;
+static uint8_t link_lost;
+static uint32_t last_rx, last_tx; /* link clock of the last good frame in / frame out */
+
+/* piece assembly in the slot at the queue's tail */
+static rt_slot_t *asm_slot;
+static uint8_t asm_next;       /* next joint expected; 0: no slot open */
+static uint8_t asm_degree;
+static uint8_t have_prev;      /* a committed piece that was not LAST */
+static uint32_t prev_end;      /* its start_tick + ticks */
+
+/* reports */
+static uint16_t joints_period = (uint16_t)LINK_JOINTS_PERIOD_DEFAULT;
+static uint16_t status_period = (uint16_t)LINK_STATUS_PERIOD_DEFAULT;
+static uint32_t joints_at, status_at, seen_tick;
+static uint8_t reported_fault;
+static uint16_t n_gaps, n_dups, n_bad_message, n_underruns;
+
+#if LINK_PIL_SUPPORTED
+static armloop_state_t pil_state;
+static uint32_t pil_seq = SEQ_NONE;
+static uint8_t pil_result[5u + 4u * LINK_PIL_OUTPUTS];
+#endif
+
+/* ----------------------------------------------------------------------------- bytes */
+
+static void put16(uint8_t *p, uint16_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+}
+
+static void put32(uint8_t *p, uint32_t v)
+{
+    put16(p, (uint16_t)v);
+    put16(p + 2, (uint16_t)(v >> 16));
+}
+
+static uint16_t get16(const uint8_t *p)
+{
+    return (uint16_t)(p[0] | (uint16_t)p[1] << 8);
+}
+
+static uint32_t get32(const uint8_t *p)
+{
+    return (uint32_t)get16(p) | (uint32_t)get16(p + 2) << 16;
+}
+
+static uint8_t hex_nibble(char c)
+{
+    return (uint8_t)(c <= '9' ? c - '0' : (c | 0x20) - 'a' + 10);
+}
+
+/* ----------------------------------------------------------------------------- sending */
+
+/* Encode and queue one board frame; 0 (nothing sent) when the ring has no room. */
+static uint8_t send(uint8_t type, const uint8_t *payload, uint8_t len)
+{
+    uint8_t wire[LINK_MAX_WIRE]; /* on the stack: static RAM is the queue's */
+    size_t n = link_frame_encode(type, 0, (uint16_t)(tx_seq + 1u), payload, len, wire,
+                                 sizeof wire);
+    if (n == 0 || !uart_write(wire, (uint8_t)n)) {
+        return 0;
+    }
+    tx_seq++;
+    last_tx = link_platform_clock();
+    return 1;
+}
+
+static uint8_t credits(void)
+{
+    uint8_t free = rt_queue_free();
+    return (uint8_t)(asm_next != 0 && free > 0 ? free - 1u : free);
+}
+
+static uint8_t state_now(void)
+{
+    rt_get_status(&st);
+    return st.state;
+}
+
+static void send_ack(uint16_t seq, uint8_t status)
+{
+    msg[0] = (uint8_t)seq;
+    msg[1] = (uint8_t)(seq >> 8);
+    msg[2] = credits();
+    msg[3] = status;
+    msg[4] = state_now();
+    send(LINK_MSG_ACK, msg, 5);
+}
+
+static void send_nak(uint16_t want, uint8_t reason)
+{
+    put16(msg, want);
+    msg[2] = reason;
+    msg[3] = credits();
+    send(LINK_MSG_NAK, msg, 4);
+}
+
+static uint8_t send_banner(void)
+{
+    uint8_t i;
+    put16(msg, LINK_PROTOCOL_VERSION);
+    put16(msg + 2, session_id);
+    put32(msg + 4, boot_id);
+    for (i = 0; i < 16u; i++) {
+        msg[8 + i] = (uint8_t)(hex_nibble((char)LINK_HASH_BYTE(&model_hash_hex[2 * i])) << 4 |
+                               hex_nibble((char)LINK_HASH_BYTE(&model_hash_hex[2 * i + 1])));
+    }
+    put16(msg + 24, LINK_BOARD_KIND);
+    put32(msg + 26, LINK_RATE_MHZ);
+    msg[30] = ARMLOOP_N_JOINTS;
+    msg[31] = RT_QUEUE_DEPTH;
+    msg[32] = LINK_MAX_PAYLOAD;
+    msg[33] = state_now();
+    msg[34] = st.reset_cause;
+    return send(LINK_MSG_BANNER, msg, 35);
+}
+
+/* Commanded torque as +-32767 of the joint's limit (main loop: division allowed). */
+static int16_t effort(int32_t torque, int32_t limit)
+{
+    int32_t e;
+    while (limit > 0x7FFF) {
+        limit >>= 1;
+        torque >>= 1;
+    }
+    if (limit <= 0) {
+        return 0;
+    }
+    e = torque * 32767L / limit;
+    return (int16_t)(e > 32767L ? 32767L : (e < -32767L ? -32767L : e));
+}
+
+static const int32_t torque_limit[ARMLOOP_N_JOINTS] PROGMEM = ARMLOOP_TORQUE_LIMIT;
+
+static uint8_t send_joints(void)
+{
+    uint8_t first = 0;
+    /* all frames or none, so a report is never half sent */
+    uint8_t frames = (uint8_t)((ARMLOOP_N_JOINTS + 4u) / 5u);
+    if (uart_tx_free() < (uint8_t)(frames * (6u + 50u + 8u))) {
+        return 0;
+    }
+    while (first < ARMLOOP_N_JOINTS) {
+        uint8_t left = (uint8_t)(ARMLOOP_N_JOINTS - first);
+        uint8_t count = left > 5u ? 5u : left;
+        uint8_t j;
+        put32(msg, st.tick);
+        msg[4] = first;
+        msg[5] = count;
+        for (j = 0; j < count; j++) {
+            uint8_t *p = msg + 6 + 10u * j;
+            int32_t lim;
+#if defined(__AVR__)
+            memcpy_P(&lim, &torque_limit[first + j], sizeof lim);
+#else
+            lim = torque_limit[first + j];
+#endif
+            put32(p, (uint32_t)st.q_meas[first + j] << 8);
+            put32(p + 4, (uint32_t)st.setpoint_q8[first + j]);
+            put16(p + 8, (uint16_t)effort(st.torque[first + j], lim));
+        }
+        send(LINK_MSG_JOINTS, msg, (uint8_t)(6u + 10u * count));
+        first = (uint8_t)(first + count);
+    }
+    return 1;
+}
+
+static uint8_t send_status(void)
+{
+    const uint32_t *c = dec.counts;
+    put32(msg, st.tick);
+    msg[4] = st.state;
+    msg[5] = st.fault;
+    msg[6] = st.queue_used;
+    msg[7] = credits();
+    put16(msg + 8, st.overruns);
+    put16(msg + 10, (uint16_t)(st.isr_cycles_worst > 0xFFFFu ? 0xFFFFu : st.isr_cycles_worst));
+    put16(msg + 12, n_underruns);
+    put16(msg + 14, (uint16_t)c[LINK_OK]);
+    put16(msg + 16, (uint16_t)c[LINK_BAD_COBS]);
+    put16(msg + 18, (uint16_t)c[LINK_BAD_CRC]);
+    put16(msg + 20, (uint16_t)c[LINK_TOO_LONG]);
+    put16(msg + 22, (uint16_t)c[LINK_TOO_SHORT]);
+    put16(msg + 24, n_gaps);
+    put16(msg + 26, n_dups);
+    put16(msg + 28, n_bad_message);
+    return send(LINK_MSG_STATUS, msg, 30);
+}
+
+static uint8_t send_fault(void)
+{
+    msg[0] = st.fault;
+    msg[1] = st.fault_joint;
+    msg[2] = st.state;
+    put32(msg + 3, st.tick);
+    put32(msg + 7, 0); /* detail: the runtime keeps none yet */
+    return send(LINK_MSG_FAULT, msg, 11);
+}
+
+static void send_heartbeat(void)
+{
+    put32(msg, boot_id);
+    put32(msg + 4, st.tick);
+    msg[8] = st.state;
+    send(LINK_MSG_BOARD_HEARTBEAT, msg, 9);
+}
+
+/* ----------------------------------------------------------------------------- pieces */
+
+static void discard_assembly(void)
+{
+    asm_next = 0;
+    asm_slot = 0;
+}
+
+/* A PIECE frame that is next in sequence: status, or PIECE_NO_SLOT. */
+static uint8_t on_piece(const link_frame_t *f)
+{
+    const uint8_t *p = f->payload;
+    uint32_t start;
+    uint16_t ticks;
+    uint8_t degree, first, count, flags, j;
+    rt_slot_t *s;
+
+    if (f->payload_len < 10u) {
+        return LINK_ACK_BAD_MESSAGE;
+    }
+    start = get32(p);
+    ticks = get16(p + 4);
+    degree = p[6];
+    first = p[7];
+    count = p[8];
+    flags = p[9];
+    if (flags & (uint8_t)~RT_PIECE_LAST) {
+        return LINK_ACK_BAD_MESSAGE;
+    }
+    if (degree > PIECES_MAX_DEGREE) {
+        return LINK_ACK_BAD_PIECE;
+    }
+    if (f->payload_len != 10u + 8u * count * (degree + 1u)) {
+        return LINK_ACK_BAD_MESSAGE;
+    }
+    if (ticks == 0 || count == 0 || (uint16_t)first + count > ARMLOOP_N_JOINTS) {
+        return LINK_ACK_BAD_PIECE;
+    }
+    if (asm_next == 0) {
+        if (first != 0) {
+            discard_assembly();
+            return LINK_ACK_DISCONTINUOUS;
+        }
+        if (have_prev && rt_queue_used() != 0 && start != prev_end) {
+            return LINK_ACK_DISCONTINUOUS;
+        }
+        s = rt_queue_back();
+        if (s == 0) {
+            return PIECE_NO_SLOT;
+        }
+        s->start_tick = start;
+        s->ticks = ticks;
+        s->flags = flags;
+        asm_slot = s;
+        asm_degree = degree;
+    } else {
+        s = asm_slot;
+        if (first != asm_next || start != s->start_tick || ticks != s->ticks ||
+            flags != s->flags || degree != asm_degree) {
+            discard_assembly();
+            return LINK_ACK_DISCONTINUOUS;
+        }
+    }
+    for (j = 0; j < count; j++) {
+        int64_t d[PIECES_MAX_DEGREE + 1];
+        uint8_t i;
+        for (i = 0; i <= degree; i++) {
+            const uint8_t *b = p + 10u + 8u * ((uint16_t)j * (degree + 1u) + i);
+            d[i] = (int64_t)((uint64_t)get32(b) | (uint64_t)get32(b + 4) << 32);
+        }
+        pieces_fd_load(&s->joint[first + j], d, degree);
+    }
+    asm_next = (uint8_t)(first + count);
+    if (asm_next == ARMLOOP_N_JOINTS) {
+        rt_queue_commit();
+        have_prev = (flags & RT_PIECE_LAST) == 0;
+        prev_end = start + ticks;
+        discard_assembly();
+    }
+    return LINK_ACK_OK;
+}
+
+/* ----------------------------------------------------------------------------- PIL */
+
+#if LINK_PIL_SUPPORTED
+static uint16_t pil_run(const armloop_inputs_t *in, armloop_outputs_t *out)
+{
+#if defined(__AVR__)
+    /* TCNT1 before and after, interrupts enabled throughout: the figure includes any
+     * interrupt served meanwhile (a control tick among them once per period). */
+    uint16_t t0, t1;
+    uint32_t c;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t0 = timer_count(); }
+    armloop_control_step(&pil_state, in, out);
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t1 = timer_count(); }
+    c = timer_cycles(t0, t1, t1 < t0); /* a step is shorter than one period */
+    return (uint16_t)(c > 0xFFFFu ? 0xFFFFu : c);
+#else
+    armloop_control_step(&pil_state, in, out);
+    return 0; /* no cycle count on the host */
+#endif
+}
+
+static uint8_t on_pil(const link_frame_t *f)
+{
+    armloop_inputs_t in;
+    armloop_outputs_t out;
+    const uint8_t *p = f->payload;
+    uint8_t j, n = ARMLOOP_N_JOINTS;
+    uint32_t word;
+    uint16_t cycles;
+
+    if (f->payload_len < 1u || f->payload[0] != LINK_PIL_INPUTS ||
+        f->payload_len != 1u + 4u * LINK_PIL_INPUTS) {
+        return LINK_ACK_BAD_MESSAGE;
+    }
+    if (state_now() != RT_STATE_LIMP) {
+        return LINK_ACK_BAD_STATE;
+    }
+    for (j = 0; j < n; j++) {
+        in.q_meas[j] = (int32_t)get32(p + 1 + 4u * j);
+        in.q_des[j] = (int32_t)get32(p + 1 + 4u * (n + j));
+        in.qd_des[j] = (int32_t)get32(p + 1 + 4u * (2u * n + j));
+        in.qdd_des[j] = (int32_t)get32(p + 1 + 4u * (3u * n + j));
+    }
+    word = get32(p + 1 + 16u * n);
+    in.mode = (uint8_t)word;
+    in.ff = (uint8_t)(word >> 8);
+    if (word & LINK_PIL_RESET) {
+        armloop_control_reset(&pil_state, in.q_meas);
+    }
+    cycles = pil_run(&in, &out);
+    put16(pil_result, f->seq);
+    put16(pil_result + 2, cycles);
+    pil_result[4] = LINK_PIL_OUTPUTS;
+    for (j = 0; j < n; j++) {
+        put32(pil_result + 5 + 4u * j, (uint32_t)(int32_t)out.duty[j]);
+        put32(pil_result + 5 + 4u * (n + j), (uint32_t)out.torque[j]);
+        put32(pil_result + 5 + 4u * (2u * n + j), (uint32_t)out.ff[j]);
+    }
+    pil_seq = f->seq;
+    send(LINK_MSG_PIL_RESULT, pil_result, sizeof pil_result);
+    return LINK_ACK_OK;
+}
+#endif
+
+/* ----------------------------------------------------------------------------- dispatch */
+
+static uint8_t is_sequenced(uint8_t type)
+{
+    return type >= LINK_MSG_PIECE && type <= LINK_MSG_PIL_STEP;
+}
+
+static uint8_t run_sequenced(const link_frame_t *f)
+{
+    uint8_t len = f->payload_len;
+    const uint8_t *p = f->payload;
+    switch (f->type) {
+    case LINK_MSG_PIECE:
+        return on_piece(f);
+    case LINK_MSG_START:
+        return len == 0 ? rt_cmd_start() : LINK_ACK_BAD_MESSAGE;
+    case LINK_MSG_STOP:
+        if (len != 0) {
+            return LINK_ACK_BAD_MESSAGE;
+        }
+        discard_assembly();
+        return rt_cmd_stop();
+    case LINK_MSG_LIMP:
+        return len == 4 ? rt_cmd_limp(get32(p)) : LINK_ACK_BAD_MESSAGE;
+    case LINK_MSG_CLEAR_FAULT:
+        return len == 1 ? rt_cmd_clear_fault(p[0]) : LINK_ACK_BAD_MESSAGE;
+    case LINK_MSG_TELEMETRY_RATE:
+        if (len != 4) {
+            return LINK_ACK_BAD_MESSAGE;
+        }
+        joints_period = get16(p);
+        status_period = get16(p + 2);
+        return LINK_ACK_OK;
+    case LINK_MSG_PIL_STEP:
+#if LINK_PIL_SUPPORTED
+        return on_pil(f);
+#else
+        return LINK_ACK_BAD_MESSAGE;
+#endif
+    default:
+        return LINK_ACK_BAD_MESSAGE;
+    }
+}
+
+static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
+{
+    uint16_t d;
+    if (!session_open) {
+        send_nak(0, LINK_NAK_NO_SESSION);
+        return;
+    }
+    d = (uint16_t)(f->seq - expected);
+    if (d == 0) {
+        uint8_t status;
+        if (!flags_ok) {
+            n_bad_message++;
+            status = LINK_ACK_BAD_MESSAGE;
+        } else {
+            status = run_sequenced(f);
+            if (status == PIECE_NO_SLOT) {
+                send_nak(expected, LINK_NAK_QUEUE_FULL);
+                return; /* not consumed: the same sequence number is expected again */
+            }
+            if (status == LINK_ACK_BAD_MESSAGE) {
+                n_bad_message++;
+            }
+        }
+        expected++;
+        gap_naked = 0;
+        last_status = status;
+        send_ack(f->seq, status);
+    } else if (d < 0x8000u) {
+        if (!gap_naked) {
+            gap_naked = 1;
+            n_gaps++;
+            send_nak(expected, LINK_NAK_GAP);
+        }
+    } else {
+        n_dups++;
+#if LINK_PIL_SUPPORTED
+        if (f->type == LINK_MSG_PIL_STEP && pil_seq == f->seq) {
+            send(LINK_MSG_PIL_RESULT, pil_result, sizeof pil_result);
+        }
+#endif
+        send_ack((uint16_t)(expected - 1u), last_status);
+    }
+}
+
+static void on_hello(const link_frame_t *f)
+{
+    session_open = 1;
+    session_id = get16(f->payload + 2);
+    expected = 1;
+    last_status = LINK_ACK_OK;
+    gap_naked = 0;
+    link_lost = 0;
+    have_prev = 0;
+    discard_assembly();
+#if LINK_PIL_SUPPORTED
+    pil_seq = SEQ_NONE;
+#endif
+    rt_get_status(&st);
+    if (st.state == RT_STATE_RUN || st.state == RT_STATE_STOPPING || st.queue_used != 0) {
+        /* the old host is gone: stop and flush before the new one may queue pieces */
+        rt_cmd_stop();
+        hello_pending = 1;
+        hello_tick = st.tick;
+    } else if (!send_banner()) {
+        hello_pending = 1; /* no room yet: the next poll sends it */
+        hello_tick = st.tick - 1u;
+    }
+}
+
+static void on_frame(const link_frame_t *f)
+{
+    uint8_t flags_ok = (f->flags & (uint8_t)~LINK_FLAG_RETX) == 0;
+    last_rx = link_platform_clock();
+    if (is_sequenced(f->type)) {
+        on_sequenced(f, flags_ok);
+        return;
+    }
+    if (!flags_ok) {
+        n_bad_message++;
+        return;
+    }
+    switch (f->type) {
+    case LINK_MSG_HELLO:
+        if (f->payload_len == 4) {
+            on_hello(f);
+            return;
+        }
+        break;
+    case LINK_MSG_HEARTBEAT:
+        if (f->payload_len == 4) {
+            return; /* a sign of life, nothing more */
+        }
+        break;
+    case LINK_MSG_ESTOP:
+        if (f->payload_len == 0) {
+            rt_cmd_estop();
+            discard_assembly();
+            return;
+        }
+        break;
+    default:
+        break;
+    }
+    n_bad_message++;
+}
+
+/* ----------------------------------------------------------------------------- the hooks */
+
+static void reports(void)
+{
+    uint32_t tick;
+    rt_get_status(&st);
+    tick = st.tick;
+    if (st.fault != reported_fault) {
+        if (st.fault == RT_FAULT_NONE) {
+            reported_fault = RT_FAULT_NONE;
+        } else if (send_fault()) {
+            reported_fault = st.fault;
+            if (st.fault == RT_FAULT_UNDERRUN) {
+                n_underruns++;
+            }
+        }
+    }
+    if (joints_period != 0 && (uint32_t)(tick - joints_at) >= joints_period && send_joints()) {
+        joints_at = tick;
+    }
+    if (status_period != 0 && (uint32_t)(tick - status_at) >= status_period && send_status()) {
+        status_at = tick;
+    }
+}
+
+void rt_link_init(void)
+{
+    uart_init();
+    link_decoder_init(&dec);
+    boot_id = link_platform_boot_id();
+    session_id = 0;
+    last_rx = last_tx = link_platform_clock();
+    send_banner(); /* the boot banner, session 0 */
+}
+
+void rt_link_poll(void)
+{
+    uint8_t b;
+    uint32_t now;
+    while (!hello_pending && uart_tx_free() >= ANSWER_ROOM && uart_getc(&b)) {
+        if (link_decoder_feed(&dec, b) == LINK_OK) {
+            link_frame_t f;
+            link_decoder_frame(&dec, &f);
+            on_frame(&f);
+        }
+    }
+    if (hello_pending) {
+        rt_get_status(&st);
+        if (st.tick != hello_tick && send_banner()) {
+            hello_pending = 0;
+        }
+    }
+    {
+        uint32_t tick;
+#if defined(__AVR__)
+        ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { tick = rt_tick_count; }
+#else
+        tick = rt_tick_count;
+#endif
+        if (tick != seen_tick) {
+            seen_tick = tick;
+            reports();
+        }
+    }
+    now = link_platform_clock();
+    if (session_open && !link_lost && (uint32_t)(now - last_rx) >= LINK_TIMEOUT_TICKS) {
+        link_lost = 1;
+        rt_cmd_link_lost();
+    }
+    if ((uint32_t)(now - last_tx) >= LINK_HEARTBEAT_TICKS) {
+        rt_get_status(&st);
+        send_heartbeat();
+    }
+}
+
+/* ----------------------------------------------------------------------------- AVR hooks */
+
+#if defined(__AVR__)
+#define LINK_EEPROM_BOOT_COUNTER ((uint32_t *)0)
+
+uint32_t link_platform_clock(void)
+{
+    uint32_t t;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t = rt_tick_count; }
+    return t;
+}
+
+/* A counter in EEPROM bytes 0-3, +1 at every boot (an erased EEPROM reads 0xFFFFFFFF:
+ * the first boot is 0). eeprom_update_dword writes only the bytes that change. */
+uint32_t link_platform_boot_id(void)
+{
+    uint32_t id = eeprom_read_dword(LINK_EEPROM_BOOT_COUNTER) + 1u;
+    eeprom_update_dword(LINK_EEPROM_BOOT_COUNTER, id);
+    return id;
+}
+#endif

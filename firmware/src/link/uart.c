@@ -1,0 +1,153 @@
+/* UART0 rings: see uart.h. */
+#include "uart.h"
+
+#define UART_BARRIER() __asm__ __volatile__("" ::: "memory")
+
+static uint8_t rx_buf[UART_RX_SIZE];
+static volatile uint8_t rx_head; /* written by the receiver (ISR / native backend) */
+static volatile uint8_t rx_tail; /* written by uart_getc */
+static uint8_t tx_buf[UART_TX_SIZE];
+static volatile uint8_t tx_head; /* written by uart_write */
+static volatile uint8_t tx_tail; /* written by the transmitter (ISR / native backend) */
+
+#if defined(__AVR__)
+#include <avr/interrupt.h>
+#include <avr/io.h>
+#include <util/atomic.h>
+
+/* UBRR for 16 and 8 samples per bit, rounded, and the rate each gives. */
+#define UART_UBRR_16 ((F_CPU + 8UL * LINK_BAUD) / (16UL * LINK_BAUD) - 1UL)
+#define UART_UBRR_8 ((F_CPU + 4UL * LINK_BAUD) / (8UL * LINK_BAUD) - 1UL)
+#define UART_RATE_16 (F_CPU / (16UL * (UART_UBRR_16 + 1UL)))
+#define UART_RATE_8 (F_CPU / (8UL * (UART_UBRR_8 + 1UL)))
+#define UART_ERR(rate) ((rate) > LINK_BAUD ? (rate) - LINK_BAUD : LINK_BAUD - (rate))
+#if UART_ERR(UART_RATE_8) < UART_ERR(UART_RATE_16)
+#define UART_U2X 1
+#define UART_UBRR UART_UBRR_8
+#else
+#define UART_U2X 0
+#define UART_UBRR UART_UBRR_16
+#endif
+
+void uart_init(void)
+{
+    rx_head = rx_tail = 0;
+    tx_head = tx_tail = 0;
+    UBRR0 = (uint16_t)UART_UBRR;
+    UCSR0A = UART_U2X ? _BV(U2X0) : 0;
+    UCSR0C = (uint8_t)(_BV(UCSZ01) | _BV(UCSZ00)); /* 8N1 */
+    UCSR0B = (uint8_t)(_BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0));
+}
+
+ISR(USART_RX_vect)
+{
+    uint8_t b = UDR0;
+    uint8_t h = rx_head;
+    if ((uint8_t)(h - rx_tail) < UART_RX_SIZE) { /* a full ring drops the byte: the CRC sees it */
+        rx_buf[h & (UART_RX_SIZE - 1u)] = b;
+        UART_BARRIER();
+        rx_head = (uint8_t)(h + 1u);
+    }
+}
+
+ISR(USART_UDRE_vect)
+{
+    uint8_t t = tx_tail;
+    if (t == tx_head) {
+        UCSR0B = (uint8_t)(UCSR0B & ~_BV(UDRIE0));
+        return;
+    }
+    UDR0 = tx_buf[t & (UART_TX_SIZE - 1u)];
+    UART_BARRIER();
+    tx_tail = (uint8_t)(t + 1u);
+}
+
+static void tx_kick(void)
+{
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    {
+        UCSR0B = (uint8_t)(UCSR0B | _BV(UDRIE0));
+    }
+}
+#else
+void uart_init(void)
+{
+    rx_head = rx_tail = 0;
+    tx_head = tx_tail = 0;
+}
+
+static void tx_kick(void)
+{
+}
+
+uint8_t uart_native_rx_free(void)
+{
+    return (uint8_t)(UART_RX_SIZE - (uint8_t)(rx_head - rx_tail));
+}
+
+uint8_t uart_native_rx_put(uint8_t byte)
+{
+    uint8_t h = rx_head;
+    if ((uint8_t)(h - rx_tail) >= UART_RX_SIZE) {
+        return 0;
+    }
+    rx_buf[h & (UART_RX_SIZE - 1u)] = byte;
+    UART_BARRIER();
+    rx_head = (uint8_t)(h + 1u);
+    return 1;
+}
+
+uint8_t uart_native_tx_peek(uint8_t *buf, uint8_t cap)
+{
+    uint8_t t = tx_tail, n = 0;
+    while (n < cap && (uint8_t)(t + n) != tx_head) {
+        buf[n] = tx_buf[(uint8_t)(t + n) & (UART_TX_SIZE - 1u)];
+        n++;
+    }
+    return n;
+}
+
+void uart_native_tx_drop(uint8_t n)
+{
+    UART_BARRIER();
+    tx_tail = (uint8_t)(tx_tail + n);
+}
+#endif
+
+uint8_t uart_getc(uint8_t *byte)
+{
+    uint8_t t = rx_tail;
+    if (t == rx_head) {
+        return 0;
+    }
+    UART_BARRIER();
+    *byte = rx_buf[t & (UART_RX_SIZE - 1u)];
+    UART_BARRIER();
+    rx_tail = (uint8_t)(t + 1u);
+    return 1;
+}
+
+uint8_t uart_tx_free(void)
+{
+    return (uint8_t)(UART_TX_SIZE - (uint8_t)(tx_head - tx_tail));
+}
+
+uint8_t uart_tx_empty(void)
+{
+    return tx_head == tx_tail;
+}
+
+uint8_t uart_write(const uint8_t *data, uint8_t n)
+{
+    uint8_t h = tx_head, i;
+    if (n > uart_tx_free()) {
+        return 0;
+    }
+    for (i = 0; i < n; i++) {
+        tx_buf[(uint8_t)(h + i) & (UART_TX_SIZE - 1u)] = data[i];
+    }
+    UART_BARRIER(); /* the bytes are stored before the index that publishes them */
+    tx_head = (uint8_t)(h + n);
+    tx_kick();
+    return 1;
+}
