@@ -788,11 +788,14 @@ class BoardLink:
         A latched ``LINK_LOSS`` is what the previous host leaves behind when it goes
         away, so it is cleared; any other latched fault (or LIMP) needs ``clear_fault``.
         """
-        if self.state not in (State.FAULT, State.LIMP) and not self.fault:
-            self.wait_for(lambda: self.last_status is not None, min(timeout, 0.3))
+        # The BANNER may be sent before the first control tick (state LIMP until the
+        # first hold): decide from a STATUS.
+        seen = self.status_count
+        if not self.wait_for(lambda: self.status_count > seen, timeout):
+            raise LinkError(f"no STATUS from the board on {self.port_name} within "
+                            f"{timeout:g} s after the handshake")
         if self.state not in (State.FAULT, State.LIMP) and not self.fault:
             return
-        self.wait_for(lambda: self.last_status is not None, timeout)
         code = self.fault
         if self.state == State.LIMP and not code:
             if not clear_fault:
@@ -1018,3 +1021,27 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece], progress: Progres
         link.on_acked = None
     return StreamResult(len(pieces), len(frames), total_ticks, done_ticks,
                         link.stats.as_dict(link.decoder), link.state_name())
+
+
+def fixed_pieces(model: ArmModel, pp: Any) -> list[FixedPiece]:
+    """A trajectory (rad, s) as the firmware's fixed-point pieces, in each joint's counts.
+
+    ``quantize_trajectory`` takes one counts-per-rad; joints with other encoders are
+    scaled to it first (the coefficients change by the ratio of their counts, a power
+    of two for binary encoders, so exactly).
+    """
+    import numpy as np
+
+    from codegen.pieces_fixed import quantize_trajectory
+    from host.trajectory.pieces import Piece as PolyPiece
+    from host.trajectory.pieces import PiecewisePolynomial
+
+    counts = np.array([j.encoder.counts for j in model.joints], dtype=float)
+    if pp.pieces[0].coeffs.shape[0] != model.n:
+        raise ArmloopError(f"the trajectory has {pp.pieces[0].coeffs.shape[0]} joints, the "
+                           f"model {model.n}")
+    cpr0 = counts[0] / (2 * math.pi)
+    if np.any(counts != counts[0]):
+        ratio = (counts / counts[0])[:, None]
+        pp = PiecewisePolynomial([PolyPiece(p.duration, p.coeffs * ratio) for p in pp.pieces])
+    return quantize_trajectory(pp, cpr0, model.control.rate_hz)
