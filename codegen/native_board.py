@@ -192,7 +192,9 @@ class NativeBoard:
         return self.proc.stdout.readline().decode(errors="replace")
 
     def close(self, timeout: float = 10.0) -> int:
-        """SIGTERM, wait, and return the exit code (kills it after ``timeout``)."""
+        """SIGTERM, wait, and return the exit code (kills it after ``timeout``); idempotent."""
+        if self.proc.stderr.closed:
+            return self.proc.returncode
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
