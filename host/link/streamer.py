@@ -331,6 +331,8 @@ class BoardLink:
 
     ``model`` (with ``model_name``, e.g. the TOML file) is checked against the BANNER;
     without a model no check is made (``armloop monitor``). ``clock`` is in seconds.
+    ``link_timeout`` and ``heartbeat_period`` are the protocol's 500 ms and 100 ms; a
+    host may send heartbeats more often (tests over very lossy links do).
     """
 
     def __init__(self, port: SerialLike, model: ArmModel | None = None,
@@ -338,6 +340,7 @@ class BoardLink:
                  clock: Callable[[], float] = time.monotonic,
                  telemetry: TelemetryLog | None = None,
                  link_timeout: float = LINK_TIMEOUT_S,
+                 heartbeat_period: float = HEARTBEAT_PERIOD_S,
                  rto: RtoEstimator | None = None,
                  rng: random.Random | None = None) -> None:
         self.port = port
@@ -347,6 +350,7 @@ class BoardLink:
         self.clock = clock
         self.telemetry = telemetry
         self.link_timeout = link_timeout
+        self.heartbeat_period = heartbeat_period
         self.rto = rto or RtoEstimator()
         self.rng = rng or random.Random()
         self.decoder = FrameDecoder()
@@ -467,7 +471,7 @@ class BoardLink:
             return
         self._check_timeouts(now)
         self._transmit_pending(now)
-        if now - self._last_tx >= HEARTBEAT_PERIOD_S:
+        if now - self._last_tx >= self.heartbeat_period:
             self.send_unsequenced(HostHeartbeat(int(now * 1000) & 0xFFFFFFFF))
             self.stats.heartbeats_sent += 1
         if now - self._last_rx >= self.link_timeout:

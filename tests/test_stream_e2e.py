@@ -1,0 +1,152 @@
+"""End to end: the host streamer against the real native board program over a pty.
+
+``board_native`` (codegen/native_board.py) runs the firmware's link layer, queue,
+safety and piece evaluation natively and records the setpoint of every tick; the
+setpoints of the RUN ticks must equal the integer reference of the pieces sent
+(``codegen.pieces_fixed.evaluate_ticks``, D0 >> 32): 0 LSB.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from codegen.pieces_fixed import evaluate_ticks
+from host.cli import main
+from host.errors import ArmloopError
+from host.link.messages import HandshakeError, State
+from host.link.streamer import BoardLink, TelemetryLog, fixed_pieces, stream_move
+from host.trajectory.planner import plan_move
+from tests.conftest import EXAMPLES, SEED_ARM, build_model
+
+native_board = pytest.importorskip("codegen.native_board")
+
+
+@pytest.fixture(scope="module")
+def board_exe(seed_model):
+    try:
+        return native_board.build_board_native(seed_model)
+    except ArmloopError as exc:  # no host compiler: the tier is absent
+        pytest.skip(f"native board not buildable here: {exc}")
+
+
+@pytest.fixture(scope="module")
+def seed_model():
+    from host.model import load_model
+
+    return load_model(SEED_ARM)
+
+
+def seed_move(model):
+    return plan_move(model, np.zeros(2), np.radians([90.0, 0.0]), profile="trapezoid")
+
+
+def reference_q8(pieces) -> np.ndarray:
+    return (evaluate_ticks(pieces) >> 32).astype(np.int64)
+
+
+def executed(record: Path, n: int) -> np.ndarray:
+    """The setpoints of the ticks the board ran in state RUN, then the first HOLD tick
+    after them (the move's final output)."""
+    rec = native_board.read_record(record, n)
+    run = np.flatnonzero(rec["state"] == State.RUN)
+    assert run.size, "the board never ran the move"
+    assert np.all(np.diff(run) == 1), "the move was interrupted"
+    return rec["q_des"][run[0]:run[-1] + 2].astype(np.int64)
+
+
+def test_seed_move_setpoints_equal_the_integer_reference(board_exe, seed_model, tmp_path):
+    pieces = fixed_pieces(seed_model, seed_move(seed_model).trajectory)
+    rec = tmp_path / "run.bin"
+    log = TelemetryLog.for_model(seed_model)
+    with native_board.NativeBoard(seed_model, fast=True, record=rec) as board:
+        link = BoardLink.open(board.port, seed_model, "seed_arm.toml", telemetry=log)
+        try:
+            assert link.banner.boot_id == board.info["boot_id"]
+            link.prepare()
+            result = stream_move(link, pieces, timeout=60.0)
+        finally:
+            link.close()
+    ref = reference_q8(pieces)
+    got = executed(rec, 2)
+    assert got.shape == ref.shape == (415, 2)  # 2.0708 s at 200 Hz: ticks 0..414
+    assert np.array_equal(got, ref)  # 0 LSB
+    assert result.final_state == "HOLD" and result.stats["retransmissions"] == 0
+    # Ends at 90° of a 4096-count encoder in Q8 (D0 >> 32 floors: within one LSB below).
+    assert 0 <= 1024 * 256 - got[-1, 0] <= 1
+
+
+def test_cli_stream_real_time_with_telemetry(board_exe, seed_model, tmp_path, capsys):
+    rec = tmp_path / "run.bin"
+    tele = tmp_path / "tele.csv"
+    with native_board.NativeBoard(seed_model, record=rec) as board:
+        rc = main(["stream", str(SEED_ARM), "--port", board.port, "--from", "0,0",
+                   "--to", "90,0", "--deg", "--telemetry", str(tele), "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    info = json.loads(out)
+    assert info["pieces"] == 3 and info["final_state"] == "HOLD"
+    pieces = fixed_pieces(seed_model, seed_move(seed_model).trajectory)
+    assert np.array_equal(executed(rec, 2), reference_q8(pieces))
+    # Telemetry: real-time JOINTS at 50 Hz over a 2.07 s move; q_des ends at 90°.
+    lines = tele.read_text().splitlines()
+    header = lines[0].split(",")
+    assert "shoulder.q_des" in header and "elbow.effort" in header
+    assert len(lines) > 60
+    last = dict(zip(header, lines[-1].split(","), strict=True))
+    assert float(last["shoulder.q_des"]) == pytest.approx(np.pi / 2, abs=2 * np.pi / 4096)
+
+
+def test_cli_stream_planned_csv_and_waypoints(board_exe, seed_model, tmp_path, capsys):
+    plan_csv = tmp_path / "move.csv"
+    assert main(["plan", str(SEED_ARM), "--from", "0,0", "--to", "60,-30", "--deg",
+                 "--profile", "scurve", "--csv", str(plan_csv)]) == 0
+    wp = tmp_path / "poses.toml"
+    wp.write_text("deg = true\ndwell = 0.1\nposes = [[0, 0], [20, 10], [0, -10]]\n")
+    from host.commands.stream import load_waypoints, refit_planned
+    from host.trajectory.waypoints import plan_waypoints_for_model
+
+    for args, pp in (
+        (["--planned", str(plan_csv)], refit_planned(plan_csv, seed_model)),
+        (["--waypoints", str(wp)],
+         plan_waypoints_for_model(seed_model, load_waypoints(wp, seed_model)[0],
+                                  dwell=0.1).trajectory),
+    ):
+        rec = tmp_path / "run.bin"
+        # Real time: these moves have more pieces than the queue holds, and a free-running
+        # board would run out of them (an underrun) before the host could send more.
+        with native_board.NativeBoard(seed_model, record=rec) as board:
+            rc = main(["stream", str(SEED_ARM), "--port", board.port, *args])
+        capsys.readouterr()
+        assert rc == 0
+        assert np.array_equal(executed(rec, 2), reference_q8(fixed_pieces(seed_model, pp)))
+
+
+def test_board_of_another_model_is_refused(board_exe, seed_model, capsys):
+    other = build_model(lambda d: d["joint"][0]["gains"].update(kp=21.0))
+    with native_board.NativeBoard(seed_model, fast=True) as board:
+        with pytest.raises(HandshakeError) as exc:
+            BoardLink.open(board.port, other, "other.toml")
+        want = other.model_hash()[:32]
+        assert f"generated from model {seed_model.model_hash()[:32]}" in str(exc.value)
+        assert f"other.toml hashes to {want}: regenerate the firmware from other.toml and " \
+               f"flash it" in str(exc.value)
+        # The same through the command line: exit 2 and the message, no traceback.
+        toml = EXAMPLES / "six_joint_arm.toml"
+        rc = main(["stream", str(toml), "--port", board.port, "--from", "0,0,0,0,0,0",
+                   "--to", "10,0,0,0,0,0", "--deg"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "regenerate the firmware from six_joint_arm.toml" in err
+    assert "Traceback" not in err
+
+
+def test_move_from_another_pose_is_refused(board_exe, seed_model, capsys):
+    with native_board.NativeBoard(seed_model, fast=True) as board:
+        rc = main(["stream", str(SEED_ARM), "--port", board.port, "--from", "10,0",
+                   "--to", "90,0", "--deg"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "the move starts at shoulder 10.000°" in err and "board holds shoulder 0.000°" in err
