@@ -1,0 +1,218 @@
+"""The fault-injection proxy, and the link under faults against the real native board.
+
+Unit part: the per-byte fault model (rates, fixed seed, order kept under delays) and the
+proxy's forwarding and cable pull over pty pairs. End to end: with 1 % of bytes
+corrupted and 1 % dropped in both directions every piece arrives once, in order (the
+executed setpoints equal the fault-free run, which equals the integer reference), and
+with the cable pulled mid-move the board decelerates and holds while the host exits
+non-zero with a clear message.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import time
+import tty
+
+import numpy as np
+import pytest
+
+from host.errors import ArmloopError
+from host.link.faults import FaultProxy, Faults, _Direction
+from host.link.messages import FaultCode, State
+
+# ----------------------------------------------------------------------------- unit
+
+
+def test_no_faults_pass_bytes_unchanged():
+    d = _Direction(Faults(), seed=3)
+    data = bytes(range(256)) * 10
+    d.mangle(data, 0.0)
+    assert d.ready(0.0) == data
+
+
+def test_rates_and_fixed_seed():
+    data = bytes(200_000)
+    f = Faults(drop=0.01, corrupt=0.01, duplicate=0.005)
+    a, b = _Direction(f, seed=7), _Direction(f, seed=7)
+    a.mangle(data, 0.0)
+    b.mangle(data, 0.0)
+    out = a.ready(0.0)
+    assert out == b.ready(0.0)  # the same seed, the same faults
+    c = a.counts
+    # Binomial(200000, 0.01): sd ~ 45 bytes; 5 sd either side.
+    assert abs(c.dropped - 2000) < 225 and abs(c.corrupted - 2000) < 225
+    assert abs(c.duplicated - 1000) < 160
+    assert len(out) == len(data) - c.dropped + c.duplicated
+    assert sum(1 for x in out if x) == c.corrupted  # corruption never leaves a byte as it was
+
+
+def test_delay_keeps_order_and_holds_the_rest():
+    d = _Direction(Faults(delay=1.0, delay_s=0.05), seed=1)
+    d.mangle(b"abc", 10.0)
+    assert d.ready(10.0) == b""  # the first byte stalls, and all behind it
+    assert d.ready(10.049) == b""
+    assert d.ready(10.051) == b"abc"
+
+
+def test_rates_are_checked():
+    with pytest.raises(ArmloopError, match="drop must be within 0..1"):
+        Faults(drop=1.5)
+
+
+def _pty():
+    m, s = os.openpty()
+    tty.setraw(s)
+    tty.setraw(m)
+    return m, s, os.ttyname(s)
+
+
+def _read(fd, n, timeout=5.0):
+    out = b""
+    end = time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < end:
+        r, _, _ = select.select([fd], [], [], 0.05)
+        if r:
+            out += os.read(fd, 4096)
+    return out
+
+
+def test_proxy_forwards_both_ways_and_the_cable_can_be_pulled():
+    bm, bs, board_path = _pty()  # bm plays the board
+    try:
+        with FaultProxy(board_path) as proxy:
+            host = os.open(proxy.port, os.O_RDWR | os.O_NOCTTY)
+            tty.setraw(host)
+            try:
+                os.write(host, b"to the board")
+                assert _read(bm, 12) == b"to the board"
+                os.write(bm, b"to the host")
+                assert _read(host, 11) == b"to the host"
+                proxy.pull_cable()
+                os.write(host, b"lost")
+                os.write(bm, b"lost too")
+                assert _read(bm, 1, 0.3) == b"" and _read(host, 1, 0.3) == b""
+                assert proxy.cable_pulled
+                time.sleep(0.05)
+                assert proxy.counts["to_board"].cut == 4
+                assert proxy.counts["to_host"].cut == 8
+            finally:
+                os.close(host)
+    finally:
+        os.close(bm)
+        os.close(bs)
+
+
+# ----------------------------------------------------------------------------- end to end
+
+native_board = pytest.importorskip("codegen.native_board")
+
+
+@pytest.fixture(scope="module")
+def seed_model():
+    from host.model import load_model
+    from tests.conftest import SEED_ARM
+
+    model = load_model(SEED_ARM)
+    try:
+        native_board.build_board_native(model)
+    except ArmloopError as exc:
+        pytest.skip(f"native board not buildable here: {exc}")
+    return model
+
+
+def _seed_pieces(model):
+    from host.link.streamer import fixed_pieces
+    from host.trajectory.planner import plan_move
+
+    mv = plan_move(model, np.zeros(2), np.radians([90.0, 0.0]), profile="trapezoid")
+    return fixed_pieces(model, mv.trajectory)
+
+
+def _run_q8(record, n):
+    rec = native_board.read_record(record, n)
+    run = np.flatnonzero(rec["state"] == State.RUN)
+    assert run.size and np.all(np.diff(run) == 1)
+    return rec["q_des"][run[0]:run[-1] + 2].astype(np.int64)
+
+
+def _stream(model, pieces, record, faults: Faults | None, seed=11):
+    from host.link.streamer import BoardLink, stream_move
+
+    with native_board.NativeBoard(model, fast=True, record=record) as board:
+        if faults is None:
+            link = BoardLink.open(board.port, model, "seed_arm.toml")
+            try:
+                link.prepare()
+                return stream_move(link, pieces, timeout=60.0), None
+            finally:
+                link.close()
+        with FaultProxy(board.port, to_board=faults, to_host=faults, seed=seed) as proxy:
+            # Most frames are hit at these rates (a 66-byte frame survives 2 % per-byte
+            # faults with p = 0.26): a longer handshake window, and heartbeats twice as
+            # often as the protocol's minimum so the board's 500 ms watchdog never fires
+            # on a run of lost heartbeats.
+            link = BoardLink.open(proxy.port, model, "seed_arm.toml", handshake_timeout=20.0,
+                                  heartbeat_period=0.05)
+            try:
+                link.prepare(timeout=5.0)
+                result = stream_move(link, pieces, timeout=120.0)
+            finally:
+                link.close()
+            return result, proxy.counts
+
+
+def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
+    from codegen.pieces_fixed import evaluate_ticks
+
+    pieces = _seed_pieces(seed_model)
+    clean, _ = _stream(seed_model, pieces, tmp_path / "clean.bin", None)
+    lossy, counts = _stream(seed_model, pieces, tmp_path / "lossy.bin",
+                            Faults(drop=0.01, corrupt=0.01))
+    for d in ("to_board", "to_host"):
+        assert counts[d].dropped > 0 and counts[d].corrupted > 0
+    a = _run_q8(tmp_path / "clean.bin", 2)
+    b = _run_q8(tmp_path / "lossy.bin", 2)
+    assert np.array_equal(a, b)  # the executed trajectory equals the fault-free run
+    assert np.array_equal(b, (evaluate_ticks(pieces) >> 32).astype(np.int64))
+    assert lossy.final_state == "HOLD"
+    assert clean.stats["retransmissions"] == 0
+
+
+def test_pulled_cable_mid_move(seed_model, tmp_path, capsys):
+    """The cable goes 0.3 s after START: the board (real time) notices after 500 ms,
+    decelerates at a_max and holds with LINK_LOSS latched; the host exits non-zero."""
+    from host.cli import main
+    from tests.conftest import SEED_ARM
+
+    rec = tmp_path / "run.bin"
+    with native_board.NativeBoard(seed_model, record=rec) as board:
+        with FaultProxy(board.port, cut_after_start_s=0.3) as proxy:
+            rc = main(["stream", str(SEED_ARM), "--port", proxy.port, "--from", "0,0",
+                       "--to", "90,0", "--deg"])
+            assert proxy.cable_pulled
+        # Let the board finish its stop and hold for a while (it is real time).
+        end = time.monotonic() + 10.0
+        while time.monotonic() < end:
+            r = native_board.read_record(rec, 2)
+            if r.size > 200 and np.all(r["state"][-100:] == State.FAULT):
+                break
+            time.sleep(0.1)
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "link is lost" in err and "Traceback" not in err
+    r = native_board.read_record(rec, 2)
+    assert r["fault"][-1] == FaultCode.LINK_LOSS and r["state"][-1] == State.FAULT
+    q = r["q_des"][:, 0].astype(np.int64)
+    tail = q[-100:]
+    assert np.all(tail == tail[-1])  # at rest, holding
+    target = 1024 * 256
+    assert 0 < tail[-1] < target - 100 * 256  # stopped well short of 90°
+    # No jump anywhere: never faster than v_max (1 rad/s) plus one count per tick.
+    cpr = 4096 / (2 * np.pi)
+    assert np.max(np.abs(np.diff(q))) <= (1.0 * cpr / 200.0 + 1) * 256
+    # And it decelerated: the last moving ticks are slower than the cruise.
+    v = np.diff(q)
+    moving = np.flatnonzero(v != 0)
+    assert abs(v[moving[-1]]) < 0.5 * np.max(np.abs(v))
