@@ -150,3 +150,27 @@ def test_move_from_another_pose_is_refused(board_exe, seed_model, capsys):
     err = capsys.readouterr().err
     assert rc == 2
     assert "the move starts at shoulder 10.000°" in err and "board holds shoulder 0.000°" in err
+
+
+def test_monitor_records_and_plots(board_exe, seed_model, tmp_path, capsys):
+    csv_out, png = tmp_path / "mon.csv", tmp_path / "mon.png"
+    with native_board.NativeBoard(seed_model) as board:
+        rc = main(["monitor", "--port", board.port, "--model", str(SEED_ARM), "--duration",
+                   "0.6", "--csv", str(csv_out), "--plot", str(png)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert f"boot id {board.info['boot_id']}" in out and "state HOLD" in out
+    lines = csv_out.read_text().splitlines()
+    assert len(lines) > 10  # JOINTS at 50 Hz for 0.6 s
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_monitor_replays_a_stream_telemetry_file(board_exe, seed_model, tmp_path, capsys):
+    tele, png = tmp_path / "tele.csv", tmp_path / "replay.png"
+    with native_board.NativeBoard(seed_model, fast=True) as board:
+        assert main(["stream", str(SEED_ARM), "--port", board.port, "--from", "0,0", "--to",
+                     "30,0", "--deg", "--telemetry", str(tele)]) == 0
+    assert main(["monitor", "--replay", str(tele), "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["monitor", "--replay", str(SEED_ARM), "--plot", str(png)]) == 2
+    assert "not a telemetry CSV" in capsys.readouterr().err

@@ -341,9 +341,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     st = result.stats
     rtt = f", RTT median {st['rtt_median_ms']:.1f} ms" if "rtt_median_ms" in st else ""
-    print(f"done: {result.pieces} pieces in {result.frames} frames, "
-          f"{result.board_ticks} board ticks ({result.board_ticks / model.control.rate_hz:.3f}"
-          f" s); {st['retransmissions']} retransmissions{rtt}; board {result.final_state}")
+    print(f"done: {result.pieces} pieces in {result.frames} frames, {result.ticks} ticks "
+          f"({result.ticks / model.control.rate_hz:.3f} s); {st['retransmissions']} "
+          f"retransmissions{rtt}; board {result.final_state}")
     if args.telemetry:
         print(f"wrote {args.telemetry} ({len(log.rows)} telemetry rows)")
     return 0
