@@ -174,3 +174,18 @@ def test_monitor_replays_a_stream_telemetry_file(board_exe, seed_model, tmp_path
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["monitor", "--replay", str(SEED_ARM), "--plot", str(png)]) == 2
     assert "not a telemetry CSV" in capsys.readouterr().err
+
+
+def test_link_bench_figures(board_exe):
+    from host.link.bench_link import host_cost_per_piece, native_round_trip
+
+    host = host_cost_per_piece(repeats=1)
+    assert host["pieces"] == 27 and host["frames"] == 158  # the 6-joint S-curve of the budget
+    assert host["total_us_per_piece"] == pytest.approx(
+        host["quantize_us_per_piece"] + host["frame_us_per_piece"]
+        + host["session_us_per_piece"])
+    assert min(host.values()) > 0
+    rt = native_round_trip(samples=20)
+    assert rt["samples"] == 20
+    assert 0 < rt["rtt_median_ms"] <= rt["rtt_p95_ms"] <= rt["rtt_max_ms"]
+    assert rt["rto_ms"] >= 25.0
