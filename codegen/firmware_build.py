@@ -43,6 +43,9 @@ from host.model import ArmModel, Joint, PinRef
 
 BOARDS_DIR = ROOT / "firmware" / "boards"
 RUNTIME_DIR = FIRMWARE_SRC / "runtime"
+LINK_DIR = FIRMWARE_SRC / "link"
+#: The serial link layer and its codec, part of every firmware unless a test leaves it out.
+LINK_SOURCES = tuple(LINK_DIR / f"{s}.c" for s in ("crc16", "cobs", "frame", "uart", "linklayer"))
 #: Static sources of the firmware besides the runtime folder.
 CORE_SOURCES = ("pieces.c", "trig.c")
 #: Generated sources compiled into the firmware (the float version is for the host only).
@@ -51,7 +54,9 @@ FIRMWARE_FLAGS = ("-Os", "-Wall", "-Wextra", "-Werror", "-std=c11", "-ffunction-
                   "-fdata-sections", "-Wl,--gc-sections")
 SLOT_OVERHEAD = 7  # bytes of a queue slot besides its pieces: start_tick, ticks, flags
 PIECE_BYTES = 49  # pieces_fd_t: six uint64 differences and the degree
-QUEUE_RAM_SHARE = 0.45  # of the board's RAM, at most, for the piece queue
+# Of the board's RAM, at most, for the piece queue: the link layer's rings and buffers
+# (~520 bytes on the Uno) and the stack need the rest.
+QUEUE_RAM_SHARE = 0.30
 QUEUE_MAX_DEPTH = 16
 LIMIT_MARGIN_DEG = 2.0  # measured position beyond a limit by more than this: fault
 #: Routines that must never run in the control tick: float arithmetic and division.
@@ -375,24 +380,27 @@ def generated_files(model: ArmModel, board: Board) -> dict[str, str]:
     return files
 
 
-def static_sources() -> list[Path]:
-    return sorted(RUNTIME_DIR.glob("*.c")) + [FIRMWARE_SRC / s for s in CORE_SOURCES]
+def static_sources(link: bool = True) -> list[Path]:
+    core = sorted(RUNTIME_DIR.glob("*.c")) + [FIRMWARE_SRC / s for s in CORE_SOURCES]
+    return core + list(LINK_SOURCES) if link else core
 
 
-def _static_headers() -> list[Path]:
-    return sorted(RUNTIME_DIR.glob("*.h")) + sorted(FIRMWARE_SRC.glob("*.h"))
+def _static_headers(link: bool = True) -> list[Path]:
+    headers = sorted(RUNTIME_DIR.glob("*.h")) + sorted(FIRMWARE_SRC.glob("*.h"))
+    return headers + sorted(LINK_DIR.glob("*.h")) if link else headers
 
 
 def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | None = None,
                    extra_sources: Sequence[Path] = (), extra_flags: Sequence[str] = (),
-                   name: str = "armloop", extra_files: dict[str, str] | None = None
-                   ) -> FirmwareBuild:
+                   name: str = "armloop", extra_files: dict[str, str] | None = None,
+                   link: bool = True) -> FirmwareBuild:
     """Generate and compile the firmware; :class:`BudgetError` if it does not fit.
 
     Without ``out_dir`` the build lives in the build cache (reused when nothing
     changed); with it, the generated sources, ELF, hex and size report are written
     there (each file atomically). ``extra_sources``, ``extra_flags`` and
-    ``extra_files`` (more generated files) serve test variants.
+    ``extra_files`` (more generated files) serve test variants; ``link=False`` leaves the
+    serial link layer out (for test programs that provide their own ``rt_link_*`` hooks).
     """
     if isinstance(board, str):
         board = load_board(board)
@@ -400,9 +408,9 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
     objcopy = require("avr-objcopy", "install binutils-avr")
     size = require("avr-size", "install binutils-avr")
     files = generated_files(model, board) | (extra_files or {})
-    srcs = static_sources() + [Path(p) for p in extra_sources]
+    srcs = static_sources(link) + [Path(p) for p in extra_sources if Path(p) not in LINK_SOURCES]
     flags = [f"-mmcu={board.mcu}", f"-DF_CPU={board.f_cpu}UL", *FIRMWARE_FLAGS, *extra_flags]
-    headers = _static_headers() + (sorted(FIRMWARE_TEST.glob("*.h")) if extra_sources else [])
+    headers = _static_headers(link) + (sorted(FIRMWARE_TEST.glob("*.h")) if extra_sources else [])
     key = _key(["firmware", board.name, _tool_identity(gcc), *flags], srcs + headers,
                [f"{k}\0{v}" for k, v in sorted(files.items())])
 
@@ -413,8 +421,8 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
             (gen / fname).write_text(text, encoding="utf-8")
         elf = tmp / f"{name}.elf"
         _run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
-              f"-I{FIRMWARE_TEST}", *map(str, srcs), *(str(gen / g) for g in GENERATED_C),
-              "-o", str(elf)])
+              f"-I{LINK_DIR}", f"-I{FIRMWARE_TEST}", *map(str, srcs),
+              *(str(gen / g) for g in GENERATED_C), "-o", str(elf)])
         _run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
         (tmp / "size.txt").write_text(_run([size, "-A", str(elf)]))
 

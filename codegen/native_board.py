@@ -18,7 +18,6 @@ open with pyserial) and stops it; :func:`read_record` reads its ``--record`` fil
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import signal
@@ -40,6 +39,8 @@ from codegen.build import (
 )
 from codegen.firmware_build import (
     CORE_SOURCES,
+    LINK_DIR,
+    LINK_SOURCES,
     RUNTIME_DIR,
     FirmwareBuild,
     build_firmware,
@@ -51,9 +52,6 @@ from host.errors import ArmloopError
 from host.model import ArmModel
 
 NATIVE_DIR = ROOT / "firmware" / "native"
-LINK_DIR = FIRMWARE_SRC / "link"
-#: The link layer and its codec, compiled into the firmware.
-LINK_SOURCES = tuple(LINK_DIR / f"{s}.c" for s in ("crc16", "cobs", "frame", "uart", "linklayer"))
 #: Runtime sources the native program uses unchanged (main.c, timer.c and the HAL are
 #: the chip's; the native program has its own main loop and HAL).
 RUNTIME_SOURCES = tuple(RUNTIME_DIR / f"{s}.c" for s in ("isr", "safety", "queue"))
@@ -126,18 +124,8 @@ def build_board_native(model: ArmModel, sanitize: bool = False, board: str = "un
 
 def build_link_firmware(model: ArmModel, board: str = "uno", out_dir: str | Path | None = None,
                         extra_flags: Sequence[str] = ()) -> FirmwareBuild:
-    """The model's AVR firmware with the link layer (flash and RAM checked by the budget).
-
-    ``build_firmware`` hashes the sources it compiles but not the link headers, so their
-    digest goes into the flags: a changed header rebuilds.
-    """
-    digest = hashlib.sha256()
-    for h in sorted(LINK_DIR.glob("*.h")):
-        digest.update(h.name.encode() + b"\0" + h.read_bytes())
-    flags = [f"-I{LINK_DIR}", f"-DARMLOOP_LINK_HEADERS=0x{digest.hexdigest()[:12]}ULL",
-             *extra_flags]
-    return build_firmware(model, board, out_dir, extra_sources=LINK_SOURCES, extra_flags=flags,
-                          name="armloop-link")
+    """The model's AVR firmware, link layer included (as ``armloop build`` makes it)."""
+    return build_firmware(model, board, out_dir, extra_flags=extra_flags)
 
 
 # ----------------------------------------------------------------------------- running

@@ -198,7 +198,7 @@ def build_probe(model: ArmModel, ticks: int, move: Sequence[FixedPiece] | None =
         flags.append("-DPROBE_TRACE")
     flags += [f"-D{k}={v}UL" for k, v in sorted((defines or {}).items())]
     return build_firmware(model, board, extra_sources=[FIRMWARE_TEST / "runtime_probe.c"],
-                          extra_flags=flags, name="probe", extra_files=files)
+                          extra_flags=flags, name="probe", extra_files=files, link=False)
 
 
 def run_probe(fw: FirmwareBuild, n: int, seconds: float, **stimulus) -> tuple[RuntimeRun,

@@ -138,7 +138,7 @@ def test_queue_depth_follows_the_ram():
     from hil.runtime_sim import bench_model
 
     uno, mega = load_board("uno"), load_board("mega")
-    assert [queue_depth(bench_model(n), uno) for n in (1, 2, 4, 6)] == [16, 8, 4, 2]
+    assert [queue_depth(bench_model(n), uno) for n in (1, 2, 4, 6)] == [8, 4, 2, 2]
     assert queue_depth(bench_model(6), mega) == 8
 
 
@@ -153,7 +153,7 @@ def test_build_seed(seed, board, tmp_path):
 
 
 @needs_avr
-def test_build_mega_and_six_joints_on_an_uno():
+def test_build_mega_and_six_joints_refused_on_an_uno():
     from hil.runtime_sim import bench_model
 
     m = bench_model(6)
@@ -162,8 +162,10 @@ def test_build_mega_and_six_joints_on_an_uno():
     mega = _wired(m, *(Pins(encoder_a=a, encoder_b=b, pwm=p, dir=d) for a, b, p, d in wires))
     fw = build_firmware(mega, "mega")
     assert fw.ram <= fw.ram_budget and fw.queue_depth == 8
-    uno = build_firmware(m, "uno")  # no pins: fits, with two piece slots
-    assert uno.ram <= uno.ram_budget and uno.queue_depth == 2
+    # With the link layer, six joints' state and two piece slots no longer fit the Uno's
+    # RAM (and it has only four PWM pins): refused with a message that names the fix.
+    with pytest.raises(BudgetError, match="does not fit the uno: static RAM .* bigger board"):
+        build_firmware(m, "uno")
 
 
 @needs_avr

@@ -15,6 +15,15 @@ static volatile uint8_t tx_tail; /* written by the transmitter (ISR / native bac
 #include <avr/io.h>
 #include <util/atomic.h>
 
+/* UART0's vectors: USART_* on the ATmega328P, USART0_* on the ATmega2560. */
+#if defined(USART0_RX_vect)
+#define UART0_RX_VECT USART0_RX_vect
+#define UART0_UDRE_VECT USART0_UDRE_vect
+#else
+#define UART0_RX_VECT USART_RX_vect
+#define UART0_UDRE_VECT USART_UDRE_vect
+#endif
+
 /* UBRR for 16 and 8 samples per bit, rounded, and the rate each gives. */
 #define UART_UBRR_16 ((F_CPU + 8UL * LINK_BAUD) / (16UL * LINK_BAUD) - 1UL)
 #define UART_UBRR_8 ((F_CPU + 4UL * LINK_BAUD) / (8UL * LINK_BAUD) - 1UL)
@@ -39,7 +48,7 @@ void uart_init(void)
     UCSR0B = (uint8_t)(_BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0));
 }
 
-ISR(USART_RX_vect)
+ISR(UART0_RX_VECT)
 {
     uint8_t b = UDR0;
     uint8_t h = rx_head;
@@ -50,7 +59,7 @@ ISR(USART_RX_vect)
     }
 }
 
-ISR(USART_UDRE_vect)
+ISR(UART0_UDRE_VECT)
 {
     uint8_t t = tx_tail;
     if (t == tx_head) {
