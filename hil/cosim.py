@@ -1,0 +1,427 @@
+"""The closed loop at the pins: the real firmware on the emulated Uno driving the Python plant.
+
+The rig (``hil/rig``, :class:`hil.simavr_rig.SimavrRig` in ``--lockstep``) stops the chip
+at the end of every control tick and reports what the firmware wrote to its pins (the
+signed PWM duty per joint); the host answers with the encoder counts the arm will show
+at the next tick, and the chip runs on. :func:`cosimulate` closes that loop through
+:class:`PinPlant`, which :mod:`hil.prediction` drives in exactly the same way, so the
+emulated run and the Python prediction see the same plant call for call.
+
+Conventions at the pins (docs/hil.md, "Closing the loop at the pins"):
+
+* Time. Plant time 0 is the chip's reset. Tick k starts at cycle ``c0 + k·P`` (P the
+  Timer1 period, exact in CTC mode); the firmware reads its sensors at the start and
+  writes the PWM at the end of the tick, ``delay_k`` cycles later (the rig's
+  ``period − window``). The drive delivers the previous duty until then (zero before the
+  first output). Both instants are rounded to the plant's internal step.
+* Duty → torque: the inverse of codegen's torque → duty, the stall model of
+  ``[joint.motor]``: τ = duty / 255 · stall torque (without ``[joint.motor]``:
+  duty / 255 · ``drive.torque_limit``), then the plant's own saturation and supply.
+* Angle → sensor. Quadrature: the HAL counts from 0 at power-up, so the count is taken
+  relative to the power-up pose, which sits in the middle of count 0:
+  ``floor((q − q_boot)·cpr + 1/2)``. Potentiometer: the raw ADC value
+  ``512 + floor(q·1024/2π + 1/2)`` (angle 0 at mid-scale), clamped to 0..1023; the
+  firmware reads ``(raw − 512)·2^(bits − 10)`` counts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from codegen.quantize import Formats, quantize
+from hil.simavr_rig import F_CPU, RigOptions, RigReport, SimavrRig
+from host.closed_loop import Block, SimResult
+from host.errors import ArmloopError
+from host.model import ArmModel
+from host.plant import ArmPlant, default_nonideal
+
+IO_TIMEOUT = 30.0  # s of wall time to wait for one tick's exchange
+# The rig's count minus the firmware's, for a quadrature joint, from the first exchange on.
+# The rig starts its encoders at phase 00 without simavr registering it (an IRQ raised to
+# its current value is filtered), then the firmware enables the inputs' pull-ups, which
+# simavr applies to the pins: the firmware starts at state 11. The rig's first edge up
+# (00 -> 10) is the firmware's first edge down, its second (10 -> 11) brings both into the
+# same phase: from then on rig = firmware + 2 (tests/test_cosim.py reads it back).
+QUAD_RIG_OFFSET = 2
+
+
+class CosimError(ArmloopError):
+    """The co-simulation could not run (wiring, rig, firmware)."""
+
+
+# ----------------------------------------------------------------------------- pins
+
+
+def joint_specs(model: ArmModel, board: str = "uno") -> list[str]:
+    """The rig's ``--joint`` strings (``pwm=OC0B,dir=D7,enc=D2:D4`` or ``...,pot=CH``) from
+    the model's ``[joint.pins]`` resolved on ``board``; :class:`CosimError` if a joint is
+    not wired."""
+    from codegen.firmware_build import load_board, resolve_pins
+
+    out = []
+    for j, w in zip(model.joints, resolve_pins(model, load_board(board)), strict=True):
+        if w.pwm is None or w.dir is None or (w.analog is None and w.encoder_a is None):
+            raise CosimError(f"joint '{j.name}' has no [joint.pins] wiring (pwm, dir and an "
+                             "encoder or analog pin): the plant cannot be connected to it")
+        spec = f"pwm={w.pwm.pwm},dir={w.dir.port}{w.dir.bit}"
+        if w.analog is not None:
+            spec += f",pot={w.analog.adc}"
+        else:
+            a, b = w.encoder_a, w.encoder_b
+            spec += f",enc={a.port}{a.bit}:{b.port}{b.bit}"
+        out.append(spec)
+    return out
+
+
+def port_conflicts(model: ArmModel, board: str = "uno") -> list[int]:
+    """Joints whose direction pin shares a port with a quadrature input.
+
+    On simavr every write to a PORT register re-applies the pull-ups of that port's
+    input pins (``avr_ioport_update_irqs``), so each tick's direction write would pull an
+    encoder input the rig holds low back to 1 and the firmware would count phantom edges
+    (measured: the seed arm's shoulder, direction on D7 beside its encoder on D2/D4, reads
+    0 where the rig drives -1). A real encoder's push-pull output is not disturbed by it.
+    """
+    from codegen.firmware_build import load_board, resolve_pins
+
+    wiring = resolve_pins(model, load_board(board))
+    enc_ports = {p.port for w in wiring for p in (w.encoder_a, w.encoder_b) if p is not None}
+    return [i for i, w in enumerate(wiring) if w.dir is not None and w.dir.port in enc_ports]
+
+
+def rig_wiring(model: ArmModel, board: str = "uno") -> tuple[ArmModel, list[str]]:
+    """The model with every conflicting direction pin (:func:`port_conflicts`) moved to the
+    first free plain digital pin of a port without encoder inputs, and a note per move.
+    The firmware is then built for that wiring; nothing else of the model changes."""
+    from dataclasses import replace
+
+    from codegen.firmware_build import load_board, resolve_pins
+
+    bad = port_conflicts(model, board)
+    if not bad:
+        return model, []
+    b = load_board(board)
+    wiring = resolve_pins(model, b)
+    enc_ports = {p.port for w in wiring for p in (w.encoder_a, w.encoder_b) if p is not None}
+    used = {p.number for w in wiring for p in (w.encoder_a, w.encoder_b, w.analog, w.pwm, w.dir)
+            if p is not None}
+    free = [p for n, p in sorted(b.pins.items()) if p.port and p.port not in enc_ports
+            and p.use is None and p.pwm is None and n not in used]
+    joints = list(model.joints)
+    notes = []
+    for i in bad:
+        if not free:
+            raise CosimError(f"joint '{joints[i].name}': no free pin off the encoder ports "
+                             f"for its direction output on the {board}")
+        p = free.pop(0)
+        old = wiring[i].dir
+        joints[i] = replace(joints[i], pins=replace(joints[i].pins, dir=p.number))
+        notes.append(f"joint '{joints[i].name}': direction {old.label} -> {p.label} "
+                     "(simavr re-applies a port's pull-ups on every write to it)")
+    out = replace(model, joints=tuple(joints))
+    resolve_pins(out, b)  # still a valid wiring
+    return out, notes
+
+
+def duty_torque(formats: Formats, duty: Sequence[int]) -> np.ndarray:
+    """Joint torque (N·m) a signed duty (±255) commands: duty / (255 · duty_per_nm)."""
+    return np.array([int(d) / (formats.pwm_top * jf.duty_per_nm)
+                     for d, jf in zip(duty, formats.joints, strict=True)], dtype=float)
+
+
+def is_potentiometer(model: ArmModel, i: int) -> bool:
+    j = model.joints[i]
+    return j.pins is not None and j.pins.analog is not None
+
+
+def sensor_values(model: ArmModel, formats: Formats, q: Sequence[float],
+                  q_boot: Sequence[float]) -> list[int]:
+    """What the rig is told for link angles ``q`` (rad): quadrature counts relative to the
+    power-up pose ``q_boot``, or raw 10-bit ADC values for potentiometers."""
+    out = []
+    for i, jf in enumerate(formats.joints):
+        if is_potentiometer(model, i):
+            raw = 512 + math.floor(q[i] * 1024.0 / (2 * math.pi) + 0.5)
+            out.append(min(1023, max(0, raw)))
+        else:
+            out.append(math.floor((q[i] - q_boot[i]) * jf.counts_per_rad + 0.5))
+    return out
+
+
+def rig_values(model: ArmModel, values: Sequence[int]) -> list[int]:
+    """The ``sensors`` arguments that make the firmware read ``values`` (see
+    :data:`QUAD_RIG_OFFSET`)."""
+    return [int(v) if is_potentiometer(model, i) else int(v) + QUAD_RIG_OFFSET
+            for i, v in enumerate(values)]
+
+
+def power_up_values(model: ArmModel) -> list[int]:
+    """The sensor values the rig shows until the first exchange: count 0, ADC mid-scale."""
+    return [512 if is_potentiometer(model, i) else 0 for i in range(model.n)]
+
+
+def firmware_counts(model: ArmModel, values: Sequence[int]) -> list[int]:
+    """The counts the firmware reads from the sensor values (``RT_READ_SENSORS``)."""
+    out = []
+    for i, v in enumerate(values):
+        if is_potentiometer(model, i):
+            bits = model.joints[i].encoder.bits
+            d = int(v) - 512
+            out.append(d << (bits - 10) if bits >= 10 else d >> (10 - bits))
+        else:
+            out.append(int(v))
+    return out
+
+
+# ----------------------------------------------------------------------------- the plant side
+
+
+def cosim_nonideal(model: ArmModel) -> frozenset[str]:
+    """The plant's default non-idealities at the pins: the model's own, with the drive's
+    saturation, without the plant's encoder quantisation (the pins quantise)."""
+    return (default_nonideal(model) | {"saturation"}) - {"quantization"}
+
+
+class PinPlant:
+    """The arm as the pins see it: duty in, sensor values out, one control tick at a time.
+
+    ``q0``: the power-up pose (rad); ``block``: links held still (an obstacle) during a time
+    window; ``disturbance``: external link torque (N·m), constant or a function of t (s),
+    sampled at each tick start. :meth:`tick` integrates from the start of tick k to the
+    start of tick k + 1 and returns the sensor values there.
+    """
+
+    def __init__(self, model: ArmModel, q0: Sequence[float] | None = None,
+                 nonideal: Any = None, form: str = "full", step: float | None = None,
+                 block: Block | None = None,
+                 disturbance: Callable[[float], Any] | Sequence[float] | None = None) -> None:
+        self.model = model
+        self.formats = quantize(model)
+        n = model.n
+        self.q_boot = np.zeros(n) if q0 is None else np.array(q0, dtype=float)
+        self.enabled = cosim_nonideal(model) if nonideal is None else nonideal
+        dt = model.control.dt
+        h = model.plant.step if step is None else float(step)
+        self.per_tick = max(1, round(dt / h))
+        self.h = dt / self.per_tick
+        self.plant = ArmPlant(model, self.enabled, form=form, step=self.h, q0=self.q_boot)
+        self.cycles_per_step = self.h * F_CPU
+        self.block = block
+        self.disturbance = disturbance
+        self.k = 0  # the next tick
+        self.first_step = 0  # plant step of tick 0's start
+        self.applied = np.zeros(n)  # torque the drive delivers now
+        self.log: list = [(self.plant.q.tolist(), self.plant.qd.tolist())]
+        self.tau_log: list[np.ndarray] = [np.zeros(n)]
+
+    def steps_of(self, cycles: float) -> int:
+        """Whole plant steps nearest to ``cycles`` CPU cycles."""
+        return int(round(cycles / self.cycles_per_step))
+
+    def _advance(self, tau: np.ndarray, steps: int, t: float) -> None:
+        if steps <= 0:
+            return
+        n = self.model.n
+        dist = self.disturbance(t) if callable(self.disturbance) else self.disturbance
+        blocked = None
+        b = self.block
+        if b is not None and b.start <= t < b.end:
+            blocked = [i in b.joints for i in range(n)]
+        self.plant.advance(tau, steps, dist, blocked, self.log)
+        self.tau_log.extend([tau] * steps)
+
+    def power_up(self, first_tick_cycle: float) -> list[int]:
+        """Unpowered from reset to the start of tick 0; the sensor values read there."""
+        self.first_step = self.steps_of(first_tick_cycle)
+        self._advance(np.zeros(self.model.n), self.first_step, 0.0)
+        return self.sensors()
+
+    def tick_start(self, k: int) -> float:
+        """Plant time (s) of tick k's start."""
+        return (self.first_step + k * self.per_tick) * self.h
+
+    def sensors(self) -> list[int]:
+        return sensor_values(self.model, self.formats, self.plant.q.tolist(), self.q_boot)
+
+    def tick(self, duty: Sequence[int], delay_steps: int) -> tuple[np.ndarray, list[int]]:
+        """Tick k wrote ``duty`` ``delay_steps`` plant steps after its start: integrate to the
+        next tick's start; return (the applied torque, the sensor values there)."""
+        t = self.tick_start(self.k)
+        d = min(self.per_tick, max(0, int(delay_steps)))
+        self._advance(self.applied, d, t)
+        self.applied = self.plant.applied_torque(duty_torque(self.formats, duty))
+        self._advance(self.applied, self.per_tick - d, t)
+        self.k += 1
+        return self.applied, self.sensors()
+
+
+# ----------------------------------------------------------------------------- results
+
+
+@dataclass
+class CosimResult(SimResult):
+    """A closed loop at the pins (emulated or predicted). The :class:`SimResult` arrays and
+    metrics, plus per tick k: ``tick_counts`` (the counts the firmware read at its start),
+    ``tick_duty`` (the duty it wrote), ``tick_applied`` (N·m delivered after the write),
+    ``tick_delay`` (cycles from the tick start to the write), and ``tick_state`` /
+    ``tick_setpoint_q8`` when known (the firmware's report or the runtime reference)."""
+
+    tick_counts: np.ndarray = field(default=None)  # type: ignore[assignment]
+    tick_duty: np.ndarray = field(default=None)  # type: ignore[assignment]
+    tick_applied: np.ndarray = field(default=None)  # type: ignore[assignment]
+    tick_delay: np.ndarray = field(default=None)  # type: ignore[assignment]
+    tick_state: list[str] = field(default_factory=list)
+    tick_setpoint_q8: np.ndarray | None = None
+    first_tick_cycle: int = 0
+    report: RigReport | None = None
+    wall_seconds: float = 0.0
+    status: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def emulated_seconds(self) -> float:
+        return float(self.t[-1])
+
+    @property
+    def speed(self) -> float:
+        """Emulated seconds per wall second."""
+        return self.emulated_seconds / self.wall_seconds if self.wall_seconds > 0 else math.inf
+
+
+def build_result(pp: PinPlant, q_des: Callable[[np.ndarray], np.ndarray] | None,
+                 target: Sequence[float] | None, reference_end: float, controller: str,
+                 ticks: dict[str, Any]) -> CosimResult:
+    """A :class:`CosimResult` from a driven :class:`PinPlant` and its per-tick records."""
+    model = pp.model
+    n = model.n
+    q = np.array([e[0] for e in pp.log])
+    qd = np.array([e[1] for e in pp.log])
+    t = np.arange(len(pp.log)) * pp.h
+    counts = np.asarray(ticks["counts"], dtype=np.int64).reshape(-1, n)
+    cpr = np.array([jf.counts_per_rad for jf in pp.formats.joints])
+    meas_rad = pp.q_boot + counts / cpr
+    tick_t = np.array([pp.tick_start(k) for k in range(len(counts))])
+    # the sample in effect at each fine step (before tick 0: tick 0's)
+    idx = np.clip(np.searchsorted(tick_t, t, side="right") - 1, 0, max(0, len(counts) - 1))
+    q_meas = meas_rad[idx] if len(counts) else np.tile(pp.q_boot, (len(t), 1))
+    qdes = (np.tile(pp.q_boot, (len(t), 1)) if q_des is None else np.asarray(q_des(t)))
+    tgt = pp.q_boot.copy() if target is None else np.asarray(target, dtype=float)
+    duty = np.asarray(ticks["duty"], dtype=np.int64).reshape(-1, n)
+    res = np.array([j.encoder.resolution for j in model.joints])
+    return CosimResult(
+        model=model, t=t, q=q, qd=qd, q_meas=q_meas, q_des=qdes, tau=np.array(pp.tau_log),
+        tick_t=tick_t, tick_meas=meas_rad, tick_tau=duty_torque_rows(pp.formats, duty),
+        q0=pp.q_boot.copy(), target=tgt, reference_end=reference_end,
+        enabled=frozenset(pp.enabled), controller=controller, band=res,
+        tick_counts=counts, tick_duty=duty,
+        tick_applied=np.asarray(ticks["applied"], dtype=float).reshape(-1, n),
+        tick_delay=np.asarray(ticks["delay"], dtype=np.int64),
+        tick_state=list(ticks.get("state", [])),
+        tick_setpoint_q8=(None if ticks.get("setpoint_q8") is None
+                          else np.asarray(ticks["setpoint_q8"], dtype=np.int64).reshape(-1, n)),
+        first_tick_cycle=int(ticks.get("first_tick_cycle", 0)),
+        report=ticks.get("report"), wall_seconds=float(ticks.get("wall", 0.0)),
+        status=dict(ticks.get("status", {})))
+
+
+def duty_torque_rows(formats: Formats, duty: np.ndarray) -> np.ndarray:
+    if duty.size == 0:
+        return np.zeros((0, formats.n))
+    return np.array([duty_torque(formats, row) for row in duty])
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def cosimulate(model: ArmModel, elf: str | Path, ticks: int, *, board: str = "uno",
+               q0: Sequence[float] | None = None, nonideal: Any = None, form: str = "full",
+               step: float | None = None, block: Block | None = None,
+               disturbance: Any = None, q_des: Callable[[np.ndarray], np.ndarray] | None = None,
+               target: Sequence[float] | None = None, reference_end: float = 0.0,
+               uart_log: Path | None = None, on_tick: Callable[[int, dict], None] | None = None,
+               rig_options: dict[str, Any] | None = None) -> CosimResult:
+    """Run the firmware ``elf`` on the emulated Uno against the plant for ``ticks`` control
+    ticks (or until the firmware ends the run itself, as a probe build does).
+
+    ``q0`` is the arm's pose at power-up (rad). ``q_des``/``target``/``reference_end``
+    only feed the metrics (the firmware has its own setpoints). ``on_tick(k, io)`` is
+    called after each exchange (the ``io`` event). Raises :class:`CosimError` when the
+    firmware crashes, hangs or stops answering.
+    """
+    if port_conflicts(model, board):
+        names = ", ".join(model.joints[i].name for i in port_conflicts(model, board))
+        raise CosimError(f"direction pins share a port with encoder inputs ({names}): simavr "
+                         "would disturb the encoders; co-simulate hil.cosim.rig_wiring(model)")
+    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance)
+    if any(is_potentiometer(model, i) and pp.q_boot[i] != 0 for i in range(model.n)):
+        raise CosimError("the rig's potentiometers start at mid-scale (angle 0): a "
+                         "potentiometer joint must power up at 0")
+    joints = joint_specs(model, board)
+    period = round(F_CPU * model.control.dt)
+    opts = RigOptions(joints=joints, lockstep=True, hang_periods=50, uart_log=uart_log,
+                      **(rig_options or {}))
+    rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": []}
+    wall0 = time.perf_counter()
+    try:
+        with SimavrRig(elf, options=opts) as rig:
+            k = 0
+            while k < ticks:
+                ev = rig.wait_event(("io", "exit"), IO_TIMEOUT)
+                if ev is None:
+                    raise CosimError(f"the emulated board did not finish tick {k} within "
+                                     f"{IO_TIMEOUT:.0f} s")
+                if ev["event"] == "exit":
+                    break
+                if ev["n"] != k:
+                    raise CosimError(f"tick exchange {ev['n']} arrived, {k} expected")
+                delay = period - int(ev["window"])
+                if k == 0:
+                    first = int(ev["cycle"]) - delay
+                    rec["first_tick_cycle"] = first
+                    rec["status"] = {"first_read_plant": pp.power_up(first)}
+                    rec["counts"].append(firmware_counts(model, power_up_values(model)))
+                applied, sensors = pp.tick(ev["duty"], pp.steps_of(delay))
+                rec["duty"].append(list(ev["duty"]))
+                rec["applied"].append(applied.tolist())
+                rec["delay"].append(delay)
+                if on_tick is not None:
+                    on_tick(k, ev)
+                k += 1
+                if k < ticks:
+                    rec["counts"].append(firmware_counts(model, sensors))
+                rig.send("sensors " + " ".join(str(v) for v in rig_values(model, sensors)))
+            report = rig.quit() if rig.running else rig.wait_exit(30.0)
+    except CosimError:
+        raise
+    except ArmloopError as exc:
+        raise CosimError(f"co-simulation: {exc}") from None
+    rec["counts"] = rec["counts"][:len(rec["duty"])]
+    rec["report"] = report
+    rec["wall"] = time.perf_counter() - wall0
+    if report.status not in ("ok", "done") or not report.ok:
+        raise CosimError(f"co-simulation: the firmware {report.describe()}")
+    return build_result(pp, q_des, target, reference_end, "firmware (simavr)", rec)
+
+
+__all__ = [
+    "CosimError",
+    "CosimResult",
+    "PinPlant",
+    "build_result",
+    "cosim_nonideal",
+    "cosimulate",
+    "duty_torque",
+    "firmware_counts",
+    "joint_specs",
+    "port_conflicts",
+    "power_up_values",
+    "rig_wiring",
+    "rig_values",
+    "sensor_values",
+]

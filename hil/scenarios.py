@@ -1,0 +1,340 @@
+"""Closed-loop scenarios on the emulated Uno, each compared with the Python prediction.
+
+A scenario runs the model's firmware against the plant at the pins
+(:func:`hil.cosim.cosimulate`) and the same loop in Python (:func:`hil.prediction.predict`)
+with the firmware's own tick timing, then compares them tick by tick: the counts the
+firmware read (must agree within one count at every tick), the duty it wrote, and, for
+moves, its state and setpoint every tick (read back from its UART). Moves reach the
+board through the test link hook ``firmware/test/runtime_probe.c`` (the pieces in flash,
+fed into the queue between ticks, START once the queue is full), so the runtime, the
+generated control step and the HAL are the product's; the hold runs the product firmware.
+
+Scenarios (:data:`SCENARIOS`): ``boot-hold`` (power-up at the zero pose, arm horizontal
+under gravity: hold within two counts), ``seed-move`` (the seed's 90° shoulder trapezoid),
+``task-line`` (to (30°, 45°), then the seed's straight tip line to (−30°, 45°)),
+``blocked-release`` (the shoulder blocked for 1 s mid-move, then released: the integral
+stays within its limit and the arm reaches the target), ``underrun`` (the queue runs dry
+half-way through the 90° move: decelerate at a_max, hold, fault UNDERRUN) and ``stop``
+(STOP mid-move: decelerate and hold, no fault).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from codegen.pieces_fixed import FixedPiece, quantize_trajectory
+from hil.cosim import CosimResult, cosimulate, rig_wiring
+from hil.prediction import FAULT_NONE, UNDERRUN, ProbeDriver, predict
+from host.closed_loop import Block
+from host.errors import ArmloopError
+from host.model import ArmModel
+from host.trajectory.pieces import PiecewisePolynomial
+
+STATE_NAMES = {0: "LIMP", 1: "HOLD", 2: "RUN", 3: "STOPPING", 4: "FAULT"}
+HOLD_COUNTS = 2  # the boot hold must stay within this many counts once settled
+SETTLE_S = 0.5  # the hold is judged from this time on
+
+
+# ----------------------------------------------------------------------------- moves
+
+
+def seed_move(model: ArmModel) -> PiecewisePolynomial:
+    """The seed's 90° shoulder move (0, 0) -> (90°, 0): a synchronised trapezoid."""
+    from host.closed_loop import trapezoid_reference
+
+    q1 = np.zeros(model.n)
+    q1[0] = math.radians(90.0)
+    return trapezoid_reference(model, np.zeros(model.n), q1)
+
+
+def task_line(model: ArmModel) -> PiecewisePolynomial:
+    """To (30°, 45°) in joint space, then the seed's straight tip line to (−30°, 45°)."""
+    from host.trajectory.sync import plan_for_model
+    from host.trajectory.task_space import plan_line
+
+    a = np.zeros(model.n)
+    b = np.zeros(model.n)
+    c = np.zeros(model.n)
+    b[:2] = np.radians([30.0, 45.0])
+    c[:2] = np.radians([-30.0, 45.0])
+    approach = plan_for_model(model, a, b, "trapezoid").to_pieces()
+    line = plan_line(model, b, q_end=c).trajectory
+    return PiecewisePolynomial.concatenate([approach, line])
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop run. Times in s (``block``: (joints, start, end) from power-up);
+    ``truncate``: keep the pieces that start before this fraction of the move and
+    drop the LAST flag (an underrun); ``stop_at``: STOP this long after the move starts."""
+
+    name: str
+    description: str
+    seconds: float
+    move: Callable[[ArmModel], PiecewisePolynomial] | None = None
+    truncate: float | None = None
+    stop_at: float | None = None
+    block: tuple[tuple[int, ...], float, float] | None = None
+    expect_fault: int = FAULT_NONE
+
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
+    Scenario("boot-hold", "power up at the zero pose (horizontal, full gravity load) and hold "
+             "with gravity feedforward", 2.0),
+    Scenario("seed-move", "the seed's 90° shoulder trapezoid, then rest", 3.2, seed_move),
+    Scenario("task-line", "to (30°, 45°), then the seed's straight tip line to (−30°, 45°)",
+             0.0, task_line),
+    Scenario("blocked-release", "the 90° move with the shoulder blocked for 1 s from 0.5 s, "
+             "then released (integral windup)", 4.5, seed_move, block=((0,), 0.5, 1.5)),
+    Scenario("underrun", "the 90° move with the queue running dry half-way: decelerate, "
+             "hold, fault UNDERRUN", 2.5, seed_move, truncate=0.5, expect_fault=UNDERRUN),
+    Scenario("stop", "STOP 1.2 s into the 90° move: decelerate at a_max and hold", 2.5,
+             seed_move, stop_at=1.2),
+)}
+
+
+# ----------------------------------------------------------------------------- results
+
+
+@dataclass
+class ScenarioResult:
+    """An emulated run, its prediction and their tick-by-tick comparison."""
+
+    scenario: Scenario
+    model: ArmModel
+    emulated: CosimResult
+    predicted: CosimResult
+    wiring_notes: list[str]
+    firmware: dict[str, Any]
+    move_start_tick: int | None
+    checks: dict[str, bool] = field(default_factory=dict)
+    figures: dict[str, Any] = field(default_factory=dict)
+    predict_seconds: float = 0.0
+
+    @property
+    def passed(self) -> bool:
+        return all(self.checks.values())
+
+    def summary(self) -> dict[str, Any]:
+        e = self.emulated
+        return {
+            "scenario": self.scenario.name,
+            "description": self.scenario.description,
+            "verdict": "PASS" if self.passed else "FAIL",
+            "checks": dict(self.checks),
+            "figures": dict(self.figures),
+            "ticks": int(len(e.tick_duty)),
+            "emulated_s": round(e.emulated_seconds, 4),
+            "wall_s": round(e.wall_seconds, 3),
+            "predict_wall_s": round(self.predict_seconds, 3),
+            "speed": round(e.speed, 3),
+            "tick_cycles": _tick_figures(e),
+            "firmware": self.firmware,
+            "wiring_notes": list(self.wiring_notes),
+            "metrics": e.metrics_dict(),
+        }
+
+
+def _tick_figures(e: CosimResult) -> dict[str, Any]:
+    t = (e.report.tick if e.report is not None else {}) or {}
+    keys = ("period", "worst_cycles", "mean_cycles", "budget_share", "jitter_pp",
+            "latency_min", "latency_max", "skipped_periods")
+    return {k: t.get(k) for k in keys}
+
+
+def compare(emulated: CosimResult, predicted: CosimResult) -> dict[str, Any]:
+    """Tick-by-tick differences: counts (max |Δ| per joint), duty, states and setpoints."""
+    n = min(len(emulated.tick_counts), len(predicted.tick_counts))
+    dc = np.abs(emulated.tick_counts[:n] - predicted.tick_counts[:n])
+    dd = np.abs(emulated.tick_duty[:n] - predicted.tick_duty[:n])
+    out: dict[str, Any] = {
+        "ticks_compared": n,
+        "max_count_diff": int(dc.max()) if n else 0,
+        "max_duty_diff": int(dd.max()) if n else 0,
+        "ticks_duty_differs": int(np.count_nonzero(dd.any(axis=1))) if n else 0,
+    }
+    if emulated.tick_state and predicted.tick_state:
+        m = min(n, len(emulated.tick_state))
+        out["state_mismatches"] = sum(a != b for a, b in zip(
+            emulated.tick_state[:m], predicted.tick_state[:m], strict=True))
+    if emulated.tick_setpoint_q8 is not None and predicted.tick_setpoint_q8 is not None:
+        m = min(n, len(emulated.tick_setpoint_q8))
+        out["max_setpoint_diff_q8"] = int(np.abs(
+            emulated.tick_setpoint_q8[:m] - predicted.tick_setpoint_q8[:m]).max()) if m else 0
+    return out
+
+
+# ----------------------------------------------------------------------------- the runner
+
+
+def _pieces(model: ArmModel, traj: PiecewisePolynomial, truncate: float | None
+            ) -> list[FixedPiece]:
+    cpr = model.joints[0].encoder.counts / (2 * math.pi)
+    if any(j.encoder.counts != model.joints[0].encoder.counts for j in model.joints):
+        raise ArmloopError("moves on the emulated board need the same encoder resolution "
+                           "on every joint (one counts-per-rad for the pieces)")
+    pieces = quantize_trajectory(traj, cpr, model.control.rate_hz)
+    if truncate is not None:
+        total = sum(p.ticks for p in pieces)
+        pieces = [p for p in pieces if p.start_tick < truncate * total]
+    return pieces
+
+
+def _probe_trace(path: Path, n: int) -> tuple[list[str], np.ndarray, Any]:
+    from hil.runtime_sim import parse_probe
+
+    rec = parse_probe(path.read_bytes(), n)
+    states = [s for _, s, _, _ in rec.trace]
+    sp = np.array([list(s) for _, _, _, s in rec.trace], dtype=np.int64).reshape(-1, n)
+    return states, sp, rec.status
+
+
+def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
+                 seconds: float | None = None) -> ScenarioResult:
+    """Run one scenario on the emulated ``board`` and against its prediction.
+
+    ``seconds`` overrides the scenario's length (0 in a scenario: the move plus 1 s).
+    The model is rewired first where simavr needs it (:func:`hil.cosim.rig_wiring`).
+    """
+    from codegen.firmware_build import build_firmware
+    from hil.runtime_sim import build_probe
+
+    sc = SCENARIOS[scenario] if isinstance(scenario, str) else scenario
+    m, notes = rig_wiring(model, board)
+    rate = m.control.rate_hz
+    traj = sc.move(m) if sc.move is not None else None
+    length = seconds if seconds is not None else sc.seconds
+    if length <= 0:
+        length = (traj.duration if traj is not None else 0.0) + 1.0
+    ticks = max(2, round(length * rate))
+    q0 = np.zeros(m.n)
+    pieces: list[FixedPiece] = []
+    with tempfile.TemporaryDirectory(prefix="armloop-cosim-") as tmp:
+        log = Path(tmp) / "uart.bin"
+        if traj is None:
+            fw = build_firmware(m, board)
+            uart = None
+        else:
+            pieces = _pieces(m, traj, sc.truncate)
+            defines = {}
+            if sc.truncate is not None:
+                defines["PROBE_NO_LAST"] = 1
+            if sc.stop_at is not None:
+                # the probe starts the move at tick 2 (the boot hold is tick 1)
+                defines["PROBE_STOP_AT"] = 1 + round(sc.stop_at * rate)
+            fw = build_probe(m, ticks, pieces, trace=True, board=board, defines=defines)
+            uart = log
+        block = None if sc.block is None else Block(tuple(sc.block[0]), *sc.block[1:])
+        emulated = cosimulate(m, fw.elf, ticks if traj is None else ticks + 10, q0=q0,
+                              uart_log=uart, block=block)
+        if uart is not None:
+            states, sp, status = _probe_trace(uart, m.n)
+            emulated.tick_state = states
+            emulated.tick_setpoint_q8 = sp
+            emulated.status.update({"state": status.state, "fault": status.fault,
+                                    "fault_joint": status.fault_joint,
+                                    "q_meas": list(status.q_meas), "duty": list(status.duty),
+                                    "overruns": status.overruns,
+                                    "encoder_errors": status.encoder_errors})
+    driver = ProbeDriver(pieces, fw.queue_depth, last=sc.truncate is None,
+                         stop_at=None if sc.stop_at is None else 1 + round(sc.stop_at * rate))
+    t_pred = time.perf_counter()
+    predicted = predict(m, len(emulated.tick_duty), emulated.first_tick_cycle,
+                        emulated.tick_delay, driver if pieces else None, q0=q0,
+                        block=block)
+    predict_s = time.perf_counter() - t_pred
+    start = (predicted.tick_state.index("RUN") if "RUN" in predicted.tick_state else None)
+    res = ScenarioResult(sc, m, emulated, predicted, notes, fw.as_dict(), start,
+                         predict_seconds=predict_s)
+    _metrics_reference(res, traj)
+    _judge(res)
+    return res
+
+
+def _metrics_reference(res: ScenarioResult, traj: PiecewisePolynomial | None) -> None:
+    """Desired path and target of both results: the move from its first RUN tick."""
+    for r in (res.emulated, res.predicted):
+        if traj is None or res.move_start_tick is None:
+            continue
+        t0 = r.tick_t[res.move_start_tick]
+        s = traj.sample(np.clip(r.t - t0, 0.0, traj.duration))
+        r.q_des = np.where((r.t >= t0)[:, None], s.q, r.q0)
+        r.target = traj.sample(traj.duration).q[0]
+        r.reference_end = float(t0 + traj.duration)
+        if res.scenario.truncate is not None or res.scenario.stop_at is not None:
+            r.target = r.tick_setpoint_q8[-1] / 256.0 / np.array(
+                [j.encoder.counts / (2 * math.pi) for j in r.model.joints])
+
+
+def _judge(res: ScenarioResult) -> None:
+    e, p, sc = res.emulated, res.predicted, res.scenario
+    cmp = compare(e, p)
+    res.figures.update(cmp)
+    res.checks["runs_to_the_end"] = len(e.tick_duty) >= len(p.tick_duty) > 0
+    res.checks["within_one_count_every_tick"] = cmp["max_count_diff"] <= 1
+    if "state_mismatches" in cmp:
+        res.checks["same_state_every_tick"] = cmp["state_mismatches"] == 0
+    if "max_setpoint_diff_q8" in cmp:
+        res.checks["same_setpoints_every_tick"] = cmp["max_setpoint_diff_q8"] == 0
+    st = e.status
+    if "q_meas" in st:
+        # the count the firmware reports is the count the rig generated for its last tick
+        res.checks["firmware_reads_the_rig_counts"] = (
+            list(st["q_meas"]) == [int(v) for v in e.tick_counts[-1]])
+        res.checks["no_overruns"] = st["overruns"] == 0 and st["encoder_errors"] == 0
+        res.checks["expected_fault"] = st["fault"] == sc.expect_fault
+        res.checks["ends_holding"] = st["state"] == ("FAULT" if sc.expect_fault else "HOLD")
+    if e.report is not None:
+        res.figures["overruns_span"] = e.report.tick.get("skipped_periods")
+    rate = res.model.control.rate_hz
+    settled = int(SETTLE_S * rate)
+    c = e.tick_counts
+    if sc.move is None:
+        dev = int(np.abs(c[settled:]).max()) if len(c) > settled else 0
+        res.figures["hold_max_counts_after_settle"] = dev
+        res.figures["hold_max_counts"] = int(np.abs(c).max())
+        res.checks["holds_within_two_counts"] = dev <= HOLD_COUNTS
+    else:
+        cpr = np.array([j.encoder.counts / (2 * math.pi) for j in res.model.joints])
+        tgt = np.rint(e.target * cpr).astype(int)
+        last = c[-max(1, int(0.1 * rate)):]
+        res.figures["final_error_counts"] = (last[-1] - tgt).tolist()
+        res.figures["final_spread_counts"] = int(np.ptp(last, axis=0).max())
+        res.checks["at_rest_at_the_end"] = int(np.ptp(last, axis=0).max()) <= HOLD_COUNTS
+        res.checks["reaches_its_end_pose"] = bool(np.all(np.abs(last[-1] - tgt) <= 2 * HOLD_COUNTS))
+        mets = e.metrics()
+        res.figures["peak_error_deg"] = [round(math.degrees(x.peak_error), 3) for x in mets]
+        res.figures["overshoot_deg"] = [round(math.degrees(x.overshoot), 3) for x in mets]
+        res.figures["settling_time_s"] = [None if math.isinf(x.settling_time)
+                                          else round(x.settling_time, 3) for x in mets]
+        res.figures["peak_duty"] = np.abs(e.tick_duty).max(axis=0).tolist()
+
+
+def run_all(model: ArmModel, names: list[str] | None = None, board: str = "uno"
+            ) -> list[ScenarioResult]:
+    """Every scenario (or those named), in order."""
+    names = list(SCENARIOS) if names is None else names
+    unknown = [n for n in names if n not in SCENARIOS]
+    if unknown:
+        raise ArmloopError(f"unknown scenario {unknown[0]!r}; known: {', '.join(SCENARIOS)}")
+    return [run_scenario(model, n, board) for n in names]
+
+
+__all__ = [
+    "SCENARIOS",
+    "Scenario",
+    "ScenarioResult",
+    "compare",
+    "run_all",
+    "run_scenario",
+    "seed_move",
+    "task_line",
+]

@@ -1,0 +1,210 @@
+"""The closed loop at the pins: the real firmware on the emulated Uno against the Python
+plant, and the same loop predicted in Python, tick for tick."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from codegen.build import SIMAVR_INCLUDE
+from codegen.intref import torque_to_duty
+from codegen.quantize import quantize
+from hil.cosim import (
+    QUAD_RIG_OFFSET,
+    CosimError,
+    cosimulate,
+    duty_torque,
+    firmware_counts,
+    joint_specs,
+    port_conflicts,
+    rig_values,
+    rig_wiring,
+    sensor_values,
+)
+from hil.prediction import HOLD, RUN, STOPPING, UNDERRUN, ProbeDriver, Runtime, predict
+from tests.conftest import build_model
+
+SEED = build_model()
+SEED_RIG, NOTES = rig_wiring(SEED)
+F = quantize(SEED)
+
+needs_simavr = pytest.mark.skipif(
+    not ((SIMAVR_INCLUDE / "sim_avr.h").exists() and shutil.which("gcc")
+         and shutil.which("avr-gcc")),
+    reason="needs libsimavr-dev (headers in /usr/include/simavr), gcc and gcc-avr")
+
+
+# ----------------------------------------------------------------------------- the pins
+
+
+def test_joint_specs_of_the_seed_arm():
+    assert joint_specs(SEED) == ["pwm=OC0B,dir=D7,enc=D2:D4", "pwm=OC0A,dir=B0,enc=C0:C1"]
+
+
+def test_rig_wiring_moves_the_direction_pin_off_the_encoder_port():
+    assert port_conflicts(SEED) == [0]
+    assert len(NOTES) == 1 and "pin 7 (PD7) -> pin 12 (PB4)" in NOTES[0]
+    assert port_conflicts(SEED_RIG) == []
+    assert joint_specs(SEED_RIG)[0] == "pwm=OC0B,dir=B4,enc=D2:D4"
+    # nothing else changes
+    assert SEED_RIG.joints[1] == SEED.joints[1]
+    assert SEED_RIG.joints[0].gains == SEED.joints[0].gains
+    assert rig_wiring(SEED_RIG) == (SEED_RIG, [])
+
+
+def test_cosimulate_refuses_a_wiring_simavr_would_disturb():
+    with pytest.raises(CosimError, match="share a port with encoder inputs"):
+        cosimulate(SEED, Path("/nonexistent.elf"), 1)
+
+
+def test_duty_torque_known_cases():
+    # stall torque 12 N·m at full duty: 0.02 N·m/A · 100 · 12 V / 2 Ω
+    assert duty_torque(F, [255, -255]) == pytest.approx([12.0, -12.0], abs=1e-12)
+    assert duty_torque(F, [0, 51]) == pytest.approx([0.0, 2.4], abs=1e-12)
+
+
+@settings(derandomize=True, max_examples=300)
+@given(st.floats(-8.0, 8.0))
+def test_duty_torque_inverts_the_codegen_torque_to_duty(tau):
+    """The torque a duty delivers is within one duty step (12/255 N·m) of the torque that
+    asked for it, and never above it in magnitude by more than the floor's step."""
+    for j in range(F.n):
+        duty = torque_to_duty(F, j, F.torque_to_int(tau))
+        back = duty_torque(F, [duty] * F.n)[j]
+        assert abs(back - tau) <= 12.0 / 255 + 1e-9
+
+
+def test_sensor_convention_power_up_pose_mid_count():
+    res = 2 * math.pi / 4096
+    boot = [0.0, 0.0]
+    assert sensor_values(SEED, F, [0.49 * res, -0.49 * res], boot) == [0, 0]
+    assert sensor_values(SEED, F, [0.51 * res, -0.51 * res], boot) == [1, -1]
+    assert sensor_values(SEED, F, [10.5 * res + 1e-9, -10.5 * res - 1e-9], boot) == [11, -11]
+    # relative to the power-up pose
+    assert sensor_values(SEED, F, [1.0 + 3 * res, 0.0], [1.0, 0.0]) == [3, 0]
+    assert firmware_counts(SEED, [5, -7]) == [5, -7]
+    assert rig_values(SEED, [5, -7]) == [5 + QUAD_RIG_OFFSET, -7 + QUAD_RIG_OFFSET]
+
+
+def test_potentiometer_reading_through_the_adc():
+    def pot(d):
+        d["joint"][1]["encoder"] = {"kind": "potentiometer", "bits": 12}
+        d["joint"][1]["pins"] = {"analog": "A2", "pwm": 6, "dir": 8}
+
+    m = build_model(pot)
+    f = quantize(m)
+    q = 90 * 2 * math.pi / 1024  # 90 ADC steps of a one-turn pot
+    vals = sensor_values(m, f, [0.0, q], [0.0, 0.0])
+    assert vals[1] == 512 + 90
+    assert firmware_counts(m, vals)[1] == 90 * 4  # 12 bits: 4 counts per ADC step
+    assert rig_values(m, vals)[1] == 512 + 90  # no offset on the ADC
+
+
+# ----------------------------------------------------------------------------- the runtime
+
+
+def test_runtime_boot_holds_the_measured_pose():
+    rt = Runtime(SEED)
+    duty = rt.tick([3, -2])
+    assert rt.state == HOLD and rt.hold_q8 == [3 << 8, -2 << 8]
+    # HOLD: gravity of the held pose plus PID on a zero error, to duty
+    assert duty[0] > 0 and duty[1] > 0
+
+
+def test_runtime_start_needs_the_front_piece_at_the_held_pose():
+    from hil.runtime_sim import poly_move
+
+    move = poly_move(SEED, [0.2, -0.1], 0.5)
+    rt = Runtime(SEED)
+    rt.tick([0, 0])
+    drv = ProbeDriver(move, 8)
+    drv.after_tick(rt)
+    assert drv.start_result == 0
+    rt.tick([0, 0])
+    assert rt.state == RUN
+    rt2 = Runtime(SEED)
+    rt2.tick([2, 0])  # held two counts away from the move's start
+    drv2 = ProbeDriver(move, 8)
+    drv2.after_tick(rt2)
+    assert drv2.start_result == 5 and rt2.state == HOLD  # NOT_AT_START
+
+
+def test_runtime_underrun_decelerates_then_faults():
+    from hil.scenarios import _pieces, seed_move
+
+    half = _pieces(SEED, seed_move(SEED), 0.5)
+    assert len(half) >= 2  # the acceleration and (part of) the cruise
+    rt = Runtime(SEED)
+    drv = ProbeDriver(half, 8, last=False)
+    states, sp = [], []
+    rt.tick([0, 0])
+    drv.after_tick(rt)
+    for _ in range(480):
+        rt.tick([0, 0])
+        drv.after_tick(rt)
+        states.append(rt.state)
+        sp.append(rt.setpoint_q8[0])
+    assert STOPPING in states and states[-1] == "FAULT" and rt.fault == UNDERRUN
+    stop = [s for s, st_ in zip(sp, states, strict=True) if st_ == STOPPING]
+    assert all(b >= a for a, b in zip(stop, stop[1:], strict=False))  # never back
+    assert sp[-1] == sp[-2]  # holding
+
+
+# ----------------------------------------------------------------------------- emulated
+
+
+@pytest.fixture(scope="module")
+def hold_run():
+    from codegen.firmware_build import build_firmware
+
+    fw = build_firmware(SEED_RIG, "uno")
+    emu = cosimulate(SEED_RIG, fw.elf, 200)
+    pred = predict(SEED_RIG, len(emu.tick_duty), emu.first_tick_cycle, emu.tick_delay)
+    return emu, pred
+
+
+@needs_simavr
+def test_boot_hold_matches_the_prediction_at_every_tick(hold_run):
+    emu, pred = hold_run
+    assert len(emu.tick_duty) == 200 and emu.report.ok
+    assert np.abs(emu.tick_counts - pred.tick_counts).max() <= 1
+    assert np.array_equal(emu.tick_duty, pred.tick_duty)  # 0 LSB: the same loop
+    assert emu.status["first_read_plant"] == [0, 0]  # the power-up read was the true one
+
+
+@needs_simavr
+def test_boot_hold_holds_under_gravity(hold_run):
+    emu, _ = hold_run
+    c = emu.tick_counts
+    assert np.abs(c[100:]).max() <= 2  # within two counts once settled (0.5 s)
+    assert emu.tick_duty[0].tolist() == [38, 14]  # gravity feedforward alone, both up
+    # the shoulder's gravity torque at the zero pose, within one duty step
+    g = duty_torque(F, emu.tick_duty[-1])[0]
+    assert g > 0 and abs(emu.tick_applied[-1][0] - g) < 1e-12
+
+
+@needs_simavr
+def test_the_firmware_reads_the_counts_the_rig_was_told():
+    """Both directions on both joints through the probe's status report."""
+    from hil.runtime_sim import build_probe, parse_probe
+    from hil.simavr_rig import SimavrRig
+
+    seqs = [[(-1, 1), (-1, 1), (-3, 4)], [(1, -1), (0, 0), (2, -5)]]
+    for seq in seqs:
+        fw = build_probe(SEED_RIG, len(seq) + 1)
+        log = Path(fw.out_dir) / f"uart-{id(seq)}.bin"
+        with SimavrRig(fw.elf, joints=joint_specs(SEED_RIG), lockstep=True,
+                       uart_log=log) as rig:
+            for s in seq + [(0, 0)]:
+                assert rig.wait_event("io", 60) is not None
+                rig.send("sensors " + " ".join(map(str, rig_values(SEED_RIG, s))))
+            rig.wait_exit(60)
+        rec = parse_probe(log.read_bytes(), 2)
+        log.unlink()
+        assert rec.status.q_meas == seq[-1] and rec.status.encoder_errors == 0
