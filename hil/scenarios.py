@@ -337,4 +337,99 @@ __all__ = [
     "run_scenario",
     "seed_move",
     "task_line",
+    "write_report",
 ]
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _plot(res: ScenarioResult, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    e, p = res.emulated, res.predicted
+    n = res.model.n
+    fig, ax = plt.subplots(3, n, figsize=(5.5 * n, 8.5), sharex=True, squeeze=False)
+    for j, name in enumerate(res.model.joint_names):
+        a = ax[0][j]
+        a.plot(e.t, np.degrees(e.q_des[:, j]), "k:", lw=1, label="desired")
+        a.plot(e.t, np.degrees(e.q[:, j]), lw=1.6, label="emulated (firmware on simavr)")
+        a.plot(p.t, np.degrees(p.q[:, j]), "--", lw=1, label="predicted (Python)")
+        a.set_ylabel(f"{name} angle (deg)")
+        a.legend(fontsize=7)
+        a.set_title(f"{res.scenario.name}: {name}")
+        b = ax[1][j]
+        b.plot(e.t, np.degrees(e.q_des[:, j] - e.q[:, j]), lw=1, label="emulated")
+        b.plot(p.t, np.degrees(p.q_des[:, j] - p.q[:, j]), "--", lw=1, label="predicted")
+        b.set_ylabel("tracking error (deg)")
+        b.legend(fontsize=7)
+        c = ax[2][j]
+        c.step(e.tick_t, e.tick_duty[:, j], where="post", lw=1, label="emulated duty")
+        m = min(len(e.tick_duty), len(p.tick_duty))
+        c.step(e.tick_t[:m], e.tick_counts[:m, j] - p.tick_counts[:m, j], where="post",
+               lw=1, label="count difference (emulated − predicted)")
+        c.set_ylabel("duty (of ±255) / counts")
+        c.set_xlabel("time from power-up (s)")
+        c.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def write_report(results: list[ScenarioResult], out_dir: str | Path) -> Path:
+    """``report.md`` and one PNG per scenario in ``out_dir``; the Markdown path."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ArmloopError(f"cannot create report folder {out}: {exc.strerror}") from None
+    if not results:
+        raise ArmloopError("no scenario results to report")
+    model = results[0].model
+    lines = [f"# Closed loop on the emulated Uno: {model.name}", "",
+             f"Model hash `{model.model_hash()}`. Each scenario runs the firmware on simavr "
+             "(ATmega328P, 16 MHz) with the plant co-simulated at its pins, and the same loop "
+             "in Python (the runtime's integer reference, the same plant, the firmware's tick "
+             "timing); they must agree within one encoder count at every tick.", ""]
+    for note in results[0].wiring_notes:
+        lines.append(f"* Wiring for the rig: {note}.")
+    lines += ["", "| scenario | verdict | ticks | max Δcount | max Δduty | emulated s | wall s "
+              "| emulated s / wall s | worst tick cycles | jitter (cycles p-p) |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in results:
+        s = r.summary()
+        tc = s["tick_cycles"]
+        lines.append(f"| {s['scenario']} | **{s['verdict']}** | {s['ticks']} | "
+                     f"{s['figures']['max_count_diff']} | {s['figures']['max_duty_diff']} | "
+                     f"{s['emulated_s']:.2f} | {s['wall_s'] + s['predict_wall_s']:.1f} | "
+                     f"{s['speed']:.2f} | {tc['worst_cycles']} of {tc['period']} | "
+                     f"{tc['jitter_pp']} |")
+    lines += ["", "Flash and RAM of the builds (bytes):", "",
+              "| scenario | firmware | flash | of | static RAM | of |",
+              "|---|---|---:|---:|---:|---:|"]
+    for r in results:
+        f = r.firmware
+        kind = "product" if r.scenario.move is None else "runtime + probe link hook"
+        lines.append(f"| {r.scenario.name} | {kind} | {f['flash_bytes']} | {f['flash_budget']} "
+                     f"| {f['ram_bytes']} | {f['ram_budget']} |")
+    for r in results:
+        s = r.summary()
+        png = out / f"{r.scenario.name}.png"
+        _plot(r, png)
+        lines += ["", f"## {r.scenario.name}: {s['verdict']}", "", r.scenario.description + ".",
+                  "", "| check | |", "|---|---|"]
+        lines += [f"| {k.replace('_', ' ')} | {'yes' if v else '**no**'} |"
+                  for k, v in s["checks"].items()]
+        lines += ["", "| figure | value |", "|---|---|"]
+        lines += [f"| {k.replace('_', ' ')} | {v} |" for k, v in s["figures"].items()]
+        lines += ["", f"![{r.scenario.name}]({png.name})"]
+    md = out / "report.md"
+    tmp = out / ".report.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    tmp.replace(md)
+    return md

@@ -28,7 +28,7 @@ from hil.cosim import (
     sensor_values,
 )
 from hil.prediction import HOLD, RUN, STOPPING, UNDERRUN, ProbeDriver, Runtime, predict
-from tests.conftest import build_model
+from tests.conftest import SEED_ARM, build_model
 
 SEED = build_model()
 SEED_RIG, NOTES = rig_wiring(SEED)
@@ -208,3 +208,46 @@ def test_the_firmware_reads_the_counts_the_rig_was_told():
         rec = parse_probe(log.read_bytes(), 2)
         log.unlink()
         assert rec.status.q_meas == seq[-1] and rec.status.encoder_errors == 0
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+
+@needs_simavr
+def test_seed_move_on_the_emulated_board_matches_the_prediction():
+    from hil.scenarios import run_scenario
+
+    r = run_scenario(SEED, "seed-move", seconds=2.6)
+    f = r.figures
+    assert r.passed, r.checks
+    assert f["max_count_diff"] <= 1 and f["max_duty_diff"] == 0
+    assert f["state_mismatches"] == 0 and f["max_setpoint_diff_q8"] == 0
+    # the move really ran: RUN from the second tick, the shoulder 90° away at the end
+    assert r.move_start_tick == 1
+    assert "RUN" in r.emulated.tick_state and r.emulated.status["state"] == "HOLD"
+    assert abs(r.emulated.tick_counts[-1][0] - 1024) <= 2  # 90° of 4096 counts per turn
+    assert r.emulated.status["q_meas"] == r.emulated.tick_counts[-1].tolist()
+
+
+@needs_simavr
+def test_hil_simavr_command_writes_a_report(tmp_path, capsys):
+    from host.cli import main
+
+    rc = main(["hil", str(SEED_ARM), "--target", "simavr", "--scenario",
+               "boot-hold", "--report", str(tmp_path), "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    import json
+
+    data = json.loads(out)
+    assert data["failed"] == [] and data["scenarios"][0]["verdict"] == "PASS"
+    assert data["scenarios"][0]["figures"]["max_count_diff"] <= 1
+    md = (tmp_path / "report.md").read_text()
+    assert "boot-hold" in md and "PASS" in md and "(PD7) -> pin 12 (PB4)" in md
+    assert (tmp_path / "boot-hold.png").stat().st_size > 10_000
+
+
+def test_hil_report_options_need_the_simavr_target():
+    from host.cli import main
+
+    assert main(["hil", str(SEED_ARM), "--report", "/tmp/x"]) == 2
