@@ -284,6 +284,7 @@ class BoardDouble(threading.Thread):
 # ----------------------------------------------------------------------------- tests
 
 from codegen.pieces_fixed import quantize_trajectory  # noqa: E402
+from host.errors import ArmloopError  # noqa: E402
 from host.link.messages import RTO_MIN_S, HandshakeError, MsgType  # noqa: E402
 from host.link.streamer import (  # noqa: E402
     BoardFaultError,
@@ -298,6 +299,7 @@ from host.link.streamer import (  # noqa: E402
 )
 from host.trajectory.planner import plan_move  # noqa: E402
 from host.trajectory.waypoints import plan_waypoints_for_model  # noqa: E402
+from tests.conftest import SEED_ARM as SEED  # noqa: E402
 
 
 def seed_pieces(model):
@@ -534,3 +536,75 @@ def test_leftover_link_loss_is_cleared(seed_model):
         finally:
             link.close()
     assert board.executed
+
+
+# -- ports and move files ------------------------------------------------------------
+
+
+def test_ports_by_usb_id():
+    from types import SimpleNamespace as P
+
+    from host.link.ports import board_port, classify_usb, find_boards
+
+    assert classify_usb(0x2341, 0x0043) == "Arduino"  # Uno R3
+    assert classify_usb(0x1A86, 0x7523) == "CH340"
+    assert classify_usb(0x0403, 0x6001) == "FTDI FT232R"
+    assert classify_usb(0x046D, 0xC52B) is None and classify_usb(None, None) is None
+    ports = [P(device="/dev/ttyUSB0", vid=0x1A86, pid=0x7523, description="USB2.0-Serial"),
+             P(device="/dev/ttyS0", vid=None, pid=None, description="n/a"),
+             P(device="/dev/ttyACM0", vid=0x2341, pid=0x0043, description="Arduino Uno")]
+    assert [b.device for b in find_boards(ports)] == ["/dev/ttyACM0", "/dev/ttyUSB0"]
+    with board_port(None, ports[:2]) as port:
+        assert port == "/dev/ttyUSB0"
+    with pytest.raises(ArmloopError, match="several boards.*--port"):
+        with board_port(None, ports):
+            pass
+    with board_port("/dev/ttyX9", ports) as port:
+        assert port == "/dev/ttyX9"
+
+
+def test_waypoint_files(seed_model, tmp_path):
+    from host.commands.stream import load_waypoints
+
+    f = tmp_path / "w.csv"
+    f.write_text("shoulder,elbow\n0,0\n90,0\n45,-30\n")
+    poses, dwell, profile = load_waypoints(f, seed_model, deg=True)
+    assert np.allclose(np.degrees(poses), [[0, 0], [90, 0], [45, -30]])
+    f.write_text("elbow,shoulder\n0,0\n90,0\n")
+    with pytest.raises(ArmloopError, match="must name the joints"):
+        load_waypoints(f, seed_model)
+    t = tmp_path / "w.toml"
+    t.write_text('poses = [[0, 0], [1, 0.5]]\ndwell = 0.2\nprofile = "quintic"\n')
+    poses, dwell, profile = load_waypoints(t, seed_model)
+    assert poses.tolist() == [[0, 0], [1, 0.5]] and dwell == 0.2 and profile == "quintic"
+    t.write_text("poses = [[0, 0, 0], [1, 0, 0]]\n")
+    with pytest.raises(ArmloopError, match="pose 0: expected 2 joint values, got 3"):
+        load_waypoints(t, seed_model)
+
+
+def test_planned_csv_refit_reproduces_the_plan(seed_model, tmp_path):
+    from host.cli import main
+    from host.commands.stream import REFIT_TOLERANCE_RAD, refit_planned
+
+    for profile in ("trapezoid", "scurve", "quintic"):
+        f = tmp_path / f"{profile}.csv"
+        assert main(["plan", str(SEED), "--from", "0,0", "--to", "90,-30", "--deg",
+                     "--profile", profile, "--csv", str(f)]) == 0
+        pp = refit_planned(f, seed_model)
+        mv = plan_move(seed_model, np.zeros(2), np.radians([90.0, -30.0]), profile=profile)
+        t = np.linspace(0, mv.duration, 2001)
+        assert pp.duration == pytest.approx(mv.duration, abs=1e-8)  # t has 9 digits
+        # Between samples the refit may differ only where a break fell between two
+        # samples (a 5 ms Hermite bridge): far below one count (1.5e-3 rad).
+        assert np.max(np.abs(pp.sample(t).q - mv.trajectory.sample(t).q)) < 1e-5
+        assert len(pp.pieces) <= 2 * len(mv.trajectory.pieces)
+    assert REFIT_TOLERANCE_RAD < 2 * np.pi / 4096 / 1000
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,shoulder.q\n0,0\n0.1,0.1\n")
+    with pytest.raises(ArmloopError, match="missing column"):
+        refit_planned(bad, seed_model)
+    moving = tmp_path / "moving.csv"
+    text = (tmp_path / "trapezoid.csv").read_text().splitlines()
+    moving.write_text("\n".join(text[:50]) + "\n")  # cut off while accelerating
+    with pytest.raises(ArmloopError, match="start and end at rest"):
+        refit_planned(moving, seed_model)

@@ -331,8 +331,9 @@ class BoardLink:
 
     ``model`` (with ``model_name``, e.g. the TOML file) is checked against the BANNER;
     without a model no check is made (``armloop monitor``). ``clock`` is in seconds.
-    ``link_timeout`` and ``heartbeat_period`` are the protocol's 500 ms and 100 ms; a
-    host may send heartbeats more often (tests over very lossy links do).
+    ``link_timeout``, ``heartbeat_period`` and ``retry_limit`` are the protocol's 500 ms,
+    100 ms and 8 timeouts of one frame; tests over very lossy links send heartbeats more
+    often and allow more retries.
     """
 
     def __init__(self, port: SerialLike, model: ArmModel | None = None,
@@ -341,6 +342,7 @@ class BoardLink:
                  telemetry: TelemetryLog | None = None,
                  link_timeout: float = LINK_TIMEOUT_S,
                  heartbeat_period: float = HEARTBEAT_PERIOD_S,
+                 retry_limit: int = RETRY_LIMIT,
                  rto: RtoEstimator | None = None,
                  rng: random.Random | None = None) -> None:
         self.port = port
@@ -351,6 +353,7 @@ class BoardLink:
         self.telemetry = telemetry
         self.link_timeout = link_timeout
         self.heartbeat_period = heartbeat_period
+        self.retry_limit = retry_limit
         self.rto = rto or RtoEstimator()
         self.rng = rng or random.Random()
         self.decoder = FrameDecoder()
@@ -467,13 +470,15 @@ class BoardLink:
 
     def _service(self) -> None:
         now = self.clock()
+        # Heartbeats also during the handshake: a board that took a HELLO whose BANNER
+        # was lost has opened a session, and its link watchdog counts from there.
+        if self.session and now - self._last_tx >= self.heartbeat_period:
+            self.send_unsequenced(HostHeartbeat(int(now * 1000) & 0xFFFFFFFF))
+            self.stats.heartbeats_sent += 1
         if self.banner is None:
             return
         self._check_timeouts(now)
         self._transmit_pending(now)
-        if now - self._last_tx >= self.heartbeat_period:
-            self.send_unsequenced(HostHeartbeat(int(now * 1000) & 0xFFFFFFFF))
-            self.stats.heartbeats_sent += 1
         if now - self._last_rx >= self.link_timeout:
             raise LinkLostError(
                 f"no frame from the board on {self.port_name} for "
@@ -691,10 +696,10 @@ class BoardLink:
             return
         oldest.timeouts += 1
         self.stats.timeouts += 1
-        if oldest.timeouts > RETRY_LIMIT:
+        if oldest.timeouts > self.retry_limit:
             raise LinkLostError(
                 f"{oldest.label} (seq {oldest.n % SEQ_MOD}) was not acknowledged after "
-                f"{RETRY_LIMIT} retransmissions on {self.port_name} (last board state "
+                f"{self.retry_limit} retransmissions on {self.port_name} (last board state "
                 f"{self.state_name()}): the link is lost")
         self.rto.backoff()
         for e in self._window:
