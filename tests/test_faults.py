@@ -138,7 +138,7 @@ def _run_q8(record, n):
 
 
 def _stream(model, pieces, record, faults: Faults | None, seed=11):
-    from host.link.streamer import BoardLink, RtoEstimator, stream_move
+    from host.link.streamer import BoardLink, stream_move
 
     with native_board.NativeBoard(model, fast=True, record=record) as board:
         if faults is None:
@@ -149,16 +149,10 @@ def _stream(model, pieces, record, faults: Faults | None, seed=11):
             finally:
                 link.close()
         with FaultProxy(board.port, to_board=faults, to_host=faults, seed=seed) as proxy:
-            # Most frames are hit at these rates: a 66-byte frame survives 2 % per-byte
-            # faults with p = 0.98**66 = 0.26 and its 13-byte ACK with 0.77, so a round
-            # trip succeeds with p ~ 0.2 and the protocol's 8 retries would declare the
-            # link lost ~13 % of the time per frame. So: more retries, a longer handshake
-            # window, and heartbeats twice as often as the protocol's minimum so the
-            # board's 500 ms watchdog never fires on a run of lost heartbeats. The backoff
-            # stops at 250 ms instead of 1 s only to keep the test short.
-            link = BoardLink.open(proxy.port, model, "seed_arm.toml", handshake_timeout=20.0,
-                                  heartbeat_period=0.05, retry_limit=60,
-                                  rto=RtoEstimator(ceiling=0.25))
+            # Most frames are hit at these rates (a round trip survives with p ~ 0.2):
+            # the protocol's defaults (60 retries, 250 ms RTO ceiling, 50 ms host
+            # heartbeats) are sized for it; only the handshake gets a longer window.
+            link = BoardLink.open(proxy.port, model, "seed_arm.toml", handshake_timeout=20.0)
             try:
                 link.prepare(timeout=5.0)
                 result = stream_move(link, pieces, timeout=120.0)

@@ -259,7 +259,7 @@ def test_link_budget():
     # a 12-byte HEARTBEAT every 100 ms
     assert seed["pieces"] == 3 and seed["piece_bytes"] == 66 + 50 + 66
     assert seed["duration_s"] == pytest.approx(2.0708, abs=1e-4)
-    assert seed["host_to_board_bytes_per_s"] == pytest.approx(182 / 2.0708 + 120, rel=1e-4)
+    assert seed["host_to_board_bytes_per_s"] == pytest.approx(182 / 2.0708 + 12 / 0.05, rel=1e-4)
     # board to host: a 13-byte ACK per frame, JOINTS (2 joints: 6 + 2*10 payload + 8)
     # every 20 ms, STATUS (30 + 8) every 100 ms
     assert seed["board_to_host_bytes_per_s"] == pytest.approx(

@@ -341,10 +341,15 @@ def test_rto_known_values():
     assert (r.srtt, r.rttvar) == (pytest.approx(0.045), pytest.approx(0.025))
     assert r.rto == pytest.approx(0.145)
     r.backoff()
+    assert r.rto == pytest.approx(0.25)  # 0.29 capped at 250 ms, half the link timeout
     r.backoff()
-    assert r.rto == pytest.approx(0.58)
-    r.backoff()
-    assert r.rto == pytest.approx(1.0)  # capped
+    assert r.rto == pytest.approx(0.25)
+    wide = RtoEstimator(ceiling=1.0)
+    wide.sample(0.040)
+    wide.sample(0.080)
+    wide.backoff()
+    wide.backoff()
+    assert wide.rto == pytest.approx(0.58)
     r.sample(0.045)
     assert r.backoffs == 0
 
