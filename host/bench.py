@@ -115,3 +115,11 @@ def bench_link(quick: bool) -> dict[str, Any]:
         if key != "cases" and not isinstance(value, (list, dict)):
             out[key] = value
     return out
+
+
+@section("link_host", "serial link: host cost per piece and round trip to the native board")
+def bench_link_host(quick: bool) -> dict[str, Any]:
+    """Quantize/frame/session cost per piece (µs) and the pty round trip (ms)."""
+    from host.link.bench_link import link_bench
+
+    return link_bench(quick)
