@@ -10,15 +10,6 @@
 
 #include <stdint.h>
 
-#if defined(__AVR__)
-/* An empty asm that pins two 16-bit halves in registers: without it avr-gcc folds
- * the halves back into 32-bit operands and calls __mulsi3 instead of its fast
- * 16x16 -> 32 helpers. No code is emitted. */
-#define FX_PIN_HALVES(hi, lo) __asm__("" : "+r"(hi), "+r"(lo))
-#else
-#define FX_PIN_HALVES(hi, lo) ((void)0)
-#endif
-
 static inline int16_t fx_add_wrap16(int16_t a, int16_t b)
 {
     return (int16_t)(uint16_t)((uint16_t)a + (uint16_t)b);
@@ -71,14 +62,65 @@ static inline int32_t fx_mul16x16(int16_t a, int16_t b)
     return (int32_t)a * (int32_t)b;
 }
 
-/* floor(a * u / 2^16) for int32 a and uint16 u, exactly, from two 16x16 -> 32
- * products: a = hi * 2^16 + lo with hi signed, lo unsigned. Never overflows. */
-static inline int32_t fx_mulhi_s32_u16(int32_t a, uint16_t u)
+/* floor(a * u / 2^16) for int32 a and uint16 u, exactly; never overflows.
+ *
+ * AVR: eight hardware MULs of the bytes of the unsigned view of a, summed at their
+ * byte offsets, then a correction for a < 0 (a = a_u - 2^32, so the result loses
+ * u << 16). Byte 0 of the product has one term and never carries, so it is not
+ * kept. About 50 cycles, against two calls of the 16x16 -> 32 helpers. Elsewhere:
+ * the same value from two 16x16 -> 32 products. */
+static inline __attribute__((always_inline)) int32_t fx_mulhi_s32_u16(int32_t a, uint16_t u)
 {
+#if defined(__AVR__)
+    int32_t r;
+    uint8_t t, z;
+    __asm__(
+        "clr %[z]\n\t"
+        "mul %A[a], %A[u]\n\t"
+        "mov %[t], r1\n\t"
+        "mul %C[a], %A[u]\n\t"
+        "movw %A[r], r0\n\t"
+        "mul %D[a], %B[u]\n\t"
+        "movw %C[r], r0\n\t"
+        "mul %B[a], %A[u]\n\t"
+        "add %[t], r0\n\t"
+        "adc %A[r], r1\n\t"
+        "adc %B[r], %[z]\n\t"
+        "adc %C[r], %[z]\n\t"
+        "adc %D[r], %[z]\n\t"
+        "mul %A[a], %B[u]\n\t"
+        "add %[t], r0\n\t"
+        "adc %A[r], r1\n\t"
+        "adc %B[r], %[z]\n\t"
+        "adc %C[r], %[z]\n\t"
+        "adc %D[r], %[z]\n\t"
+        "mul %B[a], %B[u]\n\t"
+        "add %A[r], r0\n\t"
+        "adc %B[r], r1\n\t"
+        "adc %C[r], %[z]\n\t"
+        "adc %D[r], %[z]\n\t"
+        "mul %C[a], %B[u]\n\t"
+        "add %B[r], r0\n\t"
+        "adc %C[r], r1\n\t"
+        "adc %D[r], %[z]\n\t"
+        "mul %D[a], %A[u]\n\t"
+        "add %B[r], r0\n\t"
+        "adc %C[r], r1\n\t"
+        "adc %D[r], %[z]\n\t"
+        "sbrs %D[a], 7\n\t"
+        "rjmp 1f\n\t"
+        "sub %C[r], %A[u]\n\t"
+        "sbc %D[r], %B[u]\n\t"
+        "1:\n\t"
+        "clr __zero_reg__"
+        : [r] "=&r"(r), [t] "=&r"(t), [z] "=&r"(z)
+        : [a] "r"(a), [u] "r"(u));
+    return r;
+#else
     int16_t hi = (int16_t)(a >> 16);
     uint16_t lo = (uint16_t)a;
-    FX_PIN_HALVES(hi, lo);
     return (int32_t)hi * (int32_t)u + (int32_t)(((uint32_t)lo * u) >> 16);
+#endif
 }
 
 #endif
