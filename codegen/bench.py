@@ -30,6 +30,8 @@ SIX_JOINT_ARM = ROOT / "examples" / "six_joint_arm.toml"
 JOINT_COUNTS = (1, 2, 4, 6)
 SEQUENCES = 12
 STEPS = 4
+GRAVITY_POSES = 1000
+RNG_SEED = 0x2545F491
 
 
 def sub_arm(n: int) -> ArmModel:
@@ -56,7 +58,7 @@ def render_bench(model: ArmModel, seed: int = 1):
     ctx = context(f, model)
     rows = np.concatenate([vec.q_meas, vec.q_des, vec.qd_des, vec.qdd_des], axis=1)
     ctx.update(
-        seqs=SEQUENCES, steps=STEPS,
+        seqs=SEQUENCES, steps=STEPS, gravity_poses=GRAVITY_POSES, rng_seed=RNG_SEED,
         state0=[", ".join(f"{int(v)}L" for v in r) for r in vec.state0],
         ticks=[", ".join(f"{int(v)}L" for v in r) for r in rows],
         modes=[f"{int(m)}, {int(x)}" for m, x in zip(vec.mode, vec.ff, strict=True)],
@@ -115,7 +117,19 @@ def _avr_build(name: str, files: dict[str, str]) -> tuple[Path, dict[str, int]]:
     return out / "bench.elf", sizes
 
 
-def _mismatches(model: ArmModel, vec, uart: bytes) -> int:
+def gravity_poses(n: int) -> np.ndarray:
+    """The bench's on-chip gravity poses (GRAVITY_POSES, n): xorshift32 as in the C."""
+    from codegen.fixed import wrap
+    from codegen.mulstage import _xorshift32
+
+    vals, _ = _xorshift32(RNG_SEED, 2 * n * GRAVITY_POSES)
+    q = [wrap(vals[2 * i], 32) >> (vals[2 * i + 1] & 15) for i in range(n * GRAVITY_POSES)]
+    return np.array(q, dtype=np.int64).reshape(GRAVITY_POSES, n)
+
+
+def _mismatches(model: ArmModel, vec, uart: bytes) -> tuple[int, int]:
+    """(control-step calls, gravity poses) whose chip outputs differ from the reference."""
+    from codegen.intref import gravity_batch
     from hil.native_control import reference_control
 
     f = quantize(model)
@@ -135,9 +149,13 @@ def _mismatches(model: ArmModel, vec, uart: bytes) -> int:
         state = struct.unpack_from(f"<{3 * n}i", uart, pos)
         pos += 12 * n
         bad += list(state) != list(ref.state[q])
+    size = 4 * n * GRAVITY_POSES
+    got = np.frombuffer(uart[pos:pos + size], "<i4").reshape(GRAVITY_POSES, n)
+    pos += size
     if uart[pos:pos + 1] != b"E":
         raise RuntimeError(f"control bench output malformed at byte {pos} of {len(uart)}")
-    return bad
+    g_bad = int((got != gravity_batch(f, gravity_poses(n))).any(1).sum())
+    return bad, g_bad
 
 
 def measure_control_step(n: int) -> dict[str, Any]:
@@ -153,11 +171,15 @@ def measure_control_step(n: int) -> dict[str, Any]:
     fixed, flt, grav = run.spans[1], run.spans[2], run.spans[3]
     overhead = run.spans[0].max if 0 in run.spans else 0
     tick = F_CPU // round(model.control.rate_hz)
+    bad, g_bad = _mismatches(model, vec, run.uart)
     return {
         "vectors": fixed.count,
-        "mismatches_vs_integer_reference": _mismatches(model, vec, run.uart),
+        "mismatches_vs_integer_reference": bad,
+        "gravity_poses": GRAVITY_POSES,
+        "gravity_mismatches_vs_integer_reference": g_bad,
         "fixed_step_cycles_max": fixed.max - overhead,
         "fixed_step_cycles_mean": round(fixed.mean - overhead, 1),
+        "fixed_step_cycles_per_joint": round((fixed.max - overhead) / n, 1),
         "float_step_cycles_max": flt.max - overhead,
         "float_step_cycles_mean": round(flt.mean - overhead, 1),
         "gravity_cycles_max": grav.max - overhead,
@@ -168,14 +190,37 @@ def measure_control_step(n: int) -> dict[str, Any]:
     }
 
 
+def measure_multiplies() -> dict[str, Any]:
+    """The multiply routines the six-joint arm's step uses, checked and timed on simavr."""
+    from codegen.mulstage import simavr_check
+
+    f = quantize(sub_arm(6))
+    r = simavr_check([g.shape for g in f.gains_in_c()], randoms=1000)
+    return {"vectors": r["vectors"], "mismatches_vs_reference": r["mismatches"],
+            **{f"{k}_cycles_max": v for k, v in r["cycles_max"].items()}}
+
+
+def measure_whole_tick(n: int) -> dict[str, Any]:
+    """The runtime's whole control tick (ISR) for ``n`` joints at 1 kHz, degree-5 pieces."""
+    from codegen.firmware_build import measure_isr
+
+    r = measure_isr(n)
+    return {"isr_worst_cycles": r["worst_cycles"],
+            "isr_cycles_per_joint": round(r["worst_cycles"] / n, 1),
+            "isr_share_of_1khz_tick": r["cpu_share"], "isr_overruns": r["overruns"]}
+
+
 @section("avr", "generated control step on the emulated ATmega328P (simavr), fixed vs float")
 def bench_avr(quick: bool) -> dict[str, Any]:
     out: dict[str, Any] = {"target": "simavr atmega328p @ 16 MHz",
                            "arm": str(SIX_JOINT_ARM.relative_to(ROOT))}
     for n in JOINT_COUNTS:
         out[f"joints_{n}"] = measure_control_step(n)
-    out["isr"] = ("the whole-tick ISR figure comes from the firmware runtime's bench; this "
-                  "section measures the generated control step the ISR calls")
+        out[f"joints_{n}"].update(measure_whole_tick(n))
+    out["multiplies"] = measure_multiplies()
+    out["isr"] = ("isr_*: the runtime's whole tick (sensors, pieces, control step, safety, "
+                  "outputs, entry and exit) on n seed-like joints at 1 kHz, degree-5 pieces; "
+                  f"target {1000} cycles per joint and 40 % of a 1 kHz tick")
     return out
 
 

@@ -19,10 +19,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from codegen.fixed import mulhi_s32_u16, mulhi_s32_u16_np, wrap, wrap_np
+from codegen.fixed import wrap, wrap_np
 from codegen.pieces_fixed import DEFAULT_BUDGET_COUNTS
 from codegen.quantize import (
     DERIV_FRAC_BITS,
+    INT32_MAX,
     INTEGRAL_EXTRA_BITS,
     POSITION_FRAC_BITS,
     Formats,
@@ -42,11 +43,7 @@ def _clamp(x: int, lim: int) -> int:
 
 def gain_np(g: Gain, x: np.ndarray) -> np.ndarray:
     """Vectorised :meth:`Gain.apply`."""
-    if g.k == 0:
-        return np.zeros_like(x)
-    if g.p >= 0:
-        return mulhi_s32_u16_np(x << g.p, np.int64(g.k))
-    return mulhi_s32_u16_np(x, np.int64(g.k)) >> -g.p
+    return g.apply_np(x)
 
 
 def _angle(jf: JointFormat, q_q8: int) -> int:
@@ -107,7 +104,7 @@ def torque_to_duty(f: Formats, joint: int, torque: int) -> int:
     """``armloop_torque_to_duty``."""
     if not 0 <= joint < f.n:
         return 0
-    return _clamp(f.joints[joint].duty.apply(int(torque)), f.pwm_top)
+    return _clamp(f.joints[joint].duty.with_x_max(INT32_MAX).apply(int(torque)), f.pwm_top)
 
 
 def control_step(f: Formats, s: ControlState, q_meas, q_des, qd_des, qdd_des,
@@ -131,12 +128,13 @@ def control_step(f: Formats, s: ControlState, q_meas, q_des, qd_des, qdd_des,
         dy = _clamp(wrap(y - s.prev[i], 32), jf.dy_max)
         s.prev[i] = y
         if jf.alpha:
-            x = -(dy * 256) - s.deriv[i]
-            s.deriv[i] += mulhi_s32_u16(x, jf.alpha)
+            x = wrap(-(dy * 256) - s.deriv[i], 32)
+            s.deriv[i] = wrap(s.deriv[i] + jf.alpha_stage.apply(x), 32)
+            dt = jf.kd.apply(s.deriv[i])
         else:
             s.deriv[i] = -(dy * 256)
+            dt = jf.kd_dy.apply(-dy) if jf.kd_dy else jf.kd.apply(s.deriv[i])
         pt = jf.kp.apply(e)
-        dt = jf.kd.apply(s.deriv[i])
         u = pt + (s.integral[i] >> 8) + dt + ff
         lim = jf.torque_limit
         if not ((u > lim and e > 0) or (u < -lim and e < 0)):
@@ -211,12 +209,13 @@ def control_step_batch(f: Formats, s: BatchState, q_meas, q_des, qd_des, qdd_des
         e = _clamp_np(e, jf.e_max)
         dy = _clamp_np(wrap_np(y - s.prev[:, i], 32), jf.dy_max)
         if jf.alpha:
-            x = -(dy * 256) - s.deriv[:, i]
-            deriv = s.deriv[:, i] + mulhi_s32_u16_np(x, np.int64(jf.alpha))
+            x = wrap_np(-(dy * 256) - s.deriv[:, i], 32)
+            deriv = wrap_np(s.deriv[:, i] + jf.alpha_stage.apply_np(x), 32)
+            dt = gain_np(jf.kd, deriv)
         else:
             deriv = -(dy * 256)
+            dt = gain_np(jf.kd_dy, -dy) if jf.kd_dy else gain_np(jf.kd, deriv)
         pt = gain_np(jf.kp, e)
-        dt = gain_np(jf.kd, deriv)
         u = pt + (s.integral[:, i] >> 8) + dt + ff
         lim = jf.torque_limit
         pushing = ((u > lim) & (e > 0)) | ((u < -lim) & (e < 0))

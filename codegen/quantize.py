@@ -1,15 +1,17 @@
 """Fixed-point formats of the control step, derived from the model's ranges.
 
 Every signal of the generated control step is an integer with a stated scale; every
-constant multiplier is a :class:`Gain` stage, ``y = floor(x·k·2^p / 2^16)`` computed as
-``fx_mulhi_s32_u16(x << p, k)`` (p >= 0) or ``fx_mulhi_s32_u16(x, k) >> -p`` (p < 0),
-with k normalised into [2^15, 2^16): two 16x16 -> 32 products, no division, no 64-bit
-arithmetic. The scales (``docs/codegen.md``):
+constant multiplier is a :class:`Gain` stage, ``y = floor(x·k / 2^shift)`` with the
+shift a whole number of bytes and k of 2 or 3 bytes normalised to at least 2^15
+(relative error at most 2^-16): on the AVR an inline-asm routine of hardware MULs over
+only the bytes the input's range needs (``codegen/mulstage.py``), no shift loops, no
+division, no 64-bit arithmetic. The scales (``docs/codegen.md``):
 
 * position: measured q in encoder counts (int32), desired q in counts Q8 (int32);
   error e = q_des - (q_meas << 8), counts Q8, clamped to ±``e_max``;
 * desired velocity counts/tick Q``fv`` (int32, ``D1 >> (40 - fv)``), desired
-  acceleration counts/tick² Q``fa`` (``D2 >> (40 - fa)``);
+  acceleration counts/tick² Q``fa`` (``D2 >> (40 - fa)``), fv and fa multiples of 8
+  chosen so the clamped inputs fit 24 bits where they can;
 * derivative state counts/tick Q8; measured change per tick clamped to ±``dy_max`` counts;
 * torque N·m Q``T`` (int32), integral state N·m Q``T + 8`` (torque = state >> 8);
 * angles uint16 binary (65536 per turn), sine/cosine Q15 (codegen/trig.py);
@@ -25,7 +27,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from codegen.fixed import mulhi_s32_u16
+import numpy as np
+
+from codegen.mulstage import Shape, c_functions, x_bytes_for
 from host.errors import ArmloopError
 from host.model import ArmModel
 
@@ -38,12 +42,16 @@ INTEGRAL_EXTRA_BITS = 8
 POSITION_FRAC_BITS = 8  # q_des and the error: counts Q8
 DERIV_FRAC_BITS = 8  # derivative state: counts/tick Q8
 FD_FRAC_BITS = 40  # forward differences of the pieces (codegen/pieces_fixed.py)
+MAX_SHIFT = 40  # largest byte shift of a gain stage
+INT24_MAX = (1 << 23) - 1
+#: A stage may use a shorter constant if that costs at most this much (output LSB) at x_max.
+CHEAP_STAGE_ERROR_LSB = 0.25
 TIMER1_PRESCALERS = ((1, 0b001), (8, 0b010), (64, 0b011), (256, 0b100), (1024, 0b101))
 #: Cycles of the generated control step on the ATmega328P: a bound on the worst case
-#: measured on simavr by codegen/bench.py (1,693 / 3,406 / 6,531 / 9,639 cycles for
-#: 1 / 2 / 4 / 6 joints); used to refuse rates the chip cannot run. tests/test_render.py
-#: checks that the measured figures stay within it.
-STEP_CYCLES_PER_JOINT = 1650
+#: measured on simavr by codegen/bench.py (docs/codegen.md has the figures for 1, 2, 4
+#: and 6 joints); used to refuse rates the chip cannot run. tests/test_render.py checks
+#: that the measured figures stay within it.
+STEP_CYCLES_PER_JOINT = 900
 STEP_CYCLES_BASE = 100
 #: Share of a tick the control step may take; the rest is for the piece evaluation
 #: (6 joints, degree 5: 13 %), the link, the HAL and the ISR entry.
@@ -56,23 +64,50 @@ class UnrepresentableModel(ArmloopError):
 
 @dataclass(frozen=True)
 class Gain:
-    """A constant multiplier ``y = floor(x·k·2^p / 2^16)``; ``ratio`` is the real y/x wanted."""
+    """A constant multiplier ``y = floor(x·k / 2^shift)``, shift a multiple of 8.
 
-    k: int  # uint16
-    p: int  # shift: input left by p (p >= 0) or output right by -p
+    ``ratio`` is the real y/x wanted; |x| never exceeds ``x_max``, so the stage reads
+    only the low ``x_bytes`` bytes of x (a :class:`codegen.mulstage.Shape`).
+    """
+
+    k: int  # unsigned, k_bytes bytes
+    shift: int  # 0, 8, ..., 40
     ratio: float
-    x_max: int  # |x| never exceeds this (checked so x << p fits int32)
+    x_max: int
 
     @property
     def value(self) -> float:
         """The ratio actually implemented."""
-        return self.k * 2.0 ** (self.p - 16)
+        return self.k / 2.0**self.shift
+
+    @property
+    def p(self) -> int:
+        """The exponent of ``value = k·2^(p - 16)`` (how the report prints a stage)."""
+        return 16 - self.shift
+
+    @property
+    def k_bytes(self) -> int:
+        return 1 if self.k < 1 << 8 else 2 if self.k < 1 << 16 else 3
+
+    @property
+    def shape(self) -> Shape:
+        nx = x_bytes_for(self.x_max)
+        sb = self.shift // 8
+        # a result below one LSB over the whole input: read more input bytes (same value)
+        return Shape(max(nx, sb - self.k_bytes + 1), self.k_bytes, sb)
 
     def apply(self, x: int) -> int:
-        """Integer reference of the C expression (x must lie within ±x_max)."""
-        if self.p >= 0:
-            return mulhi_s32_u16(x << self.p, self.k)
-        return mulhi_s32_u16(x, self.k) >> -self.p
+        """Integer reference of the C expression."""
+        return self.shape.apply(x, self.k) if self.k else 0
+
+    def apply_np(self, x: np.ndarray) -> np.ndarray:
+        if self.k == 0:
+            return np.zeros_like(np.asarray(x, dtype=np.int64))
+        return self.shape.apply_np(x, self.k)
+
+    def with_x_max(self, x_max: int) -> Gain:
+        """The same constant for a wider input range (same value wherever both apply)."""
+        return Gain(self.k, self.shift, self.ratio, x_max)
 
     @property
     def y_max(self) -> float:
@@ -82,31 +117,42 @@ class Gain:
         """The C expression of this stage applied to ``x`` (an int32 expression)."""
         if self.k == 0:
             return "((int32_t)0)"
-        if self.p > 0:
-            return f"fx_mulhi_s32_u16(fx_shl_wrap32({x}, {self.p}), {self.k}u)"
-        if self.p == 0:
-            return f"fx_mulhi_s32_u16({x}, {self.k}u)"
-        return f"(fx_mulhi_s32_u16({x}, {self.k}u) >> {-self.p})"
+        return self.shape.call(x, self.k)
 
 
 def make_gain(name: str, ratio: float, x_max: int) -> Gain:
-    """The stage closest to ``ratio`` (>= 0) for inputs within ±x_max; refuses if none fits."""
+    """The stage closest to ``ratio`` (>= 0) for inputs within ±x_max; refuses if none fits.
+
+    k = round(ratio·2^shift) with the smallest byte shift that makes k >= 2^15, so the
+    relative error of the constant is at most 2^-16; a constant of fewer bytes (fewer
+    multiplies) is taken instead when its error over the whole input range stays within
+    :data:`CHEAP_STAGE_ERROR_LSB` of the output.
+    """
     if not (math.isfinite(ratio) and ratio >= 0):
         raise UnrepresentableModel(f"{name}: scale factor {ratio} is not a finite value >= 0")
     if ratio == 0:
         return Gain(0, 0, 0.0, x_max)
-    p = math.floor(math.log2(ratio)) + 1  # ratio·2^16/2^p in [2^15, 2^16)
-    k = round(ratio * 2.0 ** (16 - p))
-    if k >= 1 << 16:  # rounding reached 2^16
-        p += 1
-        k = round(ratio * 2.0 ** (16 - p))
-    if p > 0 and x_max * 2 ** p > INT32_MAX:
-        raise UnrepresentableModel(
-            f"{name}: factor {ratio:.6g} on inputs up to ±{x_max} would overflow int32 "
-            f"(needs a left shift by {p}); reduce the gain or the range")
-    if p < -31:
+    shift = next((sh for sh in range(0, MAX_SHIFT + 1, 8) if ratio * 2.0**sh >= 1 << 15),
+                 MAX_SHIFT)
+    k = round(ratio * 2.0**shift)
+    if k < 1 << 15 and (k == 0 or abs(k / 2.0**shift - ratio) * x_max > CHEAP_STAGE_ERROR_LSB):
         raise UnrepresentableModel(f"{name}: factor {ratio:.3g} is too small to represent")
-    return Gain(k, p, ratio, x_max)
+    if k >= 1 << 24:
+        raise UnrepresentableModel(
+            f"{name}: factor {ratio:.6g} is too large for a 24-bit constant; reduce the gain")
+    if x_max >= 1 << 31 or (k / 2.0**shift) * x_max + 1 > INT32_MAX:
+        raise UnrepresentableModel(
+            f"{name}: factor {ratio:.6g} on inputs up to ±{x_max} would overflow int32; "
+            "reduce the gain or the range")
+    best = Gain(k, shift, ratio, x_max)
+    for sh in range(shift - 8, -1, -8):
+        kc = round(ratio * 2.0**sh)
+        cand = Gain(kc, sh, ratio, x_max)
+        if kc == 0 or abs(cand.value - ratio) * x_max > CHEAP_STAGE_ERROR_LSB:
+            break
+        if cand.k_bytes < best.k_bytes:
+            best = cand
+    return best
 
 
 @dataclass(frozen=True)
@@ -125,6 +171,7 @@ class JointFormat:
     kp: Gain  # error (counts Q8) -> torque
     ki: Gain  # error (counts Q8) -> integral state (torque Q T+8)
     kd: Gain  # derivative (counts/tick Q8) -> torque
+    kd_dy: Gain | None  # filter off: the same stage read from -dy (counts), one byte
     inertia: Gain  # desired acceleration -> torque
     velocity: Gain  # desired velocity -> torque: (viscous + kd)·q̇_des
     gravity: Gain  # cos Q15 of this link's absolute angle -> torque (G of this link)
@@ -134,6 +181,12 @@ class JointFormat:
     duty_limit: int  # PWM_TOP
     g_coefficient: float  # N·m: G_m, gravity torque of this link's lever at cos = 1
     duty_per_nm: float  # duty fraction per N·m
+
+    @property
+    def alpha_stage(self) -> Gain:
+        """The low-pass step ``floor(x·alpha / 2^16)`` on x = d_raw - d (|x| <= 2·d_max)."""
+        return Gain(self.alpha, 16, self.alpha / 65536.0,
+                    2 * (self.dy_max << DERIV_FRAC_BITS))
 
 
 @dataclass(frozen=True)
@@ -159,6 +212,20 @@ class Formats:
     @property
     def torque_lsb(self) -> float:
         return 2.0 ** -self.torque_bits
+
+    def gains_in_c(self) -> list[Gain]:
+        """Every stage the generated C applies (the int32-input duty of torque_to_duty too)."""
+        out = []
+        for j in self.joints:
+            out += [j.kp, j.ki, j.kd_dy or j.kd, j.inertia, j.velocity, j.gravity, j.duty,
+                    j.duty.with_x_max(INT32_MAX)]
+            if j.alpha:
+                out.append(j.alpha_stage)
+        return [g for g in out if g.k]
+
+    def c_helpers(self) -> str:
+        """C definitions of the multiply routines of :meth:`gains_in_c` (codegen/mulstage.py)."""
+        return c_functions(g.shape for g in self.gains_in_c())
 
     def torque_to_int(self, tau: float) -> int:
         return round(tau * 2.0 ** self.torque_bits)
@@ -196,13 +263,20 @@ def timer1_setting(rate_hz: float) -> tuple[int, int, int]:
     raise UnrepresentableModel(f"control.rate_hz = {rate_hz:g} is too low for Timer1")
 
 
-def _pow2_fit(value: float, candidates: range) -> int:
-    """The largest b in candidates with value·2^b·MARGIN <= INT32_MAX (-1 if none)."""
+def _pow2_fit(value: float, candidates: range, limit: int = INT32_MAX) -> int:
+    """The largest b in candidates with value·2^b·MARGIN <= limit (-1 if none)."""
     best = -1
     for b in candidates:
-        if value * 2.0 ** b * MARGIN <= INT32_MAX:
+        if value * 2.0 ** b * MARGIN <= limit:
             best = b
     return best
+
+
+def _input_bits(value: float, candidates: range) -> int:
+    """Fractional bits of a desired-motion input: the largest whose range fits 24 bits
+    (a 3-byte multiply), else the largest that fits int32 (-1 if none)."""
+    b = _pow2_fit(value, candidates, INT24_MAX - 1)
+    return b if b >= 0 else _pow2_fit(value * MARGIN, candidates)
 
 
 def quantize(model: ArmModel) -> Formats:
@@ -223,8 +297,8 @@ def quantize(model: ArmModel) -> Formats:
     # desired velocity / acceleration formats: shared by all joints, multiples of 8
     v_counts = max(j.limits.v_max * c * dt for j, c in zip(model.joints, cpr, strict=True))
     a_counts = max(j.limits.a_max * c * dt * dt for j, c in zip(model.joints, cpr, strict=True))
-    fv = _pow2_fit(v_counts * MARGIN, range(0, 33, 8))
-    fa = _pow2_fit(a_counts * MARGIN, range(0, 41, 8))
+    fv = _input_bits(v_counts, range(0, 33, 8))
+    fa = _input_bits(a_counts, range(0, 41, 8))
     if fv < 0:
         raise UnrepresentableModel(
             f"joint v_max: {v_counts:.4g} counts per tick does not fit an int32 velocity")
@@ -276,6 +350,12 @@ def quantize(model: ArmModel) -> Formats:
         else:
             duty_per_nm = 1.0 / j.drive.torque_limit
         tl = round(j.drive.torque_limit * ts)
+        kd = make_gain(f"joint '{nm}' kd", gains.kd * rate * ts / (2**DERIV_FRAC_BITS * c),
+                       d_max)
+        kd_dy = None
+        if alpha == 0 and kd.k and kd.shift >= 8 and dy_max <= 127:
+            # d = -dy·256 exactly, so floor(d·k / 2^s) = floor(-dy·k / 2^(s-8))
+            kd_dy = Gain(kd.k, kd.shift - 8, kd.ratio * 2**DERIV_FRAC_BITS, dy_max)
         joints.append(JointFormat(
             name=nm, bits=j.encoder.bits, counts_per_rad=c,
             angle_shift=j.encoder.bits - POSITION_FRAC_BITS,
@@ -283,13 +363,13 @@ def quantize(model: ArmModel) -> Formats:
             kp=make_gain(f"joint '{nm}' kp", gains.kp * ts / (2**POSITION_FRAC_BITS * c), e_max),
             ki=make_gain(f"joint '{nm}' ki", gains.ki * dt * ts * 2**INTEGRAL_EXTRA_BITS
                          / (2**POSITION_FRAC_BITS * c), e_max),
-            kd=make_gain(f"joint '{nm}' kd", gains.kd * rate * ts / (2**DERIV_FRAC_BITS * c),
-                         d_max),
+            kd=kd,
+            kd_dy=kd_dy,
             inertia=make_gain(f"joint '{nm}' drive.inertia",
                               j.drive.inertia * rate * rate * ts / (2**fa * c), qdd_max),
             velocity=make_gain(f"joint '{nm}' drive.viscous + kd",
                                (j.drive.viscous + gains.kd) * rate * ts / (2**fv * c), qd_max),
-            gravity=make_gain(f"joint '{nm}' gravity coefficient", g * ts / 32768.0, 32768),
+            gravity=make_gain(f"joint '{nm}' gravity coefficient", g * ts / 32768.0, 32767),
             duty=make_gain(f"joint '{nm}' torque to duty", duty_per_nm * PWM_TOP / ts, tl),
             torque_limit=tl,
             i_limit=round(gains.i_limit * ts * 2**INTEGRAL_EXTRA_BITS),

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from codegen.quantize import (
+    CHEAP_STAGE_ERROR_LSB,
     INT32_MAX,
     UnrepresentableModel,
     gravity_coefficients,
@@ -26,7 +27,11 @@ SIX = EXAMPLES / "six_joint_arm.toml"
 
 def test_seed_arm_formats(seed_model):
     f = quantize(seed_model)
-    assert (f.torque_bits, f.integral_bits, f.velocity_bits, f.accel_bits) == (19, 27, 24, 32)
+    assert (f.torque_bits, f.integral_bits, f.velocity_bits, f.accel_bits) == (19, 27, 16, 24)
+    # the desired-motion inputs take the finest multiple of 8 whose clamp fits 24 bits
+    for j in f.joints:
+        assert j.qd_max < 2**23 <= j.qd_max * 256
+        assert j.qdd_max < 2**23 <= j.qdd_max * 256
     assert (f.timer1_top, f.timer1_prescaler, f.timer1_cs_bits) == (9999, 8, 0b010)
     j = f.joints[0]
     assert j.torque_limit == 8 * 2**19
@@ -56,36 +61,71 @@ def test_timer1_known_rates(rate, top, pre):
     assert 16e6 / (p * (t + 1)) == rate
 
 
+def _close(g) -> bool:
+    """The stage's accuracy contract: 2^-16 relative, or 1/4 LSB over its whole input range."""
+    err = abs(g.value - g.ratio)
+    return err <= g.ratio * 2**-16 or err * g.x_max <= CHEAP_STAGE_ERROR_LSB
+
+
 def test_every_range_fits_int32_with_margin(seed_model):
     for model in (seed_model, load_model(SIX)):
         f = quantize(model)
         for j in f.joints:
             for g in (j.kp, j.ki, j.kd, j.inertia, j.velocity, j.gravity, j.duty):
-                if g.p > 0:
-                    assert g.x_max * 2**g.p <= INT32_MAX
-                assert g.k == 0 or 2**15 <= g.k < 2**16
+                assert g.shift % 8 == 0 and 0 <= g.shift <= 40  # byte moves only
+                assert g.k == 0 or (g.k < 2**24 and _close(g))
+                assert g.value * g.x_max + 1 <= INT32_MAX
+                assert g.x_max < 2 ** (8 * g.shape.nx - 1)  # the bytes read hold the range
             assert j.i_limit + j.ki.y_max <= INT32_MAX / 2
             worst = (j.kp.y_max + j.i_limit / 256 + j.kd.y_max + j.inertia.y_max
                      + j.velocity.y_max + sum(k.gravity.y_max for k in f.joints))
             assert worst <= INT32_MAX
 
 
+def test_unfiltered_derivative_stage_reads_one_byte_and_agrees(seed_model):
+    for model in (seed_model, load_model(SIX)):
+        for j in quantize(model).joints:
+            if j.alpha:
+                assert j.kd_dy is None
+                continue
+            assert j.kd_dy is not None and j.kd_dy.shape.nx == 1
+            for dy in range(-j.dy_max, j.dy_max + 1):
+                assert j.kd_dy.apply(-dy) == j.kd.apply(-dy * 256)
+
+
 @settings(derandomize=True, max_examples=300)
 @given(ratio=st.floats(1e-8, 1e4), frac=st.floats(-1.0, 1.0))
 def test_gain_stage_is_exact_floor_and_close(ratio, frac):
     g = make_gain("test", ratio, 1 << 14)
-    assert abs(g.value - ratio) <= ratio * 2**-16  # k >= 2^15: rounding <= 1/2 of 2^-15
+    assert _close(g)
     x = int(frac * g.x_max)
-    want = math.floor(x * g.k * 2**g.p / 2**16) if g.p >= 0 else (x * g.k) // 2**(16 - g.p)
-    assert g.apply(x) == want
+    assert g.apply(x) == math.floor(x * g.k / 2**g.shift)
+    assert int(g.apply_np(np.array([x]))[0]) == g.apply(x)
 
 
 def test_gain_known_cases():
     g = make_gain("t", 1.0, 1000)
-    assert (g.k, g.p) == (32768, 1) and g.apply(-3) == -3 and g.apply(999) == 999
+    assert (g.k, g.shift) == (1, 0) and g.apply(-3) == -3 and g.apply(999) == 999
     g = make_gain("t", 0.75, 1000)
-    assert (g.k, g.p) == (49152, 0) and g.apply(4) == 3 and g.apply(-1) == -1
+    assert (g.k, g.shift) == (192, 8) and g.apply(4) == 3 and g.apply(-1) == -1
+    g = make_gain("t", 0.6, 1 << 20)  # a shorter constant would be off by > 1/4 LSB
+    assert (g.k, g.shift, g.shape.nk) == (39322, 16, 2) and g.apply(-3) == -2
+    g = make_gain("t", 1 / 3, 1 << 20)  # 2^16/3 < 2^15: one more byte of constant
+    assert (g.k, g.shift, g.shape.nk) == (5592405, 24, 3) and g.apply(3) == 0
+    g = make_gain("t", 25.918139392115794, 5592406)  # the six-joint arm's kp stage
+    assert (g.k, g.shift, g.shape.nx, g.shape.nk) == (1698571, 16, 3, 3)
     assert make_gain("t", 0.0, 5).apply(4) == 0
+
+
+def test_gain_refusals():
+    with pytest.raises(UnrepresentableModel, match="too large"):
+        make_gain("big", 2.0**24, 10)
+    with pytest.raises(UnrepresentableModel, match="overflow"):
+        make_gain("wide", 1000.0, 1 << 22)
+    with pytest.raises(UnrepresentableModel, match="too small"):
+        make_gain("tiny", 2.0**-45, 1 << 30)  # rounds to k = 0 even at the largest shift
+    g = make_gain("small", 3e-10, 1 << 30)  # k < 2^15, but within 1/4 LSB over the range
+    assert g.k < 2**15 and _close(g)
 
 
 def test_gravity_coefficients_give_the_float_gravity(seed_model):

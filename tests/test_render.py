@@ -146,5 +146,7 @@ def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
         except ToolMissing as exc:
             pytest.skip(str(exc))
         assert r["vectors"] == 48 and r["mismatches_vs_integer_reference"] == 0
+        # the inlined table cosine and every gravity stage, on 1,000 poses on the chip
+        assert r["gravity_poses"] == 1000 and r["gravity_mismatches_vs_integer_reference"] == 0
         assert r["fixed_step_cycles_max"] <= STEP_CYCLES_BASE + STEP_CYCLES_PER_JOINT * n
         assert r["float_to_fixed_ratio"] > 2  # what the fixed-point design buys
