@@ -123,3 +123,22 @@ def bench_link_host(quick: bool) -> dict[str, Any]:
     from host.link.bench_link import link_bench
 
     return link_bench(quick)
+
+
+@section("firmware", "the product firmware's flash and RAM per example arm")
+def bench_firmware(quick: bool) -> dict[str, Any]:
+    """Flash and static RAM of ``armloop build`` for each example arm on its board."""
+    from pathlib import Path
+
+    from codegen.firmware_build import build_firmware
+    from host.model import load_model
+
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    out: dict[str, Any] = {}
+    for toml, board in (("seed_arm.toml", "uno"), ("six_joint_arm.toml", "mega")):
+        fw = build_firmware(load_model(examples / toml), board)
+        out[f"{toml} on {board}"] = {
+            "flash_bytes": fw.flash, "flash_budget": fw.flash_budget,
+            "ram_bytes": fw.ram, "ram_budget": fw.ram_budget, "queue_slots": fw.queue_depth,
+        }
+    return out
