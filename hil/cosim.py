@@ -43,13 +43,10 @@ from host.model import ArmModel
 from host.plant import ArmPlant, default_nonideal
 
 IO_TIMEOUT = 30.0  # s of wall time to wait for one tick's exchange
-# The rig's count minus the firmware's, for a quadrature joint, from the first exchange on.
-# The rig starts its encoders at phase 00 without simavr registering it (an IRQ raised to
-# its current value is filtered), then the firmware enables the inputs' pull-ups, which
-# simavr applies to the pins: the firmware starts at state 11. The rig's first edge up
-# (00 -> 10) is the firmware's first edge down, its second (10 -> 11) brings both into the
-# same phase: from then on rig = firmware + 2 (tests/test_cosim.py reads it back).
-QUAD_RIG_OFFSET = 2
+# The rig's count minus the firmware's, for a quadrature joint. The rig declares its encoder
+# inputs externally driven (plant_pins.c), so the firmware reads the phase the rig drives from
+# power-up on, whatever else it writes to the port: 0 (tests/test_cosim.py reads it back).
+QUAD_RIG_OFFSET = 0
 
 
 class CosimError(ArmloopError):
@@ -59,75 +56,28 @@ class CosimError(ArmloopError):
 # ----------------------------------------------------------------------------- pins
 
 
-def joint_specs(model: ArmModel, board: str = "uno") -> list[str]:
-    """The rig's ``--joint`` strings (``pwm=OC0B,dir=D7,enc=D2:D4`` or ``...,pot=CH``) from
-    the model's ``[joint.pins]`` resolved on ``board``; :class:`CosimError` if a joint is
-    not wired."""
+def joint_specs(model: ArmModel, board: str = "uno",
+                q_boot: Sequence[float] | None = None) -> list[str]:
+    """The rig's ``--joint`` strings (``pwm=OC0B,dir=D7,enc=D2:D4`` or ``...,pot=CH,raw=V``)
+    from the model's ``[joint.pins]`` resolved on ``board``, a potentiometer showing the
+    power-up pose ``q_boot`` (rad); :class:`CosimError` if a joint is not wired."""
     from codegen.firmware_build import load_board, resolve_pins
 
     out = []
-    for j, w in zip(model.joints, resolve_pins(model, load_board(board)), strict=True):
+    raw = power_up_values(model, q_boot)
+    for i, (j, w) in enumerate(zip(model.joints, resolve_pins(model, load_board(board)),
+                                   strict=True)):
         if w.pwm is None or w.dir is None or (w.analog is None and w.encoder_a is None):
             raise CosimError(f"joint '{j.name}' has no [joint.pins] wiring (pwm, dir and an "
                              "encoder or analog pin): the plant cannot be connected to it")
         spec = f"pwm={w.pwm.pwm},dir={w.dir.port}{w.dir.bit}"
         if w.analog is not None:
-            spec += f",pot={w.analog.adc}"
+            spec += f",pot={w.analog.adc},raw={raw[i]}"
         else:
             a, b = w.encoder_a, w.encoder_b
             spec += f",enc={a.port}{a.bit}:{b.port}{b.bit}"
         out.append(spec)
     return out
-
-
-def port_conflicts(model: ArmModel, board: str = "uno") -> list[int]:
-    """Joints whose direction pin shares a port with a quadrature input.
-
-    On simavr every write to a PORT register re-applies the pull-ups of that port's
-    input pins (``avr_ioport_update_irqs``), so each tick's direction write would pull an
-    encoder input the rig holds low back to 1 and the firmware would count phantom edges
-    (measured: the seed arm's shoulder, direction on D7 beside its encoder on D2/D4, reads
-    0 where the rig drives -1). A real encoder's push-pull output is not disturbed by it.
-    """
-    from codegen.firmware_build import load_board, resolve_pins
-
-    wiring = resolve_pins(model, load_board(board))
-    enc_ports = {p.port for w in wiring for p in (w.encoder_a, w.encoder_b) if p is not None}
-    return [i for i, w in enumerate(wiring) if w.dir is not None and w.dir.port in enc_ports]
-
-
-def rig_wiring(model: ArmModel, board: str = "uno") -> tuple[ArmModel, list[str]]:
-    """The model with every conflicting direction pin (:func:`port_conflicts`) moved to the
-    first free plain digital pin of a port without encoder inputs, and a note per move.
-    The firmware is then built for that wiring; nothing else of the model changes."""
-    from dataclasses import replace
-
-    from codegen.firmware_build import load_board, resolve_pins
-
-    bad = port_conflicts(model, board)
-    if not bad:
-        return model, []
-    b = load_board(board)
-    wiring = resolve_pins(model, b)
-    enc_ports = {p.port for w in wiring for p in (w.encoder_a, w.encoder_b) if p is not None}
-    used = {p.number for w in wiring for p in (w.encoder_a, w.encoder_b, w.analog, w.pwm, w.dir)
-            if p is not None}
-    free = [p for n, p in sorted(b.pins.items()) if p.port and p.port not in enc_ports
-            and p.use is None and p.pwm is None and n not in used]
-    joints = list(model.joints)
-    notes = []
-    for i in bad:
-        if not free:
-            raise CosimError(f"joint '{joints[i].name}': no free pin off the encoder ports "
-                             f"for its direction output on the {board}")
-        p = free.pop(0)
-        old = wiring[i].dir
-        joints[i] = replace(joints[i], pins=replace(joints[i].pins, dir=p.number))
-        notes.append(f"joint '{joints[i].name}': direction {old.label} -> {p.label} "
-                     "(simavr re-applies a port's pull-ups on every write to it)")
-    out = replace(model, joints=tuple(joints))
-    resolve_pins(out, b)  # still a valid wiring
-    return out, notes
 
 
 def duty_torque(formats: Formats, duty: Sequence[int]) -> np.ndarray:
@@ -162,9 +112,13 @@ def rig_values(model: ArmModel, values: Sequence[int]) -> list[int]:
             for i, v in enumerate(values)]
 
 
-def power_up_values(model: ArmModel) -> list[int]:
-    """The sensor values the rig shows until the first exchange: count 0, ADC mid-scale."""
-    return [512 if is_potentiometer(model, i) else 0 for i in range(model.n)]
+def power_up_values(model: ArmModel, q_boot: Sequence[float] | None = None) -> list[int]:
+    """The sensor values the rig shows until the first exchange: count 0 for an encoder
+    (the HAL counts from power-up), the power-up angle's raw ADC value for a potentiometer
+    (the rig's ``raw=``)."""
+    q = [0.0] * model.n if q_boot is None else list(q_boot)
+    return [min(1023, max(0, 512 + math.floor(q[i] * 1024.0 / (2 * math.pi) + 0.5)))
+            if is_potentiometer(model, i) else 0 for i in range(model.n)]
 
 
 def firmware_counts(model: ArmModel, values: Sequence[int]) -> list[int]:
@@ -339,13 +293,111 @@ def duty_torque_rows(formats: Formats, duty: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- the loop
 
 
+class PinLoop:
+    """The lockstep exchange with a started rig: at each ``io`` event, the plant's answer.
+
+    :meth:`run` serves ticks until :attr:`limit` ticks are done, the firmware ends the run,
+    or :meth:`stop` is called; it may run in a thread of its own while another thread
+    talks to the board over its UART (:mod:`hil.session`); :attr:`limit` may be changed
+    meanwhile. The per-tick records (``rec``) feed :func:`build_result`; ``rec["mem"]``
+    holds the rig's ``--watch`` bytes of each tick start.
+    """
+
+    def __init__(self, model: ArmModel, rig: SimavrRig, pp: PinPlant, limit: int,
+                 on_tick: Callable[[int, dict], None] | None = None) -> None:
+        self.model = model
+        self.rig = rig
+        self.pp = pp
+        self.limit = limit
+        self.on_tick = on_tick
+        self.period = round(F_CPU * model.control.dt)
+        self.k = 0  # ticks done
+        self.ended = False  # the firmware ended the run itself
+        self.error: BaseException | None = None
+        self._stop = False
+        self.rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": [],
+                                    "mem": []}
+
+    def stop(self) -> None:
+        """End :meth:`run` at the next exchange (the chip stays stopped there)."""
+        self._stop = True
+
+    def run(self) -> None:
+        """Serve exchanges; errors are kept in :attr:`error` (and raised) so a thread's
+        owner sees them."""
+        try:
+            self._run()
+        except BaseException as exc:
+            self.error = exc
+            raise
+
+    def _run(self) -> None:
+        rec, model, pp, rig = self.rec, self.model, self.pp, self.rig
+        while self.k < self.limit and not self._stop:
+            ev = rig.wait_event(("io", "exit"), IO_TIMEOUT)
+            if ev is None:
+                raise CosimError(f"the emulated board did not finish tick {self.k} within "
+                                 f"{IO_TIMEOUT:.0f} s")
+            if ev["event"] == "exit":
+                self.ended = True
+                return
+            k = self.k
+            if ev["n"] != k:
+                raise CosimError(f"tick exchange {ev['n']} arrived, {k} expected")
+            delay = self.period - int(ev["window"])
+            if k == 0:
+                first = int(ev["cycle"]) - delay
+                rec["first_tick_cycle"] = first
+                rec["status"] = {"first_read_plant": pp.power_up(first)}
+                rec["counts"].append(firmware_counts(model, power_up_values(model, pp.q_boot)))
+            applied, sensors = pp.tick(ev["duty"], pp.steps_of(delay))
+            rec["duty"].append(list(ev["duty"]))
+            rec["applied"].append(applied.tolist())
+            rec["delay"].append(delay)
+            rec["mem"].append(list(ev.get("mem", [])))
+            if self.on_tick is not None:
+                self.on_tick(k, ev)
+            self.k = k + 1
+            rec["counts"].append(firmware_counts(model, sensors))
+            rig.send("sensors " + " ".join(str(v) for v in rig_values(model, sensors)))
+
+    def records(self, report: RigReport | None, wall: float) -> dict[str, Any]:
+        """The records for :func:`build_result`: one count row per tick done."""
+        rec = dict(self.rec)
+        rec["counts"] = rec["counts"][:len(rec["duty"])]
+        rec["report"] = report
+        rec["wall"] = wall
+        return rec
+
+
+def start_rig(model: ArmModel, elf: str | Path | None, pp: PinPlant, *, board: str = "uno",
+              uart_log: Path | None = None, watch: Sequence[str] = (),
+              flash_file: str | Path | None = None,
+              rig_options: dict[str, Any] | None = None) -> SimavrRig:
+    """A started rig in ``--lockstep`` with the plant's joints: the application ``elf``, or
+    (``elf=None``) the emulated Uno booting the program in ``flash_file`` through Optiboot.
+    ``watch``: ``ADDR:LEN`` data-space ranges reported at each tick start."""
+    opts = RigOptions(joints=joint_specs(model, board, pp.q_boot), lockstep=True,
+                      hang_periods=50, uart_log=uart_log, watch=tuple(watch),
+                      **(rig_options or {}))
+    try:
+        if elf is None:
+            rig = SimavrRig(board=True, flash_file=flash_file, options=opts)
+        else:
+            rig = SimavrRig(elf, options=opts)
+        return rig.start()
+    except ArmloopError as exc:
+        raise CosimError(f"co-simulation: {exc}") from None
+
+
 def cosimulate(model: ArmModel, elf: str | Path, ticks: int, *, board: str = "uno",
                q0: Sequence[float] | None = None, nonideal: Any = None, form: str = "full",
                step: float | None = None, block: Block | None = None,
                disturbance: Any = None, q_des: Callable[[np.ndarray], np.ndarray] | None = None,
                target: Sequence[float] | None = None, reference_end: float = 0.0,
                uart_log: Path | None = None, on_tick: Callable[[int, dict], None] | None = None,
-               rig_options: dict[str, Any] | None = None) -> CosimResult:
+               rig_options: dict[str, Any] | None = None,
+               watch: Sequence[str] = ()) -> CosimResult:
     """Run the firmware ``elf`` on the emulated Uno against the plant for ``ticks`` control
     ticks (or until the firmware ends the run itself, as a probe build does).
 
@@ -354,64 +406,30 @@ def cosimulate(model: ArmModel, elf: str | Path, ticks: int, *, board: str = "un
     called after each exchange (the ``io`` event). Raises :class:`CosimError` when the
     firmware crashes, hangs or stops answering.
     """
-    if port_conflicts(model, board):
-        names = ", ".join(model.joints[i].name for i in port_conflicts(model, board))
-        raise CosimError(f"direction pins share a port with encoder inputs ({names}): simavr "
-                         "would disturb the encoders; co-simulate hil.cosim.rig_wiring(model)")
     pp = PinPlant(model, q0, nonideal, form, step, block, disturbance)
-    if any(is_potentiometer(model, i) and pp.q_boot[i] != 0 for i in range(model.n)):
-        raise CosimError("the rig's potentiometers start at mid-scale (angle 0): a "
-                         "potentiometer joint must power up at 0")
-    joints = joint_specs(model, board)
-    period = round(F_CPU * model.control.dt)
-    opts = RigOptions(joints=joints, lockstep=True, hang_periods=50, uart_log=uart_log,
-                      **(rig_options or {}))
-    rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": []}
     wall0 = time.perf_counter()
+    rig = start_rig(model, elf, pp, board=board, uart_log=uart_log, watch=watch,
+                    rig_options=rig_options)
+    loop = PinLoop(model, rig, pp, ticks, on_tick)
     try:
-        with SimavrRig(elf, options=opts) as rig:
-            k = 0
-            while k < ticks:
-                ev = rig.wait_event(("io", "exit"), IO_TIMEOUT)
-                if ev is None:
-                    raise CosimError(f"the emulated board did not finish tick {k} within "
-                                     f"{IO_TIMEOUT:.0f} s")
-                if ev["event"] == "exit":
-                    break
-                if ev["n"] != k:
-                    raise CosimError(f"tick exchange {ev['n']} arrived, {k} expected")
-                delay = period - int(ev["window"])
-                if k == 0:
-                    first = int(ev["cycle"]) - delay
-                    rec["first_tick_cycle"] = first
-                    rec["status"] = {"first_read_plant": pp.power_up(first)}
-                    rec["counts"].append(firmware_counts(model, power_up_values(model)))
-                applied, sensors = pp.tick(ev["duty"], pp.steps_of(delay))
-                rec["duty"].append(list(ev["duty"]))
-                rec["applied"].append(applied.tolist())
-                rec["delay"].append(delay)
-                if on_tick is not None:
-                    on_tick(k, ev)
-                k += 1
-                if k < ticks:
-                    rec["counts"].append(firmware_counts(model, sensors))
-                rig.send("sensors " + " ".join(str(v) for v in rig_values(model, sensors)))
-            report = rig.quit() if rig.running else rig.wait_exit(30.0)
+        loop.run()
+        report = rig.quit() if rig.running else rig.wait_exit(30.0)
     except CosimError:
         raise
     except ArmloopError as exc:
         raise CosimError(f"co-simulation: {exc}") from None
-    rec["counts"] = rec["counts"][:len(rec["duty"])]
-    rec["report"] = report
-    rec["wall"] = time.perf_counter() - wall0
+    finally:
+        rig.close()
     if report.status not in ("ok", "done") or not report.ok:
         raise CosimError(f"co-simulation: the firmware {report.describe()}")
-    return build_result(pp, q_des, target, reference_end, "firmware (simavr)", rec)
+    return build_result(pp, q_des, target, reference_end, "firmware (simavr)",
+                        loop.records(report, time.perf_counter() - wall0))
 
 
 __all__ = [
     "CosimError",
     "CosimResult",
+    "PinLoop",
     "PinPlant",
     "build_result",
     "cosim_nonideal",
@@ -419,9 +437,8 @@ __all__ = [
     "duty_torque",
     "firmware_counts",
     "joint_specs",
-    "port_conflicts",
     "power_up_values",
-    "rig_wiring",
     "rig_values",
     "sensor_values",
+    "start_rig",
 ]

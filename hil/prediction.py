@@ -370,7 +370,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
     rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": [], "state": [],
                            "setpoint_q8": [], "first_tick_cycle": first_tick_cycle}
     rec["status"] = {"first_read_plant": pp.power_up(first_tick_cycle)}
-    values = power_up_values(model)
+    values = power_up_values(model, pp.q_boot)
     for k in range(ticks):
         d = int(delays if isinstance(delays, (int, np.integer)) else delays[k])
         counts = firmware_counts(model, values)

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from codegen.pieces_fixed import FixedPiece, quantize_trajectory
-from hil.cosim import CosimResult, cosimulate, rig_wiring
+from hil.cosim import CosimResult, cosimulate
 from hil.prediction import FAULT_NONE, UNDERRUN, ProbeDriver, predict
 from host.closed_loop import Block
 from host.errors import ArmloopError
@@ -202,13 +202,12 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
     """Run one scenario on the emulated ``board`` and against its prediction.
 
     ``seconds`` overrides the scenario's length (0 in a scenario: the move plus 1 s).
-    The model is rewired first where simavr needs it (:func:`hil.cosim.rig_wiring`).
     """
     from codegen.firmware_build import build_firmware
     from hil.runtime_sim import build_probe
 
     sc = SCENARIOS[scenario] if isinstance(scenario, str) else scenario
-    m, notes = rig_wiring(model, board)
+    m, notes = model, []
     rate = m.control.rate_hz
     traj = sc.move(m) if sc.move is not None else None
     length = seconds if seconds is not None else sc.seconds

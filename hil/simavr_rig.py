@@ -103,6 +103,7 @@ class RigOptions:
     lockstep: bool = False
     edge_cycles: int | None = None
     uart_log: Path | None = None
+    watch: Sequence[str] = ()  # "ADDR:LEN" data-space ranges reported at each tick start
 
     def argv(self) -> list[str]:
         out: list[str] = []
@@ -121,6 +122,8 @@ class RigOptions:
                 out += [flag, str(v)]
         for j in self.joints:
             out += ["--joint", j]
+        for w in self.watch:
+            out += ["--watch", w]
         return out
 
 

@@ -17,21 +17,17 @@ from codegen.intref import torque_to_duty
 from codegen.quantize import quantize
 from hil.cosim import (
     QUAD_RIG_OFFSET,
-    CosimError,
     cosimulate,
     duty_torque,
     firmware_counts,
     joint_specs,
-    port_conflicts,
     rig_values,
-    rig_wiring,
     sensor_values,
 )
 from hil.prediction import HOLD, RUN, STOPPING, UNDERRUN, ProbeDriver, Runtime, predict
 from tests.conftest import SEED_ARM, build_model
 
 SEED = build_model()
-SEED_RIG, NOTES = rig_wiring(SEED)
 F = quantize(SEED)
 
 needs_simavr = pytest.mark.skipif(
@@ -47,20 +43,10 @@ def test_joint_specs_of_the_seed_arm():
     assert joint_specs(SEED) == ["pwm=OC0B,dir=D7,enc=D2:D4", "pwm=OC0A,dir=B0,enc=C0:C1"]
 
 
-def test_rig_wiring_moves_the_direction_pin_off_the_encoder_port():
-    assert port_conflicts(SEED) == [0]
-    assert len(NOTES) == 1 and "pin 7 (PD7) -> pin 12 (PB4)" in NOTES[0]
-    assert port_conflicts(SEED_RIG) == []
-    assert joint_specs(SEED_RIG)[0] == "pwm=OC0B,dir=B4,enc=D2:D4"
-    # nothing else changes
-    assert SEED_RIG.joints[1] == SEED.joints[1]
-    assert SEED_RIG.joints[0].gains == SEED.joints[0].gains
-    assert rig_wiring(SEED_RIG) == (SEED_RIG, [])
-
-
-def test_cosimulate_refuses_a_wiring_simavr_would_disturb():
-    with pytest.raises(CosimError, match="share a port with encoder inputs"):
-        cosimulate(SEED, Path("/nonexistent.elf"), 1)
+def test_the_rig_runs_the_real_wiring():
+    """Direction D7 beside the encoder on D2/D4: the rig's external drive keeps the inputs."""
+    assert QUAD_RIG_OFFSET == 0
+    assert joint_specs(SEED)[0] == "pwm=OC0B,dir=D7,enc=D2:D4"
 
 
 def test_duty_torque_known_cases():
@@ -104,6 +90,9 @@ def test_potentiometer_reading_through_the_adc():
     assert vals[1] == 512 + 90
     assert firmware_counts(m, vals)[1] == 90 * 4  # 12 bits: 4 counts per ADC step
     assert rig_values(m, vals)[1] == 512 + 90  # no offset on the ADC
+    # the rig shows the power-up angle on the potentiometer from reset on
+    assert joint_specs(m, q_boot=[0.0, q])[1] == "pwm=OC0A,dir=B0,pot=2,raw=602"
+    assert joint_specs(m)[1].endswith("pot=2,raw=512")
 
 
 # ----------------------------------------------------------------------------- the runtime
@@ -163,9 +152,9 @@ def test_runtime_underrun_decelerates_then_faults():
 def hold_run():
     from codegen.firmware_build import build_firmware
 
-    fw = build_firmware(SEED_RIG, "uno")
-    emu = cosimulate(SEED_RIG, fw.elf, 200)
-    pred = predict(SEED_RIG, len(emu.tick_duty), emu.first_tick_cycle, emu.tick_delay)
+    fw = build_firmware(SEED, "uno")
+    emu = cosimulate(SEED, fw.elf, 200)
+    pred = predict(SEED, len(emu.tick_duty), emu.first_tick_cycle, emu.tick_delay)
     return emu, pred
 
 
@@ -197,13 +186,13 @@ def test_the_firmware_reads_the_counts_the_rig_was_told():
 
     seqs = [[(-1, 1), (-1, 1), (-3, 4)], [(1, -1), (0, 0), (2, -5)]]
     for seq in seqs:
-        fw = build_probe(SEED_RIG, len(seq) + 1)
+        fw = build_probe(SEED, len(seq) + 1)
         log = Path(fw.out_dir) / f"uart-{id(seq)}.bin"
-        with SimavrRig(fw.elf, joints=joint_specs(SEED_RIG), lockstep=True,
+        with SimavrRig(fw.elf, joints=joint_specs(SEED), lockstep=True,
                        uart_log=log) as rig:
             for s in seq + [(0, 0)]:
                 assert rig.wait_event("io", 60) is not None
-                rig.send("sensors " + " ".join(map(str, rig_values(SEED_RIG, s))))
+                rig.send("sensors " + " ".join(map(str, rig_values(SEED, s))))
             rig.wait_exit(60)
         rec = parse_probe(log.read_bytes(), 2)
         log.unlink()
@@ -243,7 +232,7 @@ def test_hil_simavr_command_writes_a_report(tmp_path, capsys):
     assert data["failed"] == [] and data["scenarios"][0]["verdict"] == "PASS"
     assert data["scenarios"][0]["figures"]["max_count_diff"] <= 1
     md = (tmp_path / "report.md").read_text()
-    assert "boot-hold" in md and "PASS" in md and "(PD7) -> pin 12 (PB4)" in md
+    assert "boot-hold" in md and "PASS" in md and "Wiring for the rig" not in md
     assert (tmp_path / "boot-hold.png").stat().st_size > 10_000
 
 

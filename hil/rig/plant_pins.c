@@ -13,6 +13,8 @@
 
 #define MAX_JOINTS 8
 #define VCC_MV 5000u
+#define MAX_WATCH 16
+#define MAX_WATCH_BYTES 64
 
 typedef struct {
     uint8_t ocr, tccra, tccrb, com_shift; /* data addresses of the 8-bit PWM channel */
@@ -22,7 +24,8 @@ typedef struct {
     int has_enc;
     char a_port, b_port;
     uint8_t a_bit, b_bit;
-    int pot; /* ADC channel, -1 if none */
+    int pot;         /* ADC channel, -1 if none */
+    int32_t pot_raw; /* the potentiometer's raw value now (power-up: raw=, default 512) */
     /* encoder generator */
     int32_t count, target;
     uint8_t phase;        /* 0..3 along 00 -> 10 -> 11 -> 01 (A leads B: count rises) */
@@ -40,6 +43,18 @@ static int waiting;
 static uint64_t exchanges;
 static uint64_t window; /* cycles until the next tick, set at each tick end */
 static avr_irq_t *adc_irq;
+/* Encoder inputs are declared externally driven (AVR_IOCTL_IOPORT_SET_EXTERNAL): simavr
+ * re-applies a port's pull-ups to its input pins on every write to PORTx or DDRx, which
+ * would pull an input the rig holds low back to 1. With the pin in the port's external
+ * mask it re-applies the external value instead, the phase the rig drives. Per port B, C, D. */
+static uint8_t ext_mask[3], ext_value[3];
+/* Memory watched at each tick start and reported in the io event ("mem"). */
+static struct {
+    uint16_t addr, len;
+} watches[MAX_WATCH];
+static int n_watches;
+static uint8_t watch_bytes[MAX_WATCH_BYTES];
+static int watch_total;
 
 static const struct {
     const char *name;
@@ -86,6 +101,7 @@ static int parse_joint(const char *spec)
     j = &joints[n_joints];
     memset(j, 0, sizeof *j);
     j->pot = -1;
+    j->pot_raw = 512;
     strcpy(buf, spec);
     for (tok = strtok_r(buf, ",", &save); tok; tok = strtok_r(NULL, ",", &save)) {
         char *eq = strchr(tok, '=');
@@ -124,6 +140,11 @@ static int parse_joint(const char *spec)
             if (j->pot < 0 || j->pot > 7) {
                 goto bad;
             }
+        } else if (!strcmp(key, "raw")) {
+            j->pot_raw = atoi(val);
+            if (j->pot_raw < 0 || j->pot_raw > 1023) {
+                goto bad;
+            }
         } else {
             goto bad;
         }
@@ -134,7 +155,8 @@ static int parse_joint(const char *spec)
     n_joints++;
     return 0;
 bad:
-    fprintf(stderr, "rig: bad --joint %s (pwm=OCnX,dir=Pb,enc=Pa:Pb | pot=CH)\n", spec);
+    fprintf(stderr, "rig: bad --joint %s (pwm=OCnX,dir=Pb,enc=Pa:Pb | pot=CH[,raw=V])\n",
+            spec);
     return -1;
 }
 
@@ -149,6 +171,25 @@ int plant_option(const char *arg, const char *value, int *index)
     }
     if (!strcmp(arg, "--lockstep")) {
         lockstep = 1;
+        return 1;
+    }
+    if (!strcmp(arg, "--watch") && value) {
+        char *colon;
+        unsigned long a = strtoul(value, &colon, 0), n = 1;
+        if (*colon == ':') {
+            n = strtoul(colon + 1, NULL, 0);
+        }
+        if (n_watches == MAX_WATCH || n < 1 || watch_total + (int)n > MAX_WATCH_BYTES ||
+            a + n > 0x900) {
+            fprintf(stderr, "rig: bad --watch %s (ADDR[:LEN], at most %d bytes in all)\n",
+                    value, MAX_WATCH_BYTES);
+            exit(2);
+        }
+        watches[n_watches].addr = (uint16_t)a;
+        watches[n_watches].len = (uint16_t)n;
+        n_watches++;
+        watch_total += (int)n;
+        (*index)++;
         return 1;
     }
     if (!strcmp(arg, "--edge-cycles") && value) {
@@ -169,11 +210,46 @@ int plant_joints(void)
 
 static const uint8_t phase_ab[4] = {0x0, 0x2, 0x3, 0x1}; /* (A << 1) | B */
 
+static int port_index(char port)
+{
+    return port == 'B' ? 0 : port == 'C' ? 1 : 2;
+}
+
+static void set_external(avr_t *avr, char port, uint8_t bit, uint8_t level)
+{
+    int p = port_index(port);
+    avr_ioport_external_t e;
+    if (level) {
+        ext_value[p] |= (uint8_t)(1u << bit);
+    } else {
+        ext_value[p] &= (uint8_t)~(1u << bit);
+    }
+    e.name = (unsigned)port;
+    e.mask = ext_mask[p];
+    e.value = ext_value[p];
+    avr_ioctl(avr, AVR_IOCTL_IOPORT_SET_EXTERNAL(port), &e);
+}
+
+/* Drive the current phase: the external value first (so a PORT write in between
+ * re-applies the new level), then the pin IRQ (the PIN bit and the pin-change interrupt). */
 static void drive_phase(joint_t *j)
 {
     uint8_t ab = phase_ab[j->phase];
+    set_external(j->avr, j->a_port, j->a_bit, (ab >> 1) & 1u);
+    set_external(j->avr, j->b_port, j->b_bit, ab & 1u);
     avr_raise_irq(j->a_irq, (ab >> 1) & 1u);
     avr_raise_irq(j->b_irq, ab & 1u);
+}
+
+/* After a reset the PIN registers are cleared while the IRQs keep their last value (a
+ * raise to the same value is filtered): write the phase into the PIN bits directly. */
+static void restore_pin_bits(joint_t *j)
+{
+    uint8_t ab = phase_ab[j->phase];
+    uint8_t *pa = &j->avr->data[port_addr(j->a_port) - 2u];
+    uint8_t *pb = &j->avr->data[port_addr(j->b_port) - 2u];
+    *pa = (uint8_t)((*pa & ~(1u << j->a_bit)) | (((ab >> 1) & 1u) << j->a_bit));
+    *pb = (uint8_t)((*pb & ~(1u << j->b_bit)) | ((ab & 1u) << j->b_bit));
 }
 
 /* One edge toward the target; one input changes per edge, as on a real encoder. */
@@ -230,6 +306,7 @@ static void set_pot(joint_t *j, int32_t raw)
         raw = 1023;
     }
     /* simavr converts mV * 1023 / AVcc (truncated): the smallest mV giving raw */
+    j->pot_raw = raw;
     mv = ((uint32_t)raw * VCC_MV + 1022u) / 1023u;
     avr_raise_irq(adc_irq + ADC_IRQ_ADC0 + j->pot, mv);
 }
@@ -249,6 +326,8 @@ int plant_init(avr_t *avr)
                 fprintf(stderr, "rig: no IRQ for the encoder pins of joint %d\n", i);
                 return -1;
             }
+            ext_mask[port_index(j->a_port)] |= (uint8_t)(1u << j->a_bit);
+            ext_mask[port_index(j->b_port)] |= (uint8_t)(1u << j->b_bit);
         } else if (adc_irq == NULL) {
             fprintf(stderr, "rig: no ADC on this core\n");
             return -1;
@@ -258,8 +337,8 @@ int plant_init(avr_t *avr)
     return 0;
 }
 
-/* After a reset the encoders keep their count (the arm did not move); the pins
- * are driven again with the current phase since the port modules were reset. */
+/* After a reset the encoders keep their count and the potentiometers their value (the
+ * arm did not move); the pins are driven again with the current phase. */
 void plant_reset(avr_t *avr)
 {
     int i;
@@ -271,8 +350,9 @@ void plant_reset(avr_t *avr)
         j->target = j->count;
         if (j->has_enc) {
             drive_phase(j);
+            restore_pin_bits(j);
         } else {
-            set_pot(j, 512);
+            set_pot(j, j->pot_raw);
         }
     }
 }
@@ -280,6 +360,16 @@ void plant_reset(avr_t *avr)
 void plant_set_next_tick(uint64_t cycles_left)
 {
     window = cycles_left;
+}
+
+void plant_tick_start(avr_t *avr, uint64_t t)
+{
+    int w, o = 0;
+    (void)t;
+    for (w = 0; w < n_watches; w++) {
+        memcpy(watch_bytes + o, avr->data + watches[w].addr, watches[w].len);
+        o += watches[w].len;
+    }
 }
 
 void plant_tick_end(avr_t *avr, uint64_t t)
@@ -299,7 +389,7 @@ int plant_waiting(void)
 void plant_emit_io(avr_t *avr, uint64_t t, char *buf, int size)
 {
     int i, n;
-    char ocr[96] = "", dir[48] = "", on[64] = "", duty[96] = "";
+    char ocr[96] = "", dir[48] = "", on[64] = "", duty[96] = "", mem[4 * MAX_WATCH_BYTES + 2] = "";
     for (i = 0; i < n_joints; i++) {
         joint_t *j = &joints[i];
         int o = 0, d = 0, active = 0, signed_duty;
@@ -319,11 +409,15 @@ void plant_emit_io(avr_t *avr, uint64_t t, char *buf, int size)
         snprintf(on + strlen(on), sizeof on - strlen(on), "%s%s", sep, active ? "true" : "false");
         snprintf(duty + strlen(duty), sizeof duty - strlen(duty), "%s%d", sep, signed_duty);
     }
+    for (i = 0; i < watch_total; i++) {
+        snprintf(mem + strlen(mem), sizeof mem - strlen(mem), "%s%u", i ? "," : "",
+                 watch_bytes[i]);
+    }
     n = snprintf(buf, (size_t)size,
                  "{\"event\":\"io\",\"n\":%llu,\"cycle\":%llu,\"window\":%llu,\"ocr\":[%s],"
-                 "\"dir\":[%s],\"on\":[%s],\"duty\":[%s]}",
+                 "\"dir\":[%s],\"on\":[%s],\"duty\":[%s],\"mem\":[%s]}",
                  (unsigned long long)exchanges, (unsigned long long)t,
-                 (unsigned long long)window, ocr, dir, on, duty);
+                 (unsigned long long)window, ocr, dir, on, duty, mem);
     (void)n;
     exchanges++;
 }

@@ -5,12 +5,20 @@
  *
  * Options (rig command line):
  *   --joint pwm=OC0B,dir=D7,enc=D2:D4    one per joint, in joint order; enc=PA:PB
- *   --joint pwm=OC0A,dir=B0,pot=3        (pins as port letter + bit) or pot=ADC channel
+ *   --joint pwm=OC0A,dir=B0,pot=3,raw=600 (pins as port letter + bit) or pot=ADC channel,
+ *                                        raw= its value at power-up (default 512)
  *   --lockstep                           exchange with the plant after every tick
  *   --edge-cycles N                      shortest time between two encoder edges (64)
+ *   --watch ADDR[:LEN]                   data-space bytes copied at every tick start and
+ *                                        reported in the io event as "mem" (repeatable)
+ *
+ * Encoder inputs are declared externally driven (AVR_IOCTL_IOPORT_SET_EXTERNAL, value =
+ * the phase, updated at every edge), so the firmware's writes to a port with encoder
+ * inputs on it (pull-ups, a direction pin) never disturb them, and the firmware reads
+ * phase 00 (count 0) from power-up.
  *
  * Lockstep: when the tick span closes, the rig stops the chip, emits
- *   {"event":"io","n":K,"cycle":C,"ocr":[..],"dir":[..],"on":[..],"duty":[..]}
+ *   {"event":"io","n":K,"cycle":C,"ocr":[..],"dir":[..],"on":[..],"duty":[..],"mem":[..]}
  * and waits on stdin for the sensor values at the end of the coming period:
  *   sensors V0 V1 ...     counts for encoder joints, raw ADC 0..1023 for pot joints
  * Encoder edges toward the new counts are spread over the time left before the next
@@ -27,6 +35,8 @@ int plant_option(const char *arg, const char *value, int *index);
 int plant_init(avr_t *avr);
 void plant_reset(avr_t *avr);
 int plant_joints(void);
+/* The tick span opened at cycle t (called from inside the core): snapshot the watches. */
+void plant_tick_start(avr_t *avr, uint64_t t);
 /* The tick span closed at cycle t (called from inside the core). */
 void plant_tick_end(avr_t *avr, uint64_t t);
 /* An exchange is due: the rig emits the io event and waits for "sensors". */

@@ -249,6 +249,7 @@ static void on_begin(struct avr_t *a, avr_io_addr_t addr, uint8_t v, void *param
     spans[v].open = 1;
     if (v == tick_span) {
         tick_start(t);
+        plant_tick_start(avr, t);
     }
 }
 
