@@ -307,10 +307,92 @@ class Runtime:
 
 
 class Driver:
-    """The main loop between two ticks: called after every tick with the runtime."""
+    """The main loop between two ticks: called before the first tick and after every tick
+    with the runtime."""
+
+    def before_first_tick(self, rt: Runtime) -> None:
+        pass
 
     def after_tick(self, rt: Runtime) -> None:  # pragma: no cover - interface
         pass
+
+
+#: The firmware's main-loop inputs to the tick, as the rig's ``--watch`` reports them at each
+#: tick start (the control vector's first instruction, before the tick reads anything):
+#: (source file, symbol, bytes, offset into the symbol). The six one-byte requests of
+#: ``safety.c``, the queue's ``head``/``tail`` (``queue.c``), ``rt_tick_count`` and
+#: ``rt_s.state``/``rt_s.fault`` (negative offset: from the end of ``rt_safety_t``, whose
+#: last nine members are bytes, ``state`` first; avr-gcc packs structs without padding).
+RAM_WATCH: tuple[tuple[str | None, str, int, int], ...] = (
+    ("safety.c", "req_start", 1, 0), ("safety.c", "req_stop", 1, 0),
+    ("safety.c", "req_estop", 1, 0), ("safety.c", "req_limp", 1, 0),
+    ("safety.c", "req_clear", 1, 0), ("safety.c", "req_link_lost", 1, 0),
+    ("queue.c", "head", 1, 0), ("queue.c", "tail", 1, 0),
+    (None, "rt_tick_count", 4, 0), (None, "rt_s", 2, -9),
+)
+_REQUESTS = ("start", "stop", "estop", "limp", "clear", "link_lost")
+STATE_CODES = {0: LIMP, 1: HOLD, 2: RUN, 3: STOPPING, 4: FAULT}
+
+
+@dataclass(frozen=True)
+class TickInputs:
+    """What the firmware's tick k found at its start (:data:`RAM_WATCH`): the pending
+    requests, the committed queue slots, its tick counter (= k), and the state and fault
+    the previous tick left."""
+
+    requests: frozenset[str]
+    queue_used: int
+    tick: int
+    state: str
+    fault: int
+
+    @classmethod
+    def decode(cls, mem: Sequence[int]) -> TickInputs:
+        if len(mem) != sum(w[2] for w in RAM_WATCH):
+            raise ValueError(f"{len(mem)} watched bytes, {sum(w[2] for w in RAM_WATCH)} "
+                             "expected (RAM_WATCH)")
+        req = frozenset(r for r, b in zip(_REQUESTS, mem[:6], strict=True) if b)
+        tick = int.from_bytes(bytes(mem[8:12]), "little")
+        return cls(req, (mem[6] - mem[7]) & 0xFF, tick, STATE_CODES.get(mem[12], "?"), mem[13])
+
+
+@dataclass
+class RecordedDriver(Driver):
+    """The main loop as the emulated board ran it: before tick k the runtime gets the
+    requests the firmware's tick k found pending, and the pieces the link committed since
+    (``pieces``: every piece the host sent, in order, with its LAST flag), so the queue
+    holds what the firmware's held. Any disagreement (a queue longer than the firmware's,
+    a tick counter off) is recorded in :attr:`mismatches`: the prediction is then not the
+    same run."""
+
+    pieces: Sequence[tuple[FixedPiece, bool]]
+    inputs: Sequence[TickInputs]
+    next_piece: int = 0
+    mismatches: list[str] = field(default_factory=list)
+    start_ticks: list[int] = field(default_factory=list)
+
+    def before_first_tick(self, rt: Runtime) -> None:
+        self._apply(rt, 0)
+
+    def after_tick(self, rt: Runtime) -> None:
+        self._apply(rt, rt.tick_count)
+
+    def _apply(self, rt: Runtime, k: int) -> None:
+        if k >= len(self.inputs):
+            return
+        x = self.inputs[k]
+        if x.tick != k and len(self.mismatches) < 20:
+            self.mismatches.append(f"tick {k}: the firmware's tick counter is {x.tick}")
+        while len(rt.queue) < x.queue_used and self.next_piece < len(self.pieces):
+            p, last = self.pieces[self.next_piece]
+            rt.queue.append(Slot.from_piece(p, last))
+            self.next_piece += 1
+        if len(rt.queue) != x.queue_used and len(self.mismatches) < 20:
+            self.mismatches.append(f"tick {k}: the firmware's queue holds {x.queue_used} "
+                                   f"pieces, the prediction's {len(rt.queue)}")
+        if "start" in x.requests:
+            self.start_ticks.append(k)
+        rt.requests |= set(x.requests)
 
 
 @dataclass
@@ -371,6 +453,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
                            "setpoint_q8": [], "first_tick_cycle": first_tick_cycle}
     rec["status"] = {"first_read_plant": pp.power_up(first_tick_cycle)}
     values = power_up_values(model, pp.q_boot)
+    drv.before_first_tick(rt)
     for k in range(ticks):
         d = int(delays if isinstance(delays, (int, np.integer)) else delays[k])
         counts = firmware_counts(model, values)
@@ -391,7 +474,11 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
 __all__ = [
     "Driver",
     "ProbeDriver",
+    "RAM_WATCH",
+    "RecordedDriver",
     "Runtime",
+    "STATE_CODES",
+    "TickInputs",
     "Slot",
     "predict",
 ]

@@ -1,0 +1,358 @@
+"""The product end to end: the host streamer talking to the product firmware on the emulated
+Uno over its UART pty, while the Python plant closes the loop at the board's pins.
+
+:func:`run_session` builds the firmware (``codegen.firmware_build.build_firmware``: the
+runtime with the link layer, as ``armloop build``), optionally flashes it into the emulated
+board's flash through Optiboot and avrdude (:func:`hil.flash.flash_emulated`), starts the
+rig in lockstep with the plant (:class:`hil.cosim.PinLoop` in a thread of its own) and,
+in the calling thread, opens the rig's pty with pyserial, handshakes (banner checked
+against the model), prepares the board and streams the moves (:func:`host.link.streamer.
+stream_move`), with telemetry recorded.
+
+The prediction of the same run (:func:`predict_session`) is :mod:`hil.prediction`'s
+``Runtime`` driven by what the board's main loop actually gave its tick: the rig copies
+the runtime's request bytes, the queue indices, the tick counter and the state at the
+first instruction of every control tick (``--watch``, addresses from the ELF's symbol
+table, :func:`runtime_watches`), so the prediction takes START, STOP, LINK_LOSS and every
+committed piece at exactly the tick the firmware did (:class:`hil.prediction.RecordedDriver`).
+Timing on the host side (wall clock, retransmissions, when a frame arrived) then cannot
+make the two runs differ.
+
+Emulated time runs as fast as the plant loop lets it (about real time here); the link's
+wall-clock timeouts are the protocol's own, with a generous handshake.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from codegen.pieces_fixed import FixedPiece
+from hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
+from hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
+from host.closed_loop import Block
+from host.errors import ArmloopError
+from host.model import ArmModel
+from host.trajectory.pieces import PiecewisePolynomial
+
+HANDSHAKE_S = 20.0  # wall s: the board may still be booting, emulated time ~1x
+PREPARE_S = 5.0
+BOOT_S = 0.05  # emulated s of boot hold before the host opens the port
+SETTLE_S = 1.0  # emulated s after the last move
+
+
+class SessionError(ArmloopError):
+    """The emulated session could not run (build, rig, symbols)."""
+
+
+# ----------------------------------------------------------------------------- moves
+
+
+@dataclass(frozen=True)
+class StreamMove:
+    """One move for the streamer. ``kind``: ``full`` (stream_move: the last piece carries
+    LAST, wait for HOLD), ``partial`` (only the pieces starting before ``fraction`` of the
+    move, none with LAST, then START: the queue runs dry, fault UNDERRUN) or ``pull`` (as
+    full, through a :class:`host.link.faults.FaultProxy` whose cable is pulled
+    ``pull_after_s`` wall seconds after the START went through: fault LINK_LOSS)."""
+
+    name: str
+    trajectory: PiecewisePolynomial
+    kind: str = "full"
+    fraction: float = 1.0
+    pull_after_s: float = 0.8
+
+    def pieces(self, model: ArmModel) -> list[FixedPiece]:
+        from host.link.streamer import fixed_pieces
+
+        pieces = fixed_pieces(model, self.trajectory)
+        if self.kind == "partial":
+            total = sum(p.ticks for p in pieces)
+            pieces = [p for p in pieces if p.start_tick < self.fraction * total]
+        return pieces
+
+
+@dataclass
+class MoveOutcome:
+    """What the streamer saw: the result, or the error it raised (a pulled cable, a fault)."""
+
+    name: str
+    kind: str
+    pieces: int
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    error_type: str | None = None
+    wall_s: float = 0.0
+
+
+@dataclass
+class SessionResult:
+    """An emulated session: the per-tick records (:class:`hil.cosim.CosimResult`, with
+    the firmware's state after every tick), the moves' outcomes, the streamer's telemetry
+    rows, the pieces the board was sent (with LAST), the tick inputs and the firmware."""
+
+    model: ArmModel
+    emulated: CosimResult
+    moves: list[MoveOutcome]
+    sent: list[tuple[FixedPiece, bool]]
+    inputs: list[TickInputs]
+    telemetry: list[dict[str, Any]]
+    firmware: dict[str, Any]
+    banner: dict[str, Any]
+    flash: dict[str, Any] | None = None
+    link_stats: dict[str, Any] = field(default_factory=dict)
+    q0: np.ndarray | None = None
+    block: Block | None = None
+
+    @property
+    def start_ticks(self) -> list[int]:
+        """Ticks whose start found a START request pending (the move began there)."""
+        return [k for k, x in enumerate(self.inputs) if "start" in x.requests]
+
+
+# ----------------------------------------------------------------------------- symbols
+
+
+def elf_symbols(elf: str | Path) -> dict[tuple[str | None, str], tuple[int, int]]:
+    """(file or None for globals, name) -> (data-space address, size) of the ELF's objects,
+    from ``avr-readelf -s`` (a local symbol belongs to the FILE symbol before it)."""
+    from codegen.build import require
+
+    readelf = require("avr-readelf", "install binutils-avr")
+    out = subprocess.run([readelf, "-sW", str(elf)], capture_output=True, text=True,
+                         check=True).stdout
+    syms: dict[tuple[str | None, str], tuple[int, int]] = {}
+    current: str | None = None
+    for line in out.splitlines():
+        f = line.split()
+        if len(f) < 8 or not f[0].endswith(":"):
+            continue
+        kind, bind, name = f[3], f[4], f[7]
+        if kind == "FILE":
+            current = name
+        elif kind == "OBJECT":
+            value = int(f[1], 16)
+            if value >= 0x800000:  # data space
+                syms[(current if bind == "LOCAL" else None, name)] = (value - 0x800000,
+                                                                      int(f[2], 0))
+    return syms
+
+
+def runtime_watches(elf: str | Path) -> list[str]:
+    """The rig's ``--watch ADDR:LEN`` ranges of :data:`hil.prediction.RAM_WATCH`."""
+    syms = elf_symbols(elf)
+    out = []
+    for file, name, size, offset in RAM_WATCH:
+        hit = syms.get((file, name))
+        if hit is None:
+            raise SessionError(f"the firmware {elf} has no symbol {name}"
+                               f"{f' in {file}' if file else ''}: not the armloop runtime?")
+        addr, total = hit
+        start = addr + (offset if offset >= 0 else total + offset)
+        out.append(f"{start}:{size}")
+    return out
+
+
+# ----------------------------------------------------------------------------- the session
+
+
+def _stream_unfinished(link: Any, pieces: Sequence[FixedPiece], timeout: float) -> None:
+    """Send the pieces without LAST, then START; wait for the board's fault (UNDERRUN)."""
+    from host.link.messages import Start, State, piece_messages
+
+    frames = [m for p in pieces for m in piece_messages(p, last=False)]
+    link.check_fault()
+    deadline = link.clock() + timeout
+    i = 0
+    start_n = None
+    while True:
+        while i < len(frames) and link.can_send(frames[i].joint_first == 0):
+            link.send_sequenced(frames[i], f"PIECE {i + 1}/{len(frames)}",
+                                opens_slot=frames[i].joint_first == 0)
+            i += 1
+        if i == len(frames) and start_n is None and link.in_flight == 0 and link.can_send(False):
+            start_n = link.send_sequenced(Start(), "START")
+        link.poll()
+        link.check_fault()  # raises BoardFaultError at the UNDERRUN
+        if start_n is not None and link.acked(start_n) and link.state == State.HOLD and (
+                link.clock() > deadline - timeout / 2):
+            return
+        if link.clock() > deadline:
+            raise ArmloopError(f"the unfinished move did not end within {timeout:.0f} s "
+                               f"(board state {link.state_name()})")
+
+
+def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "uno",
+                flash: bool = False, flash_file: str | Path | None = None,
+                q0: Sequence[float] | None = None, block: Block | None = None,
+                settle_s: float = SETTLE_S, max_seconds: float = 60.0,
+                progress: Callable[[str], None] | None = None) -> SessionResult:
+    """Stream ``moves`` to the product firmware on the emulated board with the plant at its
+    pins; the session's records (see :class:`SessionResult`).
+
+    ``flash``: write the firmware into the emulated Uno's flash through Optiboot + avrdude
+    first and boot it from there (``flash_file``, default a temporary file); otherwise the
+    rig runs the ELF from reset. ``q0``: the arm's power-up pose (rad); ``block``: links held
+    still during a window (an obstacle). After the last move the loop runs ``settle_s``
+    more; ``max_seconds`` (emulated) bounds the whole session.
+    """
+    from codegen.firmware_build import build_firmware
+    from host.link.faults import FaultProxy
+    from host.link.streamer import (
+        BoardLink,
+        LinkError,
+        TelemetryLog,
+        stream_move,
+    )
+
+    say = progress or (lambda _m: None)
+    fw = build_firmware(model, board)
+    watches = runtime_watches(fw.elf)
+    rate = model.control.rate_hz
+    tmp = tempfile.TemporaryDirectory(prefix="armloop-session-")
+    flash_info = None
+    if flash:
+        from hil.flash import flash_emulated
+
+        flash_file = Path(flash_file) if flash_file else Path(tmp.name) / "flash.bin"
+        say("flashing the emulated Uno through Optiboot + avrdude")
+        fr = flash_emulated(fw.hex, flash_file)
+        flash_info = fr.as_dict()
+        if not fr.verified:
+            tmp.cleanup()
+            raise SessionError(f"flashing the emulated Uno failed: {fr.as_dict()}")
+    pp = PinPlant(model, q0, block=block)
+    wall0 = time.perf_counter()
+    say("starting the rig with the plant at the pins")
+    rig = start_rig(model, None if flash else fw.elf, pp, board=board, watch=watches,
+                    flash_file=flash_file if flash else None)
+    loop = PinLoop(model, rig, pp, round(max_seconds * rate))
+    thread = threading.Thread(target=_run_quietly, args=(loop,), name="pin-loop", daemon=True)
+    thread.start()
+    outcomes: list[MoveOutcome] = []
+    sent: list[tuple[FixedPiece, bool]] = []
+    tlog = TelemetryLog.for_model(model)
+    proxy = None
+    link = None
+    banner: dict[str, Any] = {}
+    stats: dict[str, Any] = {}
+    try:
+        _wait_ticks(loop, round(BOOT_S * rate), 30.0)
+        port = rig.pty
+        if any(m.kind == "pull" for m in moves):
+            proxy = FaultProxy(rig.pty).start()
+            port = proxy.port
+        say(f"handshake on {rig.pty}")
+        link = BoardLink.open(port, model, model.name, handshake_timeout=HANDSHAKE_S,
+                              telemetry=tlog)
+        banner = dict(link.banner.__dict__) if link.banner is not None else {}
+        link.prepare(timeout=PREPARE_S)
+        lost = False
+        for mv in moves:
+            pieces = mv.pieces(model)
+            say(f"streaming {mv.name} ({len(pieces)} pieces, {mv.kind})")
+            out = MoveOutcome(mv.name, mv.kind, len(pieces))
+            t0 = time.perf_counter()
+            duration = sum(p.ticks for p in pieces) / rate
+            try:
+                if mv.kind == "partial":
+                    sent += [(p, False) for p in pieces]
+                    _stream_unfinished(link, pieces, 3 * duration + 20.0)
+                else:
+                    if mv.kind == "pull" and proxy is not None:
+                        proxy.cut_after_start_s = mv.pull_after_s
+                    sent += [(p, i == len(pieces) - 1) for i, p in enumerate(pieces)]
+                    out.result = stream_move(link, pieces, timeout=3 * duration + 20.0).as_dict()
+            except LinkError as exc:
+                out.error, out.error_type = str(exc), type(exc).__name__
+            except ArmloopError as exc:
+                out.error, out.error_type = str(exc), type(exc).__name__
+            out.wall_s = time.perf_counter() - t0
+            outcomes.append(out)
+            if out.error is not None:
+                lost = mv.kind == "pull"
+                break
+        # settle: keep the link alive (heartbeats) while the loop runs on
+        loop.limit = min(loop.limit, loop.k + round(settle_s * rate))
+        if lost or link is None:
+            thread.join(max_seconds * 5)
+        else:
+            try:
+                link.wait_for(lambda: loop.k >= loop.limit or loop.error is not None,
+                              max_seconds * 5)
+            except ArmloopError:
+                pass
+        stats = link.stats.as_dict(link.decoder) if link is not None else {}
+    finally:
+        loop.limit = min(loop.limit, loop.k)
+        thread.join(60.0)
+        if link is not None:
+            link.close()
+        if proxy is not None:
+            proxy.close()
+        try:
+            report = rig.quit() if rig.running else rig.wait_exit(30.0)
+        finally:
+            rig.close()
+            tmp.cleanup()
+    if loop.error is not None:
+        raise CosimError(f"co-simulation: {loop.error}")
+    if report.status not in ("ok", "done") or not report.ok:
+        raise CosimError(f"co-simulation: the firmware {report.describe()}")
+    rec = loop.records(report, time.perf_counter() - wall0)
+    inputs = [TickInputs.decode(m) for m in rec["mem"]]
+    # the state each tick left is what the next tick found
+    rec["state"] = [x.state for x in inputs[1:]]
+    emulated = build_result(pp, None, None, 0.0, "product firmware (simavr)", rec)
+    emulated.status.update({"state": inputs[-1].state if inputs else "?",
+                            "fault": inputs[-1].fault if inputs else 0})
+    return SessionResult(model, emulated, outcomes, sent, inputs, list(tlog.rows),
+                         fw.as_dict(), banner, flash_info, stats,
+                         np.array(pp.q_boot), block)
+
+
+def _run_quietly(loop: PinLoop) -> None:
+    try:
+        loop.run()
+    except BaseException:  # kept in loop.error for the session's owner
+        pass
+
+
+def _wait_ticks(loop: PinLoop, k: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while loop.k < k and loop.error is None and not loop.ended:
+        if time.monotonic() > deadline:
+            raise SessionError(f"the emulated board did not reach tick {k} in {timeout:.0f} s")
+        time.sleep(0.005)
+    if loop.error is not None:
+        raise CosimError(f"co-simulation: {loop.error}")
+
+
+def predict_session(s: SessionResult) -> tuple[CosimResult, RecordedDriver]:
+    """The Python prediction of the session: the runtime's integer reference fed the tick
+    inputs the board recorded, the same plant and the firmware's tick timing."""
+    e = s.emulated
+    drv = RecordedDriver(s.sent, s.inputs)
+    p = predict(s.model, len(e.tick_duty), e.first_tick_cycle, e.tick_delay, drv,
+                q0=s.q0, block=s.block)
+    return p, drv
+
+
+__all__ = [
+    "MoveOutcome",
+    "SessionError",
+    "SessionResult",
+    "StreamMove",
+    "elf_symbols",
+    "predict_session",
+    "run_session",
+    "runtime_watches",
+]
