@@ -28,12 +28,17 @@ def _simavr(model: ArmModel):
 
 
 #: Target name -> factory of a ``hil.native_control.ControlTarget``. The simavr and serial
-#: targets of the HIL rig register here too (``simavr`` runs the closed-loop scenarios).
+#: targets of the HIL rig register here too (``simavr`` runs the closed-loop scenarios and
+#: the PIL vectors; ``native-board`` and ``serial`` the PIL vectors, ``hil.pil``).
 TARGETS: dict[str, Callable[[ArmModel], object]] = {
     "native": _native,
     "native-sanitized": _native_sanitized,
     "simavr": _simavr,
+    "native-board": lambda model: None,
+    "serial": lambda model: None,
 }
+#: Control-step vectors through the link by default, per PIL target.
+PIL_VECTORS = {"native-board": 20_000, "simavr": 4_000, "serial": 4_000}
 
 
 def register(sub) -> None:
@@ -46,14 +51,25 @@ def register(sub) -> None:
         "that differ from the Python integer reference. Exit 1 on any mismatch. With "
         "--target simavr: build the firmware, run the closed-loop scenarios on the emulated "
         "Uno with the plant co-simulated at its pins, and compare each tick with the Python "
-        "prediction (within one encoder count); exit 1 if a scenario fails.",
+        "prediction (within one encoder count), and run PIL vectors through the real ELF. "
+        "PIL (--target native-board, simavr, serial --port PORT): the control step of the "
+        "product firmware through PIL_STEP frames, every result compared with the integer "
+        "reference; the board is put LIMP (torque cut) for the run and holds again after. "
+        "PIL reaches arms of at most 3 joints. Without --port the serial target is skipped "
+        "(exit 0) and says so.",
         example="armloop hil examples/seed_arm.toml --target native --vectors 100000 --json",
     )
     add_model_argument(p)
     p.add_argument("--target", default="native", choices=sorted(TARGETS),
                    help="where to run (default native: host shared library)")
-    p.add_argument("--vectors", type=int, default=100_000,
-                   help="vectors per function (default 100000)")
+    p.add_argument("--vectors", type=int, default=None,
+                   help="vectors per function (default 100000; PIL: 20000 on native-board, "
+                   "4000 on simavr and serial)")
+    p.add_argument("--port", default=None,
+                   help="serial: the port of a board running this model's firmware")
+    p.add_argument("--window", type=int, default=None,
+                   help="PIL steps in flight, 1..8 (default 8 on native-board, 2 behind a "
+                   "UART: its 64-byte receive ring)")
     p.add_argument("--seed", type=int, default=1, help="random seed of the vectors")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--scenario", action="append", default=None, metavar="NAME",
@@ -68,17 +84,21 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
 
     from hil.scenarios import run_all, write_report
 
+    pil = _pil_part(args, model, "simavr")
     t0 = time.perf_counter()
     results = run_all(model, args.scenario)
     wall = time.perf_counter() - t0
     summaries = [r.summary() for r in results]
     md = write_report(results, args.report) if args.report else None
     failed = [s["scenario"] for s in summaries if s["verdict"] != "PASS"]
+    if pil.get("mismatches"):
+        failed.append("pil")
     emulated = sum(s["emulated_s"] for s in summaries)
     if args.json:
         print_json({"model": model.name, "model_hash": model.model_hash(), "target": "simavr",
                     "scenarios": summaries, "failed": failed, "wall_s": round(wall, 2),
-                    "emulated_s": round(emulated, 3), "report": str(md) if md else None})
+                    "emulated_s": round(emulated, 3), "report": str(md) if md else None,
+                    "pil": pil, "functions": pil.get("functions", {})})
     else:
         print(f"{model.name} on simavr (emulated Uno, plant at the pins) against the "
               "Python prediction:")
@@ -91,6 +111,7 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
                   f"{s['emulated_s']:.2f} s emulated in {s['wall_s']:.1f} s "
                   f"(+{s['predict_wall_s']:.1f} s prediction)")
         print(f"emulated {emulated:.1f} s in {wall:.1f} s of wall time")
+        _print_pil(pil, "  PIL (the real ELF, emulated Uno): ")
         if md:
             print(f"report: {md}")
         print("PASS: every scenario within one count of the prediction at every tick"
@@ -101,13 +122,25 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
 def run(args: argparse.Namespace) -> int:
     from hil.native_control import check_target
 
-    if args.vectors < 1:
+    if args.vectors is not None and args.vectors < 1:
         raise ArmloopError(f"--vectors must be >= 1, got {args.vectors}")
+    if args.port and args.target != "serial":
+        raise ArmloopError("--port is for --target serial")
+    if args.target == "serial" and not args.port:
+        if args.json:
+            print_json({"target": "serial", "skipped": "no port given"})
+        else:
+            print("serial: skipped: no port given (--port PORT: a board running this "
+                  "model's firmware)")
+        return 0
     model = model_from_args(args)
     if args.target == "simavr":
         return _run_simavr(args, model)
     if args.report or args.scenario:
         raise ArmloopError("--report and --scenario are for --target simavr")
+    if args.target in PIL_VECTORS:
+        return _run_pil(args, model)
+    args.vectors = args.vectors or 100_000
     target = TARGETS[args.target](model)
     result = check_target(target, model, args.vectors, args.seed)
     bad = sum(r["mismatches"] for r in result.values())
@@ -118,6 +151,52 @@ def run(args: argparse.Namespace) -> int:
         print(f"{model.name} on {args.target}:")
         for name, r in result.items():
             print(f"  {name:26s} {r['vectors']:8d} vectors  {r['mismatches']:6d} mismatches")
+        print("PASS: 0 LSB against the integer reference" if bad == 0 else
+              f"FAIL: {bad} mismatching vectors")
+    return 0 if bad == 0 else 1
+
+
+# ----------------------------------------------------------------------------- PIL
+
+
+def _pil_part(args: argparse.Namespace, model: ArmModel, target: str) -> dict:
+    """PIL vectors through the link on ``target`` (``hil.pil.check_pil``), or why not."""
+    from hil.pil import check_pil, pil_supported, pil_target
+
+    if not pil_supported(model.n):
+        return {"skipped": f"{model.n} joints: PIL frames carry arms of at most 3 joints"}
+    vectors = args.vectors or PIL_VECTORS[target]
+    with pil_target(model, target, args.port, args.window) as pil:
+        return check_pil(pil, model, vectors, args.seed)
+
+
+def _print_pil(pil: dict, head: str) -> None:
+    from hil.pil import rate_text
+
+    if "skipped" in pil:
+        print(f"{head}skipped: {pil['skipped']}")
+        return
+    print(f"{head}{rate_text(pil['stats'])}, window {pil['window']}")
+    for name, r in pil["functions"].items():
+        print(f"    {name:26s} {r['vectors']:8d} vectors  {r['mismatches']:6d} mismatches")
+    kinds = ", ".join(f"{k} {v['vectors']}" for k, v in pil["kinds"].items())
+    print(f"    control-step vectors by kind: {kinds}")
+    print(f"    not reachable over PIL (native tier): {', '.join(pil['not_over_pil'])}")
+
+
+def _run_pil(args: argparse.Namespace, model: ArmModel) -> int:
+    from hil.pil import require_supported
+
+    require_supported(model)
+    pil = _pil_part(args, model, args.target)
+    bad = pil["mismatches"]
+    if args.json:
+        print_json({"model": model.name, "model_hash": model.model_hash(),
+                    "target": args.target, "functions": pil["functions"], "mismatches": bad,
+                    "pil": pil})
+    else:
+        print(f"{model.name} on {args.target} (PIL through the link):")
+        _print_pil(pil, "  ")
         print("PASS: 0 LSB against the integer reference" if bad == 0 else
               f"FAIL: {bad} mismatching vectors")
     return 0 if bad == 0 else 1
