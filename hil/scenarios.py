@@ -9,7 +9,15 @@ board through the test link hook ``firmware/test/runtime_probe.c`` (the pieces i
 fed into the queue between ticks, START once the queue is full), so the runtime, the
 generated control step and the HAL are the product's; the hold runs the product firmware.
 
-Scenarios (:data:`SCENARIOS`): ``boot-hold`` (power-up at the zero pose, arm horizontal
+Streamed scenarios run the product firmware end to end (:mod:`hil.session`): the host
+streamer over the emulated board's UART pty (handshake, pieces, START, heartbeats), the
+prediction fed the tick inputs the rig read from the firmware's RAM at every tick start:
+``stream-seed-move``, ``stream-task-line``, ``stream-link-pulled`` (the cable pulled
+mid-move: decelerate, hold with gravity feedforward, fault LINK_LOSS), ``stream-underrun``
+(only the first half of the move streamed, without LAST: fault UNDERRUN) and
+``stream-blocked-release``.
+
+Probe scenarios (:data:`SCENARIOS`): ``boot-hold`` (power-up at the zero pose, arm horizontal
 under gravity: hold within two counts), ``seed-move`` (the seed's 90° shoulder trapezoid),
 ``task-line`` (to (30°, 45°), then the seed's straight tip line to (−30°, 45°)),
 ``blocked-release`` (the shoulder blocked for 1 s mid-move, then released: the integral
@@ -32,7 +40,7 @@ import numpy as np
 
 from codegen.pieces_fixed import FixedPiece, quantize_trajectory
 from hil.cosim import CosimResult, cosimulate
-from hil.prediction import FAULT_NONE, UNDERRUN, ProbeDriver, predict
+from hil.prediction import FAULT_NONE, LINK_LOSS, UNDERRUN, ProbeDriver, predict
 from host.closed_loop import Block
 from host.errors import ArmloopError
 from host.model import ArmModel
@@ -84,6 +92,8 @@ class Scenario:
     stop_at: float | None = None
     block: tuple[tuple[int, ...], float, float] | None = None
     expect_fault: int = FAULT_NONE
+    stream: str | None = None  # streamed through the link: "full", "partial" or "pull"
+    expect_error: str | None = None  # the streamer's error type, if it must raise one
 
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
@@ -98,7 +108,24 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              "hold, fault UNDERRUN", 2.5, seed_move, truncate=0.5, expect_fault=UNDERRUN),
     Scenario("stop", "STOP 1.2 s into the 90° move: decelerate at a_max and hold", 2.5,
              seed_move, stop_at=1.2),
+    Scenario("stream-seed-move", "the seed's 90° shoulder trapezoid streamed by the host to "
+             "the product firmware", 0.6, seed_move, stream="full"),
+    Scenario("stream-task-line", "to (30°, 45°), then the straight tip line to (−30°, 45°), "
+             "streamed", 0.6, task_line, stream="full"),
+    Scenario("stream-link-pulled", "the 90° move streamed through a cable pulled 0.8 s after "
+             "START: decelerate, hold with gravity feedforward, fault LINK_LOSS", 1.0,
+             seed_move, stream="pull", expect_fault=LINK_LOSS, expect_error="LinkLostError"),
+    Scenario("stream-underrun", "only the first half of the 90° move streamed (no LAST): "
+             "decelerate, hold, fault UNDERRUN", 1.0, seed_move, truncate=0.5,
+             stream="partial", expect_fault=UNDERRUN, expect_error="BoardFaultError"),
+    Scenario("stream-blocked-release", "the 90° move streamed with the shoulder blocked for "
+             "1 s from 0.5 s, then released", 1.5, seed_move, block=((0,), 0.5, 1.5),
+             stream="full"),
 )}
+#: The scenarios ``armloop hil --target simavr`` runs by default: the product path where it
+#: covers the probe's (the probe keeps STOP mid-move).
+DEFAULT_SCENARIOS = ("boot-hold", "stream-seed-move", "stream-task-line", "stream-link-pulled",
+                     "stream-underrun", "stream-blocked-release", "stop")
 
 
 # ----------------------------------------------------------------------------- results
@@ -118,6 +145,7 @@ class ScenarioResult:
     checks: dict[str, bool] = field(default_factory=dict)
     figures: dict[str, Any] = field(default_factory=dict)
     predict_seconds: float = 0.0
+    session: Any = None  # hil.session.SessionResult of a streamed scenario
 
     @property
     def passed(self) -> bool:
@@ -207,6 +235,8 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
     from hil.runtime_sim import build_probe
 
     sc = SCENARIOS[scenario] if isinstance(scenario, str) else scenario
+    if sc.stream is not None:
+        return run_streamed(model, sc, board, seconds)
     m, notes = model, []
     rate = m.control.rate_hz
     traj = sc.move(m) if sc.move is not None else None
@@ -258,6 +288,42 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
     return res
 
 
+def run_streamed(model: ArmModel, sc: Scenario, board: str = "uno",
+                 settle: float | None = None, flash: bool = False) -> ScenarioResult:
+    """A streamed scenario (:func:`hil.session.run_session`): the product firmware, the host
+    streamer over the pty, the plant at the pins; ``settle`` (s) after the move overrides
+    the scenario's ``seconds``."""
+    from hil.session import StreamMove, predict_session, run_session
+
+    assert sc.move is not None and sc.stream is not None
+    traj = sc.move(model)
+    mv = StreamMove(sc.name, traj, sc.stream, fraction=sc.truncate or 1.0)
+    block = None if sc.block is None else Block(tuple(sc.block[0]), *sc.block[1:])
+    s = run_session(model, [mv], board=board, flash=flash, block=block,
+                    settle_s=sc.seconds if settle is None else settle)
+    t_pred = time.perf_counter()
+    predicted, drv = predict_session(s)
+    predict_s = time.perf_counter() - t_pred
+    starts = s.start_ticks
+    res = ScenarioResult(sc, model, s.emulated, predicted, [], s.firmware,
+                         starts[0] if starts else None, predict_seconds=predict_s)
+    res.session = s
+    _metrics_reference(res, traj)
+    _judge(res)
+    out = s.moves[0] if s.moves else None
+    res.checks["prediction_fed_the_same_inputs"] = not drv.mismatches
+    res.checks["streamer_outcome"] = out is not None and out.error_type == sc.expect_error
+    res.checks["expected_fault"] = s.emulated.status["fault"] == sc.expect_fault
+    res.checks["ends_holding"] = s.emulated.status["state"] == (
+        "FAULT" if sc.expect_fault else "HOLD")
+    res.figures["start_tick"] = res.move_start_tick
+    res.figures["streamer"] = (out.error_type or "ok") if out is not None else None
+    res.figures["retransmissions"] = (out.result or {}).get("stats", {}).get(
+        "retransmissions") if out is not None else None
+    res.figures["telemetry_rows"] = len(s.telemetry)
+    return res
+
+
 def _metrics_reference(res: ScenarioResult, traj: PiecewisePolynomial | None) -> None:
     """Desired path and target of both results: the move from its first RUN tick."""
     for r in (res.emulated, res.predicted):
@@ -268,8 +334,9 @@ def _metrics_reference(res: ScenarioResult, traj: PiecewisePolynomial | None) ->
         r.q_des = np.where((r.t >= t0)[:, None], s.q, r.q0)
         r.target = traj.sample(traj.duration).q[0]
         r.reference_end = float(t0 + traj.duration)
-        if res.scenario.truncate is not None or res.scenario.stop_at is not None:
-            r.target = r.tick_setpoint_q8[-1] / 256.0 / np.array(
+        if (res.scenario.truncate is not None or res.scenario.stop_at is not None
+                or res.scenario.expect_fault):
+            r.target = res.predicted.tick_setpoint_q8[-1] / 256.0 / np.array(
                 [j.encoder.counts / (2 * math.pi) for j in r.model.joints])
 
 
@@ -320,7 +387,7 @@ def _judge(res: ScenarioResult) -> None:
 def run_all(model: ArmModel, names: list[str] | None = None, board: str = "uno"
             ) -> list[ScenarioResult]:
     """Every scenario (or those named), in order."""
-    names = list(SCENARIOS) if names is None else names
+    names = list(DEFAULT_SCENARIOS) if names is None else names
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown:
         raise ArmloopError(f"unknown scenario {unknown[0]!r}; known: {', '.join(SCENARIOS)}")
@@ -328,12 +395,14 @@ def run_all(model: ArmModel, names: list[str] | None = None, board: str = "uno"
 
 
 __all__ = [
+    "DEFAULT_SCENARIOS",
     "SCENARIOS",
     "Scenario",
     "ScenarioResult",
     "compare",
     "run_all",
     "run_scenario",
+    "run_streamed",
     "seed_move",
     "task_line",
     "write_report",
@@ -413,7 +482,8 @@ def write_report(results: list[ScenarioResult], out_dir: str | Path) -> Path:
               "|---|---|---:|---:|---:|---:|"]
     for r in results:
         f = r.firmware
-        kind = "product" if r.scenario.move is None else "runtime + probe link hook"
+        kind = ("product" if r.scenario.move is None or r.scenario.stream else
+                "runtime + probe link hook")
         lines.append(f"| {r.scenario.name} | {kind} | {f['flash_bytes']} | {f['flash_budget']} "
                      f"| {f['ram_bytes']} | {f['ram_budget']} |")
     for r in results:

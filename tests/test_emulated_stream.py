@@ -1,0 +1,109 @@
+"""The product end to end on the emulated Uno: firmware flashed through Optiboot, the host
+streamer over the UART pty, the plant at the pins, and the Python prediction of the run."""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from codegen.build import SIMAVR_INCLUDE
+from hil.prediction import FAULT, HOLD, LINK_LOSS, RAM_WATCH, STOPPING, TickInputs
+from tests.conftest import build_model
+
+SEED = build_model()
+CPR = 4096 / (2 * math.pi)
+
+needs_simavr = pytest.mark.skipif(
+    not ((SIMAVR_INCLUDE / "sim_avr.h").exists() and shutil.which("gcc")
+         and shutil.which("avr-gcc") and shutil.which("avrdude")),
+    reason="needs libsimavr-dev, gcc, gcc-avr and avrdude")
+
+
+def test_tick_inputs_decode_known_cases():
+    # start and link_lost pending, head 7 tail 5 (wrapping indices), tick 0x01020304, RUN
+    mem = [1, 0, 0, 0, 0, 1, 7, 5, 4, 3, 2, 1, 2, 0]
+    x = TickInputs.decode(mem)
+    assert x.requests == {"start", "link_lost"} and x.queue_used == 2
+    assert x.tick == 0x01020304 and x.state == "RUN" and x.fault == 0
+    # the indices count modulo 256
+    assert TickInputs.decode([0] * 6 + [1, 255] + [0] * 4 + [4, 2]).queue_used == 2
+    assert TickInputs.decode([0] * 6 + [1, 255] + [0] * 4 + [4, 2]).state == "FAULT"
+    assert sum(w[2] for w in RAM_WATCH) == len(mem)
+    with pytest.raises(ValueError):
+        TickInputs.decode(mem[:-1])
+
+
+@needs_simavr
+def test_runtime_watches_come_from_the_elf():
+    from codegen.firmware_build import build_firmware
+    from hil.session import elf_symbols, runtime_watches
+
+    fw = build_firmware(SEED, "uno")
+    syms = elf_symbols(fw.elf)
+    w = runtime_watches(fw.elf)
+    assert len(w) == len(RAM_WATCH)
+    # a static of queue.c, not the UART ring's head
+    head = syms[("queue.c", "head")]
+    assert w[6] == f"{head[0]}:1" and head != syms.get(("uart.c", "rx_head"))
+    rt_s = syms[(None, "rt_s")]
+    assert w[-1] == f"{rt_s[0] + rt_s[1] - 9}:2"
+    assert all(0x100 <= int(x.split(":")[0]) < 0x900 for x in w)  # in the Uno's SRAM
+
+
+@pytest.fixture(scope="module")
+def seed_session():
+    from hil.scenarios import seed_move
+    from hil.session import StreamMove, predict_session, run_session
+
+    s = run_session(SEED, [StreamMove("seed-move", seed_move(SEED))], flash=True,
+                    settle_s=0.5)
+    p, drv = predict_session(s)
+    return s, p, drv
+
+
+@needs_simavr
+def test_streamed_seed_move_matches_the_prediction_at_every_tick(seed_session):
+    s, p, drv = seed_session
+    e = s.emulated
+    assert s.flash is not None and s.flash["verified"]
+    assert s.moves[0].error is None and s.moves[0].result["final_state"] == "HOLD"
+    assert drv.mismatches == [] and len(s.start_ticks) == 1
+    assert len(e.tick_counts) == len(p.tick_counts) > 400
+    assert np.abs(e.tick_counts - p.tick_counts).max() <= 1
+    assert np.array_equal(e.tick_duty, p.tick_duty)  # 0 LSB: the same loop, the same inputs
+    n = len(e.tick_state)
+    assert e.tick_state == p.tick_state[:n]
+    # the move really ran: RUN from the tick that found START, then HOLD at 90°
+    k0 = s.start_ticks[0]
+    assert p.tick_state[k0] == "RUN" and p.tick_state[k0 - 1] == HOLD
+    assert e.status["state"] == HOLD and e.status["fault"] == 0
+    assert abs(int(e.tick_counts[-1][0]) - 1024) <= 1  # 90° of 4096 counts per turn
+    assert abs(int(e.tick_counts[-1][1])) <= 1
+    assert len(s.telemetry) > 50  # JOINTS rows recorded by the streamer
+
+
+@needs_simavr
+def test_link_pulled_mid_move_decelerates_and_holds():
+    from hil.scenarios import seed_move
+    from hil.session import StreamMove, predict_session, run_session
+
+    s = run_session(SEED, [StreamMove("pulled", seed_move(SEED), "pull", pull_after_s=0.6)],
+                    settle_s=1.0)
+    p, drv = predict_session(s)
+    e = s.emulated
+    assert s.moves[0].error_type == "LinkLostError"
+    assert drv.mismatches == []
+    assert np.abs(e.tick_counts - p.tick_counts).max() <= 1
+    assert e.status["state"] == FAULT and e.status["fault"] == LINK_LOSS
+    states = p.tick_state
+    assert STOPPING in states and states[-1] == FAULT
+    stop = [k for k, st in enumerate(states) if st == STOPPING]
+    sp = p.tick_setpoint_q8[stop[0]:stop[-1] + 1, 0]
+    assert np.all(np.diff(sp) >= 0)  # decelerates forward, never back
+    # it stopped short of the target and holds there under gravity (duty kept, not cut)
+    last = e.tick_counts[-50:, 0]
+    assert int(np.ptp(last)) <= 2 and last[-1] < 1024 - 20
+    assert e.tick_duty[-1][0] > 0  # gravity feedforward on the loaded shoulder
