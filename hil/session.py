@@ -354,5 +354,127 @@ __all__ = [
     "elf_symbols",
     "predict_session",
     "run_session",
+    "demo_moves",
+    "run_emulated_demo",
     "runtime_watches",
 ]
+
+
+# ----------------------------------------------------------------------------- the demo
+
+
+def demo_moves(model: ArmModel, line: bool = True) -> list[StreamMove]:
+    """The seed's moves: the 90° shoulder move, back, and (``line``) the approach to
+    (30°, 45°) with the straight tip line to (−30°, 45°)."""
+    from hil.scenarios import seed_move, task_line
+    from host.closed_loop import trapezoid_reference
+
+    out = StreamMove("seed 90° shoulder move", seed_move(model))
+    q1 = np.zeros(model.n)
+    q1[0] = np.radians(90.0)
+    back = StreamMove("back to 0°", trapezoid_reference(model, q1, np.zeros(model.n)))
+    moves = [out, back]
+    if line:
+        moves.append(StreamMove("task-space line (30°, 45°) -> (−30°, 45°)", task_line(model)))
+    return moves
+
+
+def _demo_plot(s: SessionResult, p: CosimResult, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    e = s.emulated
+    model = s.model
+    cpr = np.array([j.encoder.counts / (2 * np.pi) for j in model.joints])
+    n = min(len(e.tick_counts), len(p.tick_counts))
+    t = e.tick_t[:n]
+    meas = np.degrees(e.tick_counts[:n] / cpr)
+    pred = np.degrees(p.tick_counts[:n] / cpr)
+    sp = np.degrees(p.tick_setpoint_q8[:n] / 256.0 / cpr)
+    paths = []
+    fig, ax = plt.subplots(2, model.n, figsize=(5.5 * model.n, 6.5), sharex=True, squeeze=False)
+    for j, name in enumerate(model.joint_names):
+        a = ax[0][j]
+        a.plot(t, sp[:, j], "k:", lw=1, label="setpoint (firmware)")
+        a.plot(t, meas[:, j], lw=1.6, label="emulated (product firmware on simavr)")
+        a.plot(t, pred[:, j], "--", lw=1, label="predicted (Python)")
+        a.set_ylabel(f"{name} (deg)")
+        a.set_title(f"{name}: emulated vs predicted")
+        a.legend(fontsize=7)
+        b = ax[1][j]
+        b.step(t, e.tick_counts[:n, j] - p.tick_counts[:n, j], where="post", lw=1)
+        b.set_ylabel("emulated − predicted (counts)")
+        b.set_xlabel("time from power-up (s)")
+    fig.tight_layout()
+    paths.append(out_dir / "emulated_vs_predicted.png")
+    fig.savefig(paths[-1], dpi=90)
+    plt.close(fig)
+    fig, ax = plt.subplots(1, 1, figsize=(8, 4))
+    for j, name in enumerate(model.joint_names):
+        ax.plot(t, sp[:, j] - meas[:, j], lw=1, label=name)
+    ax.set_ylabel("tracking error, setpoint − measured (deg)")
+    ax.set_xlabel("time from power-up (s)")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out_dir / "tracking_error.png")
+    fig.savefig(paths[-1], dpi=90)
+    plt.close(fig)
+    return paths
+
+
+def run_emulated_demo(model: ArmModel, out_dir: str | Path,
+                      progress: Callable[[str], None] | None = None,
+                      line: bool = True) -> dict[str, Any]:
+    """Build, flash the emulated Uno through Optiboot + avrdude, start the rig with the plant
+    at the pins and stream the seed's moves (:func:`demo_moves`); then predict the run and
+    compare. Returns the figures (tracking, max count difference, ISR cycles and jitter,
+    emulation speed, flash/RAM) and the PNG plots written to ``out_dir``."""
+    say = progress or (lambda _m: None)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    wall0 = time.perf_counter()
+    say("building the product firmware")
+    s = run_session(model, demo_moves(model, line), flash=True, settle_s=0.5, progress=say)
+    say("predicting the same run in Python")
+    t_pred = time.perf_counter()
+    p, drv = predict_session(s)
+    predict_s = time.perf_counter() - t_pred
+    e = s.emulated
+    n = min(len(e.tick_counts), len(p.tick_counts))
+    cpr = np.array([j.encoder.counts / (2 * np.pi) for j in model.joints])
+    err = p.tick_setpoint_q8[:n] / 256.0 - e.tick_counts[:n]
+    run = np.array([st in ("RUN", "STOPPING") for st in p.tick_state[:n]])
+    peak = np.abs(err[run]).max(axis=0) if run.any() else np.zeros(model.n)
+    say("plotting")
+    plots = _demo_plot(s, p, out)
+    tick = (e.report.tick if e.report is not None else {}) or {}
+    fw = s.firmware
+    return {
+        "model": model.name,
+        "moves": [{"name": m.name, "pieces": m.pieces, "error": m.error,
+                   "wall_s": round(m.wall_s, 2)} for m in s.moves],
+        "ticks": int(n),
+        "max_count_diff": int(np.abs(e.tick_counts[:n] - p.tick_counts[:n]).max()),
+        "max_duty_diff": int(np.abs(e.tick_duty[:n] - p.tick_duty[:n]).max()),
+        "prediction_mismatches": list(drv.mismatches),
+        "tracking": {
+            "peak_error_deg": [round(float(np.degrees(x / c)), 3) for x, c in zip(peak, cpr,
+                                                                                 strict=True)],
+            "final_counts": e.tick_counts[n - 1].tolist(),
+            "final_state": e.status.get("state"),
+        },
+        "isr": {k: tick.get(k) for k in ("period", "worst_cycles", "mean_cycles",
+                                         "budget_share", "jitter_pp", "latency_max")},
+        "emulated_s": round(e.emulated_seconds, 3),
+        "session_wall_s": round(e.wall_seconds, 2),
+        "speed": round(e.speed, 3),
+        "predict_wall_s": round(predict_s, 2),
+        "wall_s": round(time.perf_counter() - wall0, 2),
+        "flash": {"flash_bytes": fw["flash_bytes"], "flash_budget": fw["flash_budget"],
+                  "ram_bytes": fw["ram_bytes"], "ram_budget": fw["ram_budget"],
+                  "flashed": s.flash},
+        "link": s.link_stats,
+        "plots": [str(x) for x in plots],
+    }

@@ -107,3 +107,20 @@ def test_link_pulled_mid_move_decelerates_and_holds():
     last = e.tick_counts[-50:, 0]
     assert int(np.ptp(last)) <= 2 and last[-1] < 1024 - 20
     assert e.tick_duty[-1][0] > 0  # gravity feedforward on the loaded shoulder
+
+
+@needs_simavr
+def test_emulated_demo_reports_figures_and_plots(tmp_path):
+    from hil.session import run_emulated_demo
+
+    seen = []
+    r = run_emulated_demo(SEED, tmp_path, progress=seen.append, line=False)
+    assert any("flashing" in m for m in seen) and r["flash"]["flashed"]["verified"]
+    assert [m["error"] for m in r["moves"]] == [None, None]  # out to 90° and back
+    assert r["max_count_diff"] <= 1 and r["prediction_mismatches"] == []
+    assert all(abs(c) <= 1 for c in r["tracking"]["final_counts"])  # back at the zero pose
+    assert 0 < r["tracking"]["peak_error_deg"][0] < 2.0
+    assert 0 < r["isr"]["worst_cycles"] < r["isr"]["period"]
+    assert r["flash"]["flash_bytes"] <= r["flash"]["flash_budget"] and r["speed"] > 0
+    for p in r["plots"]:
+        assert (tmp_path / p.split("/")[-1]).stat().st_size > 10_000
