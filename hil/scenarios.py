@@ -318,6 +318,8 @@ def run_streamed(model: ArmModel, sc: Scenario, board: str = "uno",
         "FAULT" if sc.expect_fault else "HOLD")
     res.figures["start_tick"] = res.move_start_tick
     res.figures["streamer"] = (out.error_type or "ok") if out is not None else None
+    if out is not None and out.error and out.error_type != sc.expect_error:
+        res.figures["streamer_error"] = out.error
     res.figures["retransmissions"] = (out.result or {}).get("stats", {}).get(
         "retransmissions") if out is not None else None
     res.figures["telemetry_rows"] = len(s.telemetry)
