@@ -73,8 +73,8 @@ MAX_INPUTS, MAX_OUTPUTS = 14, 13
 TARGETS = ("native-board", "simavr", "serial")
 #: Steps per sequence of the random and edge vectors (the first is the reset).
 SEQUENCE_STEPS = 16
-WINDUP_STEPS = 64
-RERUNS = 3
+WINDUP_STEPS = 160
+RERUNS = 8
 #: The board's UART receive ring (firmware/src/link/uart.h): more PIL steps in flight than
 #: fit in it (beside the one being decoded) overflow it while the board's answers, which
 #: are longer than the steps, hold it back; the losses then cost retransmissions.
@@ -139,26 +139,39 @@ def _with_reset_state(vec: ControlVectors, n: int) -> ControlVectors:
     return replace(vec, state0=reset_state(first, n))
 
 
+def _error_for_torque(jf, torque: int) -> int:
+    """The largest error (counts Q8, within the clamp) whose P term is at most ``torque``."""
+    lo, hi = 0, jf.e_max
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if jf.kp.apply(mid) <= torque:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
 def windup_vectors(model: ArmModel, sequences: int, seed: int = 1,
                    steps: int = WINDUP_STEPS) -> ControlVectors:
-    """Errors held at and beyond the clamp for 3/4 of a sequence, then reversed: the
-    integral winds up to ±i_limit (or the anti-windup stops it) and unwinds across the
-    sign change; random modes are not used (TRACK, full feed-forward)."""
+    """A constant error for 3/4 of a sequence, then the opposite one (TRACK, full
+    feed-forward). The error's P term is a fraction of the torque limit (0.2 to 1.2 by
+    sequence), so the integral winds up: to ``±i_limit`` where the torque leaves room, into
+    the anti-windup stop where it does not; then it unwinds across the sign change."""
     f = quantize(model)
     n = f.n
     rng = np.random.default_rng(seed + 101)
-    e_max = np.array([j.e_max for j in f.joints], dtype=np.int64)
+    e_sat = np.array([_error_for_torque(j, j.torque_limit) for j in f.joints], np.int64)
     cpr = np.array([j.counts_per_rad for j in f.joints])
     lo, hi = np.floor(model.q_min * cpr), np.ceil(model.q_max * cpr)
     rows = sequences * steps
     q0 = rng.integers(lo.astype(np.int64), hi.astype(np.int64) + 1, size=(sequences, n))
     q_meas = np.repeat(q0, steps, axis=0) + rng.integers(-2, 3, size=(rows, n))
     sgn = rng.choice([-1, 1], size=(sequences, n))
-    scale = rng.choice([1, 2, 4], size=(sequences, n))
+    frac = np.array([0.2, 0.4, 0.6, 1.2])[np.arange(sequences) % 4]
     k = np.arange(steps)[None, :, None]
     sign = np.where(k < (3 * steps) // 4, 1, -1) * sgn[:, None, :]
-    err = (sign * (scale * e_max)[:, None, :] // np.where(scale > 1, 1, 2)[:, None, :])
-    q_des = q_meas * 256 + err.reshape(rows, n)
+    size = np.minimum(np.round(frac[:, None] * e_sat[None, :]), [j.e_max for j in f.joints])
+    q_des = q_meas * 256 + (sign * size[:, None, :].astype(np.int64)).reshape(rows, n)
     zeros = np.zeros((rows, n), np.int64)
     mode = np.full(rows, MODE_TRACK)
     ff = np.full(rows, FF_GRAVITY | FF_DYNAMICS)
@@ -234,7 +247,7 @@ def pil_vectors(model: ArmModel, vectors: int, seed: int = 1,
     for vec in trajectory_vectors(model, trajectory_moves, seed=seed) if trajectory_moves else []:
         groups.append(("trajectory", vec))
         left -= vec.calls
-    wind = max(1, vectors // (8 * WINDUP_STEPS))
+    wind = max(4, vectors // (8 * WINDUP_STEPS))
     groups.append(("windup", windup_vectors(model, wind, seed)))
     left -= wind * WINDUP_STEPS
     seqs = max(4, -(-max(left, 0) // SEQUENCE_STEPS))
@@ -358,8 +371,9 @@ class PilControl:
     def run(self, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Run each row of ``inputs`` ((rows, 4n + 1), in order) as one PIL step; the
         outputs (rows, 3n) int64 and the board's cycle counts (rows,). Rows whose result
-        frame was lost are run again with their whole sequence (from the previous reset
-        row); :class:`PilError` if that keeps failing."""
+        frame was lost are run again with their sequence (from the previous reset row up
+        to the last lost row; the rows had before must repeat exactly); :class:`PilError`
+        if results are still lost after :data:`RERUNS` reruns."""
         inputs = np.asarray(inputs, dtype=np.int64)
         rows = inputs.shape[0]
         if inputs.ndim != 2 or inputs.shape[1] != 4 * self.n + 1:
@@ -368,10 +382,12 @@ class PilControl:
             raise PilError("the first PIL step must reset the PIL state (bit 16)")
         out = np.zeros((rows, 3 * self.n), np.int64)
         cycles = np.zeros(rows, np.int64)
+        have = np.zeros(rows, bool)
         t0 = time.perf_counter()
         todo = np.arange(rows)
         for attempt in range(RERUNS + 1):
-            missing = self._run_rows(inputs, todo, out, cycles)
+            self._run_rows(inputs, todo, out, cycles, have)
+            missing = np.flatnonzero(~have)
             if not missing.size:
                 break
             if attempt == RERUNS:
@@ -379,7 +395,8 @@ class PilControl:
                                f"{self.link.port_name} {RERUNS + 1} times over")
             starts = np.flatnonzero(inputs[:, -1] & PIL_RESET)
             first = np.unique(starts[np.searchsorted(starts, missing, side="right") - 1])
-            ends = np.append(starts, rows)[np.searchsorted(starts, first) + 1]
+            last = np.maximum.reduceat(missing, np.searchsorted(missing, first))
+            ends = last + 1
             todo = np.concatenate([np.arange(a, b) for a, b in zip(first, ends, strict=True)])
             self.stats.reruns += todo.size
         self.stats.seconds += time.perf_counter() - t0
@@ -390,11 +407,12 @@ class PilControl:
         return out, cycles
 
     def _run_rows(self, inputs: np.ndarray, todo: np.ndarray, out: np.ndarray,
-                  cycles: np.ndarray) -> np.ndarray:
+                  cycles: np.ndarray, have: np.ndarray) -> None:
+        """Run rows ``todo`` in order; fill ``out``/``cycles`` where ``have`` is False and
+        set it. A row already had (a rerun of its sequence) must come out the same."""
         link = self.link
         inflight: dict[int, int] = {}  # unwrapped sequence number -> row
         got: dict[int, bool] = {}
-        missing: list[int] = []
         width = 3 * self.n
 
         def on_message(msg) -> None:
@@ -412,14 +430,18 @@ class PilControl:
                 if tuple(out[row]) != msg.outputs:
                     raise PilError(f"the board answered step seq {msg.seq} twice, differently")
                 return
+            got[row] = True
+            if have[row]:
+                if tuple(out[row]) != msg.outputs:
+                    raise PilError(f"a rerun of PIL step {row} gave other outputs: the "
+                                   f"board's PIL state is not what the reset made it")
+                return
             out[row] = msg.outputs
             cycles[row] = msg.cycles
-            got[row] = True
+            have[row] = True
 
         def on_acked(e) -> None:
-            row = inflight.pop(e.n, None)
-            if row is not None and not got.get(row):
-                missing.append(row)
+            inflight.pop(e.n, None)
 
         old = link.on_message, link.on_acked
         link.on_message, link.on_acked = on_message, on_acked
@@ -438,7 +460,6 @@ class PilControl:
             raise
         finally:
             link.on_message, link.on_acked = old
-        return np.array(sorted(missing), dtype=np.int64)
 
     # -- the ControlTarget calls that PIL reaches ---------------------------------------
 
