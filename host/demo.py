@@ -211,6 +211,82 @@ def step_native_equivalence(model: ArmModel, out: Path, report: Report) -> str:
     return f"{sum(r['vectors'] for r in result.values())} vectors, {bad} mismatches"
 
 
+def step_emulated_board(model: ArmModel, out: Path, report: Report) -> str:
+    from hil.session import run_emulated_demo
+
+    r = run_emulated_demo(model, out)
+    report.section("On the emulated Arduino Uno: flash, stream, the arm at the pins")
+    report.add("The product firmware flashed into the emulated Uno through Optiboot and "
+               "avrdude, the seed's moves streamed over the serial link (pyserial on the "
+               "emulator's pty), the arm simulated in Python at the chip's pins (PWM and "
+               "direction in, quadrature edges out), and the same run predicted by the "
+               "integer reference.", "")
+    rows = [["moves", ", ".join(m["name"] + (f" (**{m['error']}**)" if m["error"] else "")
+                                for m in r["moves"])],
+            ["ticks compared", str(r["ticks"])],
+            ["largest difference from the prediction",
+             f"{r['max_count_diff']} counts, {r['max_duty_diff']} duty steps"],
+            ["peak tracking error", ", ".join(f"{x:.3f}°" for x in
+                                              r["tracking"]["peak_error_deg"])],
+            ["final pose (counts)", str(r["tracking"]["final_counts"])],
+            ["worst tick", f"{r['isr']['worst_cycles']} of {r['isr']['period']} cycles, "
+                           f"jitter {r['isr']['jitter_pp']} cycles p-p"],
+            ["flash / RAM", f"{r['flash']['flash_bytes']} / {r['flash']['flash_budget']} B, "
+                            f"{r['flash']['ram_bytes']} / {r['flash']['ram_budget']} B"],
+            ["emulation speed", f"{r['speed']:.2f}× real time "
+                                f"({r['emulated_s']:.1f} s emulated)"]]
+    report.table(["figure", "value"], rows)
+    report.add("", *(f"![]({Path(p).name})" for p in r["plots"]))
+    bad = [m for m in r["moves"] if m["error"]]
+    if bad or r["max_count_diff"] > 1:
+        from host.errors import ArmloopError
+
+        raise ArmloopError(f"the emulated board did not match the model: {bad or r}")
+    return (f"{len(r['moves'])} moves streamed, {r['ticks']} ticks, "
+            f"{r['max_count_diff']} counts from the prediction, speed {r['speed']:.2f}×")
+
+
+def real_board_step(port: str) -> Step:
+    """The demo's last step on a real board: flash it, stream the seed's moves, plot."""
+
+    def step(model: ArmModel, out: Path, report: Report) -> str:
+        from codegen.firmware_build import build_firmware
+        from hil.flash import flash_port
+        from host.link.streamer import BoardLink, TelemetryLog, fixed_pieces, stream_move
+        from host.trajectory.planner import plan_move
+
+        fw = build_firmware(model, "uno")
+        flash_port(fw.hex, port)
+        telemetry = TelemetryLog.for_model(model)
+        link = BoardLink.open(port, model, model.source, telemetry=telemetry)
+        q90 = np.zeros(model.n)
+        q90[0] = math.radians(90.0)
+        moves = [("seed 90° shoulder move", np.zeros(model.n), q90),
+                 ("back to 0°", q90, np.zeros(model.n))]
+        done = []
+        try:
+            link.handshake()
+            link.prepare()
+            for name, a, b in moves:
+                move = plan_move(model, a, b, profile="trapezoid")
+                stream_move(link, fixed_pieces(model, move.trajectory))
+                done.append(name)
+        finally:
+            link.close()
+        csv = out / "telemetry.csv"
+        telemetry.to_csv(csv)
+        from host.commands.monitor import plot_telemetry, read_telemetry_csv
+
+        names, cols = read_telemetry_csv(csv)
+        plot_telemetry(names, cols, out / "telemetry.png", f"{model.name} at {port}")
+        report.section(f"On the board at {port}")
+        report.add(f"Flashed `{fw.hex}` and streamed: {', '.join(done)}.", "",
+                   "![](telemetry.png)")
+        return f"flashed and streamed {len(done)} moves on {port}"
+
+    return step
+
+
 STEPS: list[tuple[str, Step]] = [
     ("seed figures", step_seed_figures),
     ("plan the seed's moves", step_profiles),
@@ -219,19 +295,26 @@ STEPS: list[tuple[str, Step]] = [
     ("loop analysis", step_analysis),
     ("generate and build the firmware", step_firmware),
     ("native equivalence", step_native_equivalence),
+    ("emulated Uno: flash, stream, plant at the pins", step_emulated_board),
 ]
 
 
-def run_demo(model: ArmModel, out: Path, quiet: bool = False) -> Path:
-    """Run every step, printing progress to stderr; returns the report's path."""
+def run_demo(model: ArmModel, out: Path, quiet: bool = False, port: str | None = None) -> Path:
+    """Run every step, printing progress to stderr; returns the report's path.
+
+    With ``port`` the last step runs on the real board there instead of the emulated Uno.
+    """
+    steps = list(STEPS)
+    if port is not None:
+        steps[-1] = (f"board at {port}: flash, stream", real_board_step(port))
     out.mkdir(parents=True, exist_ok=True)
     report = Report(f"armloop demo: {model.name}")
     report.add("", f"Model `{model.source}`, hash `{model.model_hash()[:16]}`, "
                f"{model.n} joints, control at {model.control.rate_hz:g} Hz.")
     t_start = time.perf_counter()
-    for i, (title, step) in enumerate(STEPS, 1):
+    for i, (title, step) in enumerate(steps, 1):
         if not quiet:
-            print(f"[{i}/{len(STEPS)}] {title} ...", file=sys.stderr, flush=True)
+            print(f"[{i}/{len(steps)}] {title} ...", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         result = step(model, out, report)
         if not quiet:

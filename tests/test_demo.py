@@ -10,7 +10,8 @@ def test_demo_writes_report_and_plots(tmp_path, capsys):
     assert main(["demo", "--quiet", "--out", str(out)]) == 0
     report = (out / "report.md").read_text()
     for heading in ("seed article's figures", "three profiles", "task-space interpolation",
-                    "Closed loop", "Loop analysis", "Generated firmware", "Native tier"):
+                    "Closed loop", "Loop analysis", "Generated firmware", "Native tier",
+                    "On the emulated Arduino Uno"):
         assert heading in report, heading
     assert "**FAIL**" not in report and "**PROBLEM**" not in report
     for png in ("move_trapezoid.png", "move_quintic.png", "move_scurve.png",
@@ -19,4 +20,5 @@ def test_demo_writes_report_and_plots(tmp_path, capsys):
         assert (out / png).read_bytes()[:4] == b"\x89PNG", png
         assert f"({png})" in report, png
     assert (out / "firmware" / "armloop.hex").exists()
+    assert "0 counts, 0 duty steps" in report  # the emulated board equals the prediction
     assert "report:" in capsys.readouterr().out
