@@ -300,6 +300,14 @@ def test_cli_serial_without_a_port_is_skipped_and_says_so(capsys):
     assert "skipped: no port given" in capsys.readouterr().out
 
 
+def test_cli_serial_pil_needs_the_limp_confirmation(capsys):
+    from host.cli import main
+
+    rc = main(["hil", str(SEED_PATH), "--target", "serial", "--port", "/dev/null"])
+    assert rc == 2
+    assert "--limp-ok" in capsys.readouterr().err
+
+
 def test_cli_six_joints_over_pil_is_a_clean_error(capsys):
     from host.cli import main
 

@@ -67,6 +67,9 @@ def register(sub) -> None:
                    "4000 on simavr and serial)")
     p.add_argument("--port", default=None,
                    help="serial: the port of a board running this model's firmware")
+    p.add_argument("--limp-ok", action="store_true",
+                   help="serial: confirm that the real arm may go limp (torque cut) during the "
+                   "PIL run — support it or rest it at a mechanical stop first")
     p.add_argument("--window", type=int, default=None,
                    help="PIL steps in flight, 1..8 (default 8 on native-board, 2 behind a "
                    "UART: its 64-byte receive ring)")
@@ -133,6 +136,10 @@ def run(args: argparse.Namespace) -> int:
             print("serial: skipped: no port given (--port PORT: a board running this "
                   "model's firmware)")
         return 0
+    if args.target == "serial" and not args.limp_ok:
+        raise ArmloopError(
+            "PIL on a real board puts it LIMP (torque cut) for the run, so a loaded arm "
+            "would drop: support the arm or rest it at a stop, then add --limp-ok")
     model = model_from_args(args)
     if args.target == "simavr":
         return _run_simavr(args, model)
