@@ -142,3 +142,45 @@ def bench_firmware(quick: bool) -> dict[str, Any]:
             "ram_bytes": fw.ram, "ram_budget": fw.ram_budget, "queue_slots": fw.queue_depth,
         }
     return out
+
+
+@section("rig", "the product firmware on the simavr rig: tick cycles, jitter, emulation speed")
+def bench_rig(quick: bool) -> dict[str, Any]:
+    """The seed arm's firmware run free on the rig for a few emulated seconds (holding its
+    boot pose): worst and mean tick cycles, start jitter, and emulated s per wall s;
+    then the same with the plant co-simulated at the pins (lockstep)."""
+    import time
+    from pathlib import Path
+
+    from codegen.firmware_build import build_firmware
+    from hil.simavr_rig import F_CPU, run_elf
+    from host.model import load_model
+
+    model = load_model(Path(__file__).resolve().parents[1] / "examples" / "seed_arm.toml")
+    fw = build_firmware(model, "uno")
+    seconds = 2.0 if quick else 10.0
+    t0 = time.perf_counter()
+    report = run_elf(fw.elf, timeout=600.0, max_cycles=int(seconds * F_CPU))
+    wall = time.perf_counter() - t0
+    tick = report.tick or {}
+    out: dict[str, Any] = {
+        "model": model.name,
+        "rate_hz": model.control.rate_hz,
+        "emulated_s": round(report.seconds, 3),
+        "tick_period_cycles": tick.get("period"),
+        "tick_worst_cycles": tick.get("worst_cycles"),
+        "tick_mean_cycles": tick.get("mean_cycles"),
+        "tick_share_of_period": tick.get("budget_share"),
+        "tick_start_jitter_pp_cycles": tick.get("jitter_pp"),
+        "free_running_speed": round(report.seconds / wall, 2),
+    }
+    from hil.cosim import cosimulate
+
+    ticks = int((1.0 if quick else 4.0) * model.control.rate_hz)
+    t0 = time.perf_counter()
+    co = cosimulate(model, fw.elf, ticks)
+    wall = time.perf_counter() - t0
+    out["lockstep_emulated_s"] = round(ticks / model.control.rate_hz, 3)
+    out["lockstep_speed"] = round(ticks / model.control.rate_hz / wall, 2)
+    out["lockstep_hold_error_counts"] = int(abs(co.tick_counts[-1]).max())
+    return out
