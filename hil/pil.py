@@ -588,12 +588,32 @@ def check_pil(target: PilControl, model: ArmModel, vectors: int = 4000, seed: in
     edge = rng.random((ng, n)) < 0.2
     q = np.where(edge, rng.choice([-1, 1], (ng, n)) * half + rng.integers(-300, 301, (ng, n)),
                  q).astype(np.int64)
-    g_bad = (target.gravity(q) != gravity_batch(f, q)).any(axis=1)
+    g_got = target.gravity(q)
+    g_bad = (g_got != gravity_batch(f, q)).any(axis=1)
     functions["armloop_gravity"] = {"vectors": ng, "mismatches": int(g_bad.sum())}
     total = sum(r["mismatches"] for r in functions.values())
     return {"functions": functions, "kinds": kinds, "mismatches": total,
+            "float_budget": _gravity_float_budget(model, f, q[~edge.any(axis=1)],
+                                                  g_got[~edge.any(axis=1)]),
             "stats": target.stats.as_dict(), "window": target.window,
             "not_over_pil": ["armloop_torque_to_duty", "armloop_control_enable"]}
+
+
+def _gravity_float_budget(model: ArmModel, f: Formats, q_q8: np.ndarray,
+                          g_lsb: np.ndarray) -> dict[str, Any]:
+    """The target's gravity torques against the float reference (``host.dynamics``), with
+    the budget derived from the formats (``codegen.intref.error_budgets``), N·m per joint."""
+    from codegen.intref import error_budgets
+    from host.dynamics import gravity_torque
+
+    budget = np.asarray(error_budgets(model, f)["gravity"], dtype=float)
+    if q_q8.shape[0] == 0:
+        return {"poses": 0, "within": True, "budget_nm": budget.tolist()}
+    cpr = np.array([j.counts_per_rad for j in f.joints])
+    g_float = gravity_torque(model, q_q8 / 256.0 / cpr)
+    err = np.abs(g_lsb * f.torque_lsb - g_float).max(axis=0)
+    return {"poses": int(q_q8.shape[0]), "max_error_nm": err.tolist(),
+            "budget_nm": budget.tolist(), "within": bool(np.all(err <= budget))}
 
 
 def rate_text(stats: dict[str, Any]) -> str:

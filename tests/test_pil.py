@@ -98,6 +98,9 @@ def test_thousands_of_vectors_match_the_integer_reference(board):
     kinds = r["kinds"]
     assert set(kinds) == {"trajectory", "windup", "edge", "random"}
     assert all(k["vectors"] > 0 and k["mismatches"] == 0 for k in kinds.values())
+    # and the target's gravity torques sit within the formats' budget of the float model
+    fb = r["float_budget"]
+    assert fb["poses"] > 0 and fb["within"], fb
     assert kinds["trajectory"]["vectors"] > 1000  # two planned moves of the seed arm
     s = r["stats"]
     assert s["reruns"] == 0 and s["vectors_per_s"] > 0

@@ -94,7 +94,7 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
     summaries = [r.summary() for r in results]
     md = write_report(results, args.report) if args.report else None
     failed = [s["scenario"] for s in summaries if s["verdict"] != "PASS"]
-    if pil.get("mismatches"):
+    if pil.get("mismatches") or not pil.get("float_budget", {}).get("within", True):
         failed.append("pil")
     emulated = sum(s["emulated_s"] for s in summaries)
     if args.json:
@@ -189,6 +189,12 @@ def _print_pil(pil: dict, head: str) -> None:
     kinds = ", ".join(f"{k} {v['vectors']}" for k, v in pil["kinds"].items())
     print(f"    control-step vectors by kind: {kinds}")
     print(f"    not reachable over PIL (native tier): {', '.join(pil['not_over_pil'])}")
+    fb = pil.get("float_budget")
+    if fb and fb.get("poses"):
+        errs = ", ".join(f"{e:.2e}/{b:.2e}" for e, b in zip(fb["max_error_nm"], fb["budget_nm"],
+                                                            strict=True))
+        print(f"    gravity vs the float model, max error/budget (N·m): {errs} — "
+              + ("within" if fb["within"] else "OVER BUDGET"))
 
 
 def _run_pil(args: argparse.Namespace, model: ArmModel) -> int:
@@ -196,7 +202,7 @@ def _run_pil(args: argparse.Namespace, model: ArmModel) -> int:
 
     require_supported(model)
     pil = _pil_part(args, model, args.target)
-    bad = pil["mismatches"]
+    bad = pil["mismatches"] + (0 if pil.get("float_budget", {}).get("within", True) else 1)
     if args.json:
         print_json({"model": model.name, "model_hash": model.model_hash(),
                     "target": args.target, "functions": pil["functions"], "mismatches": bad,
