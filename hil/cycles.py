@@ -43,6 +43,7 @@ SPAN_NAMES = {
     7: "sin_q15",
     8: "fd_step_degree5_6_joints",
     9: "horner_step_degree5_6_joints",
+    10: "fd_step_n_degree5_6_joints",
 }
 
 
@@ -182,7 +183,7 @@ def measure(max_cycles: int = DEFAULT_MAX_CYCLES) -> dict[str, Any]:
                                               "mean": round(s.mean, 1)}
               for i, s in sorted(run.spans.items())}
     tick = F_CPU // TICK_RATE_HZ
-    six = run.spans.get(8)
+    six = run.spans.get(10) or run.spans.get(8)
     return {
         "target": "simavr atmega328p @ 16 MHz",
         "elf": str(build.elf),

@@ -35,6 +35,9 @@ void pieces_fd_load(pieces_fd_t *p, const int64_t *diffs, uint8_t degree);
 /* Setpoint of this tick, counts Q8 ((int32_t)(D0 >> 32)); then advance one tick. */
 int32_t pieces_fd_step(pieces_fd_t *p);
 
+/* pieces_fd_step of p[0..n-1] (consecutive pieces), the setpoints into q_out[0..n-1]. */
+void pieces_fd_step_n(pieces_fd_t *p, uint8_t n, int32_t *q_out);
+
 /* Position of this tick without advancing: D0 (counts, Q40). */
 int64_t pieces_fd_position(const pieces_fd_t *p);
 

@@ -35,7 +35,8 @@ enum {
     SPAN_HORNER_OTHER = 6,
     SPAN_SIN = 7,
     SPAN_FD5_6JOINTS = 8,
-    SPAN_HORNER5_6JOINTS = 9
+    SPAN_HORNER5_6JOINTS = 9,
+    SPAN_FD5_6JOINTS_CHAINED = 10
 };
 
 #define BARRIER() __asm__ __volatile__("" ::: "memory")
@@ -110,9 +111,13 @@ static void bench_fd(void)
         put_bytes(diffs, sizeof diffs);
         for (s = 0; s < BENCH_STEPS; s++) {
             int32_t out;
-            SPAN_BEGIN(id);
-            out = pieces_fd_step(&p);
-            SPAN_END(id);
+            if (v & 2) { /* every other pair through the chained stepper, one joint */
+                pieces_fd_step_n(&p, 1, &out);
+            } else {
+                SPAN_BEGIN(id);
+                out = pieces_fd_step(&p);
+                SPAN_END(id);
+            }
             put_bytes(&out, sizeof out);
         }
         put_bytes(p.d, sizeof p.d);
@@ -204,6 +209,36 @@ static void bench_six_joints(void)
     (void)sink;
 }
 
+/* Six degree-5 pieces side by side through pieces_fd_step_n (the runtime's call):
+ * timed, and each joint reported as an 'F' record (its stride and registers checked). */
+static void bench_six_joints_chained(void)
+{
+    static pieces_fd_t fd[BENCH_JOINTS];
+    static int64_t diffs[BENCH_JOINTS][PIECES_MAX_DEGREE + 1];
+    static int32_t outs[BENCH_STEPS][BENCH_JOINTS];
+    uint8_t j, i, s;
+    for (j = 0; j < BENCH_JOINTS; j++) {
+        for (i = 0; i <= PIECES_MAX_DEGREE; i++) {
+            diffs[j][i] = random_diff();
+        }
+        pieces_fd_load(&fd[j], diffs[j], 5);
+    }
+    for (s = 0; s < BENCH_STEPS; s++) {
+        SPAN_BEGIN(SPAN_FD5_6JOINTS_CHAINED);
+        pieces_fd_step_n(fd, BENCH_JOINTS, outs[s]);
+        SPAN_END(SPAN_FD5_6JOINTS_CHAINED);
+    }
+    for (j = 0; j < BENCH_JOINTS; j++) {
+        put('F');
+        put(5);
+        put_bytes(diffs[j], sizeof diffs[j]);
+        for (s = 0; s < BENCH_STEPS; s++) {
+            put_bytes(&outs[s][j], sizeof outs[s][j]);
+        }
+        put_bytes(fd[j].d, sizeof fd[j].d);
+    }
+}
+
 int main(void)
 {
     uint8_t i;
@@ -217,6 +252,7 @@ int main(void)
     bench_horner();
     bench_trig();
     bench_six_joints();
+    bench_six_joints_chained();
     put('E');
     while (!(UCSR0A & (1 << UDRE0))) {
     }

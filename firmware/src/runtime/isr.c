@@ -1,12 +1,13 @@
 /* The control tick: Timer1 compare A, at the model's rate.
  *
- *   sensors -> piece evaluation (pieces_fd_step) -> control step -> actuators
+ *   sensors -> piece evaluation (pieces_fd_step_n) -> control step -> actuators
  *
  * The sensors are read with interrupts off (one consistent snapshot); then the
  * tick's own interrupt is masked and interrupts are re-enabled, so the encoders'
  * pin changes, the ADC and the UART are served during the computation and no edge
- * or byte waits for a whole tick. The actuators are written with interrupts off
- * again. A tick still running at the next compare match is an overrun: counted,
+ * or byte waits for a whole tick. The actuators are written and the exit stamp
+ * taken with interrupts off; the overrun and cycle bookkeeping run with them on;
+ * the tick's interrupt is unmasked with them off again, just before the return. A tick still running at the next compare match is an overrun: counted,
  * and the late tick runs as soon as this one returns.
  *
  * Timing: TCNT1 at entry and at exit gives the tick's cycles on the chip (in
@@ -45,7 +46,7 @@ static volatile uint32_t isr_cycles_worst;
 static armloop_inputs_t in;
 static armloop_outputs_t out;
 
-/* One tick of the front piece for every joint: q, and qd/qdd read before the step. */
+/* One tick of the front piece for every joint: qd/qdd read before the step, then q. */
 static void run_pieces(void)
 {
     uint8_t j;
@@ -55,11 +56,11 @@ static void run_pieces(void)
         return;
     }
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
-        pieces_fd_t *p = &s->joint[j];
+        const pieces_fd_t *p = &s->joint[j];
         in.qd_des[j] = RT_FD_BITS(&p->d[1], ARMLOOP_QD_SHIFT);
         in.qdd_des[j] = RT_FD_BITS(&p->d[2], ARMLOOP_QDD_SHIFT);
-        in.q_des[j] = pieces_fd_step(p);
     }
+    pieces_fd_step_n(s->joint, ARMLOOP_N_JOINTS, in.q_des);
     if (--rt_s.piece_left == 0) {
         safety_piece_done(s, in.q_des);
     }
@@ -114,7 +115,6 @@ void rt_tick(void)
 
     cli();
     HAL_WRITE_ACTUATORS(out.duty);
-    timer_tick_irq_on();
 
     /* Exit stamp; a compare match between the reads would pair a pre-wrap count
      * with a set flag, so read the count again when the flag changed. */
@@ -124,6 +124,9 @@ void rt_tick(void)
     if (f1 != f0) {
         t1 = timer_count();
     }
+    /* The bookkeeping with interrupts on (the tick's own still masked), so the
+     * encoders' pin changes wait only for the actuator writes and the epilogue. */
+    sei();
     safety_overrun(f1 != 0);
     {
         uint32_t c = timer_cycles(t0, t1, f1 != 0);
@@ -132,6 +135,8 @@ void rt_tick(void)
             isr_cycles_worst = c;
         }
     }
+    cli();
+    timer_tick_irq_on();
     RT_MARK_END(5);
 }
 
