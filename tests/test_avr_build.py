@@ -41,7 +41,7 @@ def test_build_error_is_reported(tmp_path, monkeypatch):
 
 
 def test_simavr_computes_the_reference_integers(bench):
-    assert bench["vectors"] == {"fd": 240, "horner": 240, "trig": 400}
+    assert bench["vectors"] == {"fd": 240 + 6, "horner": 240, "trig": 400}  # + 6 chained joints
     assert bench["mismatches"] == {"fd": 0, "horner": 0, "trig": 0}
     assert bench["unmatched_markers"] == 0
 
@@ -58,6 +58,8 @@ def test_cycle_counts_are_within_budget(bench):
     # Horner pays a wide multiply per degree: it is the slower of the two at degree 5.
     assert c["horner_step_degree5"]["max"] > c["fd_step_degree5"]["max"]
     assert c["sin_q15"]["max"] < 200
+    # The runtime's chained pass over six joints beats six separate calls.
+    assert c["fd_step_n_degree5_6_joints"]["max"] < c["fd_step_degree5_6_joints"]["max"]
     # Six joints of degree-5 pieces at 1 kHz take well under 40 % of the CPU.
     assert bench["budget"]["fd_degree5_6_joints_cpu_share"] < 0.5 * cycles.CPU_SHARE_BUDGET
 

@@ -214,24 +214,29 @@ static void bench_six_joints(void)
 static void bench_six_joints_chained(void)
 {
     static pieces_fd_t fd[BENCH_JOINTS];
-    static int64_t diffs[BENCH_JOINTS][PIECES_MAX_DEGREE + 1];
-    static int32_t outs[BENCH_STEPS][BENCH_JOINTS];
+    int64_t diffs[PIECES_MAX_DEGREE + 1];
+    int32_t outs[BENCH_STEPS][BENCH_JOINTS];
+    uint32_t rng_start = rng_state; /* replayed for the records: no copy of the inputs */
     uint8_t j, i, s;
     for (j = 0; j < BENCH_JOINTS; j++) {
         for (i = 0; i <= PIECES_MAX_DEGREE; i++) {
-            diffs[j][i] = random_diff();
+            diffs[i] = random_diff();
         }
-        pieces_fd_load(&fd[j], diffs[j], 5);
+        pieces_fd_load(&fd[j], diffs, 5);
     }
     for (s = 0; s < BENCH_STEPS; s++) {
         SPAN_BEGIN(SPAN_FD5_6JOINTS_CHAINED);
         pieces_fd_step_n(fd, BENCH_JOINTS, outs[s]);
         SPAN_END(SPAN_FD5_6JOINTS_CHAINED);
     }
+    rng_state = rng_start;
     for (j = 0; j < BENCH_JOINTS; j++) {
+        for (i = 0; i <= PIECES_MAX_DEGREE; i++) {
+            diffs[i] = random_diff();
+        }
         put('F');
         put(5);
-        put_bytes(diffs[j], sizeof diffs[j]);
+        put_bytes(diffs, sizeof diffs);
         for (s = 0; s < BENCH_STEPS; s++) {
             put_bytes(&outs[s][j], sizeof outs[s][j]);
         }
