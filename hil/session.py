@@ -45,6 +45,10 @@ from host.trajectory.pieces import PiecewisePolynomial
 
 HANDSHAKE_S = 20.0  # wall s: the board may still be booting, emulated time ~1x
 PREPARE_S = 5.0
+# Wall s of board silence before the host gives up. The emulated board runs slower than
+# real time and shares the CPU with the plant loop, so its 100 ms (emulated) heartbeats can
+# arrive far apart in wall time; the board's own 500 ms watchdog counts emulated time.
+HOST_LINK_TIMEOUT_S = 3.0
 BOOT_S = 0.05  # emulated s of boot hold before the host opens the port
 SETTLE_S = 1.0  # emulated s after the last move
 
@@ -252,7 +256,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
             port = proxy.port
         say(f"handshake on {rig.pty}")
         link = BoardLink.open(port, model, model.name, handshake_timeout=HANDSHAKE_S,
-                              telemetry=tlog)
+                              telemetry=tlog, link_timeout=HOST_LINK_TIMEOUT_S)
         banner = dict(link.banner.__dict__) if link.banner is not None else {}
         link.prepare(timeout=PREPARE_S)
         lost = False
