@@ -150,6 +150,37 @@ def elf_symbols(elf: str | Path) -> dict[tuple[str | None, str], tuple[int, int]
     return syms
 
 
+class _HostPacer:
+    """Gives the streamer CPU time while it still has pieces of a move to deliver.
+
+    The emulated board, its plant loop and the host streamer share this machine's CPU
+    (and Python's interpreter lock); on a loaded machine the host can fall behind the
+    board's queue although a host on a machine of its own would not. While the
+    streamer reports pieces not yet acknowledged, each emulated tick yields
+    :data:`PACE_S` of wall time (emulated time simply waits: the board sees a faster
+    host, never a different one). Moves that are meant to starve the board (a pulled
+    cable, an underrun) are not paced.
+    """
+
+    enabled = False  # the streamer's progress-bar protocol: nothing to print
+
+    def __init__(self) -> None:
+        self.pending = False
+
+    def update(self, sent: int, total: int, done_ticks: int, ticks: int, state: str) -> None:
+        self.pending = sent < total
+
+    def close(self) -> None:
+        self.pending = False
+
+    def on_tick(self, k: int, event: dict) -> None:
+        if self.pending:
+            time.sleep(PACE_S)
+
+
+PACE_S = 0.002  # wall s per emulated tick while the host has pieces to deliver
+
+
 def runtime_watches(elf: str | Path) -> list[str]:
     """The rig's ``--watch ADDR:LEN`` ranges of :data:`hil.prediction.RAM_WATCH`."""
     syms = elf_symbols(elf)
@@ -238,7 +269,8 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     say("starting the rig with the plant at the pins")
     rig = start_rig(model, None if flash else fw.elf, pp, board=board, watch=watches,
                     flash_file=flash_file if flash else None)
-    loop = PinLoop(model, rig, pp, round(max_seconds * rate))
+    pacer = _HostPacer()
+    loop = PinLoop(model, rig, pp, round(max_seconds * rate), on_tick=pacer.on_tick)
     thread = threading.Thread(target=_run_quietly, args=(loop,), name="pin-loop", daemon=True)
     thread.start()
     outcomes: list[MoveOutcome] = []
@@ -274,7 +306,10 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
                     if mv.kind == "pull" and proxy is not None:
                         proxy.cut_after_start_s = mv.pull_after_s
                     sent += [(p, i == len(pieces) - 1) for i, p in enumerate(pieces)]
-                    out.result = stream_move(link, pieces, timeout=3 * duration + 20.0).as_dict()
+                    out.result = stream_move(link, pieces, timeout=3 * duration + 20.0,
+                                             progress=pacer if mv.kind == "full" else None
+                                             ).as_dict()
+                    pacer.pending = False
             except LinkError as exc:
                 out.error, out.error_type = str(exc), type(exc).__name__
             except ArmloopError as exc:
