@@ -70,7 +70,7 @@ void rt_tick(void)
 {
     uint16_t t0 = timer_count();
     uint16_t t1;
-    uint8_t f0, f1;
+    uint8_t f0, f1, j;
 
     HAL_READ_SENSORS(in.q_meas);
     timer_tick_irq_off();
@@ -104,7 +104,9 @@ void rt_tick(void)
         in.mode = rt_s.state == RT_STATE_LIMP ? ARMLOOP_MODE_LIMP : ARMLOOP_MODE_HOLD;
         in.ff = ARMLOOP_FF_GRAVITY;
     }
-    memcpy(rt_s.setpoint_q8, in.q_des, sizeof in.q_des);
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) { /* word copies: cheaper than memcpy's byte loop */
+        rt_s.setpoint_q8[j] = in.q_des[j];
+    }
     RT_MARK_END(3);
 
     RT_MARK_BEGIN(4);
