@@ -116,8 +116,10 @@ def render_report(model: ArmModel, f: Formats) -> str:
         f"{f.timer1_prescaler}, TOP {f.timer1_top} → {f.rate_hz:g} Hz. Control step "
         f"estimate {f.cycles_estimate} cycles of {f.cycles_per_tick} per tick.",
         "",
-        "Every constant multiplier is `floor(x·k·2^p / 2^16)` with k in [2^15, 2^16): "
-        "`fx_mulhi_s32_u16(x << p, k)` or `fx_mulhi_s32_u16(x, k) >> -p`.",
+        "Every constant multiplier is a gain stage `y = floor(x·k / 2^s)` with s a whole "
+        "number of bytes and k of 2 or 3 bytes (value k·2^(p−16) in the tables below), "
+        "computed by one hardware-MUL routine per input/constant/shift shape "
+        "(docs/codegen.md).",
         "",
         "## Per joint",
         "",
