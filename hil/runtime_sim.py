@@ -210,6 +210,25 @@ def run_probe(fw: FirmwareBuild, n: int, seconds: float, **stimulus) -> tuple[Ru
     return r, parse_probe(r.uart, n)
 
 
+def run_probe_on_rig(fw: FirmwareBuild, n: int, seconds: float
+                     ) -> tuple[dict[int, Span], dict[str, Any], ProbeRecords]:
+    """Run a probe build on the HIL rig (``hil/rig``) for at most ``seconds`` of emulated
+    time; it must finish. Returns the marker spans, the rig's tick report (period,
+    worst/mean cycles, start jitter, latency) and the probe's UART records."""
+    from hil.simavr_rig import run_elf
+
+    with tempfile.TemporaryDirectory(prefix="armloop-rig-") as tmp:
+        log = Path(tmp) / "uart.bin"
+        rep = run_elf(fw.elf, timeout=600.0, max_cycles=int(seconds * F_CPU), uart_log=log)
+        if rep.status != "done":
+            raise SimavrError(f"probe did not finish on the rig: {rep.describe()}")
+        uart = log.read_bytes()
+    spans = {i: Span(int(v["count"]), int(v["min"]), int(v["max"]),
+                     round(float(v["mean"]) * int(v["count"])))
+             for i, v in rep.spans.items()}
+    return spans, dict(rep.tick or {}), parse_probe(uart, n)
+
+
 # ----------------------------------------------------------------------------- benches
 
 
@@ -282,8 +301,8 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
     total = sum(p.ticks for p in move)
     ticks = total + 40
     fw = build_probe(model, ticks, move)
-    r, rec = run_probe(fw, model.n, ticks / rate_hz + 1.0)
-    span = r.spans.get(SPAN_TICK)
+    spans, tick_report, rec = run_probe_on_rig(fw, model.n, ticks / rate_hz + 1.0)
+    span = spans.get(SPAN_TICK)
     if span is None:
         raise SimavrError("the control tick never ran")
     tick_cycles = round(F_CPU / rate_hz)
@@ -303,6 +322,8 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
         "cycles_per_joint": round(span.max / model.n, 1),
         "tick_cycles": tick_cycles,
         "cpu_share": round(span.max / tick_cycles, 4),
+        "start_jitter_pp_cycles": tick_report.get("jitter_pp"),
+        "latency_max_cycles": tick_report.get("latency_max"),
         "overruns": st.overruns,
         "final_state": st.state,
         "start_result": rec.start_result,
@@ -314,9 +335,9 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
     }
     if stages:
         pfw = build_probe(model, ticks, move, defines={"RT_PROFILE": 1})
-        pr, _ = run_probe(pfw, model.n, ticks / rate_hz + 1.0)
-        out["stages"] = {name: {"worst": pr.spans[i].max, "mean": round(pr.spans[i].mean, 1)}
-                         for i, name in STAGES.items() if i in pr.spans}
+        pspans, _, _ = run_probe_on_rig(pfw, model.n, ticks / rate_hz + 1.0)
+        out["stages"] = {name: {"worst": pspans[i].max, "mean": round(pspans[i].mean, 1)}
+                         for i, name in STAGES.items() if i in pspans}
     return out
 
 
