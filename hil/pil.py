@@ -528,7 +528,12 @@ def open_pil(model: ArmModel, target: str, port: str | None = None,
             port = _simavr(model, stack)
         elif not port:
             raise PilError("the serial target needs a port (--port)")
-        link = BoardLink.open(port, model, model_name)
+        extra = {}
+        if target == "simavr":
+            from hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
+
+            extra["link_timeout"] = EMULATED_LINK_TIMEOUT_S
+        link = BoardLink.open(port, model, model_name, **extra)
         if window is None:
             window = WINDOW if target == "native-board" else uart_window(model.n)
         pil = PilControl(link, model, target, window)

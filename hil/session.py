@@ -38,6 +38,7 @@ import numpy as np
 from codegen.pieces_fixed import FixedPiece
 from hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
 from hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
+from hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
 from host.closed_loop import Block
 from host.errors import ArmloopError
 from host.model import ArmModel
@@ -45,10 +46,9 @@ from host.trajectory.pieces import PiecewisePolynomial
 
 HANDSHAKE_S = 20.0  # wall s: the board may still be booting, emulated time ~1x
 PREPARE_S = 5.0
-# Wall s of board silence before the host gives up. The emulated board runs slower than
-# real time and shares the CPU with the plant loop, so its 100 ms (emulated) heartbeats can
-# arrive far apart in wall time; the board's own 500 ms watchdog counts emulated time.
-HOST_LINK_TIMEOUT_S = 3.0
+# Wall s of board silence before the host gives up (the emulated board shares the CPU
+# with the plant loop; see hil.simavr_rig.EMULATED_LINK_TIMEOUT_S).
+HOST_LINK_TIMEOUT_S = EMULATED_LINK_TIMEOUT_S
 BOOT_S = 0.05  # emulated s of boot hold before the host opens the port
 SETTLE_S = 1.0  # emulated s after the last move
 

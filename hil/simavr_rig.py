@@ -28,6 +28,11 @@ from typing import Any
 from hil.rig_build import build_rig, optiboot_hex
 from host.errors import ArmloopError
 
+#: Wall seconds of silence before a host calls an *emulated* board lost. The emulator
+#: runs slower or faster than real time depending on the machine's load, while the
+#: board's heartbeats count emulated time; the board's own watchdog still counts its
+#: 500 ms in emulated time, as on a real chip.
+EMULATED_LINK_TIMEOUT_S = 3.0
 F_CPU = 16_000_000
 #: Exit statuses of the rig (rig.c) that mean the firmware failed.
 FAILURES = {"crash": "crashed", "halted": "halted (sleep with interrupts off)", "hang": "hung",

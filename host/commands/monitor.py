@@ -144,10 +144,12 @@ def monitor(port: str, model: Any = None, model_name: str = "the model", baud: i
     """Watch the board on ``port``; the :class:`TelemetryLog` recorded (until ``duration``
     s have passed, or Ctrl-C). Live lines go to ``out`` (None: quiet)."""
     from host.link.messages import Fault, FaultCode, State, Status
+    from host.link.ports import link_options
     from host.link.streamer import BoardLink, TelemetryLog, _name
 
     log = TelemetryLog.for_model(model) if model is not None else None
-    link = BoardLink.open(port, model, model_name, baud=baud, telemetry=log)
+    link = BoardLink.open(port, model, model_name, baud=baud, telemetry=log,
+                          **link_options(port))
     try:
         b = link.banner
         if log is None:

@@ -309,7 +309,7 @@ def trajectory_from_args(args: argparse.Namespace, model: ArmModel) -> tuple[Any
 
 
 def run(args: argparse.Namespace) -> int:
-    from host.link.ports import board_port
+    from host.link.ports import board_port, link_options
     from host.link.streamer import BoardLink, Progress, TelemetryLog, fixed_pieces, stream_move
 
     model = model_from_args(args)
@@ -320,7 +320,8 @@ def run(args: argparse.Namespace) -> int:
     log = TelemetryLog.for_model(model)
     name = Path(args.model).name
     with board_port(args.port) as port:
-        link = BoardLink.open(port, model, name, baud=args.baud, telemetry=log)
+        link = BoardLink.open(port, model, name, baud=args.baud, telemetry=log,
+                              **link_options(port))
         try:
             b = link.banner
             if not args.json:

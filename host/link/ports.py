@@ -77,6 +77,19 @@ def emulated_flash_file() -> Path:
     return default_flash_file()
 
 
+def link_options(port: str) -> dict:
+    """Options for :meth:`BoardLink.open` on ``port``: an emulated board started here gets
+    the longer wall-clock silence timeout (its heartbeats count emulated time)."""
+    if port in _EMULATED_PTYS:
+        from hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
+
+        return {"link_timeout": EMULATED_LINK_TIMEOUT_S}
+    return {}
+
+
+_EMULATED_PTYS: set[str] = set()
+
+
 @contextmanager
 def emulated_board(flash_file: str | Path | None = None) -> Iterator[str]:
     """Start the emulated Uno (simavr, board mode, real-time, DTR reset on open); its pty."""
@@ -88,7 +101,11 @@ def emulated_board(flash_file: str | Path | None = None) -> Iterator[str]:
                            f"flash it with `armloop flash ARM.toml`")
     with SimavrRig(board=True, flash_file=flash,
                    options=RigOptions(realtime=True, reset_on_open=True)) as rig:
-        yield rig.pty
+        _EMULATED_PTYS.add(rig.pty)
+        try:
+            yield rig.pty
+        finally:
+            _EMULATED_PTYS.discard(rig.pty)
 
 
 @contextmanager
