@@ -8,23 +8,21 @@ the compiler, the flags and every source, so an unchanged build is reused (build
 * :func:`build_sanitized` — ASan/UBSan executable with ``decode`` and ``fuzz`` modes;
 * :func:`build_avr` — avr-gcc objects for the ATmega328P and their sizes.
 
-All builds use ``-Wall -Wextra -Werror``. A missing compiler raises
-:class:`LinkBuildError` naming it.
+All builds use ``-Wall -Wextra -Werror`` and the build cache of :mod:`codegen.build`; a
+missing compiler raises its :class:`~codegen.build.ToolMissing` naming it.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
 import subprocess
-import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from host.errors import ArmloopError
+from codegen.build import _cached as _cached_build
+from codegen.build import _key as _build_key
+from codegen.build import _run, _tool_identity, require
 from host.link.framing import Outcome
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,14 +37,6 @@ SANITIZE_FLAGS = (*WARN, "-O2", "-g", "-fsanitize=address,undefined",
 AVR_FLAGS = (*WARN, "-mmcu=atmega328p", "-DF_CPU=16000000UL", "-Os")
 
 
-class LinkBuildError(ArmloopError):
-    """A compiler is missing or rejected the link sources; the message says which."""
-
-
-def build_dir() -> Path:
-    return Path(os.environ.get("ARMLOOP_BUILD_DIR", ROOT / "build"))
-
-
 #: The frame codec; the link layer beside it (uart.c, linklayer.c) needs the firmware.
 CODEC = ("cobs", "crc16", "frame")
 
@@ -56,48 +46,16 @@ def _sources() -> list[Path]:
 
 
 def _compiler(name: str) -> str:
-    path = shutil.which(name)
-    if path is None:
-        raise LinkBuildError(f"{name} not found on PATH (Debian: apt-get install "
-                             f"{'gcc-avr avr-libc' if name.startswith('avr') else 'gcc'})")
-    return path
+    return require(name, "Debian: apt-get install "
+                   + ("gcc-avr avr-libc" if name.startswith("avr") else "gcc"))
 
 
 def _key(cc: str, flags: Sequence[str], files: Sequence[Path]) -> str:
-    h = hashlib.sha256()
-    st = os.stat(cc)
-    h.update(f"{cc}:{st.st_size}:{st.st_mtime_ns}\0".encode())
-    h.update("\0".join(flags).encode() + b"\0")
-    for f in sorted(set(files)):
-        h.update(str(f.relative_to(ROOT)).encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
+    return _build_key([_tool_identity(cc), *flags], files)
 
 
-def _cached(kind: str, key: str, build: Callable[[Path], None]) -> Path:
-    out = build_dir() / f"link-{kind}-{key}"
-    if (out / ".complete").exists():
-        return out
-    build_dir().mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".link-{kind}-", dir=build_dir()))
-    try:
-        build(tmp)
-        (tmp / ".complete").write_text("ok\n")
-        try:
-            tmp.rename(out)
-        except OSError:  # another process built the same key first: keep its result
-            if not (out / ".complete").exists():
-                raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return out
-
-
-def _run(cmd: Sequence[str]) -> str:
-    proc = subprocess.run(list(cmd), capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise LinkBuildError(f"{Path(cmd[0]).name} failed ({proc.returncode}):\n  "
-                             f"{' '.join(map(str, cmd))}\n{proc.stderr.strip()}")
-    return proc.stdout
+def _cached(kind: str, key: str, build) -> Path:
+    return _cached_build(f"link-{kind}", key, build)[0]
 
 
 def _headers() -> list[Path]:
