@@ -415,10 +415,9 @@ __all__ = [
 
 
 def _plot(res: ScenarioResult, path: Path) -> None:
-    import matplotlib
+    from host.plotting import pyplot, save_atomic
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     e, p = res.emulated, res.predicted
     n = res.model.n
@@ -445,10 +444,7 @@ def _plot(res: ScenarioResult, path: Path) -> None:
         c.set_xlabel("time from power-up (s)")
         c.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+    save_atomic(fig, path, dpi=90)
 
 
 def write_report(results: list[ScenarioResult], out_dir: str | Path) -> Path:

@@ -419,10 +419,9 @@ def demo_moves(model: ArmModel, line: bool = True) -> list[StreamMove]:
 
 
 def _demo_plot(s: SessionResult, p: CosimResult, out_dir: Path) -> list[Path]:
-    import matplotlib
+    from host.plotting import pyplot, save_atomic
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     e = s.emulated
     model = s.model
@@ -448,8 +447,7 @@ def _demo_plot(s: SessionResult, p: CosimResult, out_dir: Path) -> list[Path]:
         b.set_xlabel("time from power-up (s)")
     fig.tight_layout()
     paths.append(out_dir / "emulated_vs_predicted.png")
-    fig.savefig(paths[-1], dpi=90)
-    plt.close(fig)
+    save_atomic(fig, paths[-1], dpi=90)
     fig, ax = plt.subplots(1, 1, figsize=(8, 4))
     for j, name in enumerate(model.joint_names):
         ax.plot(t, sp[:, j] - meas[:, j], lw=1, label=name)
@@ -458,8 +456,7 @@ def _demo_plot(s: SessionResult, p: CosimResult, out_dir: Path) -> list[Path]:
     ax.legend()
     fig.tight_layout()
     paths.append(out_dir / "tracking_error.png")
-    fig.savefig(paths[-1], dpi=90)
-    plt.close(fig)
+    save_atomic(fig, paths[-1], dpi=90)
     return paths
 
 

@@ -678,10 +678,9 @@ def analyze(model: ArmModel, q: np.ndarray | None = None,
 def bode_plot(analyses: Sequence[JointAnalysis], path: str, points: int = 800) -> None:
     """PNG: |L| (dB) and ∠L (deg) of each joint's continuous loop (with and without the
     1.5-period delay) and of its sampled loop at each analysed rate; margins marked."""
-    import matplotlib
+    from host.plotting import pyplot, save_atomic
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     if not analyses:
         raise ArmloopError("nothing to plot: no joint analysed")
@@ -734,5 +733,4 @@ def bode_plot(analyses: Sequence[JointAnalysis], path: str, points: int = 800) -
         ax_m.legend(fontsize=7, loc="lower left")
     fig.suptitle("loop gain L = C·G: margins marked (thick bars)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_atomic(fig, path)

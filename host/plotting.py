@@ -9,7 +9,8 @@ import numpy as np
 from host.trajectory.pieces import Samples
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (files only, no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -18,13 +19,20 @@ def _pyplot():
     return plt
 
 
-def save_atomic(fig, path: str | Path) -> Path:
-    """Write a figure to ``path`` via a temporary file, so no half-written PNG remains."""
+def save_atomic(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Write a figure to ``path`` as PNG via a temporary file (no half-written PNG
+    remains) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=110, format="png")
-    tmp.replace(path)
+    try:
+        fig.savefig(tmp, dpi=dpi, format="png")
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        pyplot().close(fig)
     return path
 
 
@@ -41,7 +49,7 @@ def plot_trajectory(
     ``tip_paths`` maps a label to an (m, 2) array of tip points (m); ``arm_poses`` are
     (n+1, 2) joint-position polylines drawn faintly (start and end arm).
     """
-    plt = _pyplot()
+    plt = pyplot()
     ncols = 2 if tip_paths else 1
     fig = plt.figure(figsize=(12 if tip_paths else 8, 9))
     grid = fig.add_gridspec(4, ncols)
@@ -76,6 +84,4 @@ def plot_trajectory(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    out = save_atomic(fig, path)
-    plt.close(fig)
-    return out
+    return save_atomic(fig, path)

@@ -84,9 +84,9 @@ def plot_telemetry(names: list[str], cols: dict[str, list[float]], path: str | P
     """Measured vs desired position and the effort of each joint, against time (PNG)."""
     import numpy as np
 
-    from host.plotting import _pyplot, save_atomic
+    from host.plotting import pyplot, save_atomic
 
-    plt = _pyplot()
+    plt = pyplot()
     si = all(f"{n}.q" in cols for n in names)
     t = np.array(cols["t"] if "t" in cols else cols["tick"])
     t = t - t[0]
@@ -118,9 +118,7 @@ def plot_telemetry(names: list[str], cols: dict[str, list[float]], path: str | P
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    out = save_atomic(fig, path)
-    plt.close(fig)
-    return out
+    return save_atomic(fig, path)
 
 
 # ----------------------------------------------------------------------------- live

@@ -173,10 +173,9 @@ def _headline(model, args) -> int:
 
 def plot(result: SimResult, path: str) -> None:
     """PNG: position vs desired, tracking error and applied torque, per joint (degrees)."""
-    import matplotlib
+    from host.plotting import pyplot, save_atomic
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     n = result.model.n
     fig, axes = plt.subplots(3, n, figsize=(5 * n, 8), sharex=True, squeeze=False)
@@ -196,8 +195,6 @@ def plot(result: SimResult, path: str) -> None:
                  f"{', '.join(sorted(result.enabled)) or 'ideal plant'}")
     fig.tight_layout()
     try:
-        fig.savefig(path, dpi=100)
+        save_atomic(fig, path, dpi=100)
     except OSError as exc:
         raise ArmloopError(f"cannot write {path}: {exc.strerror}") from None
-    finally:
-        plt.close(fig)
