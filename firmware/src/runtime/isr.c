@@ -7,8 +7,9 @@
  * pin changes, the ADC and the UART are served during the computation and no edge
  * or byte waits for a whole tick. The actuators are written and the exit stamp
  * taken with interrupts off; the overrun and cycle bookkeeping run with them on;
- * the tick's interrupt is unmasked with them off again, just before the return. A tick still running at the next compare match is an overrun: counted,
- * and the late tick runs as soon as this one returns.
+ * the tick's interrupt is unmasked with them off again, just before the return.
+ * A tick still running at the next compare match is an overrun: counted, and the
+ * late tick runs as soon as this one returns.
  *
  * Timing: TCNT1 at entry and at exit gives the tick's cycles on the chip (in
  * units of the Timer1 prescaler, counted from the compare match, so interrupt
