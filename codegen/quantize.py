@@ -2,8 +2,8 @@
 
 Every signal of the generated control step is an integer with a stated scale; every
 constant multiplier is a :class:`Gain` stage, ``y = floor(x·k / 2^shift)`` with the
-shift a whole number of bytes and k of 2 or 3 bytes normalised to at least 2^15
-(relative error at most 2^-16): on the AVR an inline-asm routine of hardware MULs over
+shift a whole number of bytes and k the shortest constant (1 to 3 bytes) within 2^-10
+of the ratio: on the AVR an inline-asm routine of hardware MULs over
 only the bytes the input's range needs (``codegen/mulstage.py``), no shift loops, no
 division, no 64-bit arithmetic. The scales (``docs/codegen.md``):
 
@@ -44,8 +44,12 @@ DERIV_FRAC_BITS = 8  # derivative state: counts/tick Q8
 FD_FRAC_BITS = 40  # forward differences of the pieces (codegen/pieces_fixed.py)
 MAX_SHIFT = 40  # largest byte shift of a gain stage
 INT24_MAX = (1 << 23) - 1
-#: A stage may use a shorter constant if that costs at most this much (output LSB) at x_max.
+#: A stage may use a shorter constant if that costs at most this much (output LSB) at x_max,
 CHEAP_STAGE_ERROR_LSB = 0.25
+#: or at most this relative error of the factor (a 2-byte constant of at least 2^9): each
+#: byte of constant costs one multiply per input byte on the AVR, and 0.1 % of a gain is
+#: far below what a model's gains, inertias and masses are known to.
+CHEAP_STAGE_REL_ERROR = 2.0**-10
 TIMER1_PRESCALERS = ((1, 0b001), (8, 0b010), (64, 0b011), (256, 0b100), (1024, 0b101))
 #: Cycles of the generated control step on the ATmega328P: a bound on the worst case
 #: measured on simavr by codegen/bench.py (docs/codegen.md has the figures for 1, 2, 4
@@ -148,7 +152,8 @@ def make_gain(name: str, ratio: float, x_max: int) -> Gain:
     for sh in range(shift - 8, -1, -8):
         kc = round(ratio * 2.0**sh)
         cand = Gain(kc, sh, ratio, x_max)
-        if kc == 0 or abs(cand.value - ratio) * x_max > CHEAP_STAGE_ERROR_LSB:
+        err = abs(cand.value - ratio)
+        if kc == 0 or (err * x_max > CHEAP_STAGE_ERROR_LSB and err > ratio * CHEAP_STAGE_REL_ERROR):
             break
         if cand.k_bytes < best.k_bytes:
             best = cand
@@ -181,6 +186,12 @@ class JointFormat:
     duty_limit: int  # PWM_TOP
     g_coefficient: float  # N·m: G_m, gravity torque of this link's lever at cos = 1
     duty_per_nm: float  # duty fraction per N·m
+
+    @property
+    def duty_within_limit(self) -> bool:
+        """The duty of every torque within ±torque_limit is within ±duty_limit already."""
+        return max(abs(self.duty.apply(self.torque_limit)),
+                   abs(self.duty.apply(-self.torque_limit))) <= self.duty_limit
 
     @property
     def alpha_stage(self) -> Gain:
@@ -350,12 +361,17 @@ def quantize(model: ArmModel) -> Formats:
         else:
             duty_per_nm = 1.0 / j.drive.torque_limit
         tl = round(j.drive.torque_limit * ts)
-        kd = make_gain(f"joint '{nm}' kd", gains.kd * rate * ts / (2**DERIV_FRAC_BITS * c),
-                       d_max)
+        kd_ratio = gains.kd * rate * ts / (2**DERIV_FRAC_BITS * c)
+        kd = make_gain(f"joint '{nm}' kd", kd_ratio, d_max)
         kd_dy = None
-        if alpha == 0 and kd.k and kd.shift >= 8 and dy_max <= 127:
-            # d = -dy·256 exactly, so floor(d·k / 2^s) = floor(-dy·k / 2^(s-8))
-            kd_dy = Gain(kd.k, kd.shift - 8, kd.ratio * 2**DERIV_FRAC_BITS, dy_max)
+        if alpha == 0 and kd.k and dy_max <= 127:
+            # d = -dy·256 exactly, so floor(d·k / 2^(s+8)) = floor(-dy·k / 2^s): the stage
+            # reads the one-byte change, and the state's stage is the same constant
+            kd_dy = make_gain(f"joint '{nm}' kd", kd_ratio * 2**DERIV_FRAC_BITS, dy_max)
+            if kd_dy.shift + 8 <= MAX_SHIFT:
+                kd = Gain(kd_dy.k, kd_dy.shift + 8, kd_ratio, d_max)
+            else:
+                kd_dy = None
         joints.append(JointFormat(
             name=nm, bits=j.encoder.bits, counts_per_rad=c,
             angle_shift=j.encoder.bits - POSITION_FRAC_BITS,

@@ -117,7 +117,8 @@ def render_report(model: ArmModel, f: Formats) -> str:
         f"estimate {f.cycles_estimate} cycles of {f.cycles_per_tick} per tick.",
         "",
         "Every constant multiplier is a gain stage `y = floor(x·k / 2^s)` with s a whole "
-        "number of bytes and k of 2 or 3 bytes (value k·2^(p−16) in the tables below), "
+        "number of bytes and k of 1 to 3 bytes, within 0.1 % of the ratio (value k·2^(p−16) in "
+        "the tables below), "
         "computed by one hardware-MUL routine per input/constant/shift shape "
         "(docs/codegen.md).",
         "",

@@ -157,6 +157,8 @@ def test_matches_the_float_pid_on_a_known_sequence(seed_model, seed_f):
         out = ir.control_step(f, s, y, r, [0, 0], [0, 0], ir.MODE_HOLD, 0)
         tau = pid.step(r / 256 / cpr, y / cpr)
         worst = max(worst, float(np.max(np.abs(np.array(out.torque) * f.torque_lsb - tau))))
-    # kp/kd/ki stages: relative 2^-16 of terms up to 8 N·m, plus a few LSB of floor each;
-    # the integral is floored to 2^-27 N·m per step (300 steps)
-    assert worst < 8 * 3 * 2**-16 + 300 * 2**-27 + 10 * f.torque_lsb
+    # kp/kd/ki stages: their constants' relative error of terms up to 8 N·m, plus a few
+    # LSB of floor each; the integral is floored to 2^-27 N·m per step (300 steps)
+    rel = sum(abs(g.value - g.ratio) / g.ratio for g in (f.joints[0].kp, f.joints[0].kd,
+                                                        f.joints[0].ki))
+    assert worst < 8 * rel + 300 * 2**-27 + 10 * f.torque_lsb

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from codegen.quantize import (
     CHEAP_STAGE_ERROR_LSB,
+    CHEAP_STAGE_REL_ERROR,
     INT32_MAX,
     UnrepresentableModel,
     gravity_coefficients,
@@ -62,18 +63,28 @@ def test_timer1_known_rates(rate, top, pre):
 
 
 def _close(g) -> bool:
-    """The stage's accuracy contract: 2^-16 relative, or 1/4 LSB over its whole input range."""
+    """The stage's accuracy contract: 2^-10 relative, or 1/4 LSB over its whole input range."""
     err = abs(g.value - g.ratio)
-    return err <= g.ratio * 2**-16 or err * g.x_max <= CHEAP_STAGE_ERROR_LSB
+    return err <= g.ratio * CHEAP_STAGE_REL_ERROR or err * g.x_max <= CHEAP_STAGE_ERROR_LSB
+
+
+def _shortest(g) -> bool:
+    """No constant of fewer bytes (at a byte shift) meets the contract."""
+    for sh in range(g.shift - 8, -1, -8):
+        k = round(g.ratio * 2.0**sh)
+        cand = type(g)(k, sh, g.ratio, g.x_max)
+        if k and cand.k_bytes < g.k_bytes and _close(cand):
+            return False
+    return True
 
 
 def test_every_range_fits_int32_with_margin(seed_model):
     for model in (seed_model, load_model(SIX)):
         f = quantize(model)
         for j in f.joints:
-            for g in (j.kp, j.ki, j.kd, j.inertia, j.velocity, j.gravity, j.duty):
+            for g in (j.kp, j.ki, j.kd_dy or j.kd, j.inertia, j.velocity, j.gravity, j.duty):
                 assert g.shift % 8 == 0 and 0 <= g.shift <= 40  # byte moves only
-                assert g.k == 0 or (g.k < 2**24 and _close(g))
+                assert g.k == 0 or (g.k < 2**24 and _close(g) and _shortest(g))
                 assert g.value * g.x_max + 1 <= INT32_MAX
                 assert g.x_max < 2 ** (8 * g.shape.nx - 1)  # the bytes read hold the range
             assert j.i_limit + j.ki.y_max <= INT32_MAX / 2
@@ -97,7 +108,7 @@ def test_unfiltered_derivative_stage_reads_one_byte_and_agrees(seed_model):
 @given(ratio=st.floats(1e-8, 1e4), frac=st.floats(-1.0, 1.0))
 def test_gain_stage_is_exact_floor_and_close(ratio, frac):
     g = make_gain("test", ratio, 1 << 14)
-    assert _close(g)
+    assert _close(g) and _shortest(g)
     x = int(frac * g.x_max)
     assert g.apply(x) == math.floor(x * g.k / 2**g.shift)
     assert int(g.apply_np(np.array([x]))[0]) == g.apply(x)
@@ -108,12 +119,14 @@ def test_gain_known_cases():
     assert (g.k, g.shift) == (1, 0) and g.apply(-3) == -3 and g.apply(999) == 999
     g = make_gain("t", 0.75, 1000)
     assert (g.k, g.shift) == (192, 8) and g.apply(4) == 3 and g.apply(-1) == -1
-    g = make_gain("t", 0.6, 1 << 20)  # a shorter constant would be off by > 1/4 LSB
+    g = make_gain("t", 0.6, 1 << 20)  # 154/256 is 0.26 % off: two bytes of constant
     assert (g.k, g.shift, g.shape.nk) == (39322, 16, 2) and g.apply(-3) == -2
-    g = make_gain("t", 1 / 3, 1 << 20)  # 2^16/3 < 2^15: one more byte of constant
-    assert (g.k, g.shift, g.shape.nk) == (5592405, 24, 3) and g.apply(3) == 0
+    g = make_gain("t", 1 / 3, 1 << 20)  # 85/256 is 0.4 % off, 21845/65536 0.002 %
+    assert (g.k, g.shift, g.shape.nk) == (21845, 16, 2) and g.apply(3) == 0
+    g = make_gain("t", 76928 / 2**24, 1 << 20)  # 300.5/65536: 300 or 301 is 0.17 % off
+    assert (g.k, g.shift, g.shape.nk) == (76928, 24, 3)
     g = make_gain("t", 25.918139392115794, 5592406)  # the six-joint arm's kp stage
-    assert (g.k, g.shift, g.shape.nx, g.shape.nk) == (1698571, 16, 3, 3)
+    assert (g.k, g.shift, g.shape.nx, g.shape.nk) == (6635, 8, 3, 2)
     assert make_gain("t", 0.0, 5).apply(4) == 0
 
 
