@@ -11,7 +11,8 @@ division, no 64-bit arithmetic. The scales (``docs/codegen.md``):
   error e = q_des - (q_meas << 8), counts Q8, clamped to ±``e_max``;
 * desired velocity counts/tick Q``fv`` (int32, ``D1 >> (40 - fv)``), desired
   acceleration counts/tick² Q``fa`` (``D2 >> (40 - fa)``), fv and fa multiples of 8
-  chosen so the clamped inputs fit 24 bits where they can;
+  chosen so the clamped inputs fit 16 bits where one LSB is a negligible torque
+  (:data:`FEEDFORWARD_LSB_SHARE`), else 24 bits where they can;
 * derivative state counts/tick Q8; measured change per tick clamped to ±``dy_max`` counts;
 * torque N·m Q``T`` (int32), integral state N·m Q``T + 8`` (torque = state >> 8);
 * angles uint16 binary (65536 per turn), sine/cosine Q15 (codegen/trig.py);
@@ -44,6 +45,10 @@ DERIV_FRAC_BITS = 8  # derivative state: counts/tick Q8
 FD_FRAC_BITS = 40  # forward differences of the pieces (codegen/pieces_fixed.py)
 MAX_SHIFT = 40  # largest byte shift of a gain stage
 INT24_MAX = (1 << 23) - 1
+INT16_MAX = (1 << 15) - 1
+#: A desired velocity or acceleration is read as 2 bytes when one LSB of it moves that
+#: joint's feedforward by at most this share of its torque limit (else 3 bytes).
+FEEDFORWARD_LSB_SHARE = 2.0**-10
 #: A stage may use a shorter constant if that costs at most this much (output LSB) at x_max,
 CHEAP_STAGE_ERROR_LSB = 0.25
 #: or at most this relative error of the factor (a 2-byte constant of at least 2^9): each
@@ -283,9 +288,13 @@ def _pow2_fit(value: float, candidates: range, limit: int = INT32_MAX) -> int:
     return best
 
 
-def _input_bits(value: float, candidates: range) -> int:
-    """Fractional bits of a desired-motion input: the largest whose range fits 24 bits
-    (a 3-byte multiply), else the largest that fits int32 (-1 if none)."""
+def _input_bits(value: float, candidates: range, lsb_ok=lambda b: False) -> int:
+    """Fractional bits of a desired-motion input: the largest whose range fits 16 bits
+    (a 2-byte multiply) if ``lsb_ok`` accepts its resolution, else the largest whose
+    range fits 24 bits (3 bytes), else the largest that fits int32 (-1 if none)."""
+    b = _pow2_fit(value, candidates, INT16_MAX - 1)
+    if b >= 0 and lsb_ok(b):
+        return b
     b = _pow2_fit(value, candidates, INT24_MAX - 1)
     return b if b >= 0 else _pow2_fit(value * MARGIN, candidates)
 
@@ -308,8 +317,19 @@ def quantize(model: ArmModel) -> Formats:
     # desired velocity / acceleration formats: shared by all joints, multiples of 8
     v_counts = max(j.limits.v_max * c * dt for j, c in zip(model.joints, cpr, strict=True))
     a_counts = max(j.limits.a_max * c * dt * dt for j, c in zip(model.joints, cpr, strict=True))
-    fv = _input_bits(v_counts, range(0, 33, 8))
-    fa = _input_bits(a_counts, range(0, 41, 8))
+
+    def velocity_lsb_ok(b: int) -> bool:  # N·m of one LSB of (viscous + kd)·q̇_des
+        return all((j.drive.viscous + j.gains.kd) * rate / (c * 2**b)
+                   <= FEEDFORWARD_LSB_SHARE * j.drive.torque_limit
+                   for j, c in zip(model.joints, cpr, strict=True))
+
+    def accel_lsb_ok(b: int) -> bool:  # N·m of one LSB of inertia·q̈_des
+        return all(j.drive.inertia * rate * rate / (c * 2**b)
+                   <= FEEDFORWARD_LSB_SHARE * j.drive.torque_limit
+                   for j, c in zip(model.joints, cpr, strict=True))
+
+    fv = _input_bits(v_counts, range(0, 33, 8), velocity_lsb_ok)
+    fa = _input_bits(a_counts, range(0, 41, 8), accel_lsb_ok)
     if fv < 0:
         raise UnrepresentableModel(
             f"joint v_max: {v_counts:.4g} counts per tick does not fit an int32 velocity")

@@ -28,11 +28,17 @@ SIX = EXAMPLES / "six_joint_arm.toml"
 
 def test_seed_arm_formats(seed_model):
     f = quantize(seed_model)
-    assert (f.torque_bits, f.integral_bits, f.velocity_bits, f.accel_bits) == (19, 27, 16, 24)
-    # the desired-motion inputs take the finest multiple of 8 whose clamp fits 24 bits
-    for j in f.joints:
-        assert j.qd_max < 2**23 <= j.qd_max * 256
-        assert j.qdd_max < 2**23 <= j.qdd_max * 256
+    assert (f.torque_bits, f.integral_bits, f.velocity_bits, f.accel_bits) == (19, 27, 8, 16)
+    # the desired-motion inputs take the finest multiple of 8 whose clamp fits 16 bits, as
+    # one LSB moves the feedforward by at most 2^-10 of the torque limit (else 24 bits)
+    for j, mj in zip(f.joints, seed_model.joints, strict=True):
+        assert j.qd_max < 2**15 <= j.qd_max * 256
+        assert j.qdd_max < 2**15 <= j.qdd_max * 256
+        c = j.counts_per_rad
+        v_lsb = (mj.drive.viscous + mj.gains.kd) * f.rate_hz / (c * 2**f.velocity_bits)
+        a_lsb = mj.drive.inertia * f.rate_hz**2 / (c * 2**f.accel_bits)
+        assert max(v_lsb, a_lsb) <= 2**-10 * mj.drive.torque_limit
+        assert j.velocity.shape.nx == j.inertia.shape.nx == 2
     assert (f.timer1_top, f.timer1_prescaler, f.timer1_cs_bits) == (9999, 8, 0b010)
     j = f.joints[0]
     assert j.torque_limit == 8 * 2**19
