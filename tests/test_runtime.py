@@ -15,7 +15,7 @@ from codegen.firmware_build import check_isr_code, isr_findings
 from codegen.pieces_fixed import evaluate_ticks
 from codegen.quantize import gravity_coefficients, quantize
 from hil.cycles import F_CPU
-from host.model import Pins, load_model
+from host.model import Pins, load_model, model_from_dict
 
 try:
     from hil.runtime_sim import (
@@ -149,6 +149,87 @@ def test_move_setpoints_equal_the_integer_reference(seed):
     st = rec.status
     assert st.state == "HOLD" and st.fault == 0 and st.queue_used == 0
     assert st.setpoint_q8 == tuple(ref[-1])
+
+
+def _fd_model(bits: int, rate_hz: float, v_max: float, a_max: float, joints: int):
+    """A bench-like arm whose desired-motion formats give other shifts."""
+    joint = {
+        "link": {"length": 0.15, "mass": 0.1},
+        "limits": {"position_min_deg": -150.0, "position_max_deg": 150.0, "v_max": v_max,
+                   "a_max": a_max, "j_max": 20.0},
+        "drive": {"inertia": 0.02, "viscous": 0.05, "torque_limit": 8.0},
+        "encoder": {"kind": "quadrature", "bits": bits},
+        "gains": {"kp": 20.0, "ki": 40.0, "kd": 1.0, "i_limit": 3.0},
+    }
+    return model_from_dict({"name": "fd-shapes", "tip": {"gripper_mass": 0.05},
+                            "control": {"rate_hz": rate_hz},
+                            "joint": [dict(joint, name=f"j{i}") for i in range(joints)]})
+
+
+FD_SHAPES = [(12, 1000.0, 2.0, 4.0, 6), (8, 1000.0, 0.01, 0.01, 6), (12, 100.0, 0.2, 4.0, 3),
+             (20, 100.0, 0.2, 4.0, 1)]
+
+
+def _fd_shifts(model):
+    f = quantize(model)
+    return 40 - f.velocity_bits, 40 - f.accel_bits
+
+
+def test_piece_pass_shapes_cover_several_shifts():
+    shifts = {_fd_shifts(_fd_model(*shape)) for shape in FD_SHAPES}
+    assert len(shifts) >= 3 and any(40 in s for s in shifts)
+    assert all(s % 8 == 0 and 0 <= s <= 40 for pair in shifts for s in pair)
+
+
+@pytest.mark.parametrize("shape", FD_SHAPES)
+def test_piece_pass_equals_the_c_expressions(shape):
+    """rt_fd_step (fd_step.h) on the chip, for every degree and random differences (those
+    past the degree too): qd = (int32_t)(D1 >> QD_SHIFT), qdd = (int32_t)(D2 >> QDD_SHIFT),
+    q = (int32_t)(D0 >> 32), then D[i] += D[i+1] for i < degree. The arms give several
+    shift pairs, one with a shift of 40 (no chained pass there: rt_fd_bits per joint)."""
+    import struct
+
+    from codegen.firmware_build import FIRMWARE_TEST, build_firmware
+    from hil.runtime_sim import run
+
+    model = _fd_model(*shape)
+    n = model.n
+    sh_qd, sh_qdd = _fd_shifts(model)
+    fw = build_firmware(model, "uno", extra_sources=[FIRMWARE_TEST / "fd_step_probe.c"],
+                        name="fd-step-probe", link=False)
+    r = run(fw.elf, 2 * F_CPU)
+    assert r.status == "done", r.status
+    u, pos, trials = r.uart, 0, 0
+
+    def s64(v):
+        return v - (1 << 64) if v >> 63 else v
+
+    def i32(v):
+        v &= (1 << 32) - 1
+        return v - (1 << 32) if v >> 31 else v
+
+    while u[pos:pos + 1] == b"P":
+        pos += 1
+        deg, d = [], []
+        for _ in range(n):
+            deg.append(u[pos])
+            d.append([s64(v) for v in struct.unpack_from("<6Q", u, pos + 1)])
+            pos += 49
+        for _ in range(3):
+            got = struct.unpack_from(f"<{3 * n}i", u, pos)
+            pos += 12 * n
+            want = ([i32(d[j][0] >> 32) for j in range(n)]
+                    + [i32(d[j][1] >> sh_qd) for j in range(n)]
+                    + [i32(d[j][2] >> sh_qdd) for j in range(n)])
+            assert list(got) == want, (deg, trials)
+            for j in range(n):
+                for i in range(deg[j]):
+                    d[j][i] = s64((d[j][i] + d[j][i + 1]) & ((1 << 64) - 1))
+        for j in range(n):
+            assert [s64(v) for v in struct.unpack_from("<6Q", u, pos)] == d[j], (deg, trials)
+            pos += 48
+        trials += 1
+    assert u[pos:pos + 1] == b"E" and trials == 12
 
 
 def test_stop_decelerates_to_rest_and_holds(seed):

@@ -37,22 +37,26 @@ void hal_init(void);
 /* Every sensor has a reading (the ADC scan has gone round once). */
 uint8_t hal_sensors_ready(void);
 
-/* Sign-magnitude output of one joint: direction bit, then |duty| to the OCR. */
+/* Sign-magnitude output of one joint: direction bit, then |duty| to the OCR, at most
+ * ARMLOOP_PWM_TOP. The control step already bounds the duty; the bound here keeps an
+ * out-of-range duty from reaching the 8-bit OCR truncated (256 would write 0). */
 #define HAL_DRIVE(duty, OCR, DIRPORT, DIRBIT)                                     \
     do {                                                                          \
         int16_t hal_v_ = (duty);                                                  \
         if (hal_v_ < 0) {                                                         \
             (DIRPORT) = (uint8_t)((DIRPORT) & (uint8_t)~(1u << (DIRBIT)));        \
-            (OCR) = (uint8_t)(-hal_v_);                                           \
+            (OCR) = hal_v_ < -ARMLOOP_PWM_TOP ? (uint8_t)ARMLOOP_PWM_TOP          \
+                                              : (uint8_t)(-hal_v_);               \
         } else {                                                                  \
             (DIRPORT) = (uint8_t)((DIRPORT) | (uint8_t)(1u << (DIRBIT)));         \
-            (OCR) = (uint8_t)hal_v_;                                              \
+            (OCR) = hal_v_ > ARMLOOP_PWM_TOP ? (uint8_t)ARMLOOP_PWM_TOP           \
+                                             : (uint8_t)hal_v_;                   \
         }                                                                         \
     } while (0)
 
 /* Read every joint's position (counts) into m[]; interrupts must be off. */
 #define HAL_READ_SENSORS(m) RT_READ_SENSORS(m)
-/* Write every joint's duty (+-ARMLOOP_PWM_TOP, already limited). */
+/* Write every joint's duty (+-ARMLOOP_PWM_TOP; bounded again by HAL_DRIVE). */
 #define HAL_WRITE_ACTUATORS(d) RT_WRITE_ACTUATORS(d)
 
 #endif

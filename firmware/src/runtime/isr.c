@@ -1,6 +1,6 @@
 /* The control tick: Timer1 compare A, at the model's rate.
  *
- *   sensors -> piece evaluation (pieces_fd_step_n) -> control step -> actuators
+ *   sensors -> piece evaluation (rt_fd_step) -> control step -> actuators
  *
  * The sensors are read with interrupts off (one consistent snapshot); then the
  * tick's own interrupt is masked and interrupts are re-enabled, so the encoders'
@@ -16,12 +16,10 @@
  * latency is included). For simavr, the vector writes span id RT_SPAN_TICK to
  * GPIOR0 as its first instruction and to GPIOR1 just before reti, so the cycle
  * runner measures the whole interrupt, register saves included. */
-#include <string.h>
-
 #include <avr/interrupt.h>
 #include <avr/io.h>
 
-#include "fd_bits.h"
+#include "fd_step.h"
 #include "hal.h"
 #include "pieces.h"
 #include "queue.h"
@@ -44,26 +42,20 @@ volatile uint32_t rt_tick_count;
 static volatile uint32_t isr_cycles_last;
 static volatile uint32_t isr_cycles_worst;
 
-static armloop_inputs_t in;
+armloop_inputs_t rt_in;
 static armloop_outputs_t out;
 
-/* One tick of the front piece for every joint: qd/qdd read before the step, then q. */
+/* One tick of the running slot's pieces for every joint (fd_step.h), then its end. */
 static void run_pieces(void)
 {
-    uint8_t j;
-    rt_slot_t *s = rt_queue_front();
+    rt_slot_t *s = rt_s.run_slot;
     if (s == 0) { /* cannot happen in RUN; hold rather than trust it */
         safety_fault(RT_FAULT_UNDERRUN, 0xFFu);
         return;
     }
-    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
-        const pieces_fd_t *p = &s->joint[j];
-        in.qd_des[j] = RT_FD_BITS(&p->d[1], ARMLOOP_QD_SHIFT);
-        in.qdd_des[j] = RT_FD_BITS(&p->d[2], ARMLOOP_QDD_SHIFT);
-    }
-    pieces_fd_step_n(s->joint, ARMLOOP_N_JOINTS, in.q_des);
+    rt_fd_step(s->joint, &rt_in);
     if (--rt_s.piece_left == 0) {
-        safety_piece_done(s, in.q_des);
+        safety_piece_done(s, rt_in.q_des);
     }
 }
 
@@ -73,13 +65,13 @@ void rt_tick(void)
     uint16_t t1;
     uint8_t f0, f1, j;
 
-    HAL_READ_SENSORS(in.q_meas);
+    HAL_READ_SENSORS(rt_in.q_meas);
     timer_tick_irq_off();
     sei();
 
     rt_tick_count++;
     RT_MARK_BEGIN(2);
-    safety_begin_tick(in.q_meas);
+    safety_begin_tick(rt_in.q_meas);
     RT_MARK_END(2);
     RT_MARK_BEGIN(3);
 
@@ -88,30 +80,31 @@ void rt_tick(void)
         run_pieces();
         break;
     case RT_STATE_STOPPING:
-        safety_stop_step(&in);
+        safety_stop_step(&rt_in);
         break;
     default:
         break;
     }
+    /* rt_in.q_des is the commanded position of this tick (the status' setpoint_q8) */
     if (rt_s.state == RT_STATE_RUN || rt_s.state == RT_STATE_STOPPING) {
-        RT_CLAMP_SETPOINTS(in.q_des);
-        in.mode = ARMLOOP_MODE_TRACK;
-        in.ff = ARMLOOP_FF_GRAVITY | ARMLOOP_FF_DYNAMICS;
+        RT_CLAMP_SETPOINTS(rt_in.q_des);
+        rt_in.mode = ARMLOOP_MODE_TRACK;
+        rt_in.ff = ARMLOOP_FF_GRAVITY | ARMLOOP_FF_DYNAMICS;
     } else {
-        /* HOLD, FAULT, LIMP (and a RUN/STOPPING that just ended): the held pose */
-        memcpy(in.q_des, rt_s.hold_q8, sizeof in.q_des);
-        memset(in.qd_des, 0, sizeof in.qd_des);
-        memset(in.qdd_des, 0, sizeof in.qdd_des);
-        in.mode = rt_s.state == RT_STATE_LIMP ? ARMLOOP_MODE_LIMP : ARMLOOP_MODE_HOLD;
-        in.ff = ARMLOOP_FF_GRAVITY;
-    }
-    for (j = 0; j < ARMLOOP_N_JOINTS; j++) { /* word copies: cheaper than memcpy's byte loop */
-        rt_s.setpoint_q8[j] = in.q_des[j];
+        /* HOLD, FAULT, LIMP (and a RUN/STOPPING that just ended): the held pose; word
+         * copies, cheaper than memcpy's and memset's byte loops */
+        for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+            rt_in.q_des[j] = rt_s.hold_q8[j];
+            rt_in.qd_des[j] = 0;
+            rt_in.qdd_des[j] = 0;
+        }
+        rt_in.mode = rt_s.state == RT_STATE_LIMP ? ARMLOOP_MODE_LIMP : ARMLOOP_MODE_HOLD;
+        rt_in.ff = ARMLOOP_FF_GRAVITY;
     }
     RT_MARK_END(3);
 
     RT_MARK_BEGIN(4);
-    armloop_control_step(&rt_s.ctl, &in, &out);
+    armloop_control_step(&rt_s.ctl, &rt_in, &out);
     RT_MARK_END(4);
     RT_MARK_BEGIN(5);
     safety_limit_outputs(&out);
@@ -222,8 +215,8 @@ void rt_get_status(rt_status_t *st)
     st->reset_cause = rt_s.reset_cause;
     st->encoder_errors = hal_encoder_errors;
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
-        st->setpoint_q8[j] = rt_s.setpoint_q8[j];
-        st->q_meas[j] = in.q_meas[j];
+        st->setpoint_q8[j] = rt_in.q_des[j];
+        st->q_meas[j] = rt_in.q_meas[j];
         st->duty[j] = out.duty[j];
         st->torque[j] = out.torque[j];
     }

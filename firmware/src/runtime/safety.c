@@ -16,22 +16,26 @@ rt_safety_t rt_s;
 
 /* One-byte requests: written by the main loop, taken and cleared by the ISR. The
  * ISR cannot be interrupted by the main loop, so a take-and-clear never loses a
- * request written before it, and a one-byte store is atomic. */
+ * request written before it, and a one-byte store is atomic. req_any is set with
+ * every request, both with interrupts off, so a tick sees both or neither: a tick
+ * without requests tests one byte. */
 static volatile uint8_t req_start, req_stop, req_estop, req_limp, req_clear, req_link_lost;
+static volatile uint8_t req_any;
 
 /* Deceleration per joint, counts/tick^2 in Q40 (a_max of the model). */
 static const int64_t decel_q40[ARMLOOP_N_JOINTS] PROGMEM = RT_DECEL_Q40;
 
 #define ALL_JOINTS ((uint8_t)((1u << ARMLOOP_N_JOINTS) - 1u))
 
+/* (int32_t)(D0 >> 32): a 4-byte load on the AVR (avr-gcc would call __lshrdi3) */
 static int32_t fd_q8(const pieces_fd_t *p)
 {
-    return (int32_t)(uint32_t)(p->d[0] >> 32);
+    return RT_FD_BITS(&p->d[0], 32);
 }
 
 static void hold_here(void)
 {
-    memcpy(rt_s.hold_q8, rt_s.setpoint_q8, sizeof rt_s.hold_q8);
+    memcpy(rt_s.hold_q8, rt_in.q_des, sizeof rt_s.hold_q8);
 }
 
 void safety_fault(uint8_t code, uint8_t joint)
@@ -58,7 +62,7 @@ static void begin_stop(const pieces_fd_t *from, uint8_t fault)
         int64_t a;
         uint64_t v = from ? from[j].d[1] : 0u;
         memcpy_P(&a, &decel_q40[j], sizeof a);
-        p->d[0] = from ? from[j].d[0] : (uint64_t)rt_s.setpoint_q8[j] << 32;
+        p->d[0] = from ? from[j].d[0] : (uint64_t)rt_in.q_des[j] << 32;
         p->d[1] = v;
         p->d[3] = p->d[4] = p->d[5] = 0u;
         p->degree = 2;
@@ -109,7 +113,7 @@ static void hold_measured(const int32_t *q_meas)
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
         rt_s.hold_q8[j] = fx_shl_wrap32(q_meas[j], 8);
     }
-    memcpy(rt_s.setpoint_q8, rt_s.hold_q8, sizeof rt_s.hold_q8);
+    memcpy(rt_in.q_des, rt_s.hold_q8, sizeof rt_s.hold_q8);
 }
 
 static uint8_t at_start(const rt_slot_t *s)
@@ -117,11 +121,69 @@ static uint8_t at_start(const rt_slot_t *s)
     uint8_t j;
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
         int32_t d = fx_sub_wrap32(fd_q8(&s->joint[j]), rt_s.hold_q8[j]);
-        if (d > 256 || d < -256) { /* more than one count away */
+        if ((uint32_t)d + 256u > 512u) { /* more than one count away */
             return 0;
         }
     }
     return 1;
+}
+
+/* The pending commands, in a fixed order. A START alone needs no second at_start: the
+ * main loop checked it (in HOLD, interrupts off) just before this tick, and only this
+ * tick's other requests can change the state, the held pose or the front slot. */
+static void take_requests(const int32_t *q_meas)
+{
+    uint8_t other = 0;
+    req_any = 0;
+    if (req_estop) {
+        req_estop = 0;
+        other = 1;
+        if (rt_s.state == RT_STATE_STOPPING) {
+            rt_s.state = RT_STATE_HOLD; /* the pose commanded this instant is held */
+        }
+        safety_fault(RT_FAULT_ESTOP, 0xFFu);
+    }
+    if (req_limp) {
+        req_limp = 0;
+        other = 1;
+        rt_queue_flush();
+        rt_s.state = RT_STATE_LIMP;
+    }
+    if (req_link_lost) {
+        req_link_lost = 0;
+        other = 1;
+        stop_now_or_latch(RT_FAULT_LINK_LOSS);
+    }
+    if (req_stop) {
+        req_stop = 0;
+        other = 1;
+        stop_now_or_latch(RT_FAULT_NONE);
+    }
+    if (req_clear) {
+        req_clear = 0;
+        other = 1;
+        if (rt_s.state == RT_STATE_LIMP) {
+            hold_measured(q_meas);
+            rt_s.state = RT_STATE_HOLD;
+        } else if (rt_s.state == RT_STATE_FAULT) {
+            rt_s.state = RT_STATE_HOLD;
+        }
+        if (rt_s.state == RT_STATE_HOLD) {
+            rt_s.fault = RT_FAULT_NONE;
+            rt_s.fault_joint = 0xFFu;
+        }
+    }
+    if (req_start) {
+        req_start = 0;
+        if (rt_s.state == RT_STATE_HOLD) {
+            rt_slot_t *s = rt_queue_front();
+            if (s && (!other || at_start(s))) {
+                rt_s.run_slot = s;
+                rt_s.piece_left = s->ticks;
+                rt_s.state = RT_STATE_RUN;
+            }
+        }
+    }
 }
 
 void safety_begin_tick(const int32_t *q_meas)
@@ -140,50 +202,9 @@ void safety_begin_tick(const int32_t *q_meas)
         }
     }
 
-    if (req_estop) {
-        req_estop = 0;
-        if (rt_s.state == RT_STATE_STOPPING) {
-            rt_s.state = RT_STATE_HOLD; /* the pose commanded this instant is held */
-        }
-        safety_fault(RT_FAULT_ESTOP, 0xFFu);
+    if (req_any) {
+        take_requests(q_meas);
     }
-    if (req_limp) {
-        req_limp = 0;
-        rt_queue_flush();
-        rt_s.state = RT_STATE_LIMP;
-    }
-    if (req_link_lost) {
-        req_link_lost = 0;
-        stop_now_or_latch(RT_FAULT_LINK_LOSS);
-    }
-    if (req_stop) {
-        req_stop = 0;
-        stop_now_or_latch(RT_FAULT_NONE);
-    }
-    if (req_clear) {
-        req_clear = 0;
-        if (rt_s.state == RT_STATE_LIMP) {
-            hold_measured(q_meas);
-            rt_s.state = RT_STATE_HOLD;
-        } else if (rt_s.state == RT_STATE_FAULT) {
-            rt_s.state = RT_STATE_HOLD;
-        }
-        if (rt_s.state == RT_STATE_HOLD) {
-            rt_s.fault = RT_FAULT_NONE;
-            rt_s.fault_joint = 0xFFu;
-        }
-    }
-    if (req_start) {
-        req_start = 0;
-        if (rt_s.state == RT_STATE_HOLD) {
-            rt_slot_t *s = rt_queue_front();
-            if (s && at_start(s)) {
-                rt_s.piece_left = s->ticks;
-                rt_s.state = RT_STATE_RUN;
-            }
-        }
-    }
-
     if (rt_s.state == RT_STATE_LIMP) {
         return;
     }
@@ -210,6 +231,7 @@ void safety_piece_done(rt_slot_t *s, const int32_t *q_out)
     next = rt_queue_next();
     if (next) {
         rt_queue_pop();
+        rt_s.run_slot = next;
         rt_s.piece_left = next->ticks;
         return;
     }
@@ -250,27 +272,17 @@ void safety_stop_step(armloop_inputs_t *in)
     }
 }
 
-void safety_limit_outputs(armloop_outputs_t *out)
+void safety_cut_outputs(armloop_outputs_t *out)
 {
     uint8_t j;
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
-        if (rt_s.state == RT_STATE_LIMP) {
-            out->duty[j] = 0;
-            out->torque[j] = 0;
-        } else if (out->duty[j] > ARMLOOP_PWM_TOP) {
-            out->duty[j] = ARMLOOP_PWM_TOP;
-        } else if (out->duty[j] < -ARMLOOP_PWM_TOP) {
-            out->duty[j] = -ARMLOOP_PWM_TOP;
-        }
+        out->duty[j] = 0;
+        out->torque[j] = 0;
     }
 }
 
-void safety_overrun(uint8_t overran)
+void safety_overran(void)
 {
-    if (!overran) {
-        rt_s.overrun_run = 0;
-        return;
-    }
     if (rt_s.overruns != 0xFFFFu) {
         rt_s.overruns++;
     }
@@ -285,6 +297,7 @@ void safety_overrun(uint8_t overran)
 void rt_safety_init(uint8_t reset_cause)
 {
     memset(&rt_s, 0, sizeof rt_s);
+    memset(&rt_in, 0, sizeof rt_in);
     rt_s.state = RT_STATE_LIMP;
     rt_s.fault_joint = 0xFFu;
     rt_s.reset_cause = reset_cause;
@@ -304,20 +317,31 @@ uint8_t rt_cmd_start(void)
             r = RT_NOT_AT_START;
         } else {
             req_start = 1;
+            req_any = 1;
         }
     }
     return r;
 }
 
+/* Post a request: the flag and req_any with interrupts off (see req_any). */
+static void post(volatile uint8_t *req)
+{
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    {
+        *req = 1;
+        req_any = 1;
+    }
+}
+
 uint8_t rt_cmd_stop(void)
 {
-    req_stop = 1;
+    post(&req_stop);
     return RT_OK;
 }
 
 void rt_cmd_estop(void)
 {
-    req_estop = 1;
+    post(&req_estop);
 }
 
 uint8_t rt_cmd_limp(uint32_t confirm)
@@ -325,7 +349,7 @@ uint8_t rt_cmd_limp(uint32_t confirm)
     if (confirm != RT_LIMP_CONFIRM) {
         return RT_BAD_CONFIRM;
     }
-    req_limp = 1;
+    post(&req_limp);
     return RT_OK;
 }
 
@@ -340,11 +364,11 @@ uint8_t rt_cmd_clear_fault(uint8_t code)
     if (st == RT_STATE_LIMP ? code != RT_FAULT_NONE : (st != RT_STATE_FAULT || code != fault)) {
         return RT_BAD_STATE;
     }
-    req_clear = 1;
+    post(&req_clear);
     return RT_OK;
 }
 
 void rt_cmd_link_lost(void)
 {
-    req_link_lost = 1;
+    post(&req_link_lost);
 }

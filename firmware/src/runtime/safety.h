@@ -16,12 +16,13 @@
 #include "armloop_model.h"
 #include "pieces.h"
 #include "queue.h"
+#include "runtime.h"
 
 typedef struct {
     armloop_state_t ctl;                   /* the generated controller's state */
     int32_t hold_q8[ARMLOOP_N_JOINTS];     /* the pose held in HOLD / FAULT / after stops */
-    int32_t setpoint_q8[ARMLOOP_N_JOINTS]; /* last commanded position */
     pieces_fd_t stop[ARMLOOP_N_JOINTS];    /* deceleration pieces while STOPPING */
+    rt_slot_t *run_slot;                   /* RUN: the queue's front slot, being run */
     uint16_t piece_left;                   /* ticks left in the front piece (RUN) */
     uint16_t overruns;
     uint8_t overrun_run;                   /* consecutive overrunning ticks */
@@ -37,6 +38,10 @@ typedef struct {
 } rt_safety_t;
 
 extern rt_safety_t rt_s;
+/* The control step's inputs (isr.c). rt_in.q_des is also the last commanded position
+ * (the status' setpoint_q8): the tick's setpoint stage writes it, nothing else does
+ * but the holds that set it to the held pose. */
+extern armloop_inputs_t rt_in;
 
 /* Start of a tick, sensors read: boot, pending commands, fault checks. */
 void safety_begin_tick(const int32_t *q_meas);
@@ -44,11 +49,32 @@ void safety_begin_tick(const int32_t *q_meas);
 void safety_piece_done(rt_slot_t *s, const int32_t *q_out);
 /* STOPPING: one tick of every joint's deceleration into in->q_des/qd_des/qdd_des. */
 void safety_stop_step(armloop_inputs_t *in);
-/* After the control step: limp cuts torque; duty bounded by the PWM range. */
-void safety_limit_outputs(armloop_outputs_t *out);
+/* LIMP: duty and torque 0. */
+void safety_cut_outputs(armloop_outputs_t *out);
 /* Latch a fault and hold the last commanded pose (flushes the queue). */
 void safety_fault(uint8_t code, uint8_t joint);
+/* This tick overran: count it; RT_OVERRUN_FAULT_TICKS in a row latch OVERRUN. */
+void safety_overran(void);
+
+/* After the control step: LIMP cuts torque. The generated step outputs 0 in mode LIMP
+ * (which the tick sets exactly in state LIMP) and bounds the duty to +-ARMLOOP_PWM_TOP in
+ * every other mode; the cut here keeps "no torque in LIMP" the runtime's own rule, and
+ * HAL_DRIVE bounds the magnitude it writes to the 8-bit OCR. */
+static inline void safety_limit_outputs(armloop_outputs_t *out)
+{
+    if (rt_s.state == RT_STATE_LIMP) {
+        safety_cut_outputs(out);
+    }
+}
+
 /* Record the overrun outcome of this tick. */
-void safety_overrun(uint8_t overran);
+static inline void safety_overrun(uint8_t overran)
+{
+    if (overran) {
+        safety_overran();
+    } else {
+        rt_s.overrun_run = 0;
+    }
+}
 
 #endif

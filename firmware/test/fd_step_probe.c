@@ -1,0 +1,101 @@
+/* Test link hook for the tick's piece pass (fd_step.h) on simavr: pseudo-random pieces of
+ * every degree 0..5 (every difference random, also those past the degree, which
+ * rt_fd_step reads for qd/qdd and must not advance), FD_PROBE_STEPS ticks of rt_fd_step
+ * each, reported over UART0 (1 Mbaud, polled) for tests/test_runtime.py to recompute.
+ *
+ * Records (little-endian): per trial 'P', then per joint u8 degree, u64 d[6]; per step
+ * i32 q_des[n], qd_des[n], qdd_des[n]; then per joint u64 d[6] after the steps.
+ * 'E' at the end, then GPIOR2 = 0. */
+#include <stdint.h>
+
+#include <avr/io.h>
+
+#include "fd_step.h"
+#include "runtime.h"
+
+#ifndef FD_PROBE_TRIALS
+#define FD_PROBE_TRIALS 12
+#endif
+#define FD_PROBE_STEPS 3
+
+static uint32_t rng_state = 0x9E3779B9u;
+
+static uint32_t rng32(void)
+{
+    uint32_t x = rng_state;
+    x ^= x << 13;
+    x ^= x >> 17;
+    x ^= x << 5;
+    rng_state = x;
+    return x;
+}
+
+static void tx(uint8_t b)
+{
+    while (!(UCSR0A & _BV(UDRE0))) {
+    }
+    UDR0 = b;
+}
+
+static void tx_bytes(const void *p, uint16_t n)
+{
+    const uint8_t *b = p;
+    while (n--) {
+        tx(*b++);
+    }
+}
+
+/* In a function of its own: rt_fd_step needs Y, which rt_link_poll's frame takes. */
+static __attribute__((noinline)) void step(pieces_fd_t *p, armloop_inputs_t *in)
+{
+    rt_fd_step(p, in);
+}
+
+void rt_link_init(void)
+{
+    UCSR0A = _BV(U2X0);
+    UBRR0 = 1; /* 16 MHz / (8 * (1 + 1)) = 1 Mbaud */
+    UCSR0B = _BV(TXEN0);
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+}
+
+void rt_link_poll(void)
+{
+    static pieces_fd_t p[ARMLOOP_N_JOINTS];
+    static armloop_inputs_t in;
+    uint8_t t, j, i, k;
+    for (t = 0; t < FD_PROBE_TRIALS; t++) {
+        tx('P');
+        for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+            for (i = 0; i <= PIECES_MAX_DEGREE; i++) {
+                /* a spread of magnitudes: the top bits, sign changes and carries */
+                uint64_t v = (uint64_t)rng32() << 32 | rng32();
+                p[j].d[i] = (v >> (rng32() & 63u)) ^ ((rng32() & 1u) ? ~(uint64_t)0 : 0u);
+            }
+            p[j].degree = (uint8_t)((t + j) % (PIECES_MAX_DEGREE + 1));
+            tx(p[j].degree);
+            tx_bytes(p[j].d, sizeof p[j].d);
+        }
+        for (k = 0; k < FD_PROBE_STEPS; k++) {
+            for (j = 0; j < ARMLOOP_N_JOINTS; j++) { /* garbage where the outputs go */
+                in.q_des[j] = in.qd_des[j] = in.qdd_des[j] = (int32_t)rng32();
+            }
+            step(p, &in);
+            tx_bytes(in.q_des, sizeof in.q_des);
+            tx_bytes(in.qd_des, sizeof in.qd_des);
+            tx_bytes(in.qdd_des, sizeof in.qdd_des);
+        }
+        for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+            tx_bytes(p[j].d, sizeof p[j].d);
+        }
+    }
+    while (!(UCSR0A & _BV(UDRE0))) {
+    }
+    UCSR0A = _BV(U2X0) | _BV(TXC0); /* clear the stale transmit-complete flag */
+    tx('E');
+    while (!(UCSR0A & _BV(TXC0))) {
+    }
+    GPIOR2 = 0;
+    for (;;) {
+    }
+}
