@@ -151,6 +151,31 @@ def test_move_setpoints_equal_the_integer_reference(seed):
     assert st.setpoint_q8 == tuple(ref[-1])
 
 
+def test_move_setpoints_are_clamped_into_the_position_limits():
+    """A move past both limits (joint 0 up, joint 1 down): the setpoints follow the
+    reference and stop at the limits in Q8 counts (RT_CLAMP_SETPOINTS), both ways."""
+    from hil.prediction import Runtime
+
+    model = bench_model(2, 200.0)
+    move = poly_move(model, [3.2, -3.2], 1.0, degree=5)  # the limits are +-150 deg
+    total = sum(p.ticks for p in move)
+    fw = build_probe(model, total + 20, move, trace=True)
+    _, rec = run_probe(fw, 2, 3.0)
+    assert rec.start_result == 0
+    lims = Runtime(model).clamp
+    ref = _reference_q8(move)
+    run = [(traj, sp) for _, state, traj, sp in rec.trace if state == "RUN"]
+    assert len(run) >= total - 2
+    hit = [0, 0]
+    for traj, sp in run:
+        want = tuple(int(min(max(int(r), lo), hi)) for r, (lo, hi) in zip(ref[traj - 1], lims,
+                                                                            strict=True))
+        assert sp == want, traj
+        hit[0] += sp[0] == lims[0][1]
+        hit[1] += sp[1] == lims[1][0]
+    assert min(hit) > 10
+
+
 def _fd_model(bits: int, rate_hz: float, v_max: float, a_max: float, joints: int):
     """A bench-like arm whose desired-motion formats give other shifts."""
     joint = {
