@@ -327,10 +327,11 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
         lo8, hi8 = math.ceil(j.limits.q_min * cpr * 256), math.floor(j.limits.q_max * cpr * 256)
         margin = max(4, math.ceil(math.radians(LIMIT_MARGIN_DEG) * cpr))
         lo, hi = math.floor(j.limits.q_min * cpr) - margin, math.ceil(j.limits.q_max * cpr) + margin
-        # within [lo8, hi8] in one unsigned compare of q - lo8 (wraps), the common case;
-        # the rare clamp reads q again (the barrier), so q needs no second register copy
-        clamps.append(f"if ((uint32_t)(q)[{i}] + {-lo8 & 0xFFFFFFFF}UL > {hi8 - lo8}UL) {{ "
-                      '__asm__ __volatile__("" ::: "memory"); '
+        # within [lo8, hi8] in one unsigned compare of q - lo8 (wrapping in 32 bits, also
+        # where unsigned long is wider), the common case; the rare clamp reads q again
+        # (the barrier), so q needs no second register copy
+        within = f"(uint32_t)((uint32_t)(q)[{i}] + {-lo8 & 0xFFFFFFFF}UL) <= {hi8 - lo8}UL"
+        clamps.append(f"if (!({within})) {{ " '__asm__ __volatile__("" ::: "memory"); '
                       f"(q)[{i}] = (q)[{i}] < {lo8}L ? {lo8}L : {hi8}L; }}")
         checks.append(f"if ((m)[{i}] < {lo}L || (m)[{i}] > {hi}L) bad = {i + 1};")
         decel.append(f"{round(j.limits.a_max * cpr * 2**40 / rate**2)}LL")
