@@ -39,7 +39,30 @@ uint8_t hal_sensors_ready(void);
 
 /* Sign-magnitude output of one joint: direction bit, then |duty| to the OCR, at most
  * ARMLOOP_PWM_TOP. The control step already bounds the duty; the bound here keeps an
- * out-of-range duty from reaching the 8-bit OCR truncated (256 would write 0). */
+ * out-of-range duty from reaching the 8-bit OCR truncated (256 would write 0). With a
+ * TOP of 255 the bound tests the duty's high byte: 0 for 0..255, 0xFF for -255..-1
+ * (with a low byte other than 0, which is -256). */
+#if ARMLOOP_PWM_TOP == 255
+#define HAL_DRIVE(duty, OCR, DIRPORT, DIRBIT)                                     \
+    do {                                                                          \
+        int16_t hal_v_ = (duty);                                                  \
+        uint8_t hal_lo_ = (uint8_t)hal_v_;                                        \
+        uint8_t hal_hi_ = (uint8_t)((uint16_t)hal_v_ >> 8);                       \
+        if (hal_hi_ & 0x80u) {                                                    \
+            (DIRPORT) = (uint8_t)((DIRPORT) & (uint8_t)~(1u << (DIRBIT)));        \
+            hal_lo_ = (uint8_t)-hal_lo_;                                          \
+            if (hal_hi_ != 0xFFu || hal_lo_ == 0u) {                              \
+                hal_lo_ = 0xFFu;                                                  \
+            }                                                                     \
+        } else {                                                                  \
+            (DIRPORT) = (uint8_t)((DIRPORT) | (uint8_t)(1u << (DIRBIT)));         \
+            if (hal_hi_ != 0u) {                                                  \
+                hal_lo_ = 0xFFu;                                                  \
+            }                                                                     \
+        }                                                                         \
+        (OCR) = hal_lo_;                                                          \
+    } while (0)
+#else
 #define HAL_DRIVE(duty, OCR, DIRPORT, DIRBIT)                                     \
     do {                                                                          \
         int16_t hal_v_ = (duty);                                                  \
@@ -53,6 +76,7 @@ uint8_t hal_sensors_ready(void);
                                              : (uint8_t)hal_v_;                   \
         }                                                                         \
     } while (0)
+#endif
 
 /* Read every joint's position (counts) into m[]; interrupts must be off. */
 #define HAL_READ_SENSORS(m) RT_READ_SENSORS(m)

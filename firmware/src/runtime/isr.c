@@ -39,14 +39,23 @@
 #endif
 
 volatile uint32_t rt_tick_count;
-static volatile uint32_t isr_cycles_last;
-static volatile uint32_t isr_cycles_worst;
+/* The tick's Timer1 counts (cycles = counts << RT_TIMER1_SHIFT, for the status): 16 bits
+ * when a tick and one wrap fit them, so the tick's bookkeeping is 16-bit. */
+#if 2UL * (ARMLOOP_TIMER1_TOP + 1UL) <= 65536UL
+typedef uint16_t rt_counts_t;
+#else
+typedef uint32_t rt_counts_t;
+#endif
+static volatile rt_counts_t isr_counts_last;
+static volatile rt_counts_t isr_counts_worst;
 
 armloop_inputs_t rt_in;
 static armloop_outputs_t out;
 
-/* One tick of the running slot's pieces for every joint (fd_step.h), then its end. */
-static void run_pieces(void)
+/* One tick of the running slot's pieces for every joint (fd_step.h), then its end. Not
+ * inlined: the pass's registers (r2..r9, Y) are saved here, with interrupts on, not in
+ * rt_tick's prologue, which runs with them off (a pin change waits for it). */
+static __attribute__((noinline)) void run_pieces(void)
 {
     rt_slot_t *s = rt_s.run_slot;
     if (s == 0) { /* cannot happen in RUN; hold rather than trust it */
@@ -125,10 +134,13 @@ void rt_tick(void)
     sei();
     safety_overrun(f1 != 0);
     {
-        uint32_t c = timer_cycles(t0, t1, f1 != 0);
-        isr_cycles_last = c;
-        if (c > isr_cycles_worst) {
-            isr_cycles_worst = c;
+        rt_counts_t c = (rt_counts_t)((rt_counts_t)t1 - t0); /* wraps back with the period */
+        if (f1) {
+            c = (rt_counts_t)(c + ARMLOOP_TIMER1_TOP + 1u);
+        }
+        isr_counts_last = c;
+        if (c > isr_counts_worst) {
+            isr_counts_worst = c;
         }
     }
     cli();
@@ -195,18 +207,19 @@ ISR(TIMER1_COMPA_vect, ISR_NAKED)
 void rt_get_status(rt_status_t *st)
 {
     uint8_t j;
+    rt_counts_t last, worst;
     uint8_t sreg = SREG;
     cli();
     st->tick = rt_tick_count;
     st->traj_next = 0;
     if (rt_s.state == RT_STATE_RUN) {
-        const rt_slot_t *s = rt_queue_front();
+        const rt_slot_t *s = rt_s.run_slot; /* the queue's front in RUN */
         if (s) {
             st->traj_next = s->start_tick + (uint16_t)(s->ticks - rt_s.piece_left);
         }
     }
-    st->isr_cycles_last = isr_cycles_last;
-    st->isr_cycles_worst = isr_cycles_worst;
+    last = isr_counts_last;
+    worst = isr_counts_worst;
     st->overruns = rt_s.overruns;
     st->state = rt_s.state;
     st->fault = rt_s.fault;
@@ -221,12 +234,15 @@ void rt_get_status(rt_status_t *st)
         st->torque[j] = out.torque[j];
     }
     SREG = sreg;
+    /* counts to cycles with interrupts on: the encoders' pin changes wait for the copy only */
+    st->isr_cycles_last = (uint32_t)last << RT_TIMER1_SHIFT;
+    st->isr_cycles_worst = (uint32_t)worst << RT_TIMER1_SHIFT;
 }
 
 void rt_reset_worst(void)
 {
     uint8_t sreg = SREG;
     cli();
-    isr_cycles_worst = 0;
+    isr_counts_worst = 0;
     SREG = sreg;
 }

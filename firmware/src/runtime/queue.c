@@ -65,6 +65,18 @@ void rt_queue_pop(void)
     }
 }
 
+rt_slot_t *rt_queue_advance(void)
+{
+    uint8_t t = tail;
+    if ((uint8_t)(head - t) < 2u) {
+        return 0;
+    }
+    RT_BARRIER(); /* done with the front slot before it is handed back */
+    t = (uint8_t)(t + 1u);
+    tail = t;
+    return &slots[t & (RT_QUEUE_DEPTH - 1)];
+}
+
 void rt_queue_flush(void)
 {
     RT_BARRIER();

@@ -45,6 +45,9 @@ uint8_t rt_queue_used(void);
 rt_slot_t *rt_queue_front(void); /* the oldest committed slot, or 0 when empty */
 rt_slot_t *rt_queue_next(void);  /* the committed slot after the front, or 0 */
 void rt_queue_pop(void);         /* free the front slot */
+/* With a committed slot after the front: free the front, return the new front; else 0
+ * and nothing freed (rt_queue_next, then rt_queue_pop). */
+rt_slot_t *rt_queue_advance(void);
 void rt_queue_flush(void);       /* free every committed slot */
 
 #endif

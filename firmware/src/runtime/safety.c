@@ -186,13 +186,13 @@ static void take_requests(const int32_t *q_meas)
     }
 }
 
-void safety_begin_tick(const int32_t *q_meas)
+/* The boot hold and the pending commands; 0 while LIMP waits for the sensors. Out of
+ * line, so the common tick (neither) saves no registers for them. */
+static __attribute__((noinline)) uint8_t boot_and_requests(const int32_t *q_meas)
 {
-    uint8_t bad;
-
     if (!rt_s.booted) {
         if (!hal_sensors_ready()) {
-            return; /* LIMP until every sensor has a reading */
+            return 0; /* LIMP until every sensor has a reading */
         }
         rt_s.booted = 1;
         hold_measured(q_meas);
@@ -201,9 +201,18 @@ void safety_begin_tick(const int32_t *q_meas)
             safety_fault(RT_FAULT_WATCHDOG_RESET, 0xFFu);
         }
     }
-
     if (req_any) {
         take_requests(q_meas);
+    }
+    return 1;
+}
+
+void safety_begin_tick(const int32_t *q_meas)
+{
+    uint8_t bad;
+
+    if ((!rt_s.booted || req_any) && !boot_and_requests(q_meas)) {
+        return;
     }
     if (rt_s.state == RT_STATE_LIMP) {
         return;
@@ -222,15 +231,17 @@ void safety_begin_tick(const int32_t *q_meas)
 void safety_piece_done(rt_slot_t *s, const int32_t *q_out)
 {
     rt_slot_t *next;
+    uint8_t j;
     if (s->flags & RT_PIECE_LAST) {
-        memcpy(rt_s.hold_q8, q_out, sizeof rt_s.hold_q8);
+        for (j = 0; j < ARMLOOP_N_JOINTS; j++) { /* words: cheaper than memcpy's bytes */
+            rt_s.hold_q8[j] = q_out[j];
+        }
         rt_queue_pop();
         rt_s.state = RT_STATE_HOLD;
         return;
     }
-    next = rt_queue_next();
+    next = rt_queue_advance();
     if (next) {
-        rt_queue_pop();
         rt_s.run_slot = next;
         rt_s.piece_left = next->ticks;
         return;

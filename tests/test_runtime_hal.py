@@ -1,0 +1,59 @@
+"""HAL_DRIVE (firmware/src/runtime/hal.h) on every int16 duty, built with the host gcc on
+the native <avr/...> headers: the direction bit is the sign and the OCR gets |duty|
+bounded by ARMLOOP_PWM_TOP, for the byte-test form (TOP 255) and the general one."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+from codegen.build import ROOT, ToolMissing, require
+
+RUNTIME = ROOT / "firmware" / "src" / "runtime"
+NATIVE_INCLUDE = ROOT / "firmware" / "native" / "include"
+
+PROGRAM = r"""
+#include <stdio.h>
+#include "hal.h"
+
+volatile uint8_t hal_encoder_errors;
+volatile uint8_t hal_pwm_sink[2 * ARMLOOP_N_JOINTS];
+
+int main(void)
+{
+    long bad = 0;
+    int32_t v;
+    for (v = -32768; v <= 32767; v++) {
+        uint8_t ocr = 0x5A, port = 0xF0;
+        int32_t mag = v < 0 ? -v : v;
+        HAL_DRIVE((int16_t)v, ocr, port, 3);
+        if (ocr != (mag > ARMLOOP_PWM_TOP ? ARMLOOP_PWM_TOP : mag)
+            || port != (v < 0 ? 0xF0 : 0xF8)) {
+            if (bad++ < 5) {
+                printf("duty %ld: ocr %u port 0x%02x\n", (long)v, ocr, port);
+            }
+        }
+    }
+    printf("bad %ld\n", bad);
+    return bad != 0;
+}
+"""
+
+
+@pytest.mark.parametrize("top", [255, 200])
+def test_hal_drive_bounds_every_duty(tmp_path, top):
+    try:
+        gcc = require("gcc", "install the host C compiler")
+    except ToolMissing as e:
+        pytest.skip(f"needs {e.tool}")
+    (tmp_path / "armloop_model.h").write_text(
+        f"#define ARMLOOP_N_JOINTS 1\n#define ARMLOOP_PWM_TOP {top}\n")
+    (tmp_path / "armloop_runtime.h").write_text("#define RT_N_QUAD 0\n#define RT_N_POT 0\n")
+    (tmp_path / "t.c").write_text(PROGRAM)
+    exe = tmp_path / "t"
+    subprocess.run([gcc, "-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{tmp_path}",
+                    f"-I{NATIVE_INCLUDE}", f"-I{RUNTIME}", str(tmp_path / "t.c"), "-o", str(exe)],
+                   check=True, capture_output=True)
+    r = subprocess.run([str(exe)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout
