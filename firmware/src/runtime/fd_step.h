@@ -8,8 +8,9 @@
  * On the AVR, when both shifts are whole bytes (the formats choose multiples of 8) of at
  * most 32, one chained add-with-carry pass does it all (pieces_fd_step_n's pass, see
  * pieces.c): the old D1 and D2 are in registers for their sums anyway, so qd and qdd are
- * four stores each instead of a second pass over the pieces. A piece of degree 0 or 1
- * reads its (unused) D1/D2 from memory, as the C expression does. Elsewhere, or for
+ * four stores each instead of a second pass over the pieces. A piece of degree 5 (the
+ * worst case) runs straight through, other degrees test the count after each sum; a
+ * piece of degree 0 or 1 reads its (unused) D1/D2 from memory, as the C expression does. Elsewhere, or for
  * other shifts: rt_fd_bits per joint, then pieces_fd_step_n.
  *
  * The pass walks the outputs with Y: inline it only into a function that needs no frame
@@ -56,6 +57,14 @@ _Static_assert(RT_FD_QDD_DISP + 3 <= 63 && RT_FD_QD_DISP + 3 <= 63,
     RT_FD_ADD("adc", "r6", "r22", i, 4) RT_FD_ADD("adc", "r7", "r23", i, 5)              \
     RT_FD_ADD("adc", "r8", "r24", i, 6) RT_FD_ADD("adc", "r9", "r25", i, 7)
 
+/* qd from the old D1 in B, qdd from the old D2 in A (Y is past q_des[j] by then). */
+#define RT_FD_STORE_QD                                                                    \
+    "std Y+%[qdo]+0, r%[b0]\n\t" "std Y+%[qdo]+1, r%[b1]\n\t"                            \
+    "std Y+%[qdo]+2, r%[b2]\n\t" "std Y+%[qdo]+3, r%[b3]\n\t"
+#define RT_FD_STORE_QDD                                                                   \
+    "std Y+%[qddo]+0, r%[a0]\n\t" "std Y+%[qddo]+1, r%[a1]\n\t"                          \
+    "std Y+%[qddo]+2, r%[a2]\n\t" "std Y+%[qddo]+3, r%[a3]\n\t"
+
 static inline void rt_fd_step(pieces_fd_t *p, armloop_inputs_t *in)
 {
     int32_t *y = in->q_des;
@@ -75,32 +84,40 @@ static inline void rt_fd_step(pieces_fd_t *p, armloop_inputs_t *in)
         "ldd r0, Z+16+%[qddb]+2\n\t" "std Y+%[qddo]+2, r0\n\t"
         "ldd r0, Z+16+%[qddb]+3\n\t" "std Y+%[qddo]+3, r0\n\t"
         "rjmp 7f\n\t"
+        /* degree other than 5: the sums up to the degree (more than 5: all five) */
+        "3:\n\t"
+        "tst r26\n\t"
+        "breq 8b\n\t"
+        RT_FD_SUM_AB(0) RT_FD_STORE_QD
+        "dec r26\n\t"
+        "breq 9b\n\t"
+        RT_FD_SUM_BA(1) RT_FD_STORE_QDD
+        "dec r26\n\t"
+        "brne .+2\n\t"
+        "rjmp 7f\n\t"
+        RT_FD_SUM_AB(2)
+        "dec r26\n\t"
+        "brne .+2\n\t"
+        "rjmp 7f\n\t"
+        RT_FD_SUM_BA(3)
+        "dec r26\n\t"
+        "brne .+2\n\t"
+        "rjmp 7f\n\t"
+        RT_FD_SUM_AB(4)
+        "rjmp 7f\n\t"
         /* per joint: degree, D0; q = bytes 4..7 of D0 */
         "1:\n\t"
-        "ldd r0, Z+48\n\t"
+        "ldd r26, Z+48\n\t"
         "ldd r18, Z+0\n\t" "ldd r19, Z+1\n\t" "ldd r20, Z+2\n\t" "ldd r21, Z+3\n\t"
         "ldd r22, Z+4\n\t" "ldd r23, Z+5\n\t" "ldd r24, Z+6\n\t" "ldd r25, Z+7\n\t"
         "st Y+, r22\n\t" "st Y+, r23\n\t" "st Y+, r24\n\t" "st Y+, r25\n\t"
-        "tst r0\n\t"
-        "breq 8b\n\t"
-        RT_FD_SUM_AB(0) /* D0 += D1: the old D1 stays in B */
-        "std Y+%[qdo]+0, r%[b0]\n\t" "std Y+%[qdo]+1, r%[b1]\n\t"
-        "std Y+%[qdo]+2, r%[b2]\n\t" "std Y+%[qdo]+3, r%[b3]\n\t"
-        "dec r0\n\t"
-        "breq 9b\n\t"
-        RT_FD_SUM_BA(1) /* D1 += D2: the old D2 stays in A */
-        "std Y+%[qddo]+0, r%[a0]\n\t" "std Y+%[qddo]+1, r%[a1]\n\t"
-        "std Y+%[qddo]+2, r%[a2]\n\t" "std Y+%[qddo]+3, r%[a3]\n\t"
-        "dec r0\n\t"
-        "brne .+2\n\t"
-        "rjmp 7f\n\t" /* out of a branch's reach */
-        RT_FD_SUM_AB(2)
-        "dec r0\n\t"
-        "breq 7f\n\t"
-        RT_FD_SUM_BA(3)
-        "dec r0\n\t"
-        "breq 7f\n\t"
-        RT_FD_SUM_AB(4)
+        "cpi r26, 5\n\t"
+        "breq .+2\n\t"
+        "rjmp 3b\n\t"
+        /* degree 5 (the worst case) straight through */
+        RT_FD_SUM_AB(0) RT_FD_STORE_QD /* D0 += D1: the old D1 stays in B */
+        RT_FD_SUM_BA(1) RT_FD_STORE_QDD /* D1 += D2: the old D2 stays in A */
+        RT_FD_SUM_AB(2) RT_FD_SUM_BA(3) RT_FD_SUM_AB(4)
         "7:\n\t"
         "adiw r30, %[stride]\n\t"
         "dec %[n]\n\t"
@@ -114,8 +131,8 @@ static inline void rt_fd_step(pieces_fd_t *p, armloop_inputs_t *in)
           [b3] "n"(5 + ARMLOOP_QD_SHIFT / 8), [a0] "n"(18 + ARMLOOP_QDD_SHIFT / 8),
           [a1] "n"(19 + ARMLOOP_QDD_SHIFT / 8), [a2] "n"(20 + ARMLOOP_QDD_SHIFT / 8),
           [a3] "n"(21 + ARMLOOP_QDD_SHIFT / 8)
-        : "r18", "r19", "r20", "r21", "r22", "r23", "r24", "r25", "r2", "r3", "r4", "r5", "r6",
-          "r7", "r8", "r9", "memory");
+        : "r18", "r19", "r20", "r21", "r22", "r23", "r24", "r25", "r26", "r2", "r3", "r4",
+          "r5", "r6", "r7", "r8", "r9", "memory");
 }
 #else
 static inline void rt_fd_step(pieces_fd_t *p, armloop_inputs_t *in)

@@ -80,7 +80,7 @@ void rt_tick(void)
 
     rt_tick_count++;
     RT_MARK_BEGIN(2);
-    safety_begin_tick(rt_in.q_meas);
+    safety_begin_tick();
     RT_MARK_END(2);
     RT_MARK_BEGIN(3);
 

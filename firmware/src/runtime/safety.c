@@ -16,11 +16,20 @@ rt_safety_t rt_s;
 
 /* One-byte requests: written by the main loop, taken and cleared by the ISR. The
  * ISR cannot be interrupted by the main loop, so a take-and-clear never loses a
- * request written before it, and a one-byte store is atomic. req_any is set with
- * every request, both with interrupts off, so a tick sees both or neither: a tick
- * without requests tests one byte. */
+ * request written before it, and a one-byte store is atomic. Each request also sets
+ * its bit in req_any, both with interrupts off, so a tick sees both or neither: the
+ * tick tests the one byte (and takes the requests by its bits); the six bytes are
+ * what the HIL rig watches at each tick's start (hil/prediction.py, RAM_WATCH). */
 static volatile uint8_t req_start, req_stop, req_estop, req_limp, req_clear, req_link_lost;
 static volatile uint8_t req_any;
+#define REQ_START 0x01u
+#define REQ_STOP 0x02u
+#define REQ_ESTOP 0x04u
+#define REQ_LIMP 0x08u
+#define REQ_CLEAR 0x10u
+#define REQ_LINK_LOST 0x20u
+/* The front slot rt_cmd_start checked (valid with REQ_START). */
+static rt_slot_t *start_slot;
 
 /* Deceleration per joint, counts/tick^2 in Q40 (a_max of the model). */
 static const int64_t decel_q40[ARMLOOP_N_JOINTS] PROGMEM = RT_DECEL_Q40;
@@ -106,8 +115,9 @@ static void stop_now_or_latch(uint8_t fault)
     }
 }
 
-static void hold_measured(const int32_t *q_meas)
+static void hold_measured(void)
 {
+    const int32_t *q_meas = rt_in.q_meas;
     uint8_t j;
     armloop_control_reset(&rt_s.ctl, q_meas);
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
@@ -129,41 +139,37 @@ static uint8_t at_start(const rt_slot_t *s)
 }
 
 /* The pending commands, in a fixed order. A START alone needs no second at_start: the
- * main loop checked it (in HOLD, interrupts off) just before this tick, and only this
- * tick's other requests can change the state, the held pose or the front slot. */
-static void take_requests(const int32_t *q_meas)
+ * main loop checked it (in HOLD, interrupts off) just before this tick, on the same
+ * front slot, and only this tick's other requests can change the state, the held pose
+ * or the queue. */
+static void take_requests(void)
 {
-    uint8_t other = 0;
+    uint8_t r = req_any;
     req_any = 0;
-    if (req_estop) {
+    if (r & REQ_ESTOP) {
         req_estop = 0;
-        other = 1;
         if (rt_s.state == RT_STATE_STOPPING) {
             rt_s.state = RT_STATE_HOLD; /* the pose commanded this instant is held */
         }
         safety_fault(RT_FAULT_ESTOP, 0xFFu);
     }
-    if (req_limp) {
+    if (r & REQ_LIMP) {
         req_limp = 0;
-        other = 1;
         rt_queue_flush();
         rt_s.state = RT_STATE_LIMP;
     }
-    if (req_link_lost) {
+    if (r & REQ_LINK_LOST) {
         req_link_lost = 0;
-        other = 1;
         stop_now_or_latch(RT_FAULT_LINK_LOSS);
     }
-    if (req_stop) {
+    if (r & REQ_STOP) {
         req_stop = 0;
-        other = 1;
         stop_now_or_latch(RT_FAULT_NONE);
     }
-    if (req_clear) {
+    if (r & REQ_CLEAR) {
         req_clear = 0;
-        other = 1;
         if (rt_s.state == RT_STATE_LIMP) {
-            hold_measured(q_meas);
+            hold_measured();
             rt_s.state = RT_STATE_HOLD;
         } else if (rt_s.state == RT_STATE_FAULT) {
             rt_s.state = RT_STATE_HOLD;
@@ -173,11 +179,11 @@ static void take_requests(const int32_t *q_meas)
             rt_s.fault_joint = 0xFFu;
         }
     }
-    if (req_start) {
+    if (r & REQ_START) {
         req_start = 0;
         if (rt_s.state == RT_STATE_HOLD) {
-            rt_slot_t *s = rt_queue_front();
-            if (s && (!other || at_start(s))) {
+            rt_slot_t *s = r == REQ_START ? start_slot : rt_queue_front();
+            if (s && (r == REQ_START || at_start(s))) {
                 rt_s.run_slot = s;
                 rt_s.piece_left = s->ticks;
                 rt_s.state = RT_STATE_RUN;
@@ -188,37 +194,37 @@ static void take_requests(const int32_t *q_meas)
 
 /* The boot hold and the pending commands; 0 while LIMP waits for the sensors. Out of
  * line, so the common tick (neither) saves no registers for them. */
-static __attribute__((noinline)) uint8_t boot_and_requests(const int32_t *q_meas)
+static __attribute__((noinline)) uint8_t boot_and_requests(void)
 {
     if (!rt_s.booted) {
         if (!hal_sensors_ready()) {
             return 0; /* LIMP until every sensor has a reading */
         }
         rt_s.booted = 1;
-        hold_measured(q_meas);
+        hold_measured();
         rt_s.state = RT_STATE_HOLD;
         if (rt_s.reset_cause & _BV(WDRF)) {
             safety_fault(RT_FAULT_WATCHDOG_RESET, 0xFFu);
         }
     }
     if (req_any) {
-        take_requests(q_meas);
+        take_requests();
     }
     return 1;
 }
 
-void safety_begin_tick(const int32_t *q_meas)
+void safety_begin_tick(void)
 {
     uint8_t bad;
 
-    if ((!rt_s.booted || req_any) && !boot_and_requests(q_meas)) {
+    if ((!rt_s.booted || req_any) && !boot_and_requests()) {
         return;
     }
     if (rt_s.state == RT_STATE_LIMP) {
         return;
     }
     bad = 0;
-    RT_LIMIT_CHECK(q_meas, bad);
+    RT_LIMIT_CHECK(rt_in.q_meas, bad);
     if (bad && rt_s.fault != RT_FAULT_POSITION_LIMIT) {
         safety_fault(RT_FAULT_POSITION_LIMIT, (uint8_t)(bad - 1u));
     }
@@ -328,31 +334,32 @@ uint8_t rt_cmd_start(void)
             r = RT_NOT_AT_START;
         } else {
             req_start = 1;
-            req_any = 1;
+            start_slot = s;
+            req_any = (uint8_t)(req_any | REQ_START);
         }
     }
     return r;
 }
 
-/* Post a request: the flag and req_any with interrupts off (see req_any). */
-static void post(volatile uint8_t *req)
+/* Post a request: the flag and its bit in req_any with interrupts off (see req_any). */
+static void post(volatile uint8_t *req, uint8_t bit)
 {
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
     {
         *req = 1;
-        req_any = 1;
+        req_any = (uint8_t)(req_any | bit);
     }
 }
 
 uint8_t rt_cmd_stop(void)
 {
-    post(&req_stop);
+    post(&req_stop, REQ_STOP);
     return RT_OK;
 }
 
 void rt_cmd_estop(void)
 {
-    post(&req_estop);
+    post(&req_estop, REQ_ESTOP);
 }
 
 uint8_t rt_cmd_limp(uint32_t confirm)
@@ -360,7 +367,7 @@ uint8_t rt_cmd_limp(uint32_t confirm)
     if (confirm != RT_LIMP_CONFIRM) {
         return RT_BAD_CONFIRM;
     }
-    post(&req_limp);
+    post(&req_limp, REQ_LIMP);
     return RT_OK;
 }
 
@@ -375,11 +382,11 @@ uint8_t rt_cmd_clear_fault(uint8_t code)
     if (st == RT_STATE_LIMP ? code != RT_FAULT_NONE : (st != RT_STATE_FAULT || code != fault)) {
         return RT_BAD_STATE;
     }
-    post(&req_clear);
+    post(&req_clear, REQ_CLEAR);
     return RT_OK;
 }
 
 void rt_cmd_link_lost(void)
 {
-    post(&req_link_lost);
+    post(&req_link_lost, REQ_LINK_LOST);
 }

@@ -43,8 +43,8 @@ extern rt_safety_t rt_s;
  * but the holds that set it to the held pose. */
 extern armloop_inputs_t rt_in;
 
-/* Start of a tick, sensors read: boot, pending commands, fault checks. */
-void safety_begin_tick(const int32_t *q_meas);
+/* Start of a tick, sensors read into rt_in.q_meas: boot, pending commands, fault checks. */
+void safety_begin_tick(void);
 /* The running piece has produced its last output: next piece, hold or underrun. */
 void safety_piece_done(rt_slot_t *s, const int32_t *q_out);
 /* STOPPING: one tick of every joint's deceleration into in->q_des/qd_des/qdd_des. */
