@@ -334,15 +334,16 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
         clamps.append(f"if (!({within})) {{ " '__asm__ __volatile__("" ::: "memory"); '
                       f"(q)[{i}] = (q)[{i}] < {lo8}L ? {lo8}L : {hi8}L; }}")
         checks.append(f"if ((m)[{i}] < {lo}L || (m)[{i}] > {hi}L) bad = {i + 1};")
-        decel.append(f"{round(j.limits.a_max * cpr * 2**40 / rate**2)}LL")
+        decel.append(round(j.limits.a_max * cpr * 2**40 / rate**2))
     checks.reverse()  # the lowest violating joint is reported
     L += ["/* trajectory setpoints clamped into the position limits (counts Q8) */",
           "#define RT_CLAMP_SETPOINTS(q) do { " + " ".join(clamps) + " } while (0)",
           f"/* measured beyond a limit by more than {LIMIT_MARGIN_DEG:g} deg (counts): "
           "bad = joint + 1 */",
           "#define RT_LIMIT_CHECK(m, bad) do { " + " ".join(checks) + " } while (0)",
-          "/* a_max per joint, counts per tick^2 Q40: the STOP deceleration */",
-          f"#define RT_DECEL_Q40 {{ {', '.join(decel)} }}",
+          "/* a_max per joint, counts per tick^2 Q40: the STOP deceleration, and negated */",
+          f"#define RT_DECEL_Q40 {{ {', '.join(f'{a}LL' for a in decel)} }}",
+          f"#define RT_DECEL_NEG_Q40 {{ {', '.join(f'{-a}LL' for a in decel)} }}",
           f"#define RT_TICK_CYCLES {f.cycles_per_tick}UL",
           "", "#endif", ""]
     return "\n".join(L)

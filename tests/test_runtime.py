@@ -278,6 +278,19 @@ def test_stop_decelerates_to_rest_and_holds(seed):
     assert len(stopping) < 0.5 * 200
 
 
+def test_stop_of_two_moving_joints_matches_the_prediction(seed):
+    """STOP in the tip line (both joints moving, at rest at different ticks): every
+    tick's setpoint, duty and state as hil/prediction.py has them (the stop pieces are
+    stepped by one rt_fd_step pass, a joint at rest as a piece that holds)."""
+    from hil.scenarios import Scenario, run_scenario, task_line
+
+    r = run_scenario(seed, Scenario("stop-line", "", 3.0, task_line, stop_at=0.9))
+    f = r.figures
+    assert r.passed, r.checks
+    assert f["max_setpoint_diff_q8"] == 0 and f["max_duty_diff"] == 0
+    assert f["state_mismatches"] == 0 and "STOPPING" in r.emulated.tick_state
+
+
 def test_estop_holds_with_torque_and_latches(seed):
     move = poly_move(seed, [0.8, 0.8], 2.0, degree=5)
     fw = build_probe(seed, 200, move, defines={"PROBE_ESTOP_AT": 120})
@@ -308,7 +321,7 @@ def test_isr_has_no_float_division_or_allocation(seed):
     fw = build_probe(seed, 10)
     found = check_isr_code(fw.elf)
     assert "armloop_control_step" in found["reachable"]
-    assert "pieces_fd_step" in found["reachable"]
+    assert {"run_pieces", "safety_stop_step"} <= set(found["reachable"])  # the piece passes
     assert found["forbidden"] == [] and not found["indirect"]
     assert found["allocators"] == []
 

@@ -35,4 +35,38 @@ static inline int32_t rt_fd_bits(const uint64_t *d, uint8_t shift)
 
 #define RT_FD_BITS(d, shift) rt_fd_bits((d), (uint8_t)(shift))
 
+/* D < 0 (as int64), D == 0, and D = q << 32 (a setpoint q, counts Q8, as a Q40 D0): by
+ * bytes on the AVR, where avr-gcc would call __lshrdi3, __cmpdi2 and __ashldi3. */
+static inline uint8_t rt_fd_negative(const uint64_t *d)
+{
+#if defined(__AVR__)
+    return (uint8_t)(((const uint8_t *)d)[7] >> 7);
+#else
+    return (uint8_t)((int64_t)*d < 0);
+#endif
+}
+
+static inline uint8_t rt_fd_zero(const uint64_t *d)
+{
+#if defined(__AVR__)
+    uint32_t lo, hi;
+    memcpy(&lo, d, sizeof lo);
+    memcpy(&hi, (const uint8_t *)d + 4, sizeof hi);
+    return (uint8_t)((lo | hi) == 0u);
+#else
+    return (uint8_t)(*d == 0u);
+#endif
+}
+
+static inline void rt_fd_set_q8(uint64_t *d, int32_t q)
+{
+#if defined(__AVR__)
+    uint32_t zero = 0u;
+    memcpy(d, &zero, sizeof zero);
+    memcpy((uint8_t *)d + 4, &q, sizeof q);
+#else
+    *d = (uint64_t)(uint32_t)q << 32;
+#endif
+}
+
 #endif

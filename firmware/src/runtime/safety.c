@@ -9,6 +9,7 @@
 
 #include "fixed.h"
 #include "fd_bits.h"
+#include "fd_step.h"
 #include "hal.h"
 #include "runtime.h"
 
@@ -31,8 +32,9 @@ static volatile uint8_t req_any;
 /* The front slot rt_cmd_start checked (valid with REQ_START). */
 static rt_slot_t *start_slot;
 
-/* Deceleration per joint, counts/tick^2 in Q40 (a_max of the model). */
+/* Deceleration per joint, counts/tick^2 in Q40 (a_max of the model), and negated. */
 static const int64_t decel_q40[ARMLOOP_N_JOINTS] PROGMEM = RT_DECEL_Q40;
+static const int64_t decel_neg_q40[ARMLOOP_N_JOINTS] PROGMEM = RT_DECEL_NEG_Q40;
 
 #define ALL_JOINTS ((uint8_t)((1u << ARMLOOP_N_JOINTS) - 1u))
 
@@ -60,33 +62,77 @@ void safety_fault(uint8_t code, uint8_t joint)
     rt_queue_flush();
 }
 
-/* Begin decelerating every joint from position d0 and velocity d1 (Q40 per tick). */
+/* 64-bit moves as 32-bit halves: avr-gcc copies 8 bytes in a byte loop. */
+static inline void copy_u64(uint64_t *dst, const uint64_t *src)
+{
+    uint32_t lo, hi;
+    memcpy(&lo, src, sizeof lo);
+    memcpy(&hi, (const uint8_t *)src + 4, sizeof hi);
+    memcpy(dst, &lo, sizeof lo);
+    memcpy((uint8_t *)dst + 4, &hi, sizeof hi);
+}
+
+static inline void zero_u64(uint64_t *dst)
+{
+    uint32_t zero = 0u;
+    memcpy(dst, &zero, sizeof zero);
+    memcpy((uint8_t *)dst + 4, &zero, sizeof zero);
+}
+
+/* A stop piece that holds q: D0 = q << 32, nothing to add (outputs q, qd = qdd = 0). */
+static void stop_piece_hold(pieces_fd_t *p, int32_t q)
+{
+    rt_fd_set_q8(&p->d[0], q);
+    zero_u64(&p->d[1]);
+    zero_u64(&p->d[2]);
+}
+
+/* Begin decelerating every joint from position d0 and velocity d1 (Q40 per tick): a
+ * degree-2 piece D2 = -+a_max per moving joint; a joint at rest holds (stop_piece_hold),
+ * so one pass of rt_fd_step steps them all. D3..D5 of the stop pieces are never written:
+ * 0 since rt_safety_init. */
 static void begin_stop(const pieces_fd_t *from, uint8_t fault)
 {
-    uint8_t j;
-    rt_s.stop_moving = 0;
-    rt_s.stop_negative = 0;
-    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
-        pieces_fd_t *p = &rt_s.stop[j];
-        int64_t a;
-        uint64_t v = from ? from[j].d[1] : 0u;
-        memcpy_P(&a, &decel_q40[j], sizeof a);
-        p->d[0] = from ? from[j].d[0] : (uint64_t)rt_in.q_des[j] << 32;
-        p->d[1] = v;
-        p->d[3] = p->d[4] = p->d[5] = 0u;
-        p->degree = 2;
-        if ((int64_t)v < 0) {
-            p->d[2] = (uint64_t)a;
-            rt_s.stop_negative = (uint8_t)(rt_s.stop_negative | (1u << j));
-        } else {
-            p->d[2] = (uint64_t)-a;
+    uint8_t j, bit = 1u, moving = 0u, negative = 0u;
+    pieces_fd_t *p = rt_s.stop;
+    if (from) {
+        for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, from++) {
+            copy_u64(&p->d[0], &from->d[0]);
+            copy_u64(&p->d[1], &from->d[1]);
         }
-        if (v != 0u) {
-            rt_s.stop_moving = (uint8_t)(rt_s.stop_moving | (1u << j));
-        } else {
-            rt_s.hold_q8[j] = fd_q8(p);
+    } else {
+        for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++) {
+            rt_fd_set_q8(&p->d[0], rt_in.q_des[j]);
+            zero_u64(&p->d[1]);
         }
     }
+    p = rt_s.stop;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, bit = (uint8_t)(bit << 1)) {
+        p->degree = 2;
+        if (rt_fd_zero(&p->d[1])) {
+            rt_s.hold_q8[j] = fd_q8(p);
+            zero_u64(&p->d[2]);
+        } else {
+            const int64_t *a = &decel_neg_q40[j];
+            uint32_t lo, hi;
+            moving = (uint8_t)(moving | bit);
+            if (rt_fd_negative(&p->d[1])) {
+                negative = (uint8_t)(negative | bit);
+                a = &decel_q40[j];
+            }
+#if defined(__AVR__)
+            lo = pgm_read_dword(a); /* inline lpm; memcpy_P is a byte loop */
+            hi = pgm_read_dword((const uint8_t *)a + 4);
+#else
+            memcpy_P(&lo, a, sizeof lo);
+            memcpy_P(&hi, (const uint8_t *)a + 4, sizeof hi);
+#endif
+            memcpy(&p->d[2], &lo, sizeof lo);
+            memcpy((uint8_t *)&p->d[2] + 4, &hi, sizeof hi);
+        }
+    }
+    rt_s.stop_moving = moving;
+    rt_s.stop_negative = negative;
     rt_s.fault_after_stop = fault;
     rt_s.state = RT_STATE_STOPPING;
     rt_queue_flush();
@@ -258,28 +304,23 @@ void safety_piece_done(rt_slot_t *s, const int32_t *q_out)
 
 void safety_stop_step(armloop_inputs_t *in)
 {
-    uint8_t j;
-    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
-        uint8_t bit = (uint8_t)(1u << j);
+    uint8_t j, bit = 1u, moving;
+    /* every joint: a moving one decelerates, one at rest outputs its hold_q8 */
+    rt_fd_step(rt_s.stop, in);
+    moving = rt_s.stop_moving;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++, bit = (uint8_t)(bit << 1)) {
         pieces_fd_t *p = &rt_s.stop[j];
-        if (rt_s.stop_moving & bit) {
-            uint8_t neg;
-            in->qd_des[j] = RT_FD_BITS(&p->d[1], ARMLOOP_QD_SHIFT);
-            in->qdd_des[j] = RT_FD_BITS(&p->d[2], ARMLOOP_QDD_SHIFT);
-            in->q_des[j] = pieces_fd_step(p);
-            /* at rest once the velocity reaches zero or changes sign */
-            neg = (uint8_t)((int64_t)p->d[1] < 0);
-            if (p->d[1] == 0u || neg != (uint8_t)((rt_s.stop_negative & bit) != 0)) {
-                rt_s.stop_moving = (uint8_t)(rt_s.stop_moving & ~bit);
-                rt_s.hold_q8[j] = in->q_des[j];
-            }
-        } else {
-            in->q_des[j] = rt_s.hold_q8[j];
-            in->qd_des[j] = 0;
-            in->qdd_des[j] = 0;
+        /* at rest once the velocity reaches zero or changes sign */
+        if ((moving & bit) &&
+            (rt_fd_zero(&p->d[1]) ||
+             rt_fd_negative(&p->d[1]) != (uint8_t)((rt_s.stop_negative & bit) != 0))) {
+            moving = (uint8_t)(moving & ~bit);
+            rt_s.hold_q8[j] = in->q_des[j];
+            stop_piece_hold(p, in->q_des[j]);
         }
     }
-    if (rt_s.stop_moving == 0) {
+    rt_s.stop_moving = moving;
+    if (moving == 0) {
         rt_s.state = RT_STATE_HOLD;
         if (rt_s.fault_after_stop != RT_FAULT_NONE) {
             safety_fault(rt_s.fault_after_stop, 0xFFu);
