@@ -64,7 +64,7 @@ static __attribute__((noinline)) void run_pieces(void)
     }
     rt_fd_step(s->joint, &rt_in);
     if (--rt_s.piece_left == 0) {
-        safety_piece_done(s, rt_in.q_des);
+        safety_piece_done();
     }
 }
 

@@ -184,6 +184,13 @@ static uint8_t at_start(const rt_slot_t *s)
     return 1;
 }
 
+static inline void run_slot(rt_slot_t *s)
+{
+    rt_s.run_slot = s;
+    rt_s.piece_left = s->ticks;
+    rt_s.state = RT_STATE_RUN;
+}
+
 /* The pending commands, in a fixed order. A START alone needs no second at_start: the
  * main loop checked it (in HOLD, interrupts off) just before this tick, on the same
  * front slot, and only this tick's other requests can change the state, the held pose
@@ -230,11 +237,20 @@ static void take_requests(void)
         if (rt_s.state == RT_STATE_HOLD) {
             rt_slot_t *s = r == REQ_START ? start_slot : rt_queue_front();
             if (s && (r == REQ_START || at_start(s))) {
-                rt_s.run_slot = s;
-                rt_s.piece_left = s->ticks;
-                rt_s.state = RT_STATE_RUN;
+                run_slot(s);
             }
         }
+    }
+}
+
+/* A START alone (booted): the slot rt_cmd_start checked. Inline in the tick: the start
+ * tick is one of the bench's worst. */
+static inline void take_start_alone(void)
+{
+    req_any = 0;
+    req_start = 0;
+    if (rt_s.state == RT_STATE_HOLD && start_slot) {
+        run_slot(start_slot);
     }
 }
 
@@ -261,10 +277,14 @@ static __attribute__((noinline)) uint8_t boot_and_requests(void)
 
 void safety_begin_tick(void)
 {
-    uint8_t bad;
+    uint8_t bad, r = req_any;
 
-    if ((!rt_s.booted || req_any) && !boot_and_requests()) {
-        return;
+    if (!rt_s.booted || r) {
+        if (r == REQ_START && rt_s.booted) {
+            take_start_alone();
+        } else if (!boot_and_requests()) {
+            return;
+        }
     }
     if (rt_s.state == RT_STATE_LIMP) {
         return;
@@ -280,13 +300,13 @@ void safety_begin_tick(void)
     }
 }
 
-void safety_piece_done(rt_slot_t *s, const int32_t *q_out)
+void safety_piece_done(void)
 {
     rt_slot_t *next;
     uint8_t j;
-    if (s->flags & RT_PIECE_LAST) {
+    if (rt_s.run_slot->flags & RT_PIECE_LAST) {
         for (j = 0; j < ARMLOOP_N_JOINTS; j++) { /* words: cheaper than memcpy's bytes */
-            rt_s.hold_q8[j] = q_out[j];
+            rt_s.hold_q8[j] = rt_in.q_des[j];
         }
         rt_queue_pop();
         rt_s.state = RT_STATE_HOLD;
@@ -298,8 +318,9 @@ void safety_piece_done(rt_slot_t *s, const int32_t *q_out)
         rt_s.piece_left = next->ticks;
         return;
     }
-    /* Underrun: the piece's state is now the next tick's position and velocity. */
-    begin_stop(s->joint, RT_FAULT_UNDERRUN);
+    /* Underrun: the piece's state is now the next tick's position and velocity (the
+     * running slot is still the front: nothing was freed). */
+    begin_stop(rt_s.run_slot->joint, RT_FAULT_UNDERRUN);
 }
 
 void safety_stop_step(armloop_inputs_t *in)

@@ -45,8 +45,9 @@ extern armloop_inputs_t rt_in;
 
 /* Start of a tick, sensors read into rt_in.q_meas: boot, pending commands, fault checks. */
 void safety_begin_tick(void);
-/* The running piece has produced its last output: next piece, hold or underrun. */
-void safety_piece_done(rt_slot_t *s, const int32_t *q_out);
+/* The running slot (rt_s.run_slot) has produced its last output, rt_in.q_des: next
+ * piece, hold or underrun. */
+void safety_piece_done(void);
 /* STOPPING: one tick of every joint's deceleration into in->q_des/qd_des/qdd_des. */
 void safety_stop_step(armloop_inputs_t *in);
 /* LIMP: duty and torque 0. */
