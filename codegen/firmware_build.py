@@ -4,7 +4,7 @@
 and the runtime header ``armloop_runtime.h`` (pins, pin-change groups, PWM timers,
 limits, deceleration, queue depth: all from the model and the board file
 ``firmware/boards/<board>.toml``), compiles everything with avr-gcc
-``-Wall -Wextra -Werror -Os``, writes ELF + Intel hex, reads ``avr-size`` and raises
+``-Wall -Wextra -Werror -Os -flto``, writes ELF + Intel hex, reads ``avr-size`` and raises
 :class:`BudgetError` when flash or static RAM exceed the board's budget.
 
 ``check_isr_code(elf)`` walks the call graph of the control tick in the disassembly
@@ -14,6 +14,7 @@ an N-joint variant and runs it on simavr (``hil/runtime_sim.py``).
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import re
@@ -50,8 +51,11 @@ LINK_SOURCES = tuple(LINK_DIR / f"{s}.c" for s in ("crc16", "cobs", "frame", "ua
 CORE_SOURCES = ("pieces.c", "trig.c")
 #: Generated sources compiled into the firmware (the float version is for the host only).
 GENERATED_C = ("armloop_control.c",)
-FIRMWARE_FLAGS = ("-Os", "-Wall", "-Wextra", "-Werror", "-std=c11", "-ffunction-sections",
-                  "-fdata-sections", "-Wl,--gc-sections")
+#: -flto: the control step, the piece pass and the safety checks are inlined into the
+#: tick across files, with the addresses of its static inputs and outputs known (about
+#: 5 % of the six-joint tick; same results, the ISR checks read the linked ELF).
+FIRMWARE_FLAGS = ("-Os", "-flto", "-Wall", "-Wextra", "-Werror", "-std=c11",
+                  "-ffunction-sections", "-fdata-sections", "-Wl,--gc-sections")
 SLOT_OVERHEAD = 7  # bytes of a queue slot besides its pieces: start_tick, ticks, flags
 PIECE_BYTES = 49  # pieces_fd_t: six uint64 differences and the degree
 # Of the board's RAM, at most, for the piece queue: the link layer's rings and buffers
@@ -471,21 +475,43 @@ def _publish(folder: Path, out: Path) -> Path:
 # ----------------------------------------------------------------------------- ISR checks
 
 
+#: Suffixes gcc gives clones and link-time-optimised copies of a function.
+_CLONE_SUFFIX = re.compile(r"(\.(constprop|lto_priv|isra|part|cold)(\.\d+)?)+$")
+
+
 def _functions(disassembly: str) -> dict[str, set[str]]:
-    """Function name -> names it calls or jumps to (direct calls only)."""
-    graph: dict[str, set[str]] = {}
+    """Function name -> names it calls or jumps to (direct calls only).
+
+    Targets are resolved by address to the function that contains them (objdump may
+    label an address with any symbol of that value, such as a linker constant), and
+    clone suffixes (``.constprop.3``, ``.lto_priv.9``) are dropped from names.
+    """
+    starts: list[tuple[int, str]] = []
+    for line in disassembly.splitlines():
+        m = re.match(r"^([0-9a-f]+) <([^>]+)>:$", line)
+        if m:
+            starts.append((int(m.group(1), 16), _CLONE_SUFFIX.sub("", m.group(2))))
+    starts.sort()
+    addrs = [a for a, _ in starts]
+
+    def owner(addr: int) -> str | None:
+        i = bisect.bisect_right(addrs, addr) - 1
+        return starts[i][1] if i >= 0 else None
+
+    graph: dict[str, set[str]] = {name: set() for _, name in starts}
     cur = None
     for line in disassembly.splitlines():
         m = re.match(r"^[0-9a-f]+ <([^>]+)>:$", line)
         if m:
-            cur = m.group(1)
-            graph[cur] = set()
+            cur = _CLONE_SUFFIX.sub("", m.group(1))
             continue
         if cur is None:
             continue
-        m = re.search(r"\s(r?call|r?jmp)\s+[^<]*<([^>+]+)", line)
-        if m and m.group(2) != cur:
-            graph[cur].add(m.group(2))
+        m = re.search(r"\s(r?call|r?jmp)\s.*;\s*0x([0-9a-f]+)", line)
+        if m:
+            target = owner(int(m.group(2), 16))
+            if target is not None and target != cur:
+                graph[cur].add(target)
         if re.search(r"\s(e?icall|e?ijmp)\b", line):
             graph[cur].add("<indirect call>")
     return graph

@@ -24,6 +24,7 @@ wall-clock timeouts are the protocol's own, with a generous handshake.
 
 from __future__ import annotations
 
+import re
 import subprocess
 import tempfile
 import threading
@@ -133,6 +134,11 @@ def elf_symbols(elf: str | Path) -> dict[tuple[str | None, str], tuple[int, int]
     readelf = require("avr-readelf", "install binutils-avr")
     out = subprocess.run([readelf, "-sW", str(elf)], capture_output=True, text=True,
                          check=True).stdout
+    return parse_readelf_symbols(out)
+
+
+def parse_readelf_symbols(out: str) -> dict[tuple[str | None, str], tuple[int, int]]:
+    """:func:`elf_symbols` of an ``avr-readelf -sW`` listing."""
     syms: dict[tuple[str | None, str], tuple[int, int]] = {}
     current: str | None = None
     for line in out.splitlines():
@@ -145,9 +151,21 @@ def elf_symbols(elf: str | Path) -> dict[tuple[str | None, str], tuple[int, int]
         elif kind == "OBJECT":
             value = int(f[1], 16)
             if value >= 0x800000:  # data space
-                syms[(current if bind == "LOCAL" else None, name)] = (value - 0x800000,
-                                                                      int(f[2], 0))
-    return syms
+                hit = (value - 0x800000, int(f[2], 0))
+                base = _LTO_SUFFIX.sub("", name)
+                if base != name:
+                    # link-time optimisation: a file's statics become hidden globals with a
+                    # suffix, and the FILE symbols are gone; a name two files share is
+                    # ambiguous, so it is left out
+                    key = (None, base)
+                    syms[key] = _AMBIGUOUS if key in syms else hit
+                else:
+                    syms[(current if bind == "LOCAL" else None, name)] = hit
+    return {k: v for k, v in syms.items() if v is not _AMBIGUOUS}
+
+
+_LTO_SUFFIX = re.compile(r"\.lto_priv\.\d+$")
+_AMBIGUOUS = (-1, -1)
 
 
 class _HostPacer:
@@ -186,7 +204,7 @@ def runtime_watches(elf: str | Path) -> list[str]:
     syms = elf_symbols(elf)
     out = []
     for file, name, size, offset in RAM_WATCH:
-        hit = syms.get((file, name))
+        hit = syms.get((file, name)) or syms.get((None, name))
         if hit is None:
             raise SessionError(f"the firmware {elf} has no symbol {name}"
                                f"{f' in {file}' if file else ''}: not the armloop runtime?")
@@ -391,6 +409,7 @@ __all__ = [
     "SessionResult",
     "StreamMove",
     "elf_symbols",
+    "parse_readelf_symbols",
     "predict_session",
     "run_session",
     "demo_moves",

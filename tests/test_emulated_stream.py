@@ -45,12 +45,32 @@ def test_runtime_watches_come_from_the_elf():
     syms = elf_symbols(fw.elf)
     w = runtime_watches(fw.elf)
     assert len(w) == len(RAM_WATCH)
-    # a static of queue.c, not the UART ring's head
-    head = syms[("queue.c", "head")]
-    assert w[6] == f"{head[0]}:1" and head != syms.get(("uart.c", "rx_head"))
+    # a static of queue.c (link-time optimisation drops the file: the name is unique),
+    # not the UART ring's head
+    head = syms.get(("queue.c", "head")) or syms[(None, "head")]
+    assert w[6] == f"{head[0]}:1" and head != syms.get((None, "rx_head"))
     rt_s = syms[(None, "rt_s")]
     assert w[-1] == f"{rt_s[0] + rt_s[1] - 9}:2"
     assert all(0x100 <= int(x.split(":")[0]) < 0x900 for x in w)  # in the Uno's SRAM
+
+
+def test_symbols_of_link_time_optimised_statics():
+    from hil.session import parse_readelf_symbols
+
+    out = """
+    11: 00000000     0 FILE    LOCAL  DEFAULT  ABS queue.c
+    12: 00800380     1 OBJECT  LOCAL  DEFAULT    3 head
+    13: 00000000     0 FILE    LOCAL  DEFAULT  ABS
+    84: 00800485     1 OBJECT  GLOBAL HIDDEN     3 req_stop.lto_priv.31
+    90: 008004ca     1 OBJECT  GLOBAL HIDDEN     3 count.lto_priv.26
+    91: 008004cb     1 OBJECT  GLOBAL HIDDEN     3 count.lto_priv.27
+    92: 008003c9    83 OBJECT  GLOBAL DEFAULT    3 rt_s
+"""
+    syms = parse_readelf_symbols(out)
+    assert syms[("queue.c", "head")] == (0x380, 1)
+    assert syms[(None, "req_stop")] == (0x485, 1)
+    assert (None, "count") not in syms  # two files' statics: ambiguous, left out
+    assert syms[(None, "rt_s")] == (0x3C9, 83)
 
 
 @pytest.fixture(scope="module")

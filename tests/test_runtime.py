@@ -321,7 +321,8 @@ def test_isr_has_no_float_division_or_allocation(seed):
     fw = build_probe(seed, 10)
     found = check_isr_code(fw.elf)
     assert "armloop_control_step" in found["reachable"]
-    assert {"run_pieces", "safety_stop_step"} <= set(found["reachable"])  # the piece passes
+    # the piece passes (safety_stop_step is inlined into the tick by link-time optimisation)
+    assert {"run_pieces", "rt_fd_step"} <= set(found["reachable"])
     assert found["forbidden"] == [] and not found["indirect"]
     assert found["allocators"] == []
 
@@ -344,6 +345,25 @@ def test_isr_check_finds_what_it_must():
     assert f["reachable"] == ["__addsf3", "__udivmodsi4", "helper", "rt_tick"]
     assert f["forbidden"] == ["__addsf3", "__udivmodsi4"]
     assert f["indirect"] and f["allocators"] == ["malloc"]
+
+
+def test_isr_check_reads_targets_by_address_and_drops_clone_suffixes():
+    # link-time optimisation: clones get suffixes, and objdump may label a jump inside a
+    # function with a linker constant of the same value
+    listing = """
+00000100 <rt_tick>:
+ 100:	0e 94 40 00 	call	0x200	; 0x200 <armloop_control_step.constprop.3>
+ 104:	0c 94 84 00 	jmp	0x108	; 0x108 <__EEPROM_REGION_LENGTH__>
+ 108:	0e 94 04 01 	call	0x208	; 0x208 <armloop_control_step.constprop.3+0x8>
+00000200 <armloop_control_step.constprop.3>:
+ 200:	08 95       	ret
+ 208:	0e 94 00 03 	call	0x300	; 0x300 <__divmodhi4>
+00000300 <__divmodhi4>:
+ 300:	08 95       	ret
+"""
+    f = isr_findings(listing, set())
+    assert f["reachable"] == ["__divmodhi4", "armloop_control_step", "rt_tick"]
+    assert f["forbidden"] == ["__divmodhi4"]
 
 
 @pytest.fixture(scope="module")

@@ -86,7 +86,9 @@ void rt_link_init(void);
 void rt_link_poll(void);
 
 /* ---- inside the runtime ---- */
-void rt_tick(void);         /* the control tick, called by the Timer1 vector */
+/* the control tick, called by the Timer1 vector from inline asm (so "used": link-time
+ * optimisation sees no C caller) */
+void rt_tick(void) __attribute__((used));
 void rt_safety_init(uint8_t reset_cause);
 extern volatile uint32_t rt_tick_count;
 
