@@ -204,10 +204,13 @@ def measure_whole_tick(n: int) -> dict[str, Any]:
     """The runtime's whole control tick (ISR) for ``n`` joints at 1 kHz, degree-5 pieces."""
     from codegen.firmware_build import measure_isr
 
-    r = measure_isr(n)
+    r = measure_isr(n, stop=True)
     return {"isr_worst_cycles": r["worst_cycles"],
             "isr_cycles_per_joint": round(r["worst_cycles"] / n, 1),
-            "isr_share_of_1khz_tick": r["cpu_share"], "isr_overruns": r["overruns"]}
+            "isr_share_of_1khz_tick": r["cpu_share"], "isr_overruns": r["overruns"],
+            "isr_stop_worst_cycles": r["stop_worst_cycles"],
+            "isr_stop_share_of_1khz_tick": r["stop_cpu_share"],
+            "isr_stop_overruns": r["stop_overruns"]}
 
 
 @section("avr", "generated control step on the emulated ATmega328P (simavr), fixed vs float")
@@ -217,9 +220,15 @@ def bench_avr(quick: bool) -> dict[str, Any]:
     for n in JOINT_COUNTS:
         out[f"joints_{n}"] = measure_control_step(n)
         out[f"joints_{n}"].update(measure_whole_tick(n))
+    first, last = JOINT_COUNTS[0], JOINT_COUNTS[-1]
+    out["isr_cycles_per_added_joint"] = round(
+        (out[f"joints_{last}"]["isr_worst_cycles"] - out[f"joints_{first}"]["isr_worst_cycles"])
+        / (last - first), 1)
     out["multiplies"] = measure_multiplies()
     out["isr"] = ("isr_*: the runtime's whole tick (sensors, pieces, control step, safety, "
-                  "outputs, entry and exit) on n seed-like joints at 1 kHz, degree-5 pieces; "
+                  "outputs, entry and exit) on n seed-like joints at 1 kHz, degree-5 pieces, "
+                  "worst over a move (isr_stop_*: over the same move stopped halfway); "
+                  "isr_cycles_per_added_joint: the slope from 1 to 6 joints; "
                   f"target {1000} cycles per joint and 40 % of a 1 kHz tick")
     return out
 

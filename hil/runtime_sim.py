@@ -269,19 +269,20 @@ STAGES = {2: "safety", 3: "setpoints", 4: "control_step", 5: "outputs"}
 
 
 def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5,
-                duration: float = 1.0, stages: bool = False) -> dict[str, Any]:
+                duration: float = 1.0, stages: bool = False, stop: bool = False
+                ) -> dict[str, Any]:
     """Worst/last ISR cycles of an N-joint firmware over a whole degree-``degree`` move.
 
     The arm is :func:`bench_model` (no pins: the HAL reads and writes RAM at the
     same cost). See :func:`measure_model` for the fields.
     """
-    out = measure_model(bench_model(joints, rate_hz), degree, duration, stages)
+    out = measure_model(bench_model(joints, rate_hz), degree, duration, stages, stop)
     out["joints"] = joints
     return out
 
 
 def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
-                  stages: bool = False) -> dict[str, Any]:
+                  stages: bool = False, stop: bool = False) -> dict[str, Any]:
     """Run a rest-to-rest move of every joint through the model's Uno firmware on simavr.
 
     ``worst_cycles``: simavr's span of the Timer1 vector, first instruction to
@@ -290,7 +291,10 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
     so interrupt latency included, in prescaler units). Flash and RAM are of the
     firmware with the test hook. ``stages`` adds a second run of a build with
     ``RT_PROFILE`` markers: worst and mean cycles of each stage of the tick
-    (safety, setpoints = piece evaluation, control_step, outputs).
+    (safety, setpoints = piece evaluation, control_step, outputs). ``stop`` adds a
+    third run that STOPs the move halfway, every joint at full speed:
+    ``stop_worst_cycles`` is its worst tick (the tick that takes the stop and begins
+    the deceleration, and the decelerating ticks after it).
     """
     rate_hz = model.control.rate_hz
     delta = []
@@ -333,6 +337,14 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
         "ram_budget": fw.ram_budget,
         "queue_depth": fw.queue_depth,
     }
+    if stop:
+        # the probe starts the move at tick 1 or 2: halfway is well inside it
+        sfw = build_probe(model, ticks, move, defines={"PROBE_STOP_AT": total // 2})
+        sspans, _, srec = run_probe_on_rig(sfw, model.n, ticks / rate_hz + 1.0)
+        out["stop_worst_cycles"] = sspans[SPAN_TICK].max
+        out["stop_cpu_share"] = round(sspans[SPAN_TICK].max / tick_cycles, 4)
+        out["stop_final_state"] = srec.status.state
+        out["stop_overruns"] = srec.status.overruns
     if stages:
         pfw = build_probe(model, ticks, move, defines={"RT_PROFILE": 1})
         pspans, _, _ = run_probe_on_rig(pfw, model.n, ticks / rate_hz + 1.0)

@@ -368,7 +368,7 @@ def test_isr_check_reads_targets_by_address_and_drops_clone_suffixes():
 
 @pytest.fixture(scope="module")
 def cycles():
-    return {n: measure_isr(n, stages=(n == 6)) for n in (1, 2, 4, 6)}
+    return {n: measure_isr(n, stages=(n == 6), stop=(n == 6)) for n in (1, 2, 4, 6)}
 
 
 def test_isr_cycles_for_1_2_4_6_joints(cycles):
@@ -382,6 +382,15 @@ def test_isr_cycles_for_1_2_4_6_joints(cycles):
         assert m["ram_bytes"] <= m["ram_budget"] and m["flash_bytes"] <= m["flash_budget"]
     worst = [cycles[n]["worst_cycles"] for n in (1, 2, 4, 6)]
     assert worst == sorted(worst)
+
+
+def test_isr_cycles_of_a_stopped_move(cycles):
+    """The move stopped halfway decelerates to HOLD without an overrun; the stop's ticks
+    are measured like the move's."""
+    m = cycles[6]
+    assert m["stop_final_state"] == "HOLD" and m["stop_overruns"] == 0
+    assert m["worst_cycles"] // 2 < m["stop_worst_cycles"] < m["tick_cycles"]
+    assert m["stop_cpu_share"] == round(m["stop_worst_cycles"] / m["tick_cycles"], 4)
 
 
 def test_runtime_share_of_the_tick_per_joint(cycles):
