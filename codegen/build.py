@@ -206,19 +206,3 @@ def build_native_exe() -> Path:
 
     out, _ = _cached("native-asan", key, build)
     return out / "native_asan"
-
-
-def build_simavr_runner() -> Path:
-    """The cycle-counting simavr runner (``hil/cycles.c``), linked against libsimavr."""
-    gcc = require("gcc", "install the host C compiler")
-    if not (SIMAVR_INCLUDE / "sim_avr.h").exists():
-        raise ToolMissing("simavr headers (/usr/include/simavr)", "install libsimavr-dev")
-    src = HIL_DIR / "cycles.c"
-    key = _key(["simavr-runner", _tool_identity(gcc), *RUNNER_FLAGS, *RUNNER_LIBS], [src])
-
-    def build(tmp: Path) -> None:
-        _run([gcc, *RUNNER_FLAGS, "-isystem", str(SIMAVR_INCLUDE), str(src), "-o",
-              str(tmp / "cycles"), *RUNNER_LIBS])
-
-    out, _ = _cached("simavr-runner", key, build)
-    return out / "cycles"

@@ -1,6 +1,6 @@
 """Cycle counts and bit-exactness on the emulated ATmega328P (simavr, 16 MHz).
 
-:func:`run_elf` runs any AVR ELF under the runner built from ``hil/cycles.c`` and
+:func:`run_elf` runs any AVR ELF on the HIL rig (``hil/rig``, ELF mode) and
 returns the marker spans (GPIOR0 opens span id, GPIOR1 closes it) and the UART0
 bytes. :func:`measure` builds ``firmware/test/avr_bench.c``, runs it, checks every
 vector the chip reports against the Python integer reference and returns a dict of
@@ -10,7 +10,6 @@ cycle counts and mismatch counts (``armloop bench`` prints it).
 from __future__ import annotations
 
 import struct
-import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +19,6 @@ from codegen.build import (
     ATMEGA328P_FLASH,
     ATMEGA328P_RAM,
     build_avr,
-    build_simavr_runner,
 )
 from codegen.pieces_fixed import fd_step, horner_eval
 from codegen.trig import cos_q15, sin_q15
@@ -73,16 +71,27 @@ class SimavrRun:
     uart: bytes
 
 
+#: The rig's end states as this module has always named them.
+_RIG_STATUS = {"done": "done", "ok": "timeout", "crash": "crashed", "halted": "halted",
+               "hang": "timeout", "watchdog": "crashed"}
+
+
 def run_elf(elf: Path, max_cycles: int = DEFAULT_MAX_CYCLES) -> SimavrRun:
-    """Run ``elf`` on the emulated ATmega328P until it writes GPIOR2 or hits ``max_cycles``."""
-    runner = build_simavr_runner()
+    """Run ``elf`` on the HIL rig's emulated ATmega328P (``hil/rig``) until it writes
+    GPIOR2 (status "done", exit code the value written) or hits ``max_cycles``
+    ("timeout"); a crash is "crashed", a sleep with interrupts off "halted"."""
+    from hil.simavr_rig import run_elf as rig_run_elf
+
     with tempfile.TemporaryDirectory(prefix="armloop-simavr-") as tmp:
-        uart, report = Path(tmp) / "uart.bin", Path(tmp) / "report.txt"
-        proc = subprocess.run([str(runner), str(elf), str(uart), str(report), str(max_cycles)],
-                              capture_output=True, text=True, timeout=300)
-        if proc.returncode == 2 or not report.exists():
-            raise SimavrError(f"simavr runner failed: {proc.stderr.strip()}")
-        return _parse_report(report.read_text(), uart.read_bytes())
+        log = Path(tmp) / "uart.bin"
+        rep = rig_run_elf(elf, timeout=600.0, max_cycles=max_cycles, uart_log=log)
+        uart = log.read_bytes() if log.exists() else b""
+    spans = {i: Span(int(v["count"]), int(v["min"]), int(v["max"]),
+                     round(float(v["mean"]) * int(v["count"])))
+             for i, v in rep.spans.items()}
+    return SimavrRun(_RIG_STATUS.get(rep.status, rep.status),
+                     int(rep.raw.get("exit_code", -1)), rep.cycles,
+                     int(rep.raw.get("unmatched", 0)), spans, uart)
 
 
 def _parse_report(text: str, uart: bytes) -> SimavrRun:
