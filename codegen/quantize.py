@@ -60,7 +60,7 @@ TIMER1_PRESCALERS = ((1, 0b001), (8, 0b010), (64, 0b011), (256, 0b100), (1024, 0
 #: measured on simavr by codegen/bench.py (docs/codegen.md has the figures for 1, 2, 4
 #: and 6 joints); used to refuse rates the chip cannot run. tests/test_render.py checks
 #: that the measured figures stay within it.
-STEP_CYCLES_PER_JOINT = 900
+STEP_CYCLES_PER_JOINT = 750
 STEP_CYCLES_BASE = 100
 #: Share of a tick the control step may take; the rest is for the piece evaluation
 #: (6 joints, degree 5: 13 %), the link, the HAL and the ISR entry.
