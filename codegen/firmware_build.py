@@ -3,7 +3,8 @@
 ``build_firmware(model, board)`` renders the model's control code (``codegen.render``)
 and the runtime header ``armloop_runtime.h`` (pins, pin-change groups, PWM timers,
 limits, deceleration, queue depth: all from the model and the board file
-``firmware/boards/<board>.toml``), compiles everything with avr-gcc
+``firmware/boards/<board>.toml``; the bytes the piece pass keeps of each forward
+difference, ``codegen.pieces_fixed.fd_widths``), compiles everything with avr-gcc
 ``-Wall -Wextra -Werror -Os -flto``, writes ELF + Intel hex, reads ``avr-size`` and raises
 :class:`BudgetError` when flash or static RAM exceed the board's budget.
 
@@ -37,6 +38,7 @@ from codegen.build import (
     _tool_identity,
     require,
 )
+from codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
 from codegen.quantize import quantize
 from codegen.render import render
 from host.errors import ArmloopError
@@ -340,6 +342,10 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
         checks.append(f"if ((m)[{i}] < {lo}L || (m)[{i}] > {hi}L) bad = {i + 1};")
         decel.append(round(j.limits.a_max * cpr * 2**40 / rate**2))
     checks.reverse()  # the lowest violating joint is reported
+    widths = fd_widths(model)
+    # the STOP pieces' D2 is a_max: within W_2 by fd_widths' margin
+    assert all(abs(a) < 1 << (8 * widths[1] - 1) for a in decel), (decel, widths)
+    assert FD_FRAC_BITS == 40 and list(widths) == sorted(widths, reverse=True)
     L += ["/* trajectory setpoints clamped into the position limits (counts Q8) */",
           "#define RT_CLAMP_SETPOINTS(q) do { " + " ".join(clamps) + " } while (0)",
           f"/* measured beyond a limit by more than {LIMIT_MARGIN_DEG:g} deg (counts): "
@@ -348,6 +354,11 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
           "/* a_max per joint, counts per tick^2 Q40: the STOP deceleration, and negated */",
           f"#define RT_DECEL_Q40 {{ {', '.join(f'{a}LL' for a in decel)} }}",
           f"#define RT_DECEL_NEG_Q40 {{ {', '.join(f'{-a}LL' for a in decel)} }}",
+          "/* bytes of D1..D5 that count (codegen.pieces_fixed.fd_widths): Dk is the signed "
+          "number in its low",
+          " * RT_FD_BYTES_k bytes, the AVR's piece pass never touches the bytes above; D0 "
+          "has all 8 */",
+          *(f"#define RT_FD_BYTES_{k} {w}" for k, w in enumerate(widths, 1)),
           f"#define RT_TICK_CYCLES {f.cycles_per_tick}UL",
           "", "#endif", ""]
     return "\n".join(L)

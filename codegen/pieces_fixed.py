@@ -17,12 +17,18 @@ additions only). After ``k`` ticks ``D0 = Σ C(k, i)·Di``, so the rounding erro
 quantizer splits long pieces so that bound stays under a budget (default 1/16 count);
 every piece starts from absolute values, so nothing drifts across pieces.
 
+Widths (:func:`fd_widths`): the firmware keeps D0 in all 8 bytes but each ``Dk`` (k >= 1)
+in its low ``W_k`` bytes only, a signed number whose upper bytes would be its sign; the
+widths come from the model (``v_max`` and ``a_max`` with a margin of 2) and a piece whose
+differences leave them at any tick is refused (:func:`check_fd_widths`).
+
 Horner (measured for comparison, ``pieces_horner_step``): ``u = k / 2**s`` in Q0.16,
 int32 coefficients in Q8 counts, one :func:`codegen.fixed.mulhi_s32_u16` per degree.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from fractions import Fraction
@@ -42,6 +48,10 @@ MAX_PIECE_TICKS = 65535  # the firmware counts the ticks of a piece in a uint16
 DEFAULT_BUDGET_COUNTS = 1.0 / 16.0
 POSITION_LIMIT_COUNTS = 1 << (63 - FD_FRAC_BITS)  # |D0| < 2**63 and the Q8 int32 setpoint
 _HORNER_ACC_LIMIT = 1 << 31
+#: D1 and D2 of a piece stay within this factor of the model's v_max and a_max.
+FD_WIDTH_MARGIN = 2
+#: Bytes of D1..D5 with no narrowing (the 8-byte slots themselves).
+FD_FULL_WIDTHS = (8,) * MAX_DEGREE
 
 __all__ = [
     "DEFAULT_BUDGET_COUNTS",
@@ -50,12 +60,14 @@ __all__ = [
     "HornerPiece",
     "MAX_DEGREE",
     "SETPOINT_FRAC_BITS",
+    "check_fd_widths",
     "evaluate_horner",
     "evaluate_ticks",
     "fd_error_bound",
     "fd_max_ticks",
     "fd_run_batch",
     "fd_step",
+    "fd_widths",
     "horner_error_bound",
     "horner_eval",
     "position_counts",
@@ -139,6 +151,87 @@ def horner_error_bound(degree: int) -> int:
     multiply-highs floors (< 1, scaled down by later products): (d + 1)/2 + d.
     """
     return (3 * degree + 2) // 2
+
+
+# ----------------------------------------------------------------------------- widths
+
+
+def fd_bytes(bound: int) -> int:
+    """Bytes of the smallest signed integer that holds every value in ``[-bound, bound]``
+    (at least 1, at most 8)."""
+    return min(8, max(1, (int(bound).bit_length() + 8) // 8))
+
+
+def fd_widths(model) -> tuple[int, ...]:
+    """Bytes ``(W_1, ..., W_5)`` the firmware keeps of D1..D5 for ``model`` (an ArmModel).
+
+    D1 is the velocity in counts per tick, Q40: ``W_1`` holds ``FD_WIDTH_MARGIN`` times
+    the largest ``v_max`` of any joint; ``W_2`` holds as much of ``a_max`` (counts per
+    tick², so also the STOP deceleration). No model limit bounds the higher differences:
+    ``W_3 = W_4 = W_5 = W_2``, which holds ``|Dk| < 2**(8 W_2 - 41)`` counts per tick^k,
+    far beyond any real piece. The widths never grow with the order (``W_1 >= W_2``), the
+    firmware's pass relies on it. Generated into ``armloop_runtime.h`` as
+    ``RT_FD_BYTES_1..5`` (codegen/firmware_build.py).
+    """
+    rate = model.control.rate_hz
+    cpr = [j.encoder.counts / (2 * math.pi) for j in model.joints]
+    v = max(j.limits.v_max * c / rate for j, c in zip(model.joints, cpr, strict=True))
+    a = max(j.limits.a_max * c / rate**2 for j, c in zip(model.joints, cpr, strict=True))
+    scale = FD_WIDTH_MARGIN * 2**FD_FRAC_BITS
+    w2 = fd_bytes(math.ceil(a * scale))
+    w1 = max(fd_bytes(math.ceil(v * scale)), w2)
+    return (w1,) + (w2,) * (MAX_DEGREE - 1)
+
+
+def fd_diffs_over_ticks(diffs: Sequence[int], ticks: int) -> np.ndarray:
+    """D0..Dd of one joint's piece at ticks 0..ticks (the state after the last output
+    too: an underrun's stop starts from it), shape (d + 1, ticks + 1) int64.
+
+    Exactly the firmware's wrapping int64 additions: ``Dk(n) = Dk(0) + Σ_{m<n} Dk+1(m)``,
+    numpy's int64 cumulative sums wrapping as the board's adds do.
+    """
+    d = len(diffs) - 1
+    out = np.empty((d + 1, ticks + 1), dtype=np.int64)
+    out[d] = wrap(int(diffs[d]), 64)
+    for k in range(d - 1, -1, -1):
+        out[k, 0] = wrap(int(diffs[k]), 64)
+        np.cumsum(out[k + 1, :-1], out=out[k, 1:])
+        out[k, 1:] += out[k, 0]
+    return out
+
+
+def check_fd_widths(pieces: Sequence[FixedPiece], widths: Sequence[int]) -> None:
+    """Refuse pieces whose D1..Dd leave their widths (bytes, ``widths[k - 1]`` for Dk) at any
+    tick of the piece; :class:`PlanningError` naming the piece, the joint and the order.
+
+    The firmware adds only the low ``W_k`` bytes of each difference: a value beyond them
+    would give wrong setpoints, so such a piece must not be sent (the board also refuses
+    one whose initial differences do not fit, ``ACK BAD_PIECE``).
+    """
+    for idx, p in enumerate(pieces):
+        if p.degree == 0:
+            continue
+        for j, dj in enumerate(p.diffs):
+            if all(widths[k - 1] >= 8 for k in range(1, len(dj))):
+                continue
+            vals = fd_diffs_over_ticks(dj, p.ticks)
+            first = []  # (tick, order) of the first value of each order beyond its width
+            for k in range(1, len(dj)):
+                w = widths[k - 1]
+                if w < 8:
+                    lim = 1 << (8 * w - 1)
+                    bad = np.nonzero((vals[k] < -lim) | (vals[k] >= lim))[0]
+                    if bad.size:
+                        first.append((int(bad[0]), k))
+            if first:
+                n, k = min(first)
+                w = widths[k - 1]
+                raise PlanningError(
+                    f"piece {idx} (trajectory ticks {p.start_tick}.."
+                    f"{p.start_tick + p.ticks - 1}), joint {j}: the order-{k} difference "
+                    f"D{k} = {int(vals[k, n])} at tick {n} of the piece does not fit the "
+                    f"{w} bytes the firmware keeps of it (|D{k}| < 2**{8 * w - 1}, Q40 "
+                    f"counts per tick^{k}); the move is faster than the model's limits allow")
 
 
 # ----------------------------------------------------------------------------- reference
@@ -333,13 +426,16 @@ def _rate_and_scale(counts_per_rad: float, rate_hz: float) -> tuple[Fraction, Fr
 
 
 def quantize_trajectory(pp: PiecewisePolynomial, counts_per_rad: float, rate_hz: float,
-                        budget_counts: float = DEFAULT_BUDGET_COUNTS) -> list[FixedPiece]:
+                        budget_counts: float = DEFAULT_BUDGET_COUNTS,
+                        widths: Sequence[int] | None = None) -> list[FixedPiece]:
     """Convert a trajectory (rad, s) to forward-difference pieces in tick time.
 
     ``counts_per_rad`` scales rad to encoder counts (2**bits / 2π); ticks are at
     ``j / rate_hz``. Pieces longer than :func:`fd_max_ticks` for their degree and
     ``budget_counts`` are split; each sub-piece starts from exactly rounded absolute
-    values. Raises :class:`PlanningError` if a position does not fit the format.
+    values. Raises :class:`PlanningError` if a position does not fit the format, or,
+    with ``widths`` (the model's :func:`fd_widths`: pieces for the board), if a difference
+    leaves its width at any tick (:func:`check_fd_widths`).
     """
     if pp.degree > MAX_DEGREE:
         raise PlanningError(f"pieces of degree {pp.degree} > {MAX_DEGREE} are not supported")
@@ -362,6 +458,8 @@ def quantize_trajectory(pp: PiecewisePolynomial, counts_per_rad: float, rate_hz:
             diffs = tuple(tuple(round(x) for x in _forward_differences(v)) for v in vals)
             out.append(FixedPiece(start_tick=start, ticks=m, degree=d, diffs=diffs))
             start += m
+    if widths is not None:
+        check_fd_widths(out, widths)
     return out
 
 

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from codegen.pieces_fixed import FixedPiece, quantize_trajectory
+from codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
 from hil.cosim import CosimResult, cosimulate
 from hil.prediction import FAULT_NONE, LINK_LOSS, UNDERRUN, ProbeDriver, predict
 from host.closed_loop import Block
@@ -209,7 +209,7 @@ def _pieces(model: ArmModel, traj: PiecewisePolynomial, truncate: float | None
     if any(j.encoder.counts != model.joints[0].encoder.counts for j in model.joints):
         raise ArmloopError("moves on the emulated board need the same encoder resolution "
                            "on every joint (one counts-per-rad for the pieces)")
-    pieces = quantize_trajectory(traj, cpr, model.control.rate_hz)
+    pieces = quantize_trajectory(traj, cpr, model.control.rate_hz, widths=fd_widths(model))
     if truncate is not None:
         total = sum(p.ticks for p in pieces)
         pieces = [p for p in pieces if p.start_tick < truncate * total]

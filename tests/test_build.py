@@ -132,6 +132,10 @@ def test_runtime_header(seed):
     assert "(q)[0] < -349525L" in h
     # a_max 2 rad/s^2 at 200 Hz in counts/tick^2 Q40
     assert f"{round(2.0 * 4096 / (2 * 3.141592653589793) * 2**40 / 200**2)}LL" in h
+    # widths of D1..D5: twice v_max is 6.5 counts/tick (5 bytes of Q40 hold < 2**-1, 6 bytes
+    # < 2**7), twice a_max 0.065 counts/tick^2 (4 bytes hold < 2**-9)
+    assert [f"#define RT_FD_BYTES_{k} {w}" in h for k, w in enumerate((6, 5, 5, 5, 5), 1)] == [
+        True] * 5
 
 
 def test_queue_depth_follows_the_ram():

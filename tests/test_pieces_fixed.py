@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from fractions import Fraction
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -222,3 +223,104 @@ def test_range_check_sees_a_peak_inside_a_piece():
         pf.quantize_trajectory(pp, CPR_12BIT, 1000.0)
     small = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 4.0, -4.0]]))])
     assert pf.quantize_trajectory(small, CPR_12BIT, 1000.0)[0].ticks == 1001
+
+
+# ----------------------------------------------------------------------------- widths
+
+
+def _narrow_run(diffs: list[int], ticks: int, widths: tuple[int, ...]) -> list[list[int]]:
+    """The AVR's pass in integers: each Dk (k >= 1) kept as the signed number in its low
+    W_k bytes, the sign of Dk+1 added above its own width. States at ticks 0..ticks."""
+    w = (8, *widths)
+
+    def keep(v: int, k: int) -> int:
+        return pf.wrap(v, 8 * w[k])
+
+    state = [keep(v, k) for k, v in enumerate(diffs)]
+    out = [list(state)]
+    for _ in range(ticks):
+        for i in range(len(state) - 1):
+            state[i] = keep(state[i] + state[i + 1], i)
+        out.append(list(state))
+    return out
+
+
+def test_fd_bytes_and_widths_known():
+    assert [pf.fd_bytes(b) for b in (0, 127, 128, 2**15 - 1, 2**15, 2**47 - 1, 2**47)] == [
+        1, 1, 2, 2, 3, 6, 7]
+    assert pf.fd_bytes(2**70) == 8
+    from hil.runtime_sim import bench_model
+    from host.model import load_model
+
+    seed = load_model(Path(__file__).resolve().parents[1] / "examples" / "seed_arm.toml")
+    # seed: v_max 1 rad/s, 4096 counts, 200 Hz: 3.3 counts/tick, twice that < 2**43 in Q40
+    assert pf.fd_widths(seed) == (6, 5, 5, 5, 5)
+    assert pf.fd_widths(bench_model(6, 1000.0)) == (6, 5, 5, 5, 5)
+    w = pf.fd_widths(seed)
+    v = max(j.limits.v_max for j in seed.joints) * 4096 / (2 * math.pi) / 200.0
+    assert 2 * v * Q40 < 2 ** (8 * w[0] - 1)
+    assert all(a >= b for a, b in zip(w, w[1:], strict=False))
+
+
+def test_a_piece_that_fits_its_widths_passes_and_one_that_leaves_them_is_refused():
+    widths = (3, 2, 2, 2, 2)  # D1 < 2**23, D2..D5 < 2**15
+    ok = pf.FixedPiece(0, 100, 2, ((0, 2**23 - 1, -(2**15)), (5, -(2**23), 2**15 - 1)))
+    pf.check_fd_widths([ok], widths)  # D1 from the edges of its width, back inside
+    # D1 grows by 2**15 - 1 a tick from 0: past 2**23 - 1 at tick 257
+    fast = pf.FixedPiece(7, 300, 2, ((0, 0, 0), (0, 0, 2**15 - 1)))
+    with pytest.raises(PlanningError, match=r"piece 1 \(trajectory ticks 7\.\.306\), joint 1: "
+                       r"the order-1 difference D1 = 8421119 at tick 257"):
+        pf.check_fd_widths([ok, fast], widths)
+    # 256 ticks: D1 ends at 256 * (2**15 - 1) < 2**23, fits; 257: the state after the last
+    # output leaves the width, and it counts (an underrun's stop starts from it)
+    pf.check_fd_widths([pf.FixedPiece(7, 256, 2, ((0, 0, 2**15 - 1),))], widths)
+    with pytest.raises(PlanningError, match="at tick 257"):
+        pf.check_fd_widths([pf.FixedPiece(7, 257, 2, ((0, 0, 2**15 - 1),))], widths)
+    high = pf.FixedPiece(0, 1, 3, ((0, 0, 0, -(2**15) - 1),))
+    with pytest.raises(PlanningError, match="joint 0: the order-3 difference D3 = -32769 at "
+                       "tick 0"):
+        pf.check_fd_widths([high], widths)
+    pf.check_fd_widths([high, fast], pf.FD_FULL_WIDTHS)  # no narrowing: any int64
+
+
+def test_quantize_refuses_a_move_beyond_the_widths():
+    pp = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 0.5], [0.0, -30.0]]))])
+    fixed = pf.quantize_trajectory(pp, CPR_12BIT, 1000.0, widths=(6, 5, 5, 5, 5))
+    assert fixed == pf.quantize_trajectory(pp, CPR_12BIT, 1000.0)
+    # 30 rad/s at 1 kHz: 19.6 counts a tick, 2**44 in Q40, beyond W_1 = 5 bytes (2**39);
+    # 0.5 rad/s is 0.33 counts a tick, within
+    with pytest.raises(PlanningError, match="joint 1: the order-1 difference D1"):
+        pf.quantize_trajectory(pp, CPR_12BIT, 1000.0, widths=(5, 5, 5, 5, 5))
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(degree=st.integers(0, 5), ticks=st.integers(1, 40),
+       widths=st.lists(st.integers(1, 8), min_size=5, max_size=5).map(
+           lambda w: tuple(sorted(w, reverse=True))),
+       data=st.data())
+def test_width_check_is_exact_and_what_passes_runs_the_same_narrow(degree, ticks, widths,
+                                                                   data):
+    """check_fd_widths refuses a piece exactly when some Dk (k >= 1) at some tick 0..ticks
+    leaves its width; a piece it passes gives the same states through the AVR's narrow
+    pass as through int64 additions."""
+    w = (8, *widths)
+    diffs = [data.draw(st.integers(-(2**63), 2**63 - 1))]
+    for k in range(1, degree + 1):
+        top = 1 << (8 * w[k] - 1)
+        bits = data.draw(st.integers(0, 8 * w[k] - 1))
+        diffs.append(data.draw(st.integers(-(1 << bits), (1 << bits) - 1)) if k < degree
+                     else data.draw(st.integers(-top, top - 1)))
+    full = [list(diffs)]
+    state = list(diffs)
+    for _ in range(ticks):
+        pf.fd_step(state)
+        full.append(list(state))
+    fits = all(-(1 << (8 * w[k] - 1)) <= s[k] < 1 << (8 * w[k] - 1)
+               for s in full for k in range(1, degree + 1))
+    piece = pf.FixedPiece(0, ticks, degree, (tuple(diffs),))
+    if fits:
+        pf.check_fd_widths([piece], widths)
+        assert _narrow_run(diffs, ticks, widths) == full
+    else:
+        with pytest.raises(PlanningError):
+            pf.check_fd_widths([piece], widths)

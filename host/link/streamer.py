@@ -1037,11 +1037,12 @@ def fixed_pieces(model: ArmModel, pp: Any) -> list[FixedPiece]:
 
     ``quantize_trajectory`` takes one counts-per-rad; joints with other encoders are
     scaled to it first (the coefficients change by the ratio of their counts, a power
-    of two for binary encoders, so exactly).
+    of two for binary encoders, so exactly). A piece whose differences leave the widths
+    the firmware keeps of them is refused (``codegen.pieces_fixed.check_fd_widths``).
     """
     import numpy as np
 
-    from codegen.pieces_fixed import quantize_trajectory
+    from codegen.pieces_fixed import fd_widths, quantize_trajectory
     from host.trajectory.pieces import Piece as PolyPiece
     from host.trajectory.pieces import PiecewisePolynomial
 
@@ -1053,4 +1054,4 @@ def fixed_pieces(model: ArmModel, pp: Any) -> list[FixedPiece]:
     if np.any(counts != counts[0]):
         ratio = (counts / counts[0])[:, None]
         pp = PiecewisePolynomial([PolyPiece(p.duration, p.coeffs * ratio) for p in pp.pieces])
-    return quantize_trajectory(pp, cpr0, model.control.rate_hz)
+    return quantize_trajectory(pp, cpr0, model.control.rate_hz, widths=fd_widths(model))
