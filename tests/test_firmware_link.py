@@ -329,6 +329,40 @@ def test_refusals_carry_their_status(board):
 
 
 @needs_gcc
+def test_a_piece_beyond_the_difference_widths_is_refused(board):
+    """The link layer loads D1..Dd only if each fits the bytes the piece pass keeps of it
+    (RT_FD_BYTES_k: its bytes from W_k up are the sign); otherwise BAD_PIECE, nothing
+    stored, the slot still free. The edges of each width are accepted."""
+    from codegen.pieces_fixed import fd_widths
+    from host.link.messages import Piece
+
+    _, link, _ = board
+    depth = link.hello().queue_depth
+    w = fd_widths(SEED)
+    assert w[0] < 8 and w[1] < w[0]
+
+    def send(diffs, degree, first=0, ticks=10):
+        link.send(Piece(0, ticks, degree, first, diffs))
+        return link.expect(Ack)
+
+    top1, top2 = 1 << (8 * w[0] - 1), 1 << (8 * w[1] - 1)
+    for d1 in (top1, -top1 - 1, 1 << 62, -(1 << 63)):
+        ack = send(((0, d1), (0, 0)), 1)
+        assert (ack.status, ack.credits) == (AckStatus.BAD_PIECE, depth), d1
+    ack = send(((0, 0, 0, top2),), 3)  # D3 past W_3
+    assert (ack.status, ack.credits) == (AckStatus.BAD_PIECE, depth)
+    ack = send(((0, 0, -top2 - 1),), 2)  # D2 past W_2 (but within W_1)
+    assert (ack.status, ack.credits) == (AckStatus.BAD_PIECE, depth)
+    assert link.status().queue_used == 0
+    # D0 is any int64; each Dk up to the edges of its width
+    ack = send(((-(1 << 63), top1 - 1, -top2, top2 - 1, -top2, top2 - 1),), 5, ticks=1)
+    assert (ack.status, ack.credits) == (AckStatus.OK, depth - 1)  # the slot is open
+    ack = send(((1 << 62, -top1, top2 - 1, -top2, top2 - 1, -top2),), 5, first=1, ticks=1)
+    assert (ack.status, ack.credits) == (AckStatus.OK, depth - 1)
+    assert link.status().queue_used == 1
+
+
+@needs_gcc
 def test_a_full_queue_naks_and_does_not_consume(board):
     _, link, _ = board
     depth = link.hello().queue_depth

@@ -210,48 +210,66 @@ def test_piece_pass_shapes_cover_several_shifts():
 def test_piece_pass_equals_the_c_expressions(shape):
     """rt_fd_step (fd_step.h) on the chip, for every degree and random differences (those
     past the degree too): qd = (int32_t)(D1 >> QD_SHIFT), qdd = (int32_t)(D2 >> QDD_SHIFT),
-    q = (int32_t)(D0 >> 32), then D[i] += D[i+1] for i < degree. The arms give several
-    shift pairs, one with a shift of 40 (no chained pass there: rt_fd_bits per joint)."""
+    q = (int32_t)(D0 >> 32), then D[i] += D[i+1] for i < degree, D1..D5 the signed
+    numbers in their low RT_FD_BYTES_k bytes. The chained pass neither reads nor writes
+    the bytes above (random here, unchanged after the steps); the pass of the other
+    shifts keeps them the sign. The arms give several shift pairs and widths, one with a
+    shift of 40 (no chained pass there: rt_fd_bits per joint)."""
     import struct
 
     from codegen.firmware_build import FIRMWARE_TEST, build_firmware
+    from codegen.pieces_fixed import fd_widths
     from hil.runtime_sim import run
 
     model = _fd_model(*shape)
     n = model.n
     sh_qd, sh_qdd = _fd_shifts(model)
+    chained = sh_qd <= 32 and sh_qdd <= 32  # fd_step.h: RT_FD_STEP_ASM
+    widths = (8, *fd_widths(model))
     fw = build_firmware(model, "uno", extra_sources=[FIRMWARE_TEST / "fd_step_probe.c"],
                         name="fd-step-probe", link=False)
     r = run(fw.elf, 2 * F_CPU)
     assert r.status == "done", r.status
     u, pos, trials = r.uart, 0, 0
 
-    def s64(v):
-        return v - (1 << 64) if v >> 63 else v
+    def signed(v, bits):
+        v &= (1 << bits) - 1
+        return v - (1 << bits) if v >> (bits - 1) else v
 
-    def i32(v):
-        v &= (1 << 32) - 1
-        return v - (1 << 32) if v >> 31 else v
+    def value(raw, k):  # Dk as the firmware reads it: its low W_k bytes
+        return signed(raw, 8 * widths[k])
+
+    def above(raw, k):  # the bytes of the slot past W_k
+        return raw >> (8 * widths[k])
 
     while u[pos:pos + 1] == b"P":
         pos += 1
-        deg, d = [], []
+        deg, d, raw0 = [], [], []
         for _ in range(n):
             deg.append(u[pos])
-            d.append([s64(v) for v in struct.unpack_from("<6Q", u, pos + 1)])
+            raw = struct.unpack_from("<6Q", u, pos + 1)
+            raw0.append(raw)
+            d.append([value(v, k) for k, v in enumerate(raw)])
             pos += 49
         for _ in range(3):
             got = struct.unpack_from(f"<{3 * n}i", u, pos)
             pos += 12 * n
-            want = ([i32(d[j][0] >> 32) for j in range(n)]
-                    + [i32(d[j][1] >> sh_qd) for j in range(n)]
-                    + [i32(d[j][2] >> sh_qdd) for j in range(n)])
+            want = ([signed(d[j][0] >> 32, 32) for j in range(n)]
+                    + [signed(d[j][1] >> sh_qd, 32) for j in range(n)]
+                    + [signed(d[j][2] >> sh_qdd, 32) for j in range(n)])
             assert list(got) == want, (deg, trials)
             for j in range(n):
                 for i in range(deg[j]):
-                    d[j][i] = s64((d[j][i] + d[j][i + 1]) & ((1 << 64) - 1))
+                    d[j][i] = signed(d[j][i] + d[j][i + 1], 64)
+                    assert value(d[j][i], i) == d[j][i]  # the probe keeps within the widths
         for j in range(n):
-            assert [s64(v) for v in struct.unpack_from("<6Q", u, pos)] == d[j], (deg, trials)
+            raw = struct.unpack_from("<6Q", u, pos)
+            assert [value(v, k) for k, v in enumerate(raw)] == d[j], (deg, trials)
+            for k in range(1, 6):
+                if chained:  # untouched
+                    assert above(raw[k], k) == above(raw0[j][k], k), (deg, trials, k)
+                else:  # all 8 bytes added: the sign
+                    assert signed(raw[k], 64) == d[j][k], (deg, trials, k)
             pos += 48
         trials += 1
     assert u[pos:pos + 1] == b"E" and trials == 12

@@ -3,6 +3,10 @@
  * rt_fd_step reads for qd/qdd and must not advance), FD_PROBE_STEPS ticks of rt_fd_step
  * each, reported over UART0 (1 Mbaud, polled) for tests/test_runtime.py to recompute.
  *
+ * D1..D5 are random within 1/8 of their widths (RT_FD_BYTES_k: three ticks keep them
+ * within), of every magnitude and sign; with the chained pass (RT_FD_STEP_ASM) the bytes
+ * of each past its width are random as well: the pass must neither read nor write them.
+ *
  * Records (little-endian): per trial 'P', then per joint u8 degree, u64 d[6]; per step
  * i32 q_des[n], qd_des[n], qdd_des[n]; then per joint u64 d[6] after the steps.
  * 'E' at the end, then GPIOR2 = 0. */
@@ -19,6 +23,8 @@
 #define FD_PROBE_STEPS 3
 
 static uint32_t rng_state = 0x9E3779B9u;
+static const uint8_t width[PIECES_MAX_DEGREE + 1] = {8u, RT_FD_BYTES_1, RT_FD_BYTES_2,
+                                                      RT_FD_BYTES_3, RT_FD_BYTES_4, RT_FD_BYTES_5};
 
 static uint32_t rng32(void)
 {
@@ -70,7 +76,19 @@ void rt_link_poll(void)
             for (i = 0; i <= PIECES_MAX_DEGREE; i++) {
                 /* a spread of magnitudes: the top bits, sign changes and carries */
                 uint64_t v = (uint64_t)rng32() << 32 | rng32();
-                p[j].d[i] = (v >> (rng32() & 63u)) ^ ((rng32() & 1u) ? ~(uint64_t)0 : 0u);
+                uint8_t w = width[i], b;
+                v >>= rng32() & 63u;
+                if (w < 8u) {
+                    v &= ((uint64_t)1 << (8u * w - 4u)) - 1u;
+                }
+                p[j].d[i] = v ^ ((rng32() & 1u) ? ~(uint64_t)0 : 0u);
+#ifdef RT_FD_STEP_ASM
+                for (b = w; b < 8u; b++) { /* not part of the difference */
+                    ((uint8_t *)&p[j].d[i])[b] = (uint8_t)rng32();
+                }
+#else
+                (void)b;
+#endif
             }
             p[j].degree = (uint8_t)((t + j) % (PIECES_MAX_DEGREE + 1));
             tx(p[j].degree);

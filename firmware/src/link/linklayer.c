@@ -268,6 +268,33 @@ static void discard_assembly(void)
     asm_slot = 0;
 }
 
+/* Bytes of Dk the runtime's piece pass keeps (RT_FD_BYTES_k; D0: all 8). */
+static uint8_t fd_bytes(uint8_t k)
+{
+    return k == 1 ? RT_FD_BYTES_1 : k == 2 ? RT_FD_BYTES_2 : k == 3 ? RT_FD_BYTES_3
+           : k == 4 ? RT_FD_BYTES_4 : RT_FD_BYTES_5;
+}
+
+/* Every D1..Dd of the frame's joints (little-endian int64 at b) fits its width: the bytes
+ * from W_k up are the sign of byte W_k - 1. */
+static uint8_t diffs_fit(const uint8_t *b, uint8_t count, uint8_t degree)
+{
+    uint8_t j, k, i;
+    for (j = 0; j < count; j++) {
+        b += 8; /* D0: any int64 */
+        for (k = 1; k <= degree; k++, b += 8) {
+            uint8_t w = fd_bytes(k);
+            uint8_t sign = (uint8_t)((b[w - 1u] & 0x80u) ? 0xFFu : 0u);
+            for (i = w; i < 8u; i++) {
+                if (b[i] != sign) {
+                    return 0;
+                }
+            }
+        }
+    }
+    return 1;
+}
+
 /* A PIECE frame that is next in sequence: status, or PIECE_NO_SLOT. */
 static uint8_t on_piece(const link_frame_t *f)
 {
@@ -295,7 +322,8 @@ static uint8_t on_piece(const link_frame_t *f)
     if (f->payload_len != 10u + 8u * count * (degree + 1u)) {
         return LINK_ACK_BAD_MESSAGE;
     }
-    if (ticks == 0 || count == 0 || (uint16_t)first + count > ARMLOOP_N_JOINTS) {
+    if (ticks == 0 || count == 0 || (uint16_t)first + count > ARMLOOP_N_JOINTS ||
+        !diffs_fit(p + 10, count, degree)) {
         return LINK_ACK_BAD_PIECE;
     }
     if (asm_next == 0) {

@@ -109,14 +109,14 @@ static void begin_stop(const pieces_fd_t *from, uint8_t fault)
     p = rt_s.stop;
     for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, bit = (uint8_t)(bit << 1)) {
         p->degree = 2;
-        if (rt_fd_zero(&p->d[1])) {
+        if (RT_FD_D1_ZERO(p)) {
             rt_s.hold_q8[j] = fd_q8(p);
             zero_u64(&p->d[2]);
         } else {
             const int64_t *a = &decel_neg_q40[j];
             uint32_t lo, hi;
             moving = (uint8_t)(moving | bit);
-            if (rt_fd_negative(&p->d[1])) {
+            if (RT_FD_D1_NEGATIVE(p)) {
                 negative = (uint8_t)(negative | bit);
                 a = &decel_q40[j];
             }
@@ -333,8 +333,8 @@ void safety_stop_step(armloop_inputs_t *in)
         pieces_fd_t *p = &rt_s.stop[j];
         /* at rest once the velocity reaches zero or changes sign */
         if ((moving & bit) &&
-            (rt_fd_zero(&p->d[1]) ||
-             rt_fd_negative(&p->d[1]) != (uint8_t)((rt_s.stop_negative & bit) != 0))) {
+            (RT_FD_D1_ZERO(p) ||
+             RT_FD_D1_NEGATIVE(p) != (uint8_t)((rt_s.stop_negative & bit) != 0))) {
             moving = (uint8_t)(moving & ~bit);
             rt_s.hold_q8[j] = in->q_des[j];
             stop_piece_hold(p, in->q_des[j]);
