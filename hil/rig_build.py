@@ -33,7 +33,7 @@ from codegen.build import (
 from host.errors import ArmloopError
 
 RIG_DIR = HIL_DIR / "rig"
-RIG_SOURCES = ("rig.c", "plant_pins.c")
+RIG_SOURCES = ("rig.c", "plant_pins.c", "stimulus.c")
 RIG_FLAGS = ("-O2", "-Wall", "-Wextra", "-Werror", "-std=gnu11")
 RIG_LIBS = ("-lsimavrparts", "-lsimavr", "-lelf", "-lm", "-lpthread")
 TEST_FIRMWARE = RIG_DIR / "testfw.c"

@@ -20,7 +20,7 @@ import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,6 +74,12 @@ class RigReport:
         """Emulated time (s)."""
         return self.cycles / F_CPU
 
+    @property
+    def peeks(self) -> dict[int, int | None]:
+        """``--peek`` address -> its data-space byte at the end (None if simavr had already
+        freed the core: a halt)."""
+        return {int(k): v for k, v in self.raw.get("peek", {}).items()}
+
     def describe(self) -> str:
         what = FAILURES.get(self.status, self.status)
         extra = self.reason or (f"exit code {self.raw.get('exit_code')}"
@@ -109,6 +115,11 @@ class RigOptions:
     edge_cycles: int | None = None
     uart_log: Path | None = None
     watch: Sequence[str] = ()  # "ADDR:LEN" data-space ranges reported at each tick start
+    # scripted stimulus (hil/rig/stimulus.h)
+    adc: Mapping[int, int] = field(default_factory=dict)  # channel -> millivolts (AVcc 5000)
+    #: (port, bit A, bit B, steps, period cycles, first step's cycle); steps < 0: backwards
+    quad: Sequence[tuple[str, int, int, int, int, int]] = ()
+    peek: Sequence[int] = ()  # data-space addresses reported in the exit event
 
     def argv(self) -> list[str]:
         out: list[str] = []
@@ -129,6 +140,12 @@ class RigOptions:
             out += ["--joint", j]
         for w in self.watch:
             out += ["--watch", w]
+        for ch, mv in self.adc.items():
+            out += ["--adc", f"{ch}:{mv}"]
+        for q in self.quad:
+            out += ["--quad", ":".join(map(str, q))]
+        for a in self.peek:
+            out += ["--peek", str(a)]
         return out
 
 

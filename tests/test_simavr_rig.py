@@ -167,6 +167,97 @@ def test_rig_options_argv():
     opts = RigOptions(realtime=True, hang_periods=5, joints=("pwm=OC0B,dir=D7,enc=D2:D4",))
     assert opts.argv() == ["--realtime", "--hang-periods", "5", "--joint",
                            "pwm=OC0B,dir=D7,enc=D2:D4"]
+    stim = RigOptions(adc={2: 3129}, quad=[("D", 2, 4, -37, 1500, 60_000)], peek=[0x47])
+    assert stim.argv() == ["--adc", "2:3129", "--quad", "D:2:4:-37:1500:60000",
+                           "--peek", "71"]
+
+
+# ----------------------------------------------------------------------------- stimulus
+# testfw.c -DSTIM reads the stimulus back: ADC channels 3 and 5 over UART, quadrature on
+# PD2/PD4 and PC0/PC1 decoded by pin-change interrupts into stim_count[], span 3 between
+# port D edges, OCR0A = 0xA5.
+
+
+def _stim_firmware(exit_at: int | None = None):
+    from hil.session import elf_symbols
+
+    defines = ["STIM"] + ([f"STIM_EXIT={exit_at}"] if exit_at is not None else [])
+    fw = build_test_firmware(defines, "stim" if exit_at is None else f"stim-exit{exit_at}")
+    syms = elf_symbols(fw.elf)
+    return fw, {name: syms[(None, name)][0]
+                for name in ("stim_count", "stim_errors", "stim_rest")}
+
+
+def _s16(lo: int, hi: int) -> int:
+    v = lo | hi << 8
+    return v - (1 << 16) if v >> 15 else v
+
+
+def test_adc_option_holds_channels_at_a_voltage(tmp_path: Path):
+    fw, _ = _stim_firmware()
+    log = tmp_path / "uart.bin"
+    report = run_elf(fw.elf, TIMEOUT, max_cycles=200_000, uart_log=log,
+                     adc={3: 3129, 5: 1000})
+    assert report.status == "ok" and report.reason == "max cycles"
+    # simavr converts mV x 1023 / AVcc (5000 mV), truncated: 640.2 -> 640, 204.6 -> 204
+    assert log.read_bytes() == b"testfw mcusr=01\nadc=640 204\n"
+
+
+def test_quad_option_steps_at_its_period_from_its_first_cycle():
+    """100 steps forward, one every 1000 cycles from cycle 50000: the firmware counts
+    them all, the edges are evenly spaced, and the 100th lands at 50000 + 99 x 1000."""
+    fw, at = _stim_firmware(exit_at=100)
+    c = at["stim_count"]
+    report = run_elf(fw.elf, TIMEOUT, max_cycles=1_000_000,
+                     quad=[("D", 2, 4, 100, 1000, 50_000)],
+                     peek=[c, c + 1, at["stim_errors"], at["stim_rest"]])
+    assert report.status == "done" and report.raw["exit_code"] == 0
+    p = report.peeks
+    assert _s16(p[c], p[c + 1]) == 100 and p[at["stim_errors"]] == 0
+    assert p[at["stim_rest"]] == 0x14  # PD2 and PD4 rest high before the first step
+    # the GPIOR2 write comes from the interrupt of the 100th edge: its latency only
+    latency = report.cycles - (50_000 + 99 * 1000)
+    assert 0 < latency < 300
+    span = report.spans[3]  # from one edge's interrupt to the next (markers 2 cycles apart)
+    assert span["count"] == 99 and span["min"] == span["max"]
+    assert abs(span["min"] - 1000) <= 4
+
+
+def test_quad_option_both_directions_on_two_ports():
+    fw, at = _stim_firmware()
+    c = at["stim_count"]
+    report = run_elf(fw.elf, TIMEOUT, max_cycles=400_000,
+                     quad=[("D", 2, 4, 100, 1000, 50_000), ("C", 0, 1, -37, 1500, 60_000)],
+                     peek=[c, c + 1, c + 2, c + 3, at["stim_errors"], at["stim_rest"]])
+    p = report.peeks
+    assert (_s16(p[c], p[c + 1]), _s16(p[c + 2], p[c + 3])) == (100, -37)
+    assert p[at["stim_errors"]] == 0 and p[at["stim_rest"]] == 0x17
+
+
+def test_peek_option_reports_data_space_bytes_at_the_end():
+    fw, _ = _stim_firmware()
+    OCR0A, PORTB = 0x47, 0x25
+    report = run_elf(fw.elf, TIMEOUT, max_cycles=100_000, peek=[OCR0A, PORTB])
+    assert report.raw["peek"] == {"71": 0xA5, "37": 0}
+    assert report.peeks == {OCR0A: 0xA5, PORTB: 0}
+
+
+@pytest.mark.parametrize("args", [
+    ["--quad", "D:2:4:10:100:0", "--joint", "pwm=OC0B,dir=D7,enc=D2:D5"],  # D2 twice
+    ["--quad", "D:2:4:10:100:0", "--quad", "D:3:4:10:100:0"],
+    ["--adc", "2:1000", "--joint", "pwm=OC0B,dir=D7,pot=2"],
+    ["--quad", "E:0:1:10:100:0"], ["--quad", "D:2:2:10:100:0"], ["--quad", "D:2:4:10:0:0"],
+    ["--adc", "8:100"], ["--peek", "0x900"], ["--peek", "x"],
+])
+def test_the_rig_refuses_bad_stimulus(args):
+    import subprocess
+
+    fw, _ = _stim_firmware()
+    proc = subprocess.run([str(build_rig()), "--elf", str(fw.elf), "--max-cycles", "1000", *args],
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=TIMEOUT)
+    assert proc.returncode == 2, proc.stderr
+    assert "rig:" in proc.stderr
 
 
 # ----------------------------------------------------------------------------- the pins

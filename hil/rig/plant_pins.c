@@ -208,6 +208,17 @@ int plant_joints(void)
     return n_joints;
 }
 
+int plant_uses_adc(int channel)
+{
+    int i;
+    for (i = 0; i < n_joints; i++) {
+        if (joints[i].pot == channel) {
+            return 1;
+        }
+    }
+    return 0;
+}
+
 static const uint8_t phase_ab[4] = {0x0, 0x2, 0x3, 0x1}; /* (A << 1) | B */
 
 static int port_index(char port)
@@ -215,7 +226,21 @@ static int port_index(char port)
     return port == 'B' ? 0 : port == 'C' ? 1 : 2;
 }
 
-static void set_external(avr_t *avr, char port, uint8_t bit, uint8_t level)
+int pins_claim_input(char port, uint8_t bit)
+{
+    int p;
+    if (port_addr(port) == 0 || bit > 7) {
+        return -1;
+    }
+    p = port_index(port);
+    if (ext_mask[p] & (1u << bit)) {
+        return -1;
+    }
+    ext_mask[p] |= (uint8_t)(1u << bit);
+    return 0;
+}
+
+void pins_drive_input(avr_t *avr, char port, uint8_t bit, uint8_t level)
 {
     int p = port_index(port);
     avr_ioport_external_t e;
@@ -235,8 +260,8 @@ static void set_external(avr_t *avr, char port, uint8_t bit, uint8_t level)
 static void drive_phase(joint_t *j)
 {
     uint8_t ab = phase_ab[j->phase];
-    set_external(j->avr, j->a_port, j->a_bit, (ab >> 1) & 1u);
-    set_external(j->avr, j->b_port, j->b_bit, ab & 1u);
+    pins_drive_input(j->avr, j->a_port, j->a_bit, (ab >> 1) & 1u);
+    pins_drive_input(j->avr, j->b_port, j->b_bit, ab & 1u);
     avr_raise_irq(j->a_irq, (ab >> 1) & 1u);
     avr_raise_irq(j->b_irq, ab & 1u);
 }
@@ -326,8 +351,10 @@ int plant_init(avr_t *avr)
                 fprintf(stderr, "rig: no IRQ for the encoder pins of joint %d\n", i);
                 return -1;
             }
-            ext_mask[port_index(j->a_port)] |= (uint8_t)(1u << j->a_bit);
-            ext_mask[port_index(j->b_port)] |= (uint8_t)(1u << j->b_bit);
+            if (pins_claim_input(j->a_port, j->a_bit) || pins_claim_input(j->b_port, j->b_bit)) {
+                fprintf(stderr, "rig: the encoder pins of joint %d are driven twice\n", i);
+                return -1;
+            }
         } else if (adc_irq == NULL) {
             fprintf(stderr, "rig: no ADC on this core\n");
             return -1;

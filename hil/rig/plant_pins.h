@@ -46,5 +46,14 @@ void plant_emit_io(avr_t *avr, uint64_t t, char *buf, int size);
 int plant_command(avr_t *avr, const char *cmd, const char *arg);
 /* Cycle of the next tick start as the rig expects it, for spreading edges. */
 void plant_set_next_tick(uint64_t cycle);
+/* A potentiometer joint reads ADC channel `channel`. */
+int plant_uses_adc(int channel);
+
+/* Inputs driven from outside the chip (encoder joints, the scripted stimulus of
+ * stimulus.h). Claim a pin once (0, or -1 if it is taken or no pin): it joins its port's
+ * externally driven mask. Drive sets its level in that declaration (raise the pin's IRQ
+ * after it, for the PIN bit and the pin-change interrupt). */
+int pins_claim_input(char port, uint8_t bit);
+void pins_drive_input(avr_t *avr, char port, uint8_t bit, uint8_t level);
 
 #endif

@@ -19,6 +19,10 @@
  * End of stdin is "quit". With --reset-on-open, a client opening the pty (seen by
  * inotify on the pty's device node) resets the chip as the Uno's auto-reset does.
  *
+ * Inputs: the plant at the pins (plant_pins.h: --joint, --lockstep, --watch) and a
+ * scripted stimulus (stimulus.h: --adc CH:MV, --quad PORT:A:B:STEPS:PERIOD:AT, and
+ * --peek ADDR, data-space bytes reported in the exit event).
+ *
  * Markers: a write of id to GPIOR0 opens span id, a write of id to GPIOR1 closes
  * it. The tick span (--tick-span, default 1, the runtime's Timer1 ISR) also gets
  * start-time statistics: interval, deviation from the nominal period grid and
@@ -53,6 +57,7 @@
 #include "uart_pty.h"
 
 #include "plant_pins.h"
+#include "stimulus.h"
 
 #define F_CPU 16000000u
 #define FLASH_SIZE 32768u
@@ -324,10 +329,13 @@ static void print_stats(const char *event, const char *extra)
             (unsigned long long)resets_watchdog, (unsigned long long)resets_other);
     for (id = 0; id < N_SPANS; id++) {
         if (spans[id].count) {
-            fprintf(ctl, "%s\"%d\":{\"count\":%llu,\"min\":%llu,\"max\":%llu,\"mean\":%.1f}",
+            fprintf(ctl,
+                    "%s\"%d\":{\"count\":%llu,\"min\":%llu,\"max\":%llu,\"mean\":%.1f,"
+                    "\"sum\":%llu}",
                     first ? "" : ",", id, (unsigned long long)spans[id].count,
                     (unsigned long long)spans[id].min, (unsigned long long)spans[id].max,
-                    (double)spans[id].sum / (double)spans[id].count);
+                    (double)spans[id].sum / (double)spans[id].count,
+                    (unsigned long long)spans[id].sum);
             first = 0;
         }
     }
@@ -464,6 +472,7 @@ static void after_reset(const char *cause, uint32_t from_pc)
     app_running = 0;
     stall_pc = 0xFFFFFFFFu;
     plant_reset(avr);
+    stim_reset(avr);
     emit("{\"event\":\"reset\",\"cause\":\"%s\",\"cycle\":%llu,\"from_pc\":%u,\"mcusr\":%u}",
          cause, (unsigned long long)t, from_pc, avr->data[ADDR_MCUSR]);
     save_flash(0);
@@ -584,12 +593,14 @@ static void pace(void)
 static int fail(int rc, const char *status, const char *fmt, ...)
 {
     char extra[512];
-    char head[640];
+    char peek[512];
+    char head[1152];
     va_list ap;
     va_start(ap, fmt);
     vsnprintf(extra, sizeof extra, fmt, ap);
     va_end(ap);
-    snprintf(head, sizeof head, "\"status\":\"%s\",\"rc\":%d,%s,", status, rc, extra);
+    stim_peek_json(avr, peek, sizeof peek);
+    snprintf(head, sizeof head, "\"status\":\"%s\",\"rc\":%d,%s,%s", status, rc, extra, peek);
     print_stats("exit", head);
     return rc;
 }
@@ -713,14 +724,14 @@ static int run(int ino)
                         avr->pc);
         }
         t = now_cycles();
+        if (max_cycles && t >= max_cycles) { /* exact: checked after every instruction */
+            save_flash(0);
+            return fail(RC_OK, "ok", "\"reason\":\"max cycles\"");
+        }
         if (t < next_house) {
             continue;
         }
         next_house = t + HOUSEKEEPING_CYCLES;
-        if (max_cycles && t >= max_cycles) {
-            save_flash(0);
-            return fail(RC_OK, "ok", "\"reason\":\"max cycles\"");
-        }
         rc = check_hang(t);
         if (rc >= 0) {
             return rc;
@@ -753,7 +764,8 @@ static void usage(void)
             "           [--realtime] [--hold] [--reset-on-open] [--tick-span ID]\n"
             "           [--period CYCLES] [--hang-periods N] [--first-tick-cycles C]\n"
             "           [--stall-cycles C] [--max-cycles C] [--allow-watchdog]\n"
-            "           [--uart-log FILE] [plant options, see plant_pins.h]\n");
+            "           [--uart-log FILE] [plant options, see plant_pins.h]\n"
+            "           [--adc CH:MV] [--quad PORT:A:B:STEPS:PERIOD:AT] [--peek ADDR]\n");
 }
 
 int main(int argc, char **argv)
@@ -799,7 +811,7 @@ int main(int argc, char **argv)
             max_cycles = strtoull(TAKE(), NULL, 10);
         } else if (!strcmp(a, "--uart-log") && v) {
             uart_log_path = TAKE();
-        } else if (plant_option(a, v, &i)) {
+        } else if (plant_option(a, v, &i) || stim_option(a, v, &i)) {
             /* taken */
         } else {
             usage();
@@ -877,7 +889,7 @@ int main(int argc, char **argv)
     avr_register_io_write(avr, ADDR_GPIOR2, on_exit_write, NULL);
     avr_irq_register_notify(avr_get_interrupt_irq(avr, VECTOR_TIMER1_COMPA), on_compa_pending,
                             NULL);
-    if (plant_init(avr) != 0) {
+    if (plant_init(avr) != 0 || stim_init(avr, now_cycles) != 0) {
         return RC_USAGE;
     }
     if (reset_on_open) {
@@ -892,6 +904,7 @@ int main(int argc, char **argv)
     avr_reset(avr);
     core_reset_seen = 0;
     avr->data[ADDR_MCUSR] |= MCUSR_PORF;
+    stim_reset(avr);
     reset_hold = hold;
     emit("{\"event\":\"ready\",\"pty\":\"%s\",\"mode\":\"%s\",\"f_cpu\":%u,\"pid\":%d,"
          "\"reset_on_open\":%s,\"realtime\":%s,\"hold\":%s,\"joints\":%d}",

@@ -8,6 +8,15 @@
  *   HANG        with TICK: after 20 ticks, spin with interrupts off
  *   CRASH       after the banner, write past the end of the SRAM
  *   BANNER="x"  the banner text (default "testfw")
+ *   STIM        the rig's scripted stimulus read back (stimulus.h): the levels of
+ *               PD2/PD4 and PC0/PC1 at reset in stim_rest (PIND & 0x14 | PINC & 0x03);
+ *               ADC channels 3 and 5 (AVcc reference) converted once into stim_adc[]
+ *               and printed after the banner as "adc=<ch3> <ch5>\n"; quadrature on
+ *               PD2/PD4 (A/B) and on PC0/PC1 decoded by pin-change interrupts into
+ *               stim_count[0] and [1] (up when A leads B), impossible transitions
+ *               counted in stim_errors; every port D edge after the first closes span 3
+ *               and opens it again (so span 3 is the time between edges); OCR0A = 0xA5
+ *   STIM_EXIT=N with STIM: GPIOR2 = 0 in the interrupt that brings stim_count[0] to N
  *
  * UART0 at 250000 baud (exact at 16 MHz). The banner line is
  * "<banner> mcusr=<MCUSR at reset, hex>\n". MCUSR is cleared and the watchdog
@@ -53,6 +62,71 @@ static void hex8(uint8_t v)
     put(d[v & 15]);
 }
 
+#ifdef STIM
+volatile int16_t stim_count[2];
+volatile uint8_t stim_errors;
+volatile uint8_t stim_rest;
+volatile uint16_t stim_adc[2];
+static uint8_t stim_last[2];
+static uint8_t span_open;
+
+/* (old state << 2) | new state, state = (A << 1) | B: +1 along 00 -> 10 -> 11 -> 01, -1
+ * back, 2 for both inputs changed at once */
+static const int8_t quad_delta[16] = {0, -1, 1, 2, 1, 0, 2, -1, -1, 2, 0, 1, 2, 1, -1, 0};
+
+static void quad_decode(uint8_t k, uint8_t state)
+{
+    int8_t d = quad_delta[(uint8_t)(stim_last[k] << 2) | state];
+    stim_last[k] = state;
+    if (d == 2) {
+        stim_errors++;
+    } else {
+        stim_count[k] += d;
+    }
+}
+
+static uint8_t state_d(void)
+{
+    uint8_t p = PIND;
+    return (uint8_t)((((p >> 2) & 1u) << 1) | ((p >> 4) & 1u));
+}
+
+static uint8_t state_c(void)
+{
+    uint8_t p = PINC;
+    return (uint8_t)(((p & 1u) << 1) | ((p >> 1) & 1u));
+}
+
+ISR(PCINT2_vect)
+{
+    quad_decode(0, state_d());
+    if (span_open) {
+        GPIOR1 = 3;
+    }
+    GPIOR0 = 3;
+    span_open = 1;
+#ifdef STIM_EXIT
+    if (stim_count[0] == STIM_EXIT) {
+        GPIOR2 = 0;
+    }
+#endif
+}
+
+ISR(PCINT1_vect)
+{
+    quad_decode(1, state_c());
+}
+
+static uint16_t adc_read(uint8_t channel)
+{
+    ADMUX = (uint8_t)(_BV(REFS0) | channel);
+    ADCSRA = (uint8_t)(_BV(ADEN) | _BV(ADSC) | _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0));
+    while (ADCSRA & _BV(ADSC)) {
+    }
+    return ADC;
+}
+#endif
+
 #ifdef TICK
 static volatile uint16_t ticks;
 
@@ -69,8 +143,28 @@ ISR(TIMER1_COMPA_vect)
 }
 #endif
 
+#ifdef STIM
+static void dec16(uint16_t v)
+{
+    char d[5];
+    uint8_t n = 0;
+    do {
+        d[n++] = (char)('0' + v % 10u);
+        v /= 10u;
+    } while (v);
+    while (n) {
+        put(d[--n]);
+    }
+}
+#endif
+
 int main(void)
 {
+#ifdef STIM
+    stim_rest = (uint8_t)((PIND & 0x14u) | (PINC & 0x03u));
+    stim_last[0] = state_d();
+    stim_last[1] = state_c();
+#endif
     UBRR0 = 3; /* 16 MHz / (16 * 250000) - 1 */
     UCSR0A = 0;
     UCSR0B = (uint8_t)(_BV(TXEN0) | _BV(RXEN0));
@@ -78,6 +172,23 @@ int main(void)
     puts_(BANNER " mcusr=");
     hex8(reset_cause);
     put('\n');
+#ifdef STIM
+    stim_adc[0] = adc_read(3);
+    stim_adc[1] = adc_read(5);
+    OCR0A = 0xA5;
+    puts_("adc=");
+    dec16(stim_adc[0]);
+    put(' ');
+    dec16(stim_adc[1]);
+    put('\n');
+    PCMSK2 = (uint8_t)(_BV(PCINT18) | _BV(PCINT20));
+    PCMSK1 = (uint8_t)(_BV(PCINT8) | _BV(PCINT9));
+    PCIFR = (uint8_t)(_BV(PCIF2) | _BV(PCIF1));
+    PCICR = (uint8_t)(_BV(PCIE2) | _BV(PCIE1));
+    sei();
+    for (;;) {
+    }
+#endif
 #ifdef CRASH
     while (!(UCSR0A & _BV(TXC0))) {
     }
