@@ -1,7 +1,8 @@
 """The firmware runtime on the emulated ATmega328P (simavr, 16 MHz).
 
-:func:`run` runs a firmware ELF under ``hil/runtime_sim.c`` (the cycle runner plus
-stimulus: analog inputs, quadrature pulses, and a final peek at data-space bytes).
+:func:`run` runs a firmware ELF on the HIL rig (``hil/rig``, ELF mode: markers, UART,
+and the scripted stimulus of ``hil/rig/stimulus.h``: analog inputs, quadrature pulses,
+and a final peek at data-space bytes).
 :func:`build_probe` builds the whole firmware of a model with the test link hook
 ``firmware/test/runtime_probe.c``, which runs a scenario and reports over UART0;
 :func:`parse_probe` decodes its records. :func:`measure_isr` builds an N-joint
@@ -12,7 +13,6 @@ from __future__ import annotations
 
 import math
 import struct
-import subprocess
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -21,21 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from codegen.build import (
-    HIL_DIR,
-    RUNNER_FLAGS,
-    RUNNER_LIBS,
-    SIMAVR_INCLUDE,
-    ToolMissing,
-    _cached,
-    _key,
-    _run,
-    _tool_identity,
-    require,
-)
 from codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_firmware
 from codegen.pieces_fixed import FixedPiece, quantize_trajectory
-from hil.cycles import F_CPU, SimavrError, Span, _parse_report
+from hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span
+from hil.rig_build import build_rig
 from host.model import ArmModel, model_from_dict
 from host.trajectory.pieces import Piece, PiecewisePolynomial
 
@@ -57,50 +46,35 @@ class RuntimeRun:
 
 
 def build_runner() -> Path:
-    """The simavr runner with stimulus (``hil/runtime_sim.c``)."""
-    gcc = require("gcc", "install the host C compiler")
-    if not (SIMAVR_INCLUDE / "sim_avr.h").exists():
-        raise ToolMissing("simavr headers (/usr/include/simavr)", "install libsimavr-dev")
-    src = HIL_DIR / "runtime_sim.c"
-    key = _key(["runtime-sim", _tool_identity(gcc), *RUNNER_FLAGS, *RUNNER_LIBS], [src])
-
-    def build(tmp: Path) -> None:
-        _run([gcc, *RUNNER_FLAGS, "-isystem", str(SIMAVR_INCLUDE), str(src), "-o",
-              str(tmp / "runtime_sim"), *RUNNER_LIBS])
-
-    out, _ = _cached("runtime-sim", key, build)
-    return out / "runtime_sim"
+    """The simavr rig that :func:`run` drives (:func:`hil.rig_build.build_rig`); callers
+    use it to check that libsimavr and the host compiler are there."""
+    return build_rig()
 
 
 def run(elf: Path, max_cycles: int, adc: dict[int, int] | None = None,
         quad: Sequence[tuple[str, int, int, int, int, int]] = (),
         peek: Sequence[int] = ()) -> RuntimeRun:
-    """Run ``elf`` until it writes GPIOR2 or reaches ``max_cycles``.
+    """Run ``elf`` on the HIL rig until it writes GPIOR2 or reaches ``max_cycles``.
 
     ``adc``: channel -> millivolts (AVcc = 5000 mV). ``quad``: (port, bit A, bit B,
-    steps, period cycles, first cycle), steps negative for backwards. ``peek``:
-    data-space addresses whose bytes are reported at the end.
+    steps, period cycles, first cycle), steps negative for backwards; both inputs rest
+    high before the first step, A leads B going forward. ``peek``: data-space addresses
+    whose bytes are reported at the end. Status "done" (GPIOR2 written, ``exit_code``
+    its value), "timeout" (``max_cycles``), "crashed" (or reset by the watchdog),
+    "halted" (sleep with interrupts off); spans with their exact cycle sums.
     """
-    runner = build_runner()
-    args = []
-    for ch, mv in (adc or {}).items():
-        args += ["adc", str(ch), str(mv)]
-    for q in quad:
-        args += ["quad", *map(str, q)]
-    for a in peek:
-        args += ["peek", str(a)]
+    from hil.simavr_rig import run_elf
+
     with tempfile.TemporaryDirectory(prefix="armloop-rt-") as tmp:
-        uart, report = Path(tmp) / "uart.bin", Path(tmp) / "report.txt"
-        proc = subprocess.run([str(runner), str(elf), str(uart), str(report), str(max_cycles),
-                               *args], capture_output=True, text=True, timeout=300)
-        if proc.returncode == 2 or not report.exists():
-            raise SimavrError(f"runtime_sim failed: {proc.stderr.strip()}")
-        text = report.read_text()
-        base = _parse_report(text, uart.read_bytes())
-    peeks = {int(f[1]): int(f[2]) for f in (ln.split() for ln in text.splitlines())
-             if f and f[0] == "peek"}
-    return RuntimeRun(base.status, base.exit_code, base.cycles, base.unmatched, base.spans,
-                      base.uart, peeks)
+        log = Path(tmp) / "uart.bin"
+        rep = run_elf(elf, timeout=600.0, max_cycles=max_cycles, uart_log=log,
+                      adc=dict(adc or {}), quad=tuple(quad), peek=tuple(peek))
+        uart = log.read_bytes() if log.exists() else b""
+    spans = {i: Span(int(v["count"]), int(v["min"]), int(v["max"]), int(v["sum"]))
+             for i, v in rep.spans.items()}
+    peeks = {a: v for a, v in rep.peeks.items() if v is not None}
+    return RuntimeRun(_RIG_STATUS.get(rep.status, rep.status), int(rep.raw.get("exit_code", 0)),
+                      rep.cycles, int(rep.raw.get("unmatched", 0)), spans, uart, peeks)
 
 
 # ----------------------------------------------------------------------------- probe
