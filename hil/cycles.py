@@ -87,26 +87,11 @@ def run_elf(elf: Path, max_cycles: int = DEFAULT_MAX_CYCLES) -> SimavrRun:
         rep = rig_run_elf(elf, timeout=600.0, max_cycles=max_cycles, uart_log=log)
         uart = log.read_bytes() if log.exists() else b""
     spans = {i: Span(int(v["count"]), int(v["min"]), int(v["max"]),
-                     round(float(v["mean"]) * int(v["count"])))
+                     int(v["sum"]))
              for i, v in rep.spans.items()}
     return SimavrRun(_RIG_STATUS.get(rep.status, rep.status),
                      int(rep.raw.get("exit_code", -1)), rep.cycles,
                      int(rep.raw.get("unmatched", 0)), spans, uart)
-
-
-def _parse_report(text: str, uart: bytes) -> SimavrRun:
-    status, code, cycles, unmatched, spans = "?", -1, 0, 0, {}
-    for line in text.splitlines():
-        f = line.split()
-        if f[0] == "status":
-            status, code = f[1], int(f[2])
-        elif f[0] == "cycles":
-            cycles = int(f[1])
-        elif f[0] == "unmatched":
-            unmatched = int(f[1])
-        elif f[0] == "span":
-            spans[int(f[1])] = Span(*map(int, f[2:6]))
-    return SimavrRun(status, code, cycles, unmatched, spans, uart)
 
 
 # ----------------------------------------------------------------------------- bench records

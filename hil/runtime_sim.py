@@ -24,7 +24,6 @@ import numpy as np
 from codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_firmware
 from codegen.pieces_fixed import FixedPiece, quantize_trajectory
 from hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span
-from hil.rig_build import build_rig
 from host.model import ArmModel, model_from_dict
 from host.trajectory.pieces import Piece, PiecewisePolynomial
 
@@ -43,12 +42,6 @@ class RuntimeRun:
     spans: dict[int, Span]
     uart: bytes
     peeks: dict[int, int] = field(default_factory=dict)
-
-
-def build_runner() -> Path:
-    """The simavr rig that :func:`run` drives (:func:`hil.rig_build.build_rig`); callers
-    use it to check that libsimavr and the host compiler are there."""
-    return build_rig()
 
 
 def run(elf: Path, max_cycles: int, adc: dict[int, int] | None = None,
@@ -198,7 +191,7 @@ def run_probe_on_rig(fw: FirmwareBuild, n: int, seconds: float
             raise SimavrError(f"probe did not finish on the rig: {rep.describe()}")
         uart = log.read_bytes()
     spans = {i: Span(int(v["count"]), int(v["min"]), int(v["max"]),
-                     round(float(v["mean"]) * int(v["count"])))
+                     int(v["sum"]))
              for i, v in rep.spans.items()}
     return spans, dict(rep.tick or {}), parse_probe(uart, n)
 

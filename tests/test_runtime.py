@@ -18,16 +18,16 @@ from hil.cycles import F_CPU
 from host.model import Pins, load_model, model_from_dict
 
 try:
+    from hil.rig_build import build_rig
     from hil.runtime_sim import (
         bench_model,
         build_probe,
-        build_runner,
         measure_isr,
         poly_move,
         run_probe,
     )
 
-    build_runner()
+    build_rig()
 except ToolMissing as exc:  # pragma: no cover - depends on the machine
     pytest.skip(f"simavr rig unavailable: {exc}", allow_module_level=True)
 
