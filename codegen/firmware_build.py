@@ -351,9 +351,10 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
           f"/* measured beyond a limit by more than {LIMIT_MARGIN_DEG:g} deg (counts): "
           "bad = joint + 1 */",
           "#define RT_LIMIT_CHECK(m, bad) do { " + " ".join(checks) + " } while (0)",
-          "/* a_max per joint, counts per tick^2 Q40: the STOP deceleration, and negated */",
-          f"#define RT_DECEL_Q40 {{ {', '.join(f'{a}LL' for a in decel)} }}",
-          f"#define RT_DECEL_NEG_Q40 {{ {', '.join(f'{-a}LL' for a in decel)} }}",
+          "/* a_max per joint, counts per tick^2 Q40: the STOP deceleration, D2 of joint j's "
+          "stop piece",
+          " * [j][0] moving up (-a_max), [j][1] moving down (+a_max) */",
+          f"#define RT_DECEL_STOP_Q40 {{ {', '.join(f'{{ {-a}LL, {a}LL }}' for a in decel)} }}",
           "/* bytes of D1..D5 that count (codegen.pieces_fixed.fd_widths): Dk is the signed "
           "number in its low",
           " * RT_FD_BYTES_k bytes, the AVR's piece pass never touches the bytes above; D0 "

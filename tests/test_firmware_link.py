@@ -47,6 +47,7 @@ from host.link.messages import (
     Start,
     State,
     Status,
+    Stop,
     TelemetryRate,
     check_banner,
     decode_message,
@@ -486,6 +487,92 @@ def test_executed_setpoints_equal_the_integer_reference(fast_board, make):
     want = (evaluate_ticks(pieces) >> 32).astype(np.int32)
     assert got.shape == want.shape
     assert np.array_equal(got, want)  # 0 LSB
+    assert link.status().fault == FaultCode.NONE
+
+
+@needs_gcc
+def test_pieces_sent_while_stopping_leave_the_stop_alone(board):
+    """A STOP keeps the running slot as the stop pieces (the queue's spare takes its place
+    in the ring): pieces queued while it decelerates fill the ring, not the stop, which
+    decelerates at a_max to rest; after a flush the next move, through every ring position
+    (the exchanged one too), runs with the integer reference's setpoints."""
+    from codegen.native_board import read_record
+
+    _, link, rec = board
+    depth = link.hello().queue_depth
+    first = seed_move()
+    assert len(first) < depth  # all queued at once
+    assert all(a.status == AckStatus.OK for a in send_move(link, first))
+    link.send(Start())
+    assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK
+    link.pump(0.3)  # well into the move (real time: 60 ticks)
+    link.send(Stop())
+    assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK
+    assert all(a.status == AckStatus.OK for a in send_move(link, first))  # while STOPPING
+    link.wait_state(State.HOLD)
+    link.pump(0.05)
+    r = read_record(rec, SEED.n)
+    stop = np.nonzero(r["state"] == State.STOPPING)[0]
+    q = r["q_des"][stop[0]:stop[-1] + 2, 0].astype(np.int64)  # to the first held output
+    v = np.diff(q)
+    a = 2.0 * CPR * 256 / RATE**2
+    assert v[0] > 0 and np.all(np.diff(v) <= 1) and np.all(np.diff(v) >= -2 * a)
+    assert 0 <= v[-1] < 2 * a and np.mean(-np.diff(v)) == pytest.approx(a, rel=0.05)
+    held = [int(x) for x in r["q_des"][-1]]
+    assert held[0] == q[-1]
+    link.send(Stop())  # in HOLD: flushes the pieces queued meanwhile
+    assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK
+    assert link.status().queue_used == 0
+    # a whole queue of linear pieces from the held pose, each joint at its own speed per
+    # piece: every ring position once, the spare that took the kept slot's place too
+    second, start, d0 = [], 0, [h << 32 for h in held]
+    for i in range(depth):
+        d1 = [(i + 1) << 34, -((depth - i) << 33)]
+        ticks = 7 + i
+        second.append(FixedPiece(start, ticks, 1, tuple(zip(d0, d1, strict=True))))
+        d0 = [x + ticks * y for x, y in zip(d0, d1, strict=True)]
+        start += ticks
+    assert all(a.status == AckStatus.OK for a in send_move(link, second))
+    link.send(Start())
+    assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK
+    link.wait_state(State.HOLD)
+    link.pump(0.05)
+    r = read_record(rec, SEED.n)
+    run = np.nonzero(r["state"] == State.RUN)[0]
+    k = run[np.nonzero(np.diff(run) > 1)[0][-1] + 1]  # the second run's first tick
+    got = r["q_des"][k:k + start]
+    want = (evaluate_ticks(second) >> 32).astype(np.int32)
+    assert np.array_equal(got, want)  # 0 LSB
+    assert link.status().fault == FaultCode.NONE
+
+
+@needs_gcc
+def test_a_stop_with_every_joint_at_rest_holds_at_once(board):
+    """STOP while the running piece holds still (D1 = 0 for every joint): no joint to
+    decelerate, so the tick that takes the stop ends in HOLD, at the same pose."""
+    from codegen.native_board import read_record
+    from host.link.messages import Piece
+
+    _, link, rec = board
+    link.hello()
+    link.pump(0.05)
+    held = [int(x) for x in read_record(rec, SEED.n)["q_des"][-1]]
+    link.send(Piece(0, 1000, 0, 0, tuple((h << 32,) for h in held), last=True))
+    assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK
+    link.send(Start())
+    assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK
+    link.pump(0.05)
+    link.send(Stop())
+    assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK
+    link.pump(0.1)
+    link.send(TelemetryRate(0, 0))  # not silent
+    link.pump(0.05)
+    r = read_record(rec, SEED.n)
+    states = r["state"]
+    run = np.nonzero(states == State.RUN)[0]
+    assert run.size > 0 and State.STOPPING not in set(states)
+    assert set(states[run[-1] + 1:]) == {State.HOLD} and run[-1] + 1 < len(states)
+    assert {tuple(q) for q in r["q_des"][run[0]:]} == {tuple(held)}
     assert link.status().fault == FaultCode.NONE
 
 

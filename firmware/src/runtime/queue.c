@@ -3,9 +3,21 @@
 
 #define RT_BARRIER() __asm__ __volatile__("" ::: "memory")
 
-static rt_slot_t slots[RT_QUEUE_DEPTH];
+/* The ring's RT_QUEUE_DEPTH slots and the spare, outside the ring: ring position k holds
+ * slots[place[k] ^ k], the spare is slots[spare_x ^ RT_QUEUE_DEPTH] (zero-initialised:
+ * position k holds slots[k], the spare is the last). Only the consumer changes them,
+ * and only at a position that holds no committed slot and is not the producer's. */
+static rt_slot_t slots[RT_QUEUE_DEPTH + 1];
+static uint8_t place[RT_QUEUE_DEPTH];
+static uint8_t spare_x;
 static volatile uint8_t head; /* written by the producer only */
 static volatile uint8_t tail; /* written by the consumer only */
+
+static inline rt_slot_t *at(uint8_t i)
+{
+    uint8_t k = (uint8_t)(i & (RT_QUEUE_DEPTH - 1));
+    return &slots[(uint8_t)(place[k] ^ k)];
+}
 
 rt_slot_t *rt_queue_back(void)
 {
@@ -13,7 +25,8 @@ rt_slot_t *rt_queue_back(void)
     if ((uint8_t)(h - tail) >= RT_QUEUE_DEPTH) {
         return 0;
     }
-    return &slots[h & (RT_QUEUE_DEPTH - 1)];
+    RT_BARRIER(); /* which slot the position holds is read after the tail that frees it */
+    return at(h);
 }
 
 void rt_queue_commit(void)
@@ -43,7 +56,7 @@ rt_slot_t *rt_queue_front(void)
         return 0;
     }
     RT_BARRIER();
-    return &slots[t & (RT_QUEUE_DEPTH - 1)];
+    return at(t);
 }
 
 rt_slot_t *rt_queue_next(void)
@@ -53,7 +66,7 @@ rt_slot_t *rt_queue_next(void)
         return 0;
     }
     RT_BARRIER();
-    return &slots[(uint8_t)(t + 1u) & (RT_QUEUE_DEPTH - 1)];
+    return at((uint8_t)(t + 1u));
 }
 
 void rt_queue_pop(void)
@@ -74,11 +87,31 @@ rt_slot_t *rt_queue_advance(void)
     RT_BARRIER(); /* done with the front slot before it is handed back */
     t = (uint8_t)(t + 1u);
     tail = t;
-    return &slots[t & (RT_QUEUE_DEPTH - 1)];
+    return at(t);
 }
 
 void rt_queue_flush(void)
 {
     RT_BARRIER();
     tail = head;
+}
+
+rt_slot_t *rt_queue_spare(void)
+{
+    return &slots[(uint8_t)(spare_x ^ RT_QUEUE_DEPTH)];
+}
+
+rt_slot_t *rt_queue_keep_front(void)
+{
+    uint8_t t = tail, k, s;
+    if (head == t) {
+        return 0;
+    }
+    k = (uint8_t)(t & (RT_QUEUE_DEPTH - 1));
+    s = (uint8_t)(spare_x ^ RT_QUEUE_DEPTH); /* the spare takes the front's place */
+    spare_x = (uint8_t)(place[k] ^ k ^ RT_QUEUE_DEPTH);
+    place[k] = (uint8_t)(s ^ k);
+    RT_BARRIER(); /* the front is out of the ring before its place is handed back */
+    tail = head;
+    return rt_queue_spare();
 }

@@ -10,7 +10,13 @@
  * index is volatile and a compiler barrier orders the stores). The indices count
  * freely modulo 256 and RT_QUEUE_DEPTH is a power of two dividing 256, so
  * used = head - tail (uint8) and the slot is index & (depth - 1): no division.
- * The ISR never waits: an empty queue is an underrun, handled by safety. */
+ * The ISR never waits: an empty queue is an underrun, handled by safety.
+ *
+ * Spare: one slot more than the ring, outside it. A stop keeps the running (front) slot
+ * by exchanging it with the spare (rt_queue_keep_front): the consumer changes which
+ * slot a ring position holds only at the front, which is committed, so never the one
+ * the producer fills (its position is past every committed one) -- the producer's
+ * pointer from rt_queue_back() stays valid. */
 #ifndef ARMLOOP_RUNTIME_QUEUE_H
 #define ARMLOOP_RUNTIME_QUEUE_H
 
@@ -49,5 +55,11 @@ void rt_queue_pop(void);         /* free the front slot */
  * and nothing freed (rt_queue_next, then rt_queue_pop). */
 rt_slot_t *rt_queue_advance(void);
 void rt_queue_flush(void);       /* free every committed slot */
+/* The slot outside the ring (the STOP pieces' storage; consumer only). */
+rt_slot_t *rt_queue_spare(void);
+/* Flush, but keep the front slot's contents: it leaves the ring as the new spare (its
+ * pieces evaluated on in place, no copy), the old spare taking its place, free. Returns
+ * the new spare, or 0 and only flushes when the queue is empty. */
+rt_slot_t *rt_queue_keep_front(void);
 
 #endif

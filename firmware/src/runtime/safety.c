@@ -32,11 +32,12 @@ static volatile uint8_t req_any;
 /* The front slot rt_cmd_start checked (valid with REQ_START). */
 static rt_slot_t *start_slot;
 
-/* Deceleration per joint, counts/tick^2 in Q40 (a_max of the model), and negated. */
-static const int64_t decel_q40[ARMLOOP_N_JOINTS] PROGMEM = RT_DECEL_Q40;
-static const int64_t decel_neg_q40[ARMLOOP_N_JOINTS] PROGMEM = RT_DECEL_NEG_Q40;
+/* Deceleration per joint, counts/tick^2 in Q40 (a_max of the model): [j][0] = -a_max for
+ * a joint moving up, [j][1] = +a_max for one moving down. */
+static const int64_t decel_q40[ARMLOOP_N_JOINTS][2] PROGMEM = RT_DECEL_STOP_Q40;
 
 #define ALL_JOINTS ((uint8_t)((1u << ARMLOOP_N_JOINTS) - 1u))
+_Static_assert(ARMLOOP_N_JOINTS >= 1 && ARMLOOP_N_JOINTS <= 8, "one bit per joint in a byte");
 
 /* (int32_t)(D0 >> 32): a 4-byte load on the AVR (avr-gcc would call __lshrdi3) */
 static int32_t fd_q8(const pieces_fd_t *p)
@@ -62,87 +63,184 @@ void safety_fault(uint8_t code, uint8_t joint)
     rt_queue_flush();
 }
 
-/* 64-bit moves as 32-bit halves: avr-gcc copies 8 bytes in a byte loop. */
-static inline void copy_u64(uint64_t *dst, const uint64_t *src)
-{
-    uint32_t lo, hi;
-    memcpy(&lo, src, sizeof lo);
-    memcpy(&hi, (const uint8_t *)src + 4, sizeof hi);
-    memcpy(dst, &lo, sizeof lo);
-    memcpy((uint8_t *)dst + 4, &hi, sizeof hi);
-}
+/* The bytes of D1 and D2 a stop piece's pass reads: the widths with the chained pass
+ * (fd_step.h), all 8 with pieces_fd_step_n. */
+#ifdef RT_FD_STEP_ASM
+#define STOP_D1_BYTES RT_FD_BYTES_1
+#define STOP_D2_BYTES RT_FD_BYTES_2
+#else
+#define STOP_D1_BYTES 8
+#define STOP_D2_BYTES 8
+#endif
 
-static inline void zero_u64(uint64_t *dst)
+/* The low n bytes of the int64 hi:lo into d (n constant: folds to byte stores). */
+static inline void put_low(uint64_t *d, uint32_t lo, uint32_t hi, uint8_t n)
 {
-    uint32_t zero = 0u;
-    memcpy(dst, &zero, sizeof zero);
-    memcpy((uint8_t *)dst + 4, &zero, sizeof zero);
+    uint8_t *b = (uint8_t *)d;
+    if (n >= 4u) {
+        memcpy(b, &lo, sizeof lo);
+        if (n >= 8u) {
+            memcpy(b + 4, &hi, sizeof hi);
+            return;
+        }
+        if (n > 4u) {
+            b[4] = (uint8_t)hi;
+        }
+        if (n > 5u) {
+            b[5] = (uint8_t)(hi >> 8);
+        }
+        if (n > 6u) {
+            b[6] = (uint8_t)(hi >> 16);
+        }
+    } else {
+        b[0] = (uint8_t)lo;
+        if (n > 1u) {
+            b[1] = (uint8_t)(lo >> 8);
+        }
+        if (n > 2u) {
+            b[2] = (uint8_t)(lo >> 16);
+        }
+    }
 }
 
 /* A stop piece that holds q: D0 = q << 32, nothing to add (outputs q, qd = qdd = 0). */
 static void stop_piece_hold(pieces_fd_t *p, int32_t q)
 {
     rt_fd_set_q8(&p->d[0], q);
-    zero_u64(&p->d[1]);
-    zero_u64(&p->d[2]);
+    put_low(&p->d[1], 0u, 0u, STOP_D1_BYTES);
+    put_low(&p->d[2], 0u, 0u, STOP_D2_BYTES);
 }
 
-/* Begin decelerating every joint from position d0 and velocity d1 (Q40 per tick): a
- * degree-2 piece D2 = -+a_max per moving joint; a joint at rest holds (stop_piece_hold),
- * so one pass of rt_fd_step steps them all. D3..D5 of the stop pieces are never written:
- * 0 since rt_safety_init. */
-static void begin_stop(const pieces_fd_t *from, uint8_t fault)
+#if !defined(__AVR__)
+/* D2 of a moving joint's stop piece: -+a_max. */
+static inline void stop_decel(pieces_fd_t *p, const int64_t *a)
 {
-    uint8_t j, bit = 1u, moving = 0u, negative = 0u;
-    pieces_fd_t *p = rt_s.stop;
-    if (from) {
-        for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, from++) {
-            copy_u64(&p->d[0], &from->d[0]);
-            copy_u64(&p->d[1], &from->d[1]);
-        }
-    } else {
-        for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++) {
-            rt_fd_set_q8(&p->d[0], rt_in.q_des[j]);
-            zero_u64(&p->d[1]);
-        }
-    }
-    p = rt_s.stop;
+    uint32_t lo, hi;
+    memcpy_P(&lo, a, sizeof lo);
+    memcpy_P(&hi, (const uint8_t *)a + 4, sizeof hi);
+    put_low(&p->d[2], lo, hi, STOP_D2_BYTES);
+}
+#endif
+
+/* Degree 2 and D2 of every joint's stop piece from its D1: -a_max moving up, +a_max
+ * moving down (decel_q40[j][0] / [1]), a joint at rest left for stop_joints_at_rest.
+ * Returns the joints at rest (bits); *negative: the joints moving down. On the AVR one
+ * loop by bytes: Y walks the pieces, Z the table (lpm Z+), only the STOP_D2_BYTES of D2
+ * written and the top byte and zero test of D1 read in its STOP_D1_BYTES. */
+static inline uint8_t stop_setup(pieces_fd_t *p, uint8_t *negative)
+{
+    uint8_t bit = 1u, neg = 0u, rest = 0u;
+#if defined(__AVR__)
+    const int64_t(*a)[2] = decel_q40;
+    uint8_t n = ARMLOOP_N_JOINTS, t, two;
+    __asm__ __volatile__(
+        "ldi %[two], 2\n\t"
+        "1:\n\t"
+        "std Y+48, %[two]\n\t"
+        "ldd __tmp_reg__, Y+8+%[w1]-1\n\t"
+        "sbrs __tmp_reg__, 7\n\t"
+        "rjmp 2f\n\t"
+        /* moving down: +a_max */
+        "or %[neg], %[bit]\n\t"
+        "adiw r30, 8\n\t"
+        ".irp k, 0,1,2,3,4,5,6,7\n\t"
+        ".if \\k < %[w2]\n\t" "lpm __tmp_reg__, Z+\n\t" "std Y+16+\\k, __tmp_reg__\n\t" ".endif\n\t"
+        ".endr\n\t"
+        ".if %[w2] < 8\n\t" "adiw r30, 8-%[w2]\n\t" ".endif\n\t"
+        "rjmp 4f\n\t"
+        /* D1 >= 0: zero? */
+        "2:\n\t"
+        "tst __tmp_reg__\n\t"
+        ".irp k, 0,1,2,3,4,5,6\n\t"
+        ".if \\k < %[w1]-1\n\t" "ldd %[t], Y+8+\\k\n\t" "or __tmp_reg__, %[t]\n\t" ".endif\n\t"
+        ".endr\n\t"
+        "brne 3f\n\t"
+        "or %[rest], %[bit]\n\t"
+        "adiw r30, 16\n\t"
+        "rjmp 4f\n\t"
+        /* moving up: -a_max */
+        "3:\n\t"
+        ".irp k, 0,1,2,3,4,5,6,7\n\t"
+        ".if \\k < %[w2]\n\t" "lpm __tmp_reg__, Z+\n\t" "std Y+16+\\k, __tmp_reg__\n\t" ".endif\n\t"
+        ".endr\n\t"
+        "adiw r30, 16-%[w2]\n\t"
+        "4:\n\t"
+        "adiw r28, %[stride]\n\t"
+        "lsl %[bit]\n\t"
+        "dec %[n]\n\t"
+        "breq .+2\n\t"
+        "rjmp 1b\n\t"
+        : "+y"(p), "+z"(a), [bit] "+r"(bit), [neg] "+r"(neg), [rest] "+r"(rest), [n] "+r"(n),
+          [t] "=&r"(t), [two] "=&d"(two)
+        : [w1] "n"(STOP_D1_BYTES), [w2] "n"(STOP_D2_BYTES),
+          [stride] "I"(sizeof(pieces_fd_t))
+        : "memory");
+#else
+    uint8_t j;
     for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, bit = (uint8_t)(bit << 1)) {
         p->degree = 2;
-        if (RT_FD_D1_ZERO(p)) {
-            rt_s.hold_q8[j] = fd_q8(p);
-            zero_u64(&p->d[2]);
+        if (RT_FD_D1_NEGATIVE(p)) {
+            neg = (uint8_t)(neg | bit);
+            stop_decel(p, &decel_q40[j][1]);
+        } else if (!RT_FD_D1_ZERO(p)) {
+            stop_decel(p, &decel_q40[j][0]);
         } else {
-            const int64_t *a = &decel_neg_q40[j];
-            uint32_t lo, hi;
-            moving = (uint8_t)(moving | bit);
-            if (RT_FD_D1_NEGATIVE(p)) {
-                negative = (uint8_t)(negative | bit);
-                a = &decel_q40[j];
-            }
-#if defined(__AVR__)
-            lo = pgm_read_dword(a); /* inline lpm; memcpy_P is a byte loop */
-            hi = pgm_read_dword((const uint8_t *)a + 4);
-#else
-            memcpy_P(&lo, a, sizeof lo);
-            memcpy_P(&hi, (const uint8_t *)a + 4, sizeof hi);
-#endif
-            memcpy(&p->d[2], &lo, sizeof lo);
-            memcpy((uint8_t *)&p->d[2] + 4, &hi, sizeof hi);
+            rest = (uint8_t)(rest | bit);
         }
     }
-    rt_s.stop_moving = moving;
+#endif
+    *negative = neg;
+    return rest;
+}
+
+/* The joints of bits `rest` are at rest when the stop begins: each holds there (D2 = 0).
+ * Out of line, as the other rare cases of the stop loops: the loops keep fewer
+ * registers. */
+static __attribute__((noinline)) void stop_joints_at_rest(pieces_fd_t *p, uint8_t rest)
+{
+    uint8_t j, bit = 1u;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, bit = (uint8_t)(bit << 1)) {
+        if (rest & bit) {
+            rt_s.hold_q8[j] = fd_q8(p);
+            put_low(&p->d[2], 0u, 0u, STOP_D2_BYTES);
+        }
+    }
+}
+
+/* Begin decelerating every joint from the running slot's position D0 and velocity D1
+ * (Q40 per tick): a degree-2 piece D2 = -+a_max per moving joint, a joint at rest
+ * holding (D2 = 0), so one pass of rt_fd_step steps them all. The running slot is not
+ * copied: it leaves the queue as the stop pieces (rt_queue_keep_front, which flushes
+ * the rest), its D0 and D1 stepped on in place; its D3..D5 are past degree 2, unread. */
+static void begin_stop(uint8_t fault)
+{
+    uint8_t negative, rest;
+    rt_slot_t *s = rt_queue_keep_front();
+    if (s == 0) { /* no running slot (cannot happen in RUN): at rest where commanded */
+        uint8_t j;
+        pieces_fd_t *p;
+        s = rt_queue_spare();
+        p = s->joint;
+        for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++) {
+            rt_fd_set_q8(&p->d[0], rt_in.q_des[j]);
+            put_low(&p->d[1], 0u, 0u, STOP_D1_BYTES);
+        }
+    }
+    rt_s.stop = s->joint;
+    rest = stop_setup(s->joint, &negative);
+    if (rest) {
+        stop_joints_at_rest(s->joint, rest);
+    }
+    rt_s.stop_moving = (uint8_t)(ALL_JOINTS & ~rest);
     rt_s.stop_negative = negative;
     rt_s.fault_after_stop = fault;
     rt_s.state = RT_STATE_STOPPING;
-    rt_queue_flush();
 }
 
 static void stop_now_or_latch(uint8_t fault)
 {
     if (rt_s.state == RT_STATE_RUN) {
-        rt_slot_t *s = rt_queue_front();
-        begin_stop(s ? s->joint : 0, fault);
+        begin_stop(fault);
     } else if (rt_s.state == RT_STATE_STOPPING) {
         if (fault != RT_FAULT_NONE && rt_s.fault_after_stop == RT_FAULT_NONE) {
             rt_s.fault_after_stop = fault;
@@ -282,6 +380,12 @@ void safety_begin_tick(void)
     if (!rt_s.booted || r) {
         if (r == REQ_START && rt_s.booted) {
             take_start_alone();
+        } else if (r == REQ_STOP && rt_s.state == RT_STATE_RUN) { /* booted: RUN */
+            /* a STOP alone in RUN: straight to the stop, the STOP tick being the
+             * stop's worst (take_requests would do the same) */
+            req_any = 0;
+            req_stop = 0;
+            begin_stop(RT_FAULT_NONE);
         } else if (!boot_and_requests()) {
             return;
         }
@@ -320,27 +424,26 @@ void safety_piece_done(void)
     }
     /* Underrun: the piece's state is now the next tick's position and velocity (the
      * running slot is still the front: nothing was freed). */
-    begin_stop(rt_s.run_slot->joint, RT_FAULT_UNDERRUN);
+    begin_stop(RT_FAULT_UNDERRUN);
 }
 
-void safety_stop_step(armloop_inputs_t *in)
+/* The joints of bits `rest` (maybe none) came to rest this tick at in->q_des: they hold
+ * there from now on, their pieces made to hold if others still move; with none moving,
+ * HOLD. Out of line: the check loop runs every STOPPING tick, this once or a few times
+ * per stop. */
+static __attribute__((noinline)) void stop_joints_rest(armloop_inputs_t *in, uint8_t rest)
 {
-    uint8_t j, bit = 1u, moving;
-    /* every joint: a moving one decelerates, one at rest outputs its hold_q8 */
-    rt_fd_step(rt_s.stop, in);
-    moving = rt_s.stop_moving;
-    for (j = 0; j < ARMLOOP_N_JOINTS; j++, bit = (uint8_t)(bit << 1)) {
-        pieces_fd_t *p = &rt_s.stop[j];
-        /* at rest once the velocity reaches zero or changes sign */
-        if ((moving & bit) &&
-            (RT_FD_D1_ZERO(p) ||
-             RT_FD_D1_NEGATIVE(p) != (uint8_t)((rt_s.stop_negative & bit) != 0))) {
-            moving = (uint8_t)(moving & ~bit);
+    uint8_t j, bit = 1u, moving = (uint8_t)(rt_s.stop_moving & ~rest);
+    pieces_fd_t *p = rt_s.stop;
+    rt_s.stop_moving = moving;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, bit = (uint8_t)(bit << 1)) {
+        if (rest & bit) {
             rt_s.hold_q8[j] = in->q_des[j];
-            stop_piece_hold(p, in->q_des[j]);
+            if (moving) {
+                stop_piece_hold(p, in->q_des[j]);
+            }
         }
     }
-    rt_s.stop_moving = moving;
     if (moving == 0) {
         rt_s.state = RT_STATE_HOLD;
         if (rt_s.fault_after_stop != RT_FAULT_NONE) {
@@ -348,6 +451,32 @@ void safety_stop_step(armloop_inputs_t *in)
             rt_s.fault_after_stop = RT_FAULT_NONE;
             memcpy(rt_s.hold_q8, in->q_des, sizeof rt_s.hold_q8);
         }
+    }
+}
+
+void safety_stop_step(armloop_inputs_t *in)
+{
+    uint8_t j, bit = 1u, moving, negative, rest = 0u;
+    pieces_fd_t *p = rt_s.stop;
+    /* every joint: a moving one decelerates, one at rest outputs its hold_q8 */
+    rt_fd_step(p, in);
+    moving = rt_s.stop_moving;
+    negative = rt_s.stop_negative;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, bit = (uint8_t)(bit << 1)) {
+        /* at rest once the velocity reaches zero or changes sign: a joint that moved
+         * toward negative once D1 >= 0, the other once D1 <= 0 */
+        if (moving & bit) {
+            if (negative & bit) {
+                if (!RT_FD_D1_NEGATIVE(p)) {
+                    rest = (uint8_t)(rest | bit);
+                }
+            } else if (RT_FD_D1_NEGATIVE(p) || RT_FD_D1_ZERO(p)) {
+                rest = (uint8_t)(rest | bit);
+            }
+        }
+    }
+    if (rest || moving == 0) { /* none moving: a stop begun with every joint at rest */
+        stop_joints_rest(in, rest);
     }
 }
 

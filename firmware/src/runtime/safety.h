@@ -21,7 +21,8 @@
 typedef struct {
     armloop_state_t ctl;                   /* the generated controller's state */
     int32_t hold_q8[ARMLOOP_N_JOINTS];     /* the pose held in HOLD / FAULT / after stops */
-    pieces_fd_t stop[ARMLOOP_N_JOINTS];    /* deceleration pieces while STOPPING */
+    pieces_fd_t *stop;                     /* STOPPING: the deceleration pieces, [N] (the
+                                              running slot, kept: rt_queue_keep_front) */
     rt_slot_t *run_slot;                   /* RUN: the queue's front slot, being run */
     uint16_t piece_left;                   /* ticks left in the front piece (RUN) */
     uint16_t overruns;
