@@ -561,13 +561,15 @@ def check_isr_code(elf: Path, root: str = "rt_tick") -> dict:
     return isr_findings(_run([objdump, "-d", str(elf)]), symbols, root)
 
 
-def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5) -> dict:
+def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5,
+                stop: bool = False) -> dict:
     """Worst and last ISR cycles of an N-joint firmware running degree-``degree`` pieces.
 
     Builds an N-joint variant of the runtime (no pins: the HAL writes a RAM sink at the
     same cost), runs a move on simavr and returns cycles (simavr's marker span and the
-    chip's own Timer1 stamp), flash and RAM. For ``armloop bench``'s "avr" section.
+    chip's own Timer1 stamp), flash and RAM; ``stop`` also the worst tick of the move
+    stopped halfway. For ``armloop bench``'s "avr" section.
     """
     from hil.runtime_sim import measure_isr as _measure
 
-    return _measure(joints, rate_hz=rate_hz, degree=degree)
+    return _measure(joints, rate_hz=rate_hz, degree=degree, stop=stop)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_firmware
-from codegen.pieces_fixed import FixedPiece, quantize_trajectory
+from codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
 from hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span
 from host.model import ArmModel, model_from_dict
 from host.trajectory.pieces import Piece, PiecewisePolynomial
@@ -229,7 +229,7 @@ def poly_move(model: ArmModel, delta: Sequence[float], duration: float, degree: 
     coeffs = np.array([[dq * c / duration**k for k, c in enumerate(s)] for dq in delta])
     pp = PiecewisePolynomial([Piece(duration, coeffs)])
     cpr = model.joints[0].encoder.counts / (2 * math.pi)
-    return quantize_trajectory(pp, cpr, model.control.rate_hz)
+    return quantize_trajectory(pp, cpr, model.control.rate_hz, widths=fd_widths(model))
 
 
 STAGES = {2: "safety", 3: "setpoints", 4: "control_step", 5: "outputs"}

@@ -150,3 +150,18 @@ def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
         assert r["gravity_poses"] == 1000 and r["gravity_mismatches_vs_integer_reference"] == 0
         assert r["fixed_step_cycles_max"] <= STEP_CYCLES_BASE + STEP_CYCLES_PER_JOINT * n
         assert r["float_to_fixed_ratio"] > 2  # what the fixed-point design buys
+
+
+def test_bench_whole_tick_figures():
+    """``armloop bench``'s whole-tick figures: the move and the move stopped halfway."""
+    from codegen.build import SIMAVR_INCLUDE
+
+    if not shutil.which("avr-gcc") or not (SIMAVR_INCLUDE / "sim_avr.h").exists():
+        pytest.skip("avr-gcc or simavr is not installed")
+    from codegen.bench import measure_whole_tick
+
+    r = measure_whole_tick(1)
+    assert r["isr_overruns"] == 0 and r["isr_stop_overruns"] == 0
+    assert 0 < r["isr_worst_cycles"] == r["isr_cycles_per_joint"] < 16_000
+    assert 0 < r["isr_stop_worst_cycles"] < 16_000
+    assert r["isr_share_of_1khz_tick"] == round(r["isr_worst_cycles"] / 16_000, 4)
