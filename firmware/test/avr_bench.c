@@ -11,6 +11,7 @@
 #include <stdint.h>
 
 #include "pieces.h"
+#include "probe_io.h"
 #include "trig.h"
 
 #ifndef BENCH_FD_VECTORS
@@ -42,18 +43,6 @@ enum {
 #define BARRIER() __asm__ __volatile__("" ::: "memory")
 #define SPAN_BEGIN(id) do { BARRIER(); GPIOR0 = (id); BARRIER(); } while (0)
 #define SPAN_END(id) do { BARRIER(); GPIOR1 = (id); BARRIER(); } while (0)
-
-static uint32_t rng_state = 0x2545F491u;
-
-static uint32_t rng32(void)
-{
-    uint32_t x = rng_state;
-    x ^= x << 13;
-    x ^= x >> 17;
-    x ^= x << 5;
-    rng_state = x;
-    return x;
-}
 
 static uint64_t rng64(void)
 {

@@ -14,6 +14,9 @@
 
 #include <avr/io.h>
 
+#define PROBE_RNG_SEED 0x9E3779B9u
+#include "probe_io.h"
+
 #include "fd_step.h"
 #include "runtime.h"
 
@@ -22,34 +25,8 @@
 #endif
 #define FD_PROBE_STEPS 3
 
-static uint32_t rng_state = 0x9E3779B9u;
 static const uint8_t width[PIECES_MAX_DEGREE + 1] = {8u, RT_FD_BYTES_1, RT_FD_BYTES_2,
                                                       RT_FD_BYTES_3, RT_FD_BYTES_4, RT_FD_BYTES_5};
-
-static uint32_t rng32(void)
-{
-    uint32_t x = rng_state;
-    x ^= x << 13;
-    x ^= x >> 17;
-    x ^= x << 5;
-    rng_state = x;
-    return x;
-}
-
-static void tx(uint8_t b)
-{
-    while (!(UCSR0A & _BV(UDRE0))) {
-    }
-    UDR0 = b;
-}
-
-static void tx_bytes(const void *p, uint16_t n)
-{
-    const uint8_t *b = p;
-    while (n--) {
-        tx(*b++);
-    }
-}
 
 /* In a function of its own: rt_fd_step needs Y, which rt_link_poll's frame takes. */
 static __attribute__((noinline)) void step(pieces_fd_t *p, armloop_inputs_t *in)
@@ -59,10 +36,7 @@ static __attribute__((noinline)) void step(pieces_fd_t *p, armloop_inputs_t *in)
 
 void rt_link_init(void)
 {
-    UCSR0A = _BV(U2X0);
-    UBRR0 = 1; /* 16 MHz / (8 * (1 + 1)) = 1 Mbaud */
-    UCSR0B = _BV(TXEN0);
-    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    probe_uart_init();
 }
 
 void rt_link_poll(void)
@@ -107,13 +81,5 @@ void rt_link_poll(void)
             tx_bytes(p[j].d, sizeof p[j].d);
         }
     }
-    while (!(UCSR0A & _BV(UDRE0))) {
-    }
-    UCSR0A = _BV(U2X0) | _BV(TXC0); /* clear the stale transmit-complete flag */
-    tx('E');
-    while (!(UCSR0A & _BV(TXC0))) {
-    }
-    GPIOR2 = 0;
-    for (;;) {
-    }
+    probe_finish();
 }

@@ -22,27 +22,13 @@
 #include <avr/pgmspace.h>
 
 #include "pieces.h"
+#include "probe_io.h"
 #include "queue.h"
 #include "runtime.h"
 
 #ifndef PROBE_TICKS
 #define PROBE_TICKS 50
 #endif
-
-static void tx(uint8_t b)
-{
-    while (!(UCSR0A & _BV(UDRE0))) {
-    }
-    UDR0 = b;
-}
-
-static void tx_bytes(const void *p, uint8_t n)
-{
-    const uint8_t *b = p;
-    while (n--) {
-        tx(*b++);
-    }
-}
 
 static void write_status(const rt_status_t *st)
 {
@@ -101,10 +87,7 @@ static void feed(void)
 
 void rt_link_init(void)
 {
-    UCSR0A = _BV(U2X0);
-    UBRR0 = 1; /* 16 MHz / (8 * (1 + 1)) = 1 Mbaud */
-    UCSR0B = _BV(TXEN0);
-    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    probe_uart_init();
 }
 
 void rt_link_poll(void)
@@ -149,14 +132,6 @@ void rt_link_poll(void)
 #endif
     if (st.tick >= PROBE_TICKS) {
         write_status(&st);
-        while (!(UCSR0A & _BV(UDRE0))) {
-        }
-        UCSR0A = _BV(U2X0) | _BV(TXC0); /* clear the stale transmit-complete flag */
-        tx('E');
-        while (!(UCSR0A & _BV(TXC0))) {
-        }
-        GPIOR2 = 0;
-        for (;;) {
-        }
+        probe_finish();
     }
 }
