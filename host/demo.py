@@ -22,6 +22,7 @@ from host.kinematics import forward, joint_positions
 from host.model import ArmModel
 from host.plotting import plot_trajectory
 from host.trajectory.planner import dense_times, plan_move
+from host.trajectory.profile import PROFILE_NAMES
 
 
 @dataclass
@@ -73,7 +74,7 @@ def step_profiles(model: ArmModel, out: Path, report: Report) -> str:
     q1[0] = math.radians(90.0)
     report.section("The seed's 90° shoulder move, three profiles")
     rows = []
-    for profile in ("trapezoid", "quintic", "scurve"):
+    for profile in PROFILE_NAMES:
         move = plan_move(model, q0, q1, profile=profile)
         s = move.trajectory.sample(dense_times(move.trajectory, 1e-3))
         png = plot_trajectory(s, model.joint_names, out / f"move_{profile}.png",

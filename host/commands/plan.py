@@ -23,8 +23,9 @@ from host.kinematics import forward
 from host.model import ArmModel
 from host.trajectory.pieces import Samples
 from host.trajectory.planner import SPACES, PlannedMove, dense_times, plan_move
+from host.trajectory.profile import PROFILE_NAMES
 
-PROFILES = ("trapezoid", "quintic", "scurve")
+PROFILES = PROFILE_NAMES
 
 
 def add_move_arguments(p: argparse.ArgumentParser) -> None:

@@ -17,8 +17,9 @@ from host.commands._common import (
 )
 from host.errors import ArmloopError
 from host.plant import NONIDEALITIES, ArmPlant, parse_nonideal
+from host.trajectory.profile import PROFILE_NAMES
 
-PROFILES = ("trapezoid", "quintic", "scurve", "step")
+PROFILES = (*PROFILE_NAMES, "step")
 
 
 def register(sub) -> None:

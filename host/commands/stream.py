@@ -30,8 +30,9 @@ from host.errors import ArmloopError
 from host.model import ArmModel
 from host.trajectory.pieces import Piece, PiecewisePolynomial
 from host.trajectory.planner import SPACES, plan_move
+from host.trajectory.profile import PROFILE_NAMES
 
-PROFILES = ("trapezoid", "quintic", "scurve")
+PROFILES = PROFILE_NAMES
 #: A refitted --planned move reproduces every sample's position within this (rad): far
 #: below a count, far above the CSV's 12 significant digits, and too tight for one
 #: polynomial to bridge a break between two of the planner's pieces, so the refit

@@ -36,7 +36,8 @@ Planner = Callable[..., "Profile"]
 PieceList = list[tuple[float, np.ndarray]]
 
 _PLANNERS: dict[str, Planner] = {}
-_BUILTIN = ("trapezoid", "quintic", "scurve")
+#: The profiles armloop ships (each a module of host.trajectory registering itself).
+PROFILE_NAMES = ("trapezoid", "quintic", "scurve")
 
 
 class Profile(ABC):
@@ -138,7 +139,7 @@ def register_profile(name: str) -> Callable[[Planner], Planner]:
 
 
 def _load_builtin() -> None:
-    for mod in _BUILTIN:
+    for mod in PROFILE_NAMES:
         importlib.import_module(f"host.trajectory.{mod}")
 
 
