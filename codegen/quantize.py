@@ -318,18 +318,17 @@ def quantize(model: ArmModel) -> Formats:
     v_counts = max(j.limits.v_max * c * dt for j, c in zip(model.joints, cpr, strict=True))
     a_counts = max(j.limits.a_max * c * dt * dt for j, c in zip(model.joints, cpr, strict=True))
 
-    def velocity_lsb_ok(b: int) -> bool:  # N·m of one LSB of (viscous + kd)·q̇_des
-        return all((j.drive.viscous + j.gains.kd) * rate / (c * 2**b)
-                   <= FEEDFORWARD_LSB_SHARE * j.drive.torque_limit
-                   for j, c in zip(model.joints, cpr, strict=True))
+    def lsb_ok(nm_per_unit, ticks_per_s: float):
+        """Whether one LSB of an input in counts/tick^k Q b, through the joint's factor
+        (N·m per rad/s^k), is within FEEDFORWARD_LSB_SHARE of its torque limit."""
+        return lambda b: all(nm_per_unit(j) * ticks_per_s / (c * 2**b)
+                             <= FEEDFORWARD_LSB_SHARE * j.drive.torque_limit
+                             for j, c in zip(model.joints, cpr, strict=True))
 
-    def accel_lsb_ok(b: int) -> bool:  # N·m of one LSB of inertia·q̈_des
-        return all(j.drive.inertia * rate * rate / (c * 2**b)
-                   <= FEEDFORWARD_LSB_SHARE * j.drive.torque_limit
-                   for j, c in zip(model.joints, cpr, strict=True))
-
-    fv = _input_bits(v_counts, range(0, 33, 8), velocity_lsb_ok)
-    fa = _input_bits(a_counts, range(0, 41, 8), accel_lsb_ok)
+    # (viscous + kd)·q̇_des and inertia·q̈_des
+    fv = _input_bits(v_counts, range(0, 33, 8),
+                     lsb_ok(lambda j: j.drive.viscous + j.gains.kd, rate))
+    fa = _input_bits(a_counts, range(0, 41, 8), lsb_ok(lambda j: j.drive.inertia, rate * rate))
     if fv < 0:
         raise UnrepresentableModel(
             f"joint v_max: {v_counts:.4g} counts per tick does not fit an int32 velocity")

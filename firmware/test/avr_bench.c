@@ -198,8 +198,8 @@ static void bench_six_joints(void)
     (void)sink;
 }
 
-/* Six degree-5 pieces side by side through pieces_fd_step_n (the runtime's call):
- * timed, and each joint reported as an 'F' record (its stride and registers checked). */
+/* Six degree-5 pieces side by side through pieces_fd_step_n (pieces.c; the runtime's
+ * own pass is rt_fd_step of fd_step.h): timed, and each joint reported as an 'F' record (its stride and registers checked). */
 static void bench_six_joints_chained(void)
 {
     static pieces_fd_t fd[BENCH_JOINTS];
