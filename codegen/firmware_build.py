@@ -488,7 +488,7 @@ def _publish(folder: Path, out: Path) -> Path:
 
 
 #: Suffixes gcc gives clones and link-time-optimised copies of a function.
-_CLONE_SUFFIX = re.compile(r"(\.(constprop|lto_priv|isra|part|cold)(\.\d+)?)+$")
+CLONE_SUFFIX = re.compile(r"(\.(constprop|lto_priv|isra|part|cold)(\.\d+)?)+$")
 
 
 def _functions(disassembly: str) -> dict[str, set[str]]:
@@ -502,7 +502,7 @@ def _functions(disassembly: str) -> dict[str, set[str]]:
     for line in disassembly.splitlines():
         m = re.match(r"^([0-9a-f]+) <([^>]+)>:$", line)
         if m:
-            starts.append((int(m.group(1), 16), _CLONE_SUFFIX.sub("", m.group(2))))
+            starts.append((int(m.group(1), 16), CLONE_SUFFIX.sub("", m.group(2))))
     starts.sort()
     addrs = [a for a, _ in starts]
 
@@ -515,7 +515,7 @@ def _functions(disassembly: str) -> dict[str, set[str]]:
     for line in disassembly.splitlines():
         m = re.match(r"^[0-9a-f]+ <([^>]+)>:$", line)
         if m:
-            cur = _CLONE_SUFFIX.sub("", m.group(1))
+            cur = CLONE_SUFFIX.sub("", m.group(1))
             continue
         if cur is None:
             continue

@@ -24,7 +24,6 @@ wall-clock timeouts are the protocol's own, with a generous handshake.
 
 from __future__ import annotations
 
-import re
 import subprocess
 import tempfile
 import threading
@@ -139,6 +138,8 @@ def elf_symbols(elf: str | Path) -> dict[tuple[str | None, str], tuple[int, int]
 
 def parse_readelf_symbols(out: str) -> dict[tuple[str | None, str], tuple[int, int]]:
     """:func:`elf_symbols` of an ``avr-readelf -sW`` listing."""
+    from codegen.firmware_build import CLONE_SUFFIX
+
     syms: dict[tuple[str | None, str], tuple[int, int]] = {}
     current: str | None = None
     for line in out.splitlines():
@@ -152,7 +153,7 @@ def parse_readelf_symbols(out: str) -> dict[tuple[str | None, str], tuple[int, i
             value = int(f[1], 16)
             if value >= 0x800000:  # data space
                 hit = (value - 0x800000, int(f[2], 0))
-                base = _LTO_SUFFIX.sub("", name)
+                base = CLONE_SUFFIX.sub("", name)
                 if base != name:
                     # link-time optimisation: a file's statics become hidden globals with a
                     # suffix, and the FILE symbols are gone; a name two files share is
@@ -164,7 +165,6 @@ def parse_readelf_symbols(out: str) -> dict[tuple[str | None, str], tuple[int, i
     return {k: v for k, v in syms.items() if v is not _AMBIGUOUS}
 
 
-_LTO_SUFFIX = re.compile(r"\.lto_priv\.\d+$")
 _AMBIGUOUS = (-1, -1)
 
 
