@@ -86,12 +86,15 @@ def run_elf(elf: Path, max_cycles: int = DEFAULT_MAX_CYCLES) -> SimavrRun:
         log = Path(tmp) / "uart.bin"
         rep = rig_run_elf(elf, timeout=600.0, max_cycles=max_cycles, uart_log=log)
         uart = log.read_bytes() if log.exists() else b""
-    spans = {i: Span(int(v["count"]), int(v["min"]), int(v["max"]),
-                     int(v["sum"]))
-             for i, v in rep.spans.items()}
     return SimavrRun(_RIG_STATUS.get(rep.status, rep.status),
                      int(rep.raw.get("exit_code", -1)), rep.cycles,
-                     int(rep.raw.get("unmatched", 0)), spans, uart)
+                     int(rep.raw.get("unmatched", 0)), rig_spans(rep.spans), uart)
+
+
+def rig_spans(spans: dict[int, dict[str, Any]]) -> dict[int, Span]:
+    """The rig report's marker spans (count, min, max and exact sum of each id)."""
+    return {i: Span(int(v["count"]), int(v["min"]), int(v["max"]), int(v["sum"]))
+            for i, v in spans.items()}
 
 
 # ----------------------------------------------------------------------------- bench records

@@ -23,7 +23,7 @@ import numpy as np
 
 from codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_firmware
 from codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
-from hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span
+from hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span, rig_spans
 from host.model import ArmModel, model_from_dict
 from host.trajectory.pieces import Piece, PiecewisePolynomial
 
@@ -63,8 +63,7 @@ def run(elf: Path, max_cycles: int, adc: dict[int, int] | None = None,
         rep = run_elf(elf, timeout=600.0, max_cycles=max_cycles, uart_log=log,
                       adc=dict(adc or {}), quad=tuple(quad), peek=tuple(peek))
         uart = log.read_bytes() if log.exists() else b""
-    spans = {i: Span(int(v["count"]), int(v["min"]), int(v["max"]), int(v["sum"]))
-             for i, v in rep.spans.items()}
+    spans = rig_spans(rep.spans)
     peeks = {a: v for a, v in rep.peeks.items() if v is not None}
     return RuntimeRun(_RIG_STATUS.get(rep.status, rep.status), int(rep.raw.get("exit_code", 0)),
                       rep.cycles, int(rep.raw.get("unmatched", 0)), spans, uart, peeks)
@@ -190,9 +189,7 @@ def run_probe_on_rig(fw: FirmwareBuild, n: int, seconds: float
         if rep.status != "done":
             raise SimavrError(f"probe did not finish on the rig: {rep.describe()}")
         uart = log.read_bytes()
-    spans = {i: Span(int(v["count"]), int(v["min"]), int(v["max"]),
-                     int(v["sum"]))
-             for i, v in rep.spans.items()}
+    spans = rig_spans(rep.spans)
     return spans, dict(rep.tick or {}), parse_probe(uart, n)
 
 
