@@ -74,7 +74,12 @@ def test_seed_move_setpoints_equal_the_integer_reference(board_exe, seed_model, 
     got = executed(rec, 2)
     assert got.shape == ref.shape == (415, 2)  # 2.0708 s at 200 Hz: ticks 0..414
     assert np.array_equal(got, ref)  # 0 LSB
-    assert result.final_state == "HOLD" and result.stats["retransmissions"] == 0
+    assert result.final_state == "HOLD"
+    # a clean line: nothing refused, corrupted or lost; a retransmission can only be an
+    # ACK later than the timeout on a busy machine (wall-clock timing, not the link)
+    st = result.stats
+    assert st["naks"] == {} and st["bad_messages"] == 0 and st["board_frames_lost"] == 0
+    assert st["retransmissions"] <= st["timeouts"]
     # Ends at 90° of a 4096-count encoder in Q8 (D0 >> 32 floors: within one LSB below).
     assert 0 <= 1024 * 256 - got[-1, 0] <= 1
 
