@@ -3,8 +3,8 @@ sanitized executable (host gcc), and the simavr runner.
 
 Every build lands in ``<build dir>/<name>-<key>/`` where the key hashes the
 compiler, the flags and the content of every source and header involved, so an
-unchanged build is reused. The build folder is ``$ARMLOOP_BUILD_DIR`` or
-``build/`` at the top of the checkout. Builds are written to a temporary folder
+unchanged build is reused. The build folder is the cache folder of
+:func:`armloop.host.model.resources.cache_dir`. Builds are written to a temporary folder
 and renamed into place, so an interrupted build never leaves a half cache entry.
 A missing tool raises :class:`ToolMissing` naming it.
 """
@@ -21,13 +21,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from codegen.trig import render_table_c
-from host.errors import ArmloopError
+from armloop.codegen.trig import render_table_c
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.resources import cache_dir, firmware_dir, package_path
 
-ROOT = Path(__file__).resolve().parent.parent
-FIRMWARE_SRC = ROOT / "firmware" / "src"
-FIRMWARE_TEST = ROOT / "firmware" / "test"
-HIL_DIR = ROOT / "hil"
+FIRMWARE_DIR = firmware_dir()
+FIRMWARE_SRC = FIRMWARE_DIR / "src"
+FIRMWARE_TEST = FIRMWARE_DIR / "test"
+HIL_DIR = package_path("armloop.hil")
 SIMAVR_INCLUDE = Path("/usr/include/simavr")
 
 AVR_FLAGS = ("-mmcu=atmega328p", "-DF_CPU=16000000UL", "-Os", "-Wall", "-Wextra", "-Werror",
@@ -70,7 +71,7 @@ class AvrBuild:
 
 
 def build_dir() -> Path:
-    return Path(os.environ.get("ARMLOOP_BUILD_DIR", ROOT / "build"))
+    return cache_dir()
 
 
 def require(tool: str, hint: str = "") -> str:

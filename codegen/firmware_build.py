@@ -1,16 +1,16 @@
 """Build the whole firmware for a board: generated sources + the static runtime.
 
-``build_firmware(model, board)`` renders the model's control code (``codegen.render``)
+``build_firmware(model, board)`` renders the model's control code (``armloop.codegen.render``)
 and the runtime header ``armloop_runtime.h`` (pins, pin-change groups, PWM timers,
 limits, deceleration, queue depth: all from the model and the board file
 ``firmware/boards/<board>.toml``; the bytes the piece pass keeps of each forward
-difference, ``codegen.pieces_fixed.fd_widths``), compiles everything with avr-gcc
+difference, ``armloop.codegen.pieces_fixed.fd_widths``), compiles everything with avr-gcc
 ``-Wall -Wextra -Werror -Os -flto``, writes ELF + Intel hex, reads ``avr-size`` and raises
 :class:`BudgetError` when flash or static RAM exceed the board's budget.
 
 ``check_isr_code(elf)`` walks the call graph of the control tick in the disassembly
-and lists every float or division routine it reaches; ``measure_isr(joints)`` builds
-an N-joint variant and runs it on simavr (``hil/runtime_sim.py``).
+and lists every float or division routine it reaches. Running a build on simavr (its
+worst tick, ``armloop.hil.runtime_sim.measure_isr``) is the HIL layer's work.
 """
 
 from __future__ import annotations
@@ -26,10 +26,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from codegen.build import (
+from armloop.codegen.build import (
+    FIRMWARE_DIR,
     FIRMWARE_SRC,
     FIRMWARE_TEST,
-    ROOT,
     BuildError,
     _cached,
     _key,
@@ -38,13 +38,13 @@ from codegen.build import (
     _tool_identity,
     require,
 )
-from codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
-from codegen.quantize import quantize
-from codegen.render import render
-from host.errors import ArmloopError
-from host.model import ArmModel, Joint, PinRef
+from armloop.codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
+from armloop.codegen.quantize import quantize
+from armloop.codegen.render import render
+from armloop.host.model.arm import ArmModel, Joint, PinRef
+from armloop.host.model.errors import ArmloopError
 
-BOARDS_DIR = ROOT / "firmware" / "boards"
+BOARDS_DIR = FIRMWARE_DIR / "boards"
 RUNTIME_DIR = FIRMWARE_SRC / "runtime"
 LINK_DIR = FIRMWARE_SRC / "link"
 #: The serial link layer and its codec, part of every firmware unless a test leaves it out.
@@ -355,7 +355,8 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
           "stop piece",
           " * [j][0] moving up (-a_max), [j][1] moving down (+a_max) */",
           f"#define RT_DECEL_STOP_Q40 {{ {', '.join(f'{{ {-a}LL, {a}LL }}' for a in decel)} }}",
-          "/* bytes of D1..D5 that count (codegen.pieces_fixed.fd_widths): Dk is the signed "
+          "/* bytes of D1..D5 that count (armloop.codegen.pieces_fixed.fd_widths): "
+          "Dk is the signed "
           "number in its low",
           " * RT_FD_BYTES_k bytes, the AVR's piece pass never touches the bytes above; D0 "
           "has all 8 */",
@@ -559,17 +560,3 @@ def check_isr_code(elf: Path, root: str = "rt_tick") -> dict:
     nm = require("avr-nm", "install binutils-avr")
     symbols = {ln.split()[-1] for ln in _run([nm, str(elf)]).splitlines() if ln.strip()}
     return isr_findings(_run([objdump, "-d", str(elf)]), symbols, root)
-
-
-def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5,
-                stop: bool = False) -> dict:
-    """Worst and last ISR cycles of an N-joint firmware running degree-``degree`` pieces.
-
-    Builds an N-joint variant of the runtime (no pins: the HAL writes a RAM sink at the
-    same cost), runs a move on simavr and returns cycles (simavr's marker span and the
-    chip's own Timer1 stamp), flash and RAM; ``stop`` also the worst tick of the move
-    stopped halfway. For ``armloop bench``'s "avr" section.
-    """
-    from hil.runtime_sim import measure_isr as _measure
-
-    return _measure(joints, rate_hz=rate_hz, degree=degree, stop=stop)

@@ -9,7 +9,7 @@ they are checked against the scalar ones.
 
 Conversions between SI values and the integer formats, the error budgets of the
 integer step against the float reference, and :class:`IntegerController` (the integer
-step wrapped as a ``host.closed_loop`` controller) live here too.
+step wrapped as a ``armloop.host.model.closed_loop`` controller) live here too.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from codegen.fixed import wrap, wrap_np
-from codegen.pieces_fixed import DEFAULT_BUDGET_COUNTS
-from codegen.quantize import (
+from armloop.codegen.fixed import wrap, wrap_np
+from armloop.codegen.pieces_fixed import DEFAULT_BUDGET_COUNTS
+from armloop.codegen.quantize import (
     DERIV_FRAC_BITS,
     INT32_MAX,
     INTEGRAL_EXTRA_BITS,
@@ -30,8 +30,8 @@ from codegen.quantize import (
     Gain,
     JointFormat,
 )
-from codegen.trig import SIN_ERROR_BOUND_Q15, cos_q15, sin_q15_np
-from host.model import ArmModel
+from armloop.codegen.trig import SIN_ERROR_BOUND_Q15, cos_q15, sin_q15_np
+from armloop.host.model.arm import ArmModel
 
 MODE_LIMP, MODE_HOLD, MODE_TRACK = 0, 1, 2
 FF_GRAVITY, FF_DYNAMICS = 0x01, 0x02
@@ -307,7 +307,7 @@ def error_budgets(model: ArmModel, f: Formats) -> dict:
 
 @dataclass
 class IntegerController:
-    """The integer control step as a ``host.closed_loop`` controller (SI in, N·m out).
+    """The integer control step as a ``armloop.host.model.closed_loop`` controller (SI in, N·m out).
 
     Each tick converts the measured angles to counts (rounded: the plant's encoders are
     already quantised), the desired motion to the integer input formats, runs

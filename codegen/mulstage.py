@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from codegen.fixed import wrap, wrap_np
+from armloop.codegen.fixed import wrap, wrap_np
 
 _LETTERS = "ABCD"
 
@@ -225,63 +225,5 @@ def reference(s: Shape | None, x: int, k: int) -> int:
     return s.apply(x, k)
 
 
-def simavr_check(shapes, randoms: int = 2000, seed: int = 0x2545F491) -> dict:
-    """Run ``fx_mulhi_s32_u16`` and each shape on the emulated ATmega328P.
-
-    Each routine gets :func:`edge_vectors` plus ``randoms`` xorshift32 vectors
-    (:func:`random_vectors`); returns ``{"vectors", "mismatches", "cycles_max":
-    {routine: worst cycles}}`` against :func:`reference`.
-    """
-    import struct
-
-    from codegen import build as cb
-    from codegen.render import _env
-    from hil.cycles import SimavrError, run_elf
-
-    shapes = sorted(set(shapes))
-    routines = [None, *shapes]
-    rows = []
-    state = seed
-    for s in routines:
-        nk = 2 if s is None else s.nk
-        mask = (1 << (8 * nk)) - 1
-        rnd, state = random_vectors(state, randoms, mask)
-        if s is None:
-            expr, k_type = "fx_mulhi_s32_u16(x, k)", "uint16_t"
-        else:
-            expr, k_type = f"{s.name}(({s.x_type})x, k)", s.k_type
-        ex, ek = edge_vectors(s)
-        rows.append({"edge_x": ex, "edge_k": ek, "edges": [(x, k) for x in ex for k in ek],
-                     "randoms": randoms, "rnd": rnd, "expr": expr,
-                     "k_type": k_type, "k_mask": mask})
-    src = _env().get_template("avr_mul_check.c.j2").render(
-        seed=seed, functions=c_functions(shapes), routines=rows)
-    gcc = cb.require("avr-gcc", "install gcc-avr and avr-libc")
-    key = cb._key(["avr-mul-check", cb._tool_identity(gcc), *cb.AVR_FLAGS],
-                  [cb.FIRMWARE_SRC / "fixed.h"], [src])
-
-    def build(tmp):
-        (tmp / "mul_check.c").write_text(src)
-        cb._run([gcc, *cb.AVR_FLAGS, f"-I{cb.FIRMWARE_SRC}", str(tmp / "mul_check.c"),
-                 "-o", str(tmp / "mul_check.elf")])
-
-    out, _ = cb._cached("avr-mul-check", key, build)
-    run = run_elf(out / "mul_check.elf")
-    total = sum(len(r["edges"]) + randoms for r in rows)
-    if run.status != "done" or run.exit_code != 0:
-        raise SimavrError(f"multiply check did not finish: {run.status}")
-    if len(run.uart) != 4 * total + 1 or run.uart[-1:] != b"E":
-        raise SimavrError(f"multiply check output malformed ({len(run.uart)} bytes)")
-    got = struct.unpack(f"<{total}i", run.uart[:-1])
-    bad, pos, cycles = 0, 0, {}
-    overhead = run.spans[0].max if 0 in run.spans else 0
-    for r, (s, row) in enumerate(zip(routines, rows, strict=True)):
-        for x, k in row["edges"] + row["rnd"]:
-            bad += got[pos] != reference(s, x, k)
-            pos += 1
-        cycles["fx_mulhi_s32_u16" if s is None else s.name] = run.spans[r + 1].max - overhead
-    return {"vectors": total, "mismatches": bad, "cycles_max": cycles}
-
-
 __all__ = ["Shape", "c_function", "c_functions", "edge_vectors", "random_vectors", "reference",
-           "sext", "simavr_check", "x_bytes_for"]
+           "sext", "x_bytes_for"]

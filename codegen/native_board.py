@@ -1,7 +1,7 @@
 """The native board program and the link layer in the AVR firmware.
 
 :func:`build_board_native` compiles ``board_native`` (``firmware/native/``) for a model:
-the generated sources (``codegen.render`` and the runtime header of a board, ``uno`` by
+the generated sources (``armloop.codegen.render`` and the runtime header of a board, ``uno`` by
 default, so queue depth, limits and deceleration equal that board's firmware), the
 unchanged runtime (``isr.c``, ``safety.c``, ``queue.c``), the piece evaluator, the link
 codec and link layer (``firmware/src/link/``), on the native ``<avr/...>`` headers of
@@ -13,7 +13,7 @@ hash of the compiler, flags, sources and generated files.
 open with pyserial) and stops it; :func:`read_record` reads its ``--record`` file.
 
 :func:`build_link_firmware` builds the model's real AVR firmware with the link layer
-(``codegen.firmware_build.build_firmware`` plus :data:`LINK_SOURCES`).
+(``armloop.codegen.firmware_build.build_firmware`` plus :data:`LINK_SOURCES`).
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from codegen.build import (
+from armloop.codegen.build import (
+    FIRMWARE_DIR,
     FIRMWARE_SRC,
-    ROOT,
     SANITIZE_FLAGS,
     _cached,
     _key,
@@ -37,7 +37,7 @@ from codegen.build import (
     _tool_identity,
     require,
 )
-from codegen.firmware_build import (
+from armloop.codegen.firmware_build import (
     CORE_SOURCES,
     LINK_DIR,
     LINK_SOURCES,
@@ -48,10 +48,10 @@ from codegen.firmware_build import (
     load_board,
     resolve_pins,
 )
-from host.errors import ArmloopError
-from host.model import ArmModel
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.errors import ArmloopError
 
-NATIVE_DIR = ROOT / "firmware" / "native"
+NATIVE_DIR = FIRMWARE_DIR / "native"
 #: Runtime sources the native program uses unchanged (main.c, timer.c and the HAL are
 #: the chip's; the native program has its own main loop and HAL).
 RUNTIME_SOURCES = tuple(RUNTIME_DIR / f"{s}.c" for s in ("isr", "safety", "queue"))

@@ -23,7 +23,7 @@ widths come from the model (``v_max`` and ``a_max`` with a margin of 2) and a pi
 differences leave them at any tick is refused (:func:`check_fd_widths`).
 
 Horner (measured for comparison, ``pieces_horner_step``): ``u = k / 2**s`` in Q0.16,
-int32 coefficients in Q8 counts, one :func:`codegen.fixed.mulhi_s32_u16` per degree.
+int32 coefficients in Q8 counts, one :func:`armloop.codegen.fixed.mulhi_s32_u16` per degree.
 """
 
 from __future__ import annotations
@@ -36,9 +36,9 @@ from math import comb
 
 import numpy as np
 
-from codegen.fixed import mulhi_s32_u16, mulhi_s32_u16_np, wrap, wrap_np
-from host.errors import PlanningError
-from host.trajectory.pieces import PiecewisePolynomial, polyval_derivs
+from armloop.codegen.fixed import mulhi_s32_u16, mulhi_s32_u16_np, wrap, wrap_np
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.trajectory.pieces import PiecewisePolynomial, polyval_derivs
 
 FD_FRAC_BITS = 40
 SETPOINT_FRAC_BITS = 8  # the int32 setpoint is D0 >> (FD_FRAC_BITS - SETPOINT_FRAC_BITS)

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from codegen.mulstage import Shape, c_functions, x_bytes_for
-from host.errors import ArmloopError
-from host.model import ArmModel
+from armloop.codegen.mulstage import Shape, c_functions, x_bytes_for
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.errors import ArmloopError
 
 F_CPU = 16_000_000
 PWM_TOP = 255  # 8-bit PWM timers: duty resolution 1/255
@@ -76,7 +76,7 @@ class Gain:
     """A constant multiplier ``y = floor(x·k / 2^shift)``, shift a multiple of 8.
 
     ``ratio`` is the real y/x wanted; |x| never exceeds ``x_max``, so the stage reads
-    only the low ``x_bytes`` bytes of x (a :class:`codegen.mulstage.Shape`).
+    only the low ``x_bytes`` bytes of x (a :class:`armloop.codegen.mulstage.Shape`).
     """
 
     k: int  # unsigned, k_bytes bytes

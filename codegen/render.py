@@ -15,10 +15,11 @@ from pathlib import Path
 
 import jinja2
 
-from codegen.quantize import Formats, quantize
-from codegen.trig import render_table_c
-from host.errors import ArmloopError
-from host.model import ArmModel
+from armloop.codegen.intref import error_budgets
+from armloop.codegen.quantize import Formats, quantize
+from armloop.codegen.trig import render_table_c
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.errors import ArmloopError
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 GENERATED_SOURCES = ("armloop_model.h", "armloop_control.c", "armloop_control_float.c")
@@ -86,7 +87,6 @@ def context(f: Formats, model: ArmModel | None = None) -> dict:
 
 def render_report(model: ArmModel, f: Formats) -> str:
     """The Markdown report of every format, range, constant and error budget."""
-    from codegen.intref import error_budgets
 
     b = error_budgets(model, f)
     lines = [

@@ -22,7 +22,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from codegen.fixed import saturate
+from armloop.codegen.fixed import saturate
 
 TABLE_ENTRIES = 257
 ANGLE_BITS = 16

@@ -1,10 +1,10 @@
 """The closed loop at the pins: the real firmware on the emulated Uno driving the Python plant.
 
-The rig (``hil/rig``, :class:`hil.simavr_rig.SimavrRig` in ``--lockstep``) stops the chip
+The rig (``hil/rig``, :class:`armloop.hil.simavr_rig.SimavrRig` in ``--lockstep``) stops the chip
 at the end of every control tick and reports what the firmware wrote to its pins (the
 signed PWM duty per joint); the host answers with the encoder counts the arm will show
 at the next tick, and the chip runs on. :func:`cosimulate` closes that loop through
-:class:`PinPlant`, which :mod:`hil.prediction` drives in exactly the same way, so the
+:class:`PinPlant`, which :mod:`armloop.hil.prediction` drives in exactly the same way, so the
 emulated run and the Python prediction see the same plant call for call.
 
 Conventions at the pins (docs/hil.md, "Closing the loop at the pins"):
@@ -35,12 +35,13 @@ from typing import Any
 
 import numpy as np
 
-from codegen.quantize import Formats, quantize
-from hil.simavr_rig import F_CPU, RigOptions, RigReport, SimavrRig
-from host.closed_loop import Block, SimResult
-from host.errors import ArmloopError
-from host.model import ArmModel
-from host.plant import ArmPlant, default_nonideal
+from armloop.codegen.firmware_build import load_board, resolve_pins
+from armloop.codegen.quantize import Formats, quantize
+from armloop.hil.simavr_rig import F_CPU, RigOptions, RigReport, SimavrRig
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.closed_loop import Block, SimResult
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.plant import ArmPlant, default_nonideal
 
 IO_TIMEOUT = 30.0  # s of wall time to wait for one tick's exchange
 # The rig's count minus the firmware's, for a quadrature joint. The rig declares its encoder
@@ -61,7 +62,6 @@ def joint_specs(model: ArmModel, board: str = "uno",
     """The rig's ``--joint`` strings (``pwm=OC0B,dir=D7,enc=D2:D4`` or ``...,pot=CH,raw=V``)
     from the model's ``[joint.pins]`` resolved on ``board``, a potentiometer showing the
     power-up pose ``q_boot`` (rad); :class:`CosimError` if a joint is not wired."""
-    from codegen.firmware_build import load_board, resolve_pins
 
     out = []
     raw = power_up_values(model, q_boot)
@@ -298,7 +298,7 @@ class PinLoop:
 
     :meth:`run` serves ticks until :attr:`limit` ticks are done, the firmware ends the run,
     or :meth:`stop` is called; it may run in a thread of its own while another thread
-    talks to the board over its UART (:mod:`hil.session`); :attr:`limit` may be changed
+    talks to the board over its UART (:mod:`armloop.hil.session`); :attr:`limit` may be changed
     meanwhile. The per-tick records (``rec``) feed :func:`build_result`; ``rec["mem"]``
     holds the rig's ``--watch`` bytes of each tick start.
     """

@@ -15,13 +15,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from codegen.build import (
+from armloop.codegen.build import (
     ATMEGA328P_FLASH,
     ATMEGA328P_RAM,
     build_avr,
 )
-from codegen.pieces_fixed import fd_step, horner_eval
-from codegen.trig import cos_q15, sin_q15
+from armloop.codegen.pieces_fixed import fd_step, horner_eval
+from armloop.codegen.trig import cos_q15, sin_q15
+from armloop.hil.simavr_rig import run_elf as rig_run_elf
 
 F_CPU = 16_000_000
 DEFAULT_MAX_CYCLES = 400_000_000  # 25 s of emulated time: far beyond any bench run
@@ -80,7 +81,6 @@ def run_elf(elf: Path, max_cycles: int = DEFAULT_MAX_CYCLES) -> SimavrRun:
     """Run ``elf`` on the HIL rig's emulated ATmega328P (``hil/rig``) until it writes
     GPIOR2 (status "done", exit code the value written) or hits ``max_cycles``
     ("timeout"); a crash is "crashed", a sleep with interrupts off "halted"."""
-    from hil.simavr_rig import run_elf as rig_run_elf
 
     with tempfile.TemporaryDirectory(prefix="armloop-simavr-") as tmp:
         log = Path(tmp) / "uart.bin"
@@ -201,7 +201,7 @@ def measure(max_cycles: int = DEFAULT_MAX_CYCLES) -> dict[str, Any]:
     }
 
 
-if __name__ == "__main__":  # python -m hil.cycles
+if __name__ == "__main__":  # python -m armloop.hil.cycles
     import json
 
     print(json.dumps(measure(), indent=2))

@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from codegen.build import require
-from hil.simavr_rig import RigOptions, SimavrRig, default_flash_file
-from host.errors import ArmloopError
+from armloop.codegen.build import require
+from armloop.hil.simavr_rig import RigOptions, SimavrRig, default_flash_file
+from armloop.host.model.errors import ArmloopError
 
 UNO_BAUD = 115200  # Optiboot on the Uno
 UNO_MCU = "m328p"

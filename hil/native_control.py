@@ -1,11 +1,11 @@
 """The native target for the generated control step: host builds, batch drivers, checks.
 
-The generated sources of a model (``codegen.render``) plus ``firmware/src/trig.c`` and
+The generated sources of a model (``armloop.codegen.render``) plus ``firmware/src/trig.c`` and
 the generated batch driver are compiled for the host twice: a shared library driven
 through ctypes (:class:`NativeControl`) and an ASan/UBSan executable serving the same
 batches over stdin (:class:`SanitizedControl`). Both return the same numpy arrays.
 :func:`check_target` runs random and edge vectors (:func:`control_vectors`) through a
-target and counts mismatches against the integer reference (``codegen.intref``),
+target and counts mismatches against the integer reference (``armloop.codegen.intref``),
 per generated function.
 """
 
@@ -19,9 +19,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from codegen import build as cb
-from codegen.fixed import wrap_np
-from codegen.intref import (
+from armloop.codegen import build as cb
+from armloop.codegen.fixed import wrap_np
+from armloop.codegen.intref import (
     MODE_HOLD,
     MODE_LIMP,
     MODE_TRACK,
@@ -30,9 +30,9 @@ from codegen.intref import (
     gravity_batch,
     torque_to_duty,
 )
-from codegen.quantize import Formats, quantize
-from codegen.render import STATIC_SOURCES, render, render_native_batch
-from host.model import ArmModel
+from armloop.codegen.quantize import Formats, quantize
+from armloop.codegen.render import STATIC_SOURCES, render, render_native_batch
+from armloop.host.model.arm import ArmModel
 
 FUNCTIONS = ("armloop_control_step", "armloop_gravity", "armloop_torque_to_duty",
              "armloop_control_reset", "armloop_control_enable")

@@ -1,7 +1,7 @@
 """Processor in the loop: the control step of the product firmware, through the link.
 
 :class:`PilControl` sends control-step vectors as ``PIL_STEP`` frames over a
-:class:`host.link.streamer.BoardLink` (pyserial, or any port it takes) to a board running
+:class:`armloop.host.link.streamer.BoardLink` (pyserial, or any port it takes) to a board running
 the product firmware, keeps up to ``window`` steps in flight (at most the protocol's
 window of 8), and collects each ``PIL_RESULT``. Three places run that firmware
 (:func:`open_pil`): the native board program on a pty (``native-board``), the real ELF on
@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from codegen.intref import (
+from armloop.codegen.firmware_build import build_firmware
+from armloop.codegen.intref import (
     FF_DYNAMICS,
     FF_GRAVITY,
     MODE_HOLD,
@@ -46,14 +47,21 @@ from codegen.intref import (
     IntegerController,
     accel_from_si,
     counts_from_rad,
+    error_budgets,
     gravity_batch,
     q8_from_rad,
     velocity_from_si,
 )
-from codegen.quantize import Formats, quantize
-from hil.native_control import ControlBatch, ControlVectors, control_vectors, reference_control
-from host.errors import ArmloopError
-from host.link.messages import (
+from armloop.codegen.native_board import NativeBoard
+from armloop.codegen.quantize import Formats, quantize
+from armloop.hil.native_control import (
+    ControlBatch,
+    ControlVectors,
+    control_vectors,
+    reference_control,
+)
+from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S, RigOptions, SimavrRig
+from armloop.host.link.messages import (
     WINDOW,
     AckStatus,
     ClearFault,
@@ -63,8 +71,12 @@ from host.link.messages import (
     State,
     TelemetryRate,
 )
-from host.link.streamer import POLL_S, BoardLink, LinkError
-from host.model import ArmModel
+from armloop.host.link.streamer import POLL_S, BoardLink, LinkError
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.closed_loop import simulate
+from armloop.host.model.dynamics import gravity_torque
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.trajectory.planner import plan_move
 
 #: Control word: bits 0-7 mode, 8-15 feed-forward flags, bit 16 reset the PIL state first.
 PIL_RESET = 0x10000
@@ -187,7 +199,8 @@ def trajectory_vectors(model: ArmModel, moves: int = 2, settle_s: float = 0.2,
                        seed: int = 1) -> list[ControlVectors]:
     """Closed-loop planned moves: each a sequence whose inputs are the ticks of a planned
     trapezoid move (q_des, qd_des, qdd_des) and whose q_meas are the simulated arm's
-    encoder samples under the integer controller (``host.closed_loop``), one reset first.
+    encoder samples under the integer controller (``armloop.host.model.closed_loop``), one
+    reset first.
     Moves alternate between 20 % and 80 % of each joint's range (and back). Cached per
     model hash: the closed loop takes about a second per move."""
     key = (model.model_hash(), moves, settle_s, seed)
@@ -198,8 +211,6 @@ def trajectory_vectors(model: ArmModel, moves: int = 2, settle_s: float = 0.2,
 
 def _trajectory_vectors(model: ArmModel, moves: int, settle_s: float,
                         seed: int) -> list[ControlVectors]:
-    from host.closed_loop import simulate
-    from host.trajectory.planner import plan_move
 
     f = quantize(model)
     n = f.n
@@ -238,7 +249,7 @@ def pil_vectors(model: ArmModel, vectors: int, seed: int = 1,
                 trajectory_moves: int = 2) -> PilVectors:
     """About ``vectors`` control-step calls for PIL: ``trajectory_moves`` closed-loop planned
     moves, an eighth in windup sequences, the rest random and edge sequences of
-    :data:`SEQUENCE_STEPS` (:func:`hil.native_control.control_vectors`, a quarter of them
+    :data:`SEQUENCE_STEPS` (:func:`armloop.hil.native_control.control_vectors`, a quarter of them
     edge cases) — every sequence from the reset state."""
     require_supported(model)
     n = model.n
@@ -497,14 +508,11 @@ class PilControl:
 
 
 def _native_board(model: ArmModel, stack: contextlib.ExitStack) -> str:
-    from codegen.native_board import NativeBoard
 
     return stack.enter_context(NativeBoard(model)).port
 
 
 def _simavr(model: ArmModel, stack: contextlib.ExitStack) -> str:
-    from codegen.firmware_build import build_firmware
-    from hil.simavr_rig import RigOptions, SimavrRig
 
     fw = build_firmware(model, "uno")
     rig = SimavrRig(fw.elf, options=RigOptions(hold=True, reset_on_open=True))
@@ -530,7 +538,6 @@ def open_pil(model: ArmModel, target: str, port: str | None = None,
             raise PilError("the serial target needs a port (--port)")
         extra = {}
         if target == "simavr":
-            from hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
 
             extra["link_timeout"] = EMULATED_LINK_TIMEOUT_S
         link = BoardLink.open(port, model, model_name, **extra)
@@ -606,10 +613,10 @@ def check_pil(target: PilControl, model: ArmModel, vectors: int = 4000, seed: in
 
 def _gravity_float_budget(model: ArmModel, f: Formats, q_q8: np.ndarray,
                           g_lsb: np.ndarray) -> dict[str, Any]:
-    """The target's gravity torques against the float reference (``host.dynamics``), with
-    the budget derived from the formats (``codegen.intref.error_budgets``), N·m per joint."""
-    from codegen.intref import error_budgets
-    from host.dynamics import gravity_torque
+    """The target's gravity torques against the float reference
+    (``armloop.host.model.dynamics``), with
+    the budget derived from the formats (``armloop.codegen.intref.error_budgets``), N·m per
+    joint."""
 
     budget = np.asarray(error_budgets(model, f)["gravity"], dtype=float)
     if q_q8.shape[0] == 0:

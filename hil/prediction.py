@@ -4,10 +4,11 @@ in integers, driving the same plant the co-simulation drives.
 :class:`Runtime` is the integer reference of ``firmware/src/runtime`` (``isr.c`` and
 ``safety.c``): boot hold, the piece queue evaluated by forward differences, the setpoint
 clamp, the STOP deceleration pieces, underrun, link loss, ESTOP, LIMP, the position-limit
-fault, and :func:`codegen.intref.control_step` in the mode the runtime picks. A driver
+fault, and :func:`armloop.codegen.intref.control_step` in the mode the runtime picks. A driver
 plays the part of the main loop between ticks (:class:`ProbeDriver`: the test link hook
 ``firmware/test/runtime_probe.c``). :func:`predict` then runs the loop exactly as
-:func:`hil.cosim.cosimulate` does: the same :class:`hil.cosim.PinPlant`, the firmware's
+:func:`armloop.hil.cosim.cosimulate` does: the same :class:`armloop.hil.cosim.PinPlant`, the
+firmware's
 tick timing (its first tick and each tick's computation delay: sensors read at the tick
 start, PWM written in the same tick), the same duty and sensor quantisation.
 
@@ -24,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from codegen.fixed import wrap
-from codegen.intref import (
+from armloop.codegen.fixed import wrap
+from armloop.codegen.intref import (
     FF_DYNAMICS,
     FF_GRAVITY,
     MODE_HOLD,
@@ -34,17 +35,17 @@ from codegen.intref import (
     control_reset,
     control_step,
 )
-from codegen.pieces_fixed import FixedPiece, fd_step, setpoint_q8
-from codegen.quantize import Formats, quantize
-from hil.cosim import CosimResult, PinPlant, build_result, firmware_counts, power_up_values
-from host.closed_loop import Block
-from host.model import ArmModel
+from armloop.codegen.pieces_fixed import FixedPiece, fd_step, setpoint_q8
+from armloop.codegen.quantize import Formats, quantize
+from armloop.hil.cosim import CosimResult, PinPlant, build_result, firmware_counts, power_up_values
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.closed_loop import Block
 
 LIMP, HOLD, RUN, STOPPING, FAULT = "LIMP", "HOLD", "RUN", "STOPPING", "FAULT"
 FAULT_NONE, UNDERRUN, LINK_LOSS, OVERRUN, POSITION_LIMIT = 0, 1, 2, 3, 4
 TRACKING, ESTOP, ENCODER, WATCHDOG_RESET = 5, 6, 7, 8
 OK, BAD_STATE, NOT_AT_START = 0, 2, 5
-LIMIT_MARGIN_DEG = 2.0  # codegen.firmware_build.LIMIT_MARGIN_DEG
+LIMIT_MARGIN_DEG = 2.0  # armloop.codegen.firmware_build.LIMIT_MARGIN_DEG
 
 
 def _fd_bits(d: int, shift: int) -> int:
@@ -100,7 +101,7 @@ class Runtime:
         self.decel = []
         self.clamp = []
         self.limits = []
-        for j in self.model.joints:  # codegen.firmware_build.render_runtime_header
+        for j in self.model.joints:  # armloop.codegen.firmware_build.render_runtime_header
             cpr = j.encoder.counts / (2 * math.pi)
             self.decel.append(round(j.limits.a_max * cpr * 2**40 / rate**2))
             self.clamp.append((math.ceil(j.limits.q_min * cpr * 256),
@@ -444,7 +445,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
     Timing as the firmware has it: tick 0 starts at CPU cycle ``first_tick_cycle`` after
     reset; tick k writes its PWM ``delays[k]`` cycles (or a constant ``delays``) after its
     start. The first reading is the power-up one (count 0, ADC mid-scale), as on the rig.
-    Other arguments as :func:`hil.cosim.cosimulate`.
+    Other arguments as :func:`armloop.hil.cosim.cosimulate`.
     """
     pp = PinPlant(model, q0, nonideal, form, step, block, disturbance)
     rt = Runtime(model, pp.formats)

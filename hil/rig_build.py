@@ -1,7 +1,7 @@
 """Builds for the simavr HIL rig: the harness (``hil/rig/*.c`` against libsimavr), the
 Optiboot bootloader of the emulated Uno, and the rig's small test firmware.
 
-All three live in the build cache of :mod:`codegen.build` (keyed on compiler, flags
+All three live in the build cache of :mod:`armloop.codegen.build` (keyed on compiler, flags
 and sources, reused when unchanged).
 
 Optiboot: Debian's ``arduino-core-avr`` ships ``optiboot_atmega328.hex``, but that
@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from codegen.build import (
+from armloop.codegen.build import (
     HIL_DIR,
     SIMAVR_INCLUDE,
     ToolMissing,
@@ -30,7 +30,7 @@ from codegen.build import (
     _tool_identity,
     require,
 )
-from host.errors import ArmloopError
+from armloop.host.model.errors import ArmloopError
 
 RIG_DIR = HIL_DIR / "rig"
 RIG_SOURCES = ("rig.c", "plant_pins.c", "stimulus.c")

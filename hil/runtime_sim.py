@@ -21,11 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_firmware
-from codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
-from hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span, rig_spans
-from host.model import ArmModel, model_from_dict
-from host.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_firmware
+from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
+from armloop.hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span, rig_spans
+from armloop.hil.simavr_rig import run_elf
+from armloop.host.model.arm import ArmModel, model_from_dict
+from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
 
 SPAN_TICK = 1  # firmware/src/runtime/isr.c: RT_SPAN_TICK
 CYCLE_BUDGET_PER_JOINT = 1000
@@ -56,7 +57,6 @@ def run(elf: Path, max_cycles: int, adc: dict[int, int] | None = None,
     its value), "timeout" (``max_cycles``), "crashed" (or reset by the watchdog),
     "halted" (sleep with interrupts off); spans with their exact cycle sums.
     """
-    from hil.simavr_rig import run_elf
 
     with tempfile.TemporaryDirectory(prefix="armloop-rt-") as tmp:
         log = Path(tmp) / "uart.bin"
@@ -181,7 +181,6 @@ def run_probe_on_rig(fw: FirmwareBuild, n: int, seconds: float
     """Run a probe build on the HIL rig (``hil/rig``) for at most ``seconds`` of emulated
     time; it must finish. Returns the marker spans, the rig's tick report (period,
     worst/mean cycles, start jitter, latency) and the probe's UART records."""
-    from hil.simavr_rig import run_elf
 
     with tempfile.TemporaryDirectory(prefix="armloop-rig-") as tmp:
         log = Path(tmp) / "uart.bin"
@@ -317,7 +316,7 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
     return out
 
 
-if __name__ == "__main__":  # python -m hil.runtime_sim
+if __name__ == "__main__":  # python -m armloop.hil.runtime_sim
     import json
 
     print(json.dumps([measure_isr(n) for n in (1, 2, 4, 6)], indent=2))

@@ -1,7 +1,8 @@
 """Closed-loop scenarios on the emulated Uno, each compared with the Python prediction.
 
 A scenario runs the model's firmware against the plant at the pins
-(:func:`hil.cosim.cosimulate`) and the same loop in Python (:func:`hil.prediction.predict`)
+(:func:`armloop.hil.cosim.cosimulate`) and the same loop in Python
+(:func:`armloop.hil.prediction.predict`)
 with the firmware's own tick timing, then compares them tick by tick: the counts the
 firmware read (must agree within one count at every tick), the duty it wrote, and, for
 moves, its state and setpoint every tick (read back from its UART). Moves reach the
@@ -9,7 +10,7 @@ board through the test link hook ``firmware/test/runtime_probe.c`` (the pieces i
 fed into the queue between ticks, START once the queue is full), so the runtime, the
 generated control step and the HAL are the product's; the hold runs the product firmware.
 
-Streamed scenarios run the product firmware end to end (:mod:`hil.session`): the host
+Streamed scenarios run the product firmware end to end (:mod:`armloop.hil.session`): the host
 streamer over the emulated board's UART pty (handshake, pieces, START, heartbeats), the
 prediction fed the tick inputs the rig read from the firmware's RAM at every tick start:
 ``stream-seed-move``, ``stream-task-line``, ``stream-link-pulled`` (the cable pulled
@@ -38,44 +39,22 @@ from typing import Any
 
 import numpy as np
 
-from codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
-from hil.cosim import CosimResult, cosimulate
-from hil.prediction import FAULT_NONE, LINK_LOSS, UNDERRUN, ProbeDriver, predict
-from host.closed_loop import Block
-from host.errors import ArmloopError
-from host.model import ArmModel
-from host.trajectory.pieces import PiecewisePolynomial
+from armloop.codegen.firmware_build import build_firmware
+from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
+from armloop.hil.cosim import CosimResult, cosimulate
+from armloop.hil.moves import seed_move, task_line
+from armloop.hil.prediction import FAULT_NONE, LINK_LOSS, UNDERRUN, ProbeDriver, predict
+from armloop.hil.runtime_sim import build_probe, parse_probe
+from armloop.hil.session import StreamMove, predict_session, run_session
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.closed_loop import Block
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.plotting import pyplot, save_atomic
+from armloop.host.model.trajectory.pieces import PiecewisePolynomial
 
 STATE_NAMES = {0: "LIMP", 1: "HOLD", 2: "RUN", 3: "STOPPING", 4: "FAULT"}
 HOLD_COUNTS = 2  # the boot hold must stay within this many counts once settled
 SETTLE_S = 0.5  # the hold is judged from this time on
-
-
-# ----------------------------------------------------------------------------- moves
-
-
-def seed_move(model: ArmModel) -> PiecewisePolynomial:
-    """The seed's 90° shoulder move (0, 0) -> (90°, 0): a synchronised trapezoid."""
-    from host.closed_loop import trapezoid_reference
-
-    q1 = np.zeros(model.n)
-    q1[0] = math.radians(90.0)
-    return trapezoid_reference(model, np.zeros(model.n), q1)
-
-
-def task_line(model: ArmModel) -> PiecewisePolynomial:
-    """To (30°, 45°) in joint space, then the seed's straight tip line to (−30°, 45°)."""
-    from host.trajectory.sync import plan_for_model
-    from host.trajectory.task_space import plan_line
-
-    a = np.zeros(model.n)
-    b = np.zeros(model.n)
-    c = np.zeros(model.n)
-    b[:2] = np.radians([30.0, 45.0])
-    c[:2] = np.radians([-30.0, 45.0])
-    approach = plan_for_model(model, a, b, "trapezoid").to_pieces()
-    line = plan_line(model, b, q_end=c).trajectory
-    return PiecewisePolynomial.concatenate([approach, line])
 
 
 @dataclass(frozen=True)
@@ -145,7 +124,7 @@ class ScenarioResult:
     checks: dict[str, bool] = field(default_factory=dict)
     figures: dict[str, Any] = field(default_factory=dict)
     predict_seconds: float = 0.0
-    session: Any = None  # hil.session.SessionResult of a streamed scenario
+    session: Any = None  # armloop.hil.session.SessionResult of a streamed scenario
 
     @property
     def passed(self) -> bool:
@@ -217,7 +196,6 @@ def _pieces(model: ArmModel, traj: PiecewisePolynomial, truncate: float | None
 
 
 def _probe_trace(path: Path, n: int) -> tuple[list[str], np.ndarray, Any]:
-    from hil.runtime_sim import parse_probe
 
     rec = parse_probe(path.read_bytes(), n)
     states = [s for _, s, _, _ in rec.trace]
@@ -231,8 +209,6 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
 
     ``seconds`` overrides the scenario's length (0 in a scenario: the move plus 1 s).
     """
-    from codegen.firmware_build import build_firmware
-    from hil.runtime_sim import build_probe
 
     sc = SCENARIOS[scenario] if isinstance(scenario, str) else scenario
     if sc.stream is not None:
@@ -290,10 +266,9 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
 
 def run_streamed(model: ArmModel, sc: Scenario, board: str = "uno",
                  settle: float | None = None, flash: bool = False) -> ScenarioResult:
-    """A streamed scenario (:func:`hil.session.run_session`): the product firmware, the host
+    """A streamed scenario (:func:`armloop.hil.session.run_session`): the product firmware, the host
     streamer over the pty, the plant at the pins; ``settle`` (s) after the move overrides
     the scenario's ``seconds``."""
-    from hil.session import StreamMove, predict_session, run_session
 
     assert sc.move is not None and sc.stream is not None
     traj = sc.move(model)
@@ -415,7 +390,6 @@ __all__ = [
 
 
 def _plot(res: ScenarioResult, path: Path) -> None:
-    from host.plotting import pyplot, save_atomic
 
     plt = pyplot()
 

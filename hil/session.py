@@ -1,20 +1,21 @@
 """The product end to end: the host streamer talking to the product firmware on the emulated
 Uno over its UART pty, while the Python plant closes the loop at the board's pins.
 
-:func:`run_session` builds the firmware (``codegen.firmware_build.build_firmware``: the
+:func:`run_session` builds the firmware (``armloop.codegen.firmware_build.build_firmware``: the
 runtime with the link layer, as ``armloop build``), optionally flashes it into the emulated
-board's flash through Optiboot and avrdude (:func:`hil.flash.flash_emulated`), starts the
-rig in lockstep with the plant (:class:`hil.cosim.PinLoop` in a thread of its own) and,
+board's flash through Optiboot and avrdude (:func:`armloop.hil.flash.flash_emulated`), starts the
+rig in lockstep with the plant (:class:`armloop.hil.cosim.PinLoop` in a thread of its own) and,
 in the calling thread, opens the rig's pty with pyserial, handshakes (banner checked
-against the model), prepares the board and streams the moves (:func:`host.link.streamer.
+against the model), prepares the board and streams the moves (:func:`armloop.host.link.streamer.
 stream_move`), with telemetry recorded.
 
-The prediction of the same run (:func:`predict_session`) is :mod:`hil.prediction`'s
+The prediction of the same run (:func:`predict_session`) is :mod:`armloop.hil.prediction`'s
 ``Runtime`` driven by what the board's main loop actually gave its tick: the rig copies
 the runtime's request bytes, the queue indices, the tick counter and the state at the
 first instruction of every control tick (``--watch``, addresses from the ELF's symbol
 table, :func:`runtime_watches`), so the prediction takes START, STOP, LINK_LOSS and every
-committed piece at exactly the tick the firmware did (:class:`hil.prediction.RecordedDriver`).
+committed piece at exactly the tick the firmware did
+(:class:`armloop.hil.prediction.RecordedDriver`).
 Timing on the host side (wall clock, retransmissions, when a frame arrived) then cannot
 make the two runs differ.
 
@@ -35,19 +36,27 @@ from typing import Any
 
 import numpy as np
 
-from codegen.pieces_fixed import FixedPiece
-from hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
-from hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
-from hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
-from host.closed_loop import Block
-from host.errors import ArmloopError
-from host.model import ArmModel
-from host.trajectory.pieces import PiecewisePolynomial
+from armloop.codegen.build import require
+from armloop.codegen.firmware_build import CLONE_SUFFIX, build_firmware
+from armloop.codegen.pieces_fixed import FixedPiece
+from armloop.hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
+from armloop.hil.flash import flash_emulated
+from armloop.hil.moves import seed_move, task_line
+from armloop.hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
+from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
+from armloop.host.link.faults import FaultProxy
+from armloop.host.link.messages import Start, State, piece_messages
+from armloop.host.link.streamer import BoardLink, LinkError, TelemetryLog, fixed_pieces, stream_move
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.closed_loop import Block, trapezoid_reference
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.plotting import pyplot, save_atomic
+from armloop.host.model.trajectory.pieces import PiecewisePolynomial
 
 HANDSHAKE_S = 20.0  # wall s: the board may still be booting, emulated time ~1x
 PREPARE_S = 5.0
 # Wall s of board silence before the host gives up (the emulated board shares the CPU
-# with the plant loop; see hil.simavr_rig.EMULATED_LINK_TIMEOUT_S).
+# with the plant loop; see armloop.hil.simavr_rig.EMULATED_LINK_TIMEOUT_S).
 HOST_LINK_TIMEOUT_S = EMULATED_LINK_TIMEOUT_S
 BOOT_S = 0.05  # emulated s of boot hold before the host opens the port
 SETTLE_S = 1.0  # emulated s after the last move
@@ -65,7 +74,7 @@ class StreamMove:
     """One move for the streamer. ``kind``: ``full`` (stream_move: the last piece carries
     LAST, wait for HOLD), ``partial`` (only the pieces starting before ``fraction`` of the
     move, none with LAST, then START: the queue runs dry, fault UNDERRUN) or ``pull`` (as
-    full, through a :class:`host.link.faults.FaultProxy` whose cable is pulled
+    full, through a :class:`armloop.host.link.faults.FaultProxy` whose cable is pulled
     ``pull_after_s`` wall seconds after the START went through: fault LINK_LOSS)."""
 
     name: str
@@ -75,7 +84,6 @@ class StreamMove:
     pull_after_s: float = 0.8
 
     def pieces(self, model: ArmModel) -> list[FixedPiece]:
-        from host.link.streamer import fixed_pieces
 
         pieces = fixed_pieces(model, self.trajectory)
         if self.kind == "partial":
@@ -99,7 +107,7 @@ class MoveOutcome:
 
 @dataclass
 class SessionResult:
-    """An emulated session: the per-tick records (:class:`hil.cosim.CosimResult`, with
+    """An emulated session: the per-tick records (:class:`armloop.hil.cosim.CosimResult`, with
     the firmware's state after every tick), the moves' outcomes, the streamer's telemetry
     rows, the pieces the board was sent (with LAST), the tick inputs and the firmware."""
 
@@ -128,7 +136,6 @@ class SessionResult:
 def elf_symbols(elf: str | Path) -> dict[tuple[str | None, str], tuple[int, int]]:
     """(file or None for globals, name) -> (data-space address, size) of the ELF's objects,
     from ``avr-readelf -s`` (a local symbol belongs to the FILE symbol before it)."""
-    from codegen.build import require
 
     readelf = require("avr-readelf", "install binutils-avr")
     out = subprocess.run([readelf, "-sW", str(elf)], capture_output=True, text=True,
@@ -138,7 +145,6 @@ def elf_symbols(elf: str | Path) -> dict[tuple[str | None, str], tuple[int, int]
 
 def parse_readelf_symbols(out: str) -> dict[tuple[str | None, str], tuple[int, int]]:
     """:func:`elf_symbols` of an ``avr-readelf -sW`` listing."""
-    from codegen.firmware_build import CLONE_SUFFIX
 
     syms: dict[tuple[str | None, str], tuple[int, int]] = {}
     current: str | None = None
@@ -200,7 +206,7 @@ PACE_S = 0.002  # wall s per emulated tick while the host has pieces to deliver
 
 
 def runtime_watches(elf: str | Path) -> list[str]:
-    """The rig's ``--watch ADDR:LEN`` ranges of :data:`hil.prediction.RAM_WATCH`."""
+    """The rig's ``--watch ADDR:LEN`` ranges of :data:`armloop.hil.prediction.RAM_WATCH`."""
     syms = elf_symbols(elf)
     out = []
     for file, name, size, offset in RAM_WATCH:
@@ -219,7 +225,6 @@ def runtime_watches(elf: str | Path) -> list[str]:
 
 def _stream_unfinished(link: Any, pieces: Sequence[FixedPiece], timeout: float) -> None:
     """Send the pieces without LAST, then START; wait for the board's fault (UNDERRUN)."""
-    from host.link.messages import Start, State, piece_messages
 
     frames = [m for p in pieces for m in piece_messages(p, last=False)]
     link.check_fault()
@@ -257,14 +262,6 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     still during a window (an obstacle). After the last move the loop runs ``settle_s``
     more; ``max_seconds`` (emulated) bounds the whole session.
     """
-    from codegen.firmware_build import build_firmware
-    from host.link.faults import FaultProxy
-    from host.link.streamer import (
-        BoardLink,
-        LinkError,
-        TelemetryLog,
-        stream_move,
-    )
 
     say = progress or (lambda _m: None)
     fw = build_firmware(model, board)
@@ -273,7 +270,6 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     tmp = tempfile.TemporaryDirectory(prefix="armloop-session-")
     flash_info = None
     if flash:
-        from hil.flash import flash_emulated
 
         flash_file = Path(flash_file) if flash_file else Path(tmp.name) / "flash.bin"
         say("flashing the emulated Uno through Optiboot + avrdude")
@@ -424,8 +420,6 @@ __all__ = [
 def demo_moves(model: ArmModel, line: bool = True) -> list[StreamMove]:
     """The seed's moves: the 90° shoulder move, back, and (``line``) the approach to
     (30°, 45°) with the straight tip line to (−30°, 45°)."""
-    from hil.scenarios import seed_move, task_line
-    from host.closed_loop import trapezoid_reference
 
     out = StreamMove("seed 90° shoulder move", seed_move(model))
     q1 = np.zeros(model.n)
@@ -438,7 +432,6 @@ def demo_moves(model: ArmModel, line: bool = True) -> list[StreamMove]:
 
 
 def _demo_plot(s: SessionResult, p: CosimResult, out_dir: Path) -> list[Path]:
-    from host.plotting import pyplot, save_atomic
 
     plt = pyplot()
 

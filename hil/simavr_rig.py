@@ -1,7 +1,7 @@
 """The simavr HIL rig from Python: start the emulated Uno, find its serial port, drive
 it through the control channel and read its reports.
 
-The rig (``hil/rig/rig.c``, built by :func:`hil.rig_build.build_rig`) prints one JSON
+The rig (``hil/rig/rig.c``, built by :func:`armloop.hil.rig_build.build_rig`) prints one JSON
 object per line on stdout and takes one command per line on stdin (docs/hil.md).
 :class:`SimavrRig` runs it as a child process: a reader thread collects the events,
 :meth:`SimavrRig.wait_event` waits for one, and the last event, ``exit``, becomes a
@@ -9,7 +9,7 @@ object per line on stdout and takes one command per line on stdin (docs/hil.md).
 
 Two modes: an application ELF run from reset (``elf=``), or a board (``board=True``):
 Optiboot as the reset vector and the flash kept in ``flash_file`` across restarts,
-flashed with avrdude over the pty (:mod:`hil.flash`).
+flashed with avrdude over the pty (:mod:`armloop.hil.flash`).
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil.rig_build import build_rig, optiboot_hex
-from host.errors import ArmloopError
+from armloop.codegen.build import build_dir
+from armloop.hil.rig_build import build_rig, optiboot_hex
+from armloop.host.model.errors import ArmloopError
 
 #: Wall seconds of silence before a host calls an *emulated* board lost. The emulator
 #: runs slower or faster than real time depending on the machine's load, while the
@@ -364,6 +365,5 @@ def default_flash_file() -> Path:
     env = os.environ.get("ARMLOOP_EMULATED_FLASH")
     if env:
         return Path(env)
-    from codegen.build import build_dir
 
     return build_dir() / "emulated-uno" / "flash.bin"

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from host.model import ArmModel, load_model, model_from_dict
+from armloop.host.model.arm import ArmModel, load_model, model_from_dict
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"

@@ -1,5 +1,5 @@
 """Accuracy tier: the integer reference against the float reference, within budgets derived
-from the formats (``codegen.intref.error_budgets``, written to codegen_report.md)."""
+from the formats (``armloop.codegen.intref.error_budgets``, written to codegen_report.md)."""
 
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from codegen import intref as ir
-from codegen.pieces_fixed import evaluate_ticks, quantize_trajectory
-from codegen.quantize import quantize
-from host import dynamics
-from host.closed_loop import FeedbackController, simulate, trapezoid_reference
-from host.control import PID
-from host.model import load_model
+from armloop.codegen import intref as ir
+from armloop.codegen.pieces_fixed import evaluate_ticks, quantize_trajectory
+from armloop.codegen.quantize import quantize
+from armloop.host.model import dynamics
+from armloop.host.model.arm import load_model
+from armloop.host.model.closed_loop import FeedbackController, simulate, trapezoid_reference
+from armloop.host.model.control import PID
 from tests.conftest import EXAMPLES, SEED_ARM
 
 ARMS = {"seed": SEED_ARM, "six": EXAMPLES / "six_joint_arm.toml"}
@@ -107,7 +107,7 @@ def test_pieces_within_one_count_over_a_whole_move(arm):
 
 
 def _joint(pp, k):
-    from host.trajectory.pieces import Piece, PiecewisePolynomial
+    from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
 
     return PiecewisePolynomial([Piece(p.duration, p.coeffs[k:k + 1]) for p in pp.pieces])
 

@@ -11,13 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host import analysis as A
-from host.cli import main
-from host.control import PID
-from host.dynamics import gravity_torque, mass_matrix
-from host.errors import ArmloopError
-from host.model import load_model
-from host.seedcheck import run_all
+from armloop.host.app.cli import main
+from armloop.host.app.seedcheck import run_all
+from armloop.host.model import analysis as A
+from armloop.host.model.arm import load_model
+from armloop.host.model.control import PID
+from armloop.host.model.dynamics import gravity_torque, mass_matrix
+from armloop.host.model.errors import ArmloopError
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED_ARM = ROOT / "examples" / "seed_arm.toml"
@@ -213,7 +213,8 @@ def test_gain_margin_equals_closed_loop_pole_crossing(J, b, kp, kd, ki, rate, d,
 
 
 def test_firmware_pid_class_matches_the_closed_loop_matrix():
-    """host.control.PID stepping the discretised plant gives the same trajectory as the
+    """armloop.host.model.control.PID stepping the discretised plant gives the same trajectory
+    as the
     closed-loop state matrix: the analysed controller is the one the firmware runs."""
     plant = A.LinearPlant(0.03, 0.05)
     gains = A.LoopGains(25.0, 30.0, 0.8, 40.0)

@@ -6,8 +6,8 @@ import shutil
 
 import pytest
 
-from codegen import build
-from hil import cycles
+from armloop.codegen import build
+from armloop.hil import cycles
 
 for tool in ("avr-gcc", "avr-objcopy", "avr-size", "gcc"):
     if shutil.which(tool) is None:

@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from codegen.build import ToolMissing, require
-from codegen.firmware_build import (
+from armloop.codegen.build import ToolMissing, require
+from armloop.codegen.firmware_build import (
     BoardError,
     BudgetError,
     PinConflict,
@@ -19,9 +19,9 @@ from codegen.firmware_build import (
     render_runtime_header,
     resolve_pins,
 )
-from host.cli import main
-from host.errors import ModelError
-from host.model import Pins, load_model, model_from_dict
+from armloop.host.app.cli import main
+from armloop.host.model.arm import Pins, load_model, model_from_dict
+from armloop.host.model.errors import ModelError
 
 try:
     require("avr-gcc")
@@ -139,7 +139,7 @@ def test_runtime_header(seed):
 
 
 def test_queue_depth_follows_the_ram():
-    from hil.runtime_sim import bench_model
+    from armloop.hil.runtime_sim import bench_model
 
     uno, mega = load_board("uno"), load_board("mega")
     assert [queue_depth(bench_model(n), uno) for n in (1, 2, 4, 6)] == [8, 4, 2, 2]
@@ -158,7 +158,7 @@ def test_build_seed(seed, board, tmp_path):
 
 @needs_avr
 def test_build_mega_and_six_joints_refused_on_an_uno():
-    from hil.runtime_sim import bench_model
+    from armloop.hil.runtime_sim import bench_model
 
     m = bench_model(6)
     wires = [(10, 50, 2, 22), (11, 51, 3, 23), (12, 52, 5, 24), (13, 53, 6, 25),

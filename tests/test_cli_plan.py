@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from host.cli import main
+from armloop.host.app.cli import main
 from tests.conftest import SEED_ARM
 
 
@@ -92,7 +92,7 @@ def test_bench_planning_json(capsys):
 
 
 def test_every_subcommand_help_has_an_example(capsys):
-    from host.cli import build_parser
+    from armloop.host.app.cli import build_parser
 
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")

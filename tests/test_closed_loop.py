@@ -9,9 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from host import dynamics
-from host.cli import main
-from host.closed_loop import (
+from armloop.host.app.cli import main
+from armloop.host.model import dynamics
+from armloop.host.model.arm import load_model
+from armloop.host.model.closed_loop import (
     CONTROLLERS,
     SimResult,
     headline_model,
@@ -20,10 +21,9 @@ from host.closed_loop import (
     simulate,
     trapezoid_reference,
 )
-from host.control import PID, PlainPID
-from host.errors import ArmloopError
-from host.model import load_model
-from host.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model.control import PID, PlainPID
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
 from tests.conftest import SEED_ARM
 
 COUNT = 2 * math.pi / 4096  # one 12-bit encoder count, rad

@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host.control import (
+from armloop.host.app.seedcheck import all_figures
+from armloop.host.model.control import (
     PID,
     SEED_TARGET,
     PlainPID,
@@ -18,8 +19,7 @@ from host.control import (
     seed_joint_simulation,
     summarize_step,
 )
-from host.errors import ArmloopError
-from host.seedcheck import all_figures
+from armloop.host.model.errors import ArmloopError
 
 # ----------------------------------------------------------------------------- the seed's table
 
@@ -94,7 +94,8 @@ def test_plain_pid_known_steps():
 
 
 def test_registered_control_figures_pass():
-    mine = [f for f in all_figures() if f.compute.__module__ == "host.seedcheck.control"]
+    mine = [f for f in all_figures()
+            if f.compute.__module__ == "armloop.host.app.seedcheck.control"]
     assert len(mine) >= 30
     for f in mine:
         value = float(f.compute())

@@ -12,10 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codegen.build import SIMAVR_INCLUDE
-from codegen.intref import torque_to_duty
-from codegen.quantize import quantize
-from hil.cosim import (
+from armloop.codegen.build import SIMAVR_INCLUDE
+from armloop.codegen.intref import torque_to_duty
+from armloop.codegen.quantize import quantize
+from armloop.hil.cosim import (
     QUAD_RIG_OFFSET,
     cosimulate,
     duty_torque,
@@ -24,7 +24,7 @@ from hil.cosim import (
     rig_values,
     sensor_values,
 )
-from hil.prediction import HOLD, RUN, STOPPING, UNDERRUN, ProbeDriver, Runtime, predict
+from armloop.hil.prediction import HOLD, RUN, STOPPING, UNDERRUN, ProbeDriver, Runtime, predict
 from tests.conftest import SEED_ARM, build_model
 
 SEED = build_model()
@@ -107,7 +107,7 @@ def test_runtime_boot_holds_the_measured_pose():
 
 
 def test_runtime_start_needs_the_front_piece_at_the_held_pose():
-    from hil.runtime_sim import poly_move
+    from armloop.hil.runtime_sim import poly_move
 
     move = poly_move(SEED, [0.2, -0.1], 0.5)
     rt = Runtime(SEED)
@@ -125,7 +125,8 @@ def test_runtime_start_needs_the_front_piece_at_the_held_pose():
 
 
 def test_runtime_underrun_decelerates_then_faults():
-    from hil.scenarios import _pieces, seed_move
+    from armloop.hil.moves import seed_move
+    from armloop.hil.scenarios import _pieces
 
     half = _pieces(SEED, seed_move(SEED), 0.5)
     assert len(half) >= 2  # the acceleration and (part of) the cruise
@@ -150,7 +151,7 @@ def test_runtime_underrun_decelerates_then_faults():
 
 @pytest.fixture(scope="module")
 def hold_run():
-    from codegen.firmware_build import build_firmware
+    from armloop.codegen.firmware_build import build_firmware
 
     fw = build_firmware(SEED, "uno")
     emu = cosimulate(SEED, fw.elf, 200)
@@ -181,8 +182,8 @@ def test_boot_hold_holds_under_gravity(hold_run):
 @needs_simavr
 def test_the_firmware_reads_the_counts_the_rig_was_told():
     """Both directions on both joints through the probe's status report."""
-    from hil.runtime_sim import build_probe, parse_probe
-    from hil.simavr_rig import SimavrRig
+    from armloop.hil.runtime_sim import build_probe, parse_probe
+    from armloop.hil.simavr_rig import SimavrRig
 
     seqs = [[(-1, 1), (-1, 1), (-3, 4)], [(1, -1), (0, 0), (2, -5)]]
     for seq in seqs:
@@ -204,7 +205,7 @@ def test_the_firmware_reads_the_counts_the_rig_was_told():
 
 @needs_simavr
 def test_seed_move_on_the_emulated_board_matches_the_prediction():
-    from hil.scenarios import run_scenario
+    from armloop.hil.scenarios import run_scenario
 
     r = run_scenario(SEED, "seed-move", seconds=2.6)
     f = r.figures
@@ -220,7 +221,7 @@ def test_seed_move_on_the_emulated_board_matches_the_prediction():
 
 @needs_simavr
 def test_hil_simavr_command_writes_a_report(tmp_path, capsys):
-    from host.cli import main
+    from armloop.host.app.cli import main
 
     rc = main(["hil", str(SEED_ARM), "--target", "simavr", "--scenario",
                "boot-hold", "--report", str(tmp_path), "--json"])
@@ -237,6 +238,6 @@ def test_hil_simavr_command_writes_a_report(tmp_path, capsys):
 
 
 def test_hil_report_options_need_the_simavr_target():
-    from host.cli import main
+    from armloop.host.app.cli import main
 
     assert main(["hil", str(SEED_ARM), "--report", "/tmp/x"]) == 2

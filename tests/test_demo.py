@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from host.cli import main
+from armloop.host.app.cli import main
 
 
 def test_demo_writes_report_and_plots(tmp_path, capsys):

@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host.dynamics import (
+from armloop.host.model.arm import model_from_dict
+from armloop.host.model.dynamics import (
     computed_torque,
     coriolis_matrix,
     forward_dynamics,
@@ -20,8 +21,7 @@ from host.dynamics import (
     mass_matrix_derivative,
     potential_energy,
 )
-from host.errors import ArmloopError
-from host.model import model_from_dict
+from armloop.host.model.errors import ArmloopError
 from tests.conftest import build_model
 
 G = 9.81

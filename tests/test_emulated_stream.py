@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
-from codegen.build import SIMAVR_INCLUDE
-from hil.prediction import FAULT, HOLD, LINK_LOSS, RAM_WATCH, STOPPING, TickInputs
+from armloop.codegen.build import SIMAVR_INCLUDE
+from armloop.hil.prediction import FAULT, HOLD, LINK_LOSS, RAM_WATCH, STOPPING, TickInputs
 from tests.conftest import build_model
 
 SEED = build_model()
@@ -38,8 +38,8 @@ def test_tick_inputs_decode_known_cases():
 
 @needs_simavr
 def test_runtime_watches_come_from_the_elf():
-    from codegen.firmware_build import build_firmware
-    from hil.session import elf_symbols, runtime_watches
+    from armloop.codegen.firmware_build import build_firmware
+    from armloop.hil.session import elf_symbols, runtime_watches
 
     fw = build_firmware(SEED, "uno")
     syms = elf_symbols(fw.elf)
@@ -55,7 +55,7 @@ def test_runtime_watches_come_from_the_elf():
 
 
 def test_symbols_of_link_time_optimised_statics():
-    from hil.session import parse_readelf_symbols
+    from armloop.hil.session import parse_readelf_symbols
 
     out = """
     11: 00000000     0 FILE    LOCAL  DEFAULT  ABS queue.c
@@ -75,8 +75,8 @@ def test_symbols_of_link_time_optimised_statics():
 
 @pytest.fixture(scope="module")
 def seed_session():
-    from hil.scenarios import seed_move
-    from hil.session import StreamMove, predict_session, run_session
+    from armloop.hil.moves import seed_move
+    from armloop.hil.session import StreamMove, predict_session, run_session
 
     s = run_session(SEED, [StreamMove("seed-move", seed_move(SEED))], flash=True,
                     settle_s=0.5)
@@ -107,8 +107,8 @@ def test_streamed_seed_move_matches_the_prediction_at_every_tick(seed_session):
 
 @needs_simavr
 def test_link_pulled_mid_move_decelerates_and_holds():
-    from hil.scenarios import seed_move
-    from hil.session import StreamMove, predict_session, run_session
+    from armloop.hil.moves import seed_move
+    from armloop.hil.session import StreamMove, predict_session, run_session
 
     s = run_session(SEED, [StreamMove("pulled", seed_move(SEED), "pull", pull_after_s=0.6)],
                     settle_s=1.5)

@@ -18,9 +18,9 @@ import tty
 import numpy as np
 import pytest
 
-from host.errors import ArmloopError
-from host.link.faults import FaultProxy, Faults, _Direction
-from host.link.messages import FaultCode, State
+from armloop.host.link.faults import FaultProxy, Faults, _Direction
+from armloop.host.link.messages import FaultCode, State
+from armloop.host.model.errors import ArmloopError
 
 # ----------------------------------------------------------------------------- unit
 
@@ -106,12 +106,12 @@ def test_proxy_forwards_both_ways_and_the_cable_can_be_pulled():
 
 # ----------------------------------------------------------------------------- end to end
 
-native_board = pytest.importorskip("codegen.native_board")
+native_board = pytest.importorskip("armloop.codegen.native_board")
 
 
 @pytest.fixture(scope="module")
 def seed_model():
-    from host.model import load_model
+    from armloop.host.model.arm import load_model
     from tests.conftest import SEED_ARM
 
     model = load_model(SEED_ARM)
@@ -123,8 +123,8 @@ def seed_model():
 
 
 def _seed_pieces(model):
-    from host.link.streamer import fixed_pieces
-    from host.trajectory.planner import plan_move
+    from armloop.host.link.streamer import fixed_pieces
+    from armloop.host.model.trajectory.planner import plan_move
 
     mv = plan_move(model, np.zeros(2), np.radians([90.0, 0.0]), profile="trapezoid")
     return fixed_pieces(model, mv.trajectory)
@@ -138,7 +138,7 @@ def _run_q8(record, n):
 
 
 def _stream(model, pieces, record, faults: Faults | None, seed=11):
-    from host.link.streamer import BoardLink, stream_move
+    from armloop.host.link.streamer import BoardLink, stream_move
 
     with native_board.NativeBoard(model, fast=True, record=record) as board:
         if faults is None:
@@ -162,7 +162,7 @@ def _stream(model, pieces, record, faults: Faults | None, seed=11):
 
 
 def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
-    from codegen.pieces_fixed import evaluate_ticks
+    from armloop.codegen.pieces_fixed import evaluate_ticks
 
     pieces = _seed_pieces(seed_model)
     clean, _ = _stream(seed_model, pieces, tmp_path / "clean.bin", None)
@@ -181,7 +181,7 @@ def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
 def test_pulled_cable_mid_move(seed_model, tmp_path, capsys):
     """The cable goes 0.3 s after START: the board (real time) notices after 500 ms,
     decelerates at a_max and holds with LINK_LOSS latched; the host exits non-zero."""
-    from host.cli import main
+    from armloop.host.app.cli import main
     from tests.conftest import SEED_ARM
 
     rec = tmp_path / "run.bin"

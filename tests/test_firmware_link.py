@@ -19,12 +19,12 @@ from cobs import cobs
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codegen import intref
-from codegen.firmware_build import load_board, queue_depth
-from codegen.pieces_fixed import FixedPiece, evaluate_ticks, quantize_trajectory
-from codegen.quantize import quantize
-from host.link.framing import FrameDecoder, Header, encode_frame, frame_body
-from host.link.messages import (
+from armloop.codegen import intref
+from armloop.codegen.firmware_build import load_board, queue_depth
+from armloop.codegen.pieces_fixed import FixedPiece, evaluate_ticks, quantize_trajectory
+from armloop.codegen.quantize import quantize
+from armloop.host.link.framing import FrameDecoder, Header, encode_frame, frame_body
+from armloop.host.link.messages import (
     PROTOCOL_VERSION,
     Ack,
     AckStatus,
@@ -55,7 +55,7 @@ from host.link.messages import (
     move_messages,
     rate_mhz,
 )
-from host.model import load_model
+from armloop.host.model.arm import load_model
 
 serial = pytest.importorskip("serial")
 
@@ -70,7 +70,7 @@ needs_avr = pytest.mark.skipif(shutil.which("avr-gcc") is None, reason="avr-gcc 
 
 def seed_move(delta_deg: float = 90.0) -> list[FixedPiece]:
     """The seed's shoulder move from rest at 0 (trapezoid: quadratic and linear pieces)."""
-    from host.trajectory.planner import plan_move
+    from armloop.host.model.trajectory.planner import plan_move
 
     mv = plan_move(SEED, np.zeros(2), np.array([math.radians(delta_deg), 0.0]),
                    profile="trapezoid")
@@ -79,7 +79,7 @@ def seed_move(delta_deg: float = 90.0) -> list[FixedPiece]:
 
 def quintic_move() -> list[FixedPiece]:
     """Both joints, degree-5 pieces: two PIECE frames per piece (one joint each)."""
-    from hil.runtime_sim import poly_move
+    from armloop.hil.runtime_sim import poly_move
 
     return poly_move(SEED, [0.3, -0.2], 0.5, degree=5)
 
@@ -167,7 +167,7 @@ class Link:
 @pytest.fixture
 def board(tmp_path):
     """A real-time native board of the seed arm, its record file and a host link."""
-    from codegen.native_board import NativeBoard
+    from armloop.codegen.native_board import NativeBoard
 
     rec = tmp_path / "ticks.bin"
     with NativeBoard(SEED, record=rec, boot_id=0xB007) as b:
@@ -178,7 +178,7 @@ def board(tmp_path):
 
 @pytest.fixture
 def fast_board(tmp_path):
-    from codegen.native_board import NativeBoard
+    from armloop.codegen.native_board import NativeBoard
 
     rec = tmp_path / "ticks.bin"
     with NativeBoard(SEED, fast=True, record=rec) as b:
@@ -197,7 +197,7 @@ def send_move(link: Link, pieces: list[FixedPiece]) -> list[Ack]:
 
 def run_setpoints(rec: Path) -> np.ndarray:
     """The recorded setpoints of the RUN ticks (state RUN, or the run's final tick)."""
-    from codegen.native_board import read_record
+    from armloop.codegen.native_board import read_record
 
     r = read_record(rec, SEED.n)
     mode = r["mode"]
@@ -334,8 +334,8 @@ def test_a_piece_beyond_the_difference_widths_is_refused(board):
     """The link layer loads D1..Dd only if each fits the bytes the piece pass keeps of it
     (RT_FD_BYTES_k: its bytes from W_k up are the sign); otherwise BAD_PIECE, nothing
     stored, the slot still free. The edges of each width are accepted."""
-    from codegen.pieces_fixed import fd_widths
-    from host.link.messages import Piece
+    from armloop.codegen.pieces_fixed import fd_widths
+    from armloop.host.link.messages import Piece
 
     _, link, _ = board
     depth = link.hello().queue_depth
@@ -393,7 +393,7 @@ def test_sequence_rule_matches_the_protocol(steps):
     Each step sends a harmless sequenced frame (TELEMETRY_RATE 0, 0) at ``expected +
     step``; the Python model of section 3 predicts every ACK and NAK.
     """
-    from codegen.native_board import NativeBoard
+    from armloop.codegen.native_board import NativeBoard
 
     global _SHARED
     if _SHARED is None:
@@ -496,7 +496,7 @@ def test_pieces_sent_while_stopping_leave_the_stop_alone(board):
     in the ring): pieces queued while it decelerates fill the ring, not the stop, which
     decelerates at a_max to rest; after a flush the next move, through every ring position
     (the exchanged one too), runs with the integer reference's setpoints."""
-    from codegen.native_board import read_record
+    from armloop.codegen.native_board import read_record
 
     _, link, rec = board
     depth = link.hello().queue_depth
@@ -550,8 +550,8 @@ def test_pieces_sent_while_stopping_leave_the_stop_alone(board):
 def test_a_stop_with_every_joint_at_rest_holds_at_once(board):
     """STOP while the running piece holds still (D1 = 0 for every joint): no joint to
     decelerate, so the tick that takes the stop ends in HOLD, at the same pose."""
-    from codegen.native_board import read_record
-    from host.link.messages import Piece
+    from armloop.codegen.native_board import read_record
+    from armloop.host.link.messages import Piece
 
     _, link, rec = board
     link.hello()
@@ -579,7 +579,7 @@ def test_a_stop_with_every_joint_at_rest_holds_at_once(board):
 @needs_gcc
 def test_host_silence_stops_the_move_and_holds(board):
     _, link, rec = board
-    from codegen.native_board import read_record
+    from armloop.codegen.native_board import read_record
 
     link.hello()
     link.send(TelemetryRate(0, 0))
@@ -672,7 +672,7 @@ def test_pil_steps_match_the_integer_reference_exactly_once(fast_board):
 
 @needs_gcc
 def test_sanitized_board_runs_a_move(tmp_path):
-    from codegen.native_board import NativeBoard
+    from armloop.codegen.native_board import NativeBoard
 
     rec = tmp_path / "ticks.bin"
     with NativeBoard(SEED, fast=True, record=rec, sanitize=True) as b:
@@ -699,8 +699,8 @@ def test_sanitized_board_runs_a_move(tmp_path):
 
 @needs_avr
 def test_avr_firmware_with_the_link_layer_fits_the_uno():
-    from codegen.firmware_build import check_isr_code
-    from codegen.native_board import build_link_firmware
+    from armloop.codegen.firmware_build import check_isr_code
+    from armloop.codegen.native_board import build_link_firmware
 
     fw = build_link_firmware(SEED, "uno")
     assert fw.flash <= fw.flash_budget and fw.ram <= fw.ram_budget
@@ -714,8 +714,8 @@ def test_avr_firmware_with_the_link_layer_fits_the_uno():
 @pytest.mark.skipif(not Path("/usr/include/simavr/sim_avr.h").exists(),
                     reason="simavr headers not installed")
 def test_avr_firmware_prints_its_banner_on_simavr():
-    from codegen.native_board import build_link_firmware
-    from hil.runtime_sim import run
+    from armloop.codegen.native_board import build_link_firmware
+    from armloop.hil.runtime_sim import run
 
     fw = build_link_firmware(SEED, "uno")
     r = run(fw.elf, int(0.35 * 16e6))

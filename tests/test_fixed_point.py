@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codegen import fixed
-from codegen.build import ToolMissing
+from armloop.codegen import fixed
+from armloop.codegen.build import ToolMissing
 
 I32 = st.integers(-(2**31), 2**31 - 1)
 I64 = st.integers(-(2**63), 2**63 - 1)
@@ -18,7 +18,7 @@ I16 = st.integers(-(2**15), 2**15 - 1)
 
 @pytest.fixture(scope="module")
 def lib():
-    from hil.native import NativeLib
+    from armloop.hil.native import NativeLib
 
     try:
         return NativeLib()

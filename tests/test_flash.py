@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from codegen.build import SIMAVR_INCLUDE
-from hil.flash import FlashError, avrdude_command, flash_emulated, flash_port
-from hil.rig_build import OPTIBOOT_DIR, build_test_firmware
-from hil.simavr_rig import RigOptions, SimavrRig
-from host.cli import main
+from armloop.codegen.build import SIMAVR_INCLUDE
+from armloop.hil.flash import FlashError, avrdude_command, flash_emulated, flash_port
+from armloop.hil.rig_build import OPTIBOOT_DIR, build_test_firmware
+from armloop.hil.simavr_rig import RigOptions, SimavrRig
+from armloop.host.app.cli import main
 from tests.conftest import SEED_ARM
 
 serial = pytest.importorskip("serial")
@@ -103,7 +103,7 @@ def test_cli_flash_hex_to_the_emulated_uno(tmp_path: Path, capsys):
 
 
 def test_cli_flash_builds_the_firmware_and_it_runs(tmp_path: Path, capsys):
-    pytest.importorskip("codegen.firmware_build")
+    pytest.importorskip("armloop.codegen.firmware_build")
     flash = tmp_path / "uno.bin"
     code = main(["flash", str(SEED_ARM), "--flash-file", str(flash), "--json"])
     info = json.loads(capsys.readouterr().out)

@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from codegen import intref as ir
-from codegen.quantize import quantize
-from hil.native_control import control_vectors, reference_control
-from host.control import PID
-from host.model import load_model
+from armloop.codegen import intref as ir
+from armloop.codegen.quantize import quantize
+from armloop.hil.native_control import control_vectors, reference_control
+from armloop.host.model.arm import load_model
+from armloop.host.model.control import PID
 from tests.conftest import EXAMPLES, build_model
 
 

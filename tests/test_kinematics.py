@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host.errors import PlanningError
-from host.kinematics import (
+from armloop.host.app.seedcheck import all_figures, run_all
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.kinematics import (
     forward,
     ik_dls,
     ik_two_link,
@@ -22,7 +23,6 @@ from host.kinematics import (
     singular_values,
     wrap_near,
 )
-from host.seedcheck import all_figures, run_all
 
 L = np.array([0.20, 0.15])
 

@@ -10,8 +10,8 @@ from cobs import cobs
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host.link.crc import CHECK, crc16, crc16_bitwise
-from host.link.framing import (
+from armloop.host.link.crc import CHECK, crc16, crc16_bitwise
+from armloop.host.link.framing import (
     MAX_ENCODED,
     MAX_PAYLOAD,
     MAX_WIRE,

@@ -19,8 +19,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host.link.framing import MAX_PAYLOAD, Frame, FrameDecoder, Header, Outcome, encode_frame
-from host.link.native import run_sanitized
+from armloop.host.link.framing import (
+    MAX_PAYLOAD,
+    Frame,
+    FrameDecoder,
+    Header,
+    Outcome,
+    encode_frame,
+)
+from armloop.host.link.native import run_sanitized
 
 INPUTS = 1_000_000
 SEED = 0x5EED

@@ -10,9 +10,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codegen.pieces_fixed import quantize_trajectory
-from host.link.framing import MAX_PAYLOAD, MAX_WIRE, Frame, FrameDecoder, Header, ProtocolError
-from host.link.messages import (
+from armloop.codegen.pieces_fixed import quantize_trajectory
+from armloop.host.link.framing import (
+    MAX_PAYLOAD,
+    MAX_WIRE,
+    Frame,
+    FrameDecoder,
+    Header,
+    ProtocolError,
+)
+from armloop.host.link.messages import (
     MESSAGES,
     PROTOCOL_VERSION,
     Ack,
@@ -46,7 +53,7 @@ from host.link.messages import (
     rate_mhz,
     seq_relation,
 )
-from host.trajectory.planner import plan_move
+from armloop.host.model.trajectory.planner import plan_move
 
 u8, u16, u32 = st.integers(0, 255), st.integers(0, 65535), st.integers(0, 2**32 - 1)
 i32, i16 = st.integers(-2**31, 2**31 - 1), st.integers(-2**15, 2**15 - 1)

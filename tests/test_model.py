@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from host.errors import ModelError
-from host.model import load_model
+from armloop.host.model.arm import load_model
+from armloop.host.model.errors import ModelError
 from tests.conftest import SEED_ARM, build_model
 
 
@@ -101,7 +101,8 @@ def test_user_error_is_one_line_and_exits_non_zero(tmp_path):
     bad = tmp_path / "arm.toml"
     bad.write_text(SEED_ARM.read_text().replace("a_max = 2.0", "a_max = -2.0", 1))
     proc = subprocess.run(
-        [sys.executable, "-m", "host.cli", "plan", str(bad), "--from", "0,0", "--to", "1,0"],
+        [sys.executable, "-m", "armloop.host.app.cli", "plan", str(bad),
+         "--from", "0,0", "--to", "1,0"],
         capture_output=True, text=True,
     )
     assert proc.returncode == 2
@@ -118,7 +119,7 @@ def test_hash_is_stable_and_sensitive(seed_model):
 
 
 def test_limits_check(seed_model):
-    from host.errors import PlanningError
+    from armloop.host.model.errors import PlanningError
 
     seed_model.check_within_limits([0.0, 0.0])
     with pytest.raises(PlanningError, match="shoulder"):

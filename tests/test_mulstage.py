@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from codegen import build as cb
-from codegen.fixed import mulhi_s32_u16
-from codegen.mulstage import (
+from armloop.codegen import build as cb
+from armloop.codegen.fixed import mulhi_s32_u16
+from armloop.codegen.mulstage import (
     Shape,
     _asm_lines,
     c_functions,
@@ -20,9 +20,9 @@ from codegen.mulstage import (
     random_vectors,
     reference,
     sext,
-    simavr_check,
     x_bytes_for,
 )
+from armloop.hil.mul_check import simavr_check
 
 ALL_SHAPES = [Shape(nx, nk, sb) for nx in (1, 2, 3, 4) for nk in (1, 2, 3)
               for sb in range(0, min(6, nx + nk))]

@@ -9,11 +9,11 @@ import shutil
 import numpy as np
 import pytest
 
-from codegen.quantize import quantize
-from hil import native_control as nc
-from host.cli import main
-from host.commands import hil as hil_cmd
-from host.model import load_model
+from armloop.codegen.quantize import quantize
+from armloop.hil import native_control as nc
+from armloop.host.app.cli import main
+from armloop.host.app.commands import hil as hil_cmd
+from armloop.host.model.arm import load_model
 from tests.conftest import EXAMPLES, SEED_ARM
 
 if shutil.which("gcc") is None:

@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from codegen import fixed
-from codegen import pieces_fixed as pf
-from codegen.build import ToolMissing
-from host.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.codegen import fixed
+from armloop.codegen import pieces_fixed as pf
+from armloop.codegen.build import ToolMissing
+from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
 
 N_RANDOM = 100_000
 STEPS = 8
@@ -24,7 +24,7 @@ CPR_12BIT = 4096 / (2 * math.pi)
 
 @pytest.fixture(scope="module", params=["plain", "sanitized"])
 def target(request):
-    from hil.native import NativeLib, SanitizedExe
+    from armloop.hil.native import NativeLib, SanitizedExe
 
     try:
         return NativeLib() if request.param == "plain" else SanitizedExe()
@@ -149,7 +149,7 @@ def test_fixed_helpers_are_free_of_undefined_behaviour(target):
 
 
 def test_sanitized_harness_reports_failure():
-    from hil.native import SanitizedExe
+    from armloop.hil.native import SanitizedExe
 
     try:
         exe = SanitizedExe()

@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codegen import pieces_fixed as pf
-from host.errors import PlanningError
-from host.trajectory.pieces import Piece, PiecewisePolynomial, polyval_derivs
+from armloop.codegen import pieces_fixed as pf
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial, polyval_derivs
 
 CPR_12BIT = 4096 / (2 * math.pi)
 Q40 = 2.0**pf.FD_FRAC_BITS
@@ -249,8 +249,8 @@ def test_fd_bytes_and_widths_known():
     assert [pf.fd_bytes(b) for b in (0, 127, 128, 2**15 - 1, 2**15, 2**47 - 1, 2**47)] == [
         1, 1, 2, 2, 3, 6, 7]
     assert pf.fd_bytes(2**70) == 8
-    from hil.runtime_sim import bench_model
-    from host.model import load_model
+    from armloop.hil.runtime_sim import bench_model
+    from armloop.host.model.arm import load_model
 
     seed = load_model(Path(__file__).resolve().parents[1] / "examples" / "seed_arm.toml")
     # seed: v_max 1 rad/s, 4096 counts, 200 Hz: 3.3 counts/tick, twice that < 2**43 in Q40

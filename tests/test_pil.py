@@ -3,7 +3,7 @@ reference, on every target that runs the firmware.
 
 The same test functions run on the native board program (a pty), the real ELF on the
 emulated Uno (simavr) and a real board (``ARMLOOP_TEST_PORT``; skipped without it). The
-expected outputs come from ``codegen.intref``: the vectorised batch reference for the
+expected outputs come from ``armloop.codegen.intref``: the vectorised batch reference for the
 bulk vectors, the scalar ``control_step`` for the hand-built cases.
 """
 
@@ -21,10 +21,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codegen import intref
-from codegen.quantize import quantize
-from hil import pil as P
-from host.model import load_model, model_from_dict
+from armloop.codegen import intref
+from armloop.codegen.quantize import quantize
+from armloop.hil import pil as P
+from armloop.host.model.arm import load_model, model_from_dict
 
 pytest.importorskip("serial")
 
@@ -187,9 +187,9 @@ def test_any_sequence_matches_the_scalar_reference(native_board, seq):
 def test_results_survive_a_lossy_line():
     if not HAVE_GCC:
         pytest.skip("host gcc not installed")
-    from codegen.native_board import NativeBoard
-    from host.link.faults import FaultProxy, Faults
-    from host.link.streamer import BoardLink
+    from armloop.codegen.native_board import NativeBoard
+    from armloop.host.link.faults import FaultProxy, Faults
+    from armloop.host.link.streamer import BoardLink
 
     faults = Faults(drop=0.002, corrupt=0.002)
     with NativeBoard(SEED) as b, FaultProxy(b.port, to_board=faults, to_host=faults,
@@ -284,7 +284,7 @@ def test_a_state_pil_cannot_set_is_refused(native_board):
 def test_cli_native_board_json(capsys):
     if not HAVE_GCC:
         pytest.skip("host gcc not installed")
-    from host.cli import main
+    from armloop.host.app.cli import main
 
     rc = main(["hil", str(SEED_PATH), "--target", "native-board", "--vectors", "1500",
                "--seed", "3", "--json"])
@@ -297,14 +297,14 @@ def test_cli_native_board_json(capsys):
 
 
 def test_cli_serial_without_a_port_is_skipped_and_says_so(capsys):
-    from host.cli import main
+    from armloop.host.app.cli import main
 
     assert main(["hil", str(SEED_PATH), "--target", "serial"]) == 0
     assert "skipped: no port given" in capsys.readouterr().out
 
 
 def test_cli_serial_pil_needs_the_limp_confirmation(capsys):
-    from host.cli import main
+    from armloop.host.app.cli import main
 
     rc = main(["hil", str(SEED_PATH), "--target", "serial", "--port", "/dev/null"])
     assert rc == 2
@@ -312,7 +312,7 @@ def test_cli_serial_pil_needs_the_limp_confirmation(capsys):
 
 
 def test_cli_six_joints_over_pil_is_a_clean_error(capsys):
-    from host.cli import main
+    from armloop.host.app.cli import main
 
     rc = main(["hil", str(ROOT / "examples" / "six_joint_arm.toml"), "--target",
                "native-board"])

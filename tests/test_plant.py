@@ -1,4 +1,4 @@
-"""The plant simulator: rigid dynamics against host.dynamics, and each non-ideality's
+"""The plant simulator: rigid dynamics against armloop.host.model.dynamics, and each non-ideality's
 signature. Single-joint arms have a massless link (M = drive inertia exactly) and no
 gravity unless a test says otherwise."""
 
@@ -12,12 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host import dynamics
-from host.closed_loop import simulate
-from host.errors import ArmloopError
-from host.model import load_model, model_from_dict
-from host.plant import NONIDEALITIES, ArmPlant, default_nonideal, parse_nonideal
-from host.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model import dynamics
+from armloop.host.model.arm import load_model, model_from_dict
+from armloop.host.model.closed_loop import simulate
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.plant import NONIDEALITIES, ArmPlant, default_nonideal, parse_nonideal
+from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
 from tests.conftest import SEED_ARM
 
 J_DRIVE = 0.02  # kg·m², the single joint's drive inertia
@@ -243,7 +243,7 @@ def test_supply_sag_when_joints_draw_together(seed):
 @settings(derandomize=True, max_examples=60, deadline=None)
 @given(st.integers(1, 6), st.integers(0, 2**32 - 1))
 def test_small_inverse_matches_numpy(n, seed_value):
-    from host.plant import _inverse
+    from armloop.host.model.plant import _inverse
 
     rng = np.random.default_rng(seed_value)
     a = rng.normal(size=(n, n))

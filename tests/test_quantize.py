@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codegen.quantize import (
+from armloop.codegen.quantize import (
     CHEAP_STAGE_ERROR_LSB,
     CHEAP_STAGE_REL_ERROR,
     INT32_MAX,
@@ -19,8 +19,8 @@ from codegen.quantize import (
     quantize,
     timer1_setting,
 )
-from host.dynamics import gravity_torque
-from host.model import load_model
+from armloop.host.model.arm import load_model
+from armloop.host.model.dynamics import gravity_torque
 from tests.conftest import EXAMPLES, build_model
 
 SIX = EXAMPLES / "six_joint_arm.toml"

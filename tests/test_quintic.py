@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host.errors import PlanningError
-from host.trajectory.quintic import plan_quintic, quintic, quintic_min_time
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.trajectory.quintic import plan_quintic, quintic, quintic_min_time
 from tests.test_trapezoid import (
     a_limits,
     assert_continuous,

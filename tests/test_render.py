@@ -10,11 +10,11 @@ from pathlib import Path
 import jinja2
 import pytest
 
-from codegen import render as rd
-from codegen.build import ATMEGA328P_FLASH, FIRMWARE_SRC
-from host.cli import main
-from host.errors import ArmloopError
-from host.model import load_model
+from armloop.codegen import render as rd
+from armloop.codegen.build import ATMEGA328P_FLASH, FIRMWARE_SRC
+from armloop.host.app.cli import main
+from armloop.host.model.arm import load_model
+from armloop.host.model.errors import ArmloopError
 from tests.conftest import EXAMPLES, SEED_ARM, build_model
 
 SIX = EXAMPLES / "six_joint_arm.toml"
@@ -133,12 +133,12 @@ def test_generated_c_compiles_host_and_avr(arm, tmp_path):
 def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
     """Tier 4 for the control step: the real AVR code on the emulated chip, 0 mismatches,
     and its worst cycles within the estimate quantize() uses to refuse rates."""
-    from codegen.build import SIMAVR_INCLUDE, ToolMissing
-    from codegen.quantize import STEP_CYCLES_BASE, STEP_CYCLES_PER_JOINT
+    from armloop.codegen.build import SIMAVR_INCLUDE, ToolMissing
+    from armloop.codegen.quantize import STEP_CYCLES_BASE, STEP_CYCLES_PER_JOINT
 
     if not shutil.which("avr-gcc") or not (SIMAVR_INCLUDE / "sim_avr.h").exists():
         pytest.skip("avr-gcc or simavr is not installed")
-    from codegen.bench import measure_control_step
+    from armloop.host.app.bench_avr import measure_control_step
 
     for n in (1, 6):
         try:
@@ -154,11 +154,11 @@ def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
 
 def test_bench_whole_tick_figures():
     """``armloop bench``'s whole-tick figures: the move and the move stopped halfway."""
-    from codegen.build import SIMAVR_INCLUDE
+    from armloop.codegen.build import SIMAVR_INCLUDE
 
     if not shutil.which("avr-gcc") or not (SIMAVR_INCLUDE / "sim_avr.h").exists():
         pytest.skip("avr-gcc or simavr is not installed")
-    from codegen.bench import measure_whole_tick
+    from armloop.host.app.bench_avr import measure_whole_tick
 
     r = measure_whole_tick(1)
     assert r["isr_overruns"] == 0 and r["isr_stop_overruns"] == 0

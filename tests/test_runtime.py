@@ -10,16 +10,16 @@ import math
 import numpy as np
 import pytest
 
-from codegen.build import ToolMissing
-from codegen.firmware_build import check_isr_code, isr_findings
-from codegen.pieces_fixed import evaluate_ticks
-from codegen.quantize import gravity_coefficients, quantize
-from hil.cycles import F_CPU
-from host.model import Pins, load_model, model_from_dict
+from armloop.codegen.build import ToolMissing
+from armloop.codegen.firmware_build import check_isr_code, isr_findings
+from armloop.codegen.pieces_fixed import evaluate_ticks
+from armloop.codegen.quantize import gravity_coefficients, quantize
+from armloop.hil.cycles import F_CPU
+from armloop.host.model.arm import Pins, load_model, model_from_dict
 
 try:
-    from hil.rig_build import build_rig
-    from hil.runtime_sim import (
+    from armloop.hil.rig_build import build_rig
+    from armloop.hil.runtime_sim import (
         bench_model,
         build_probe,
         measure_isr,
@@ -154,7 +154,7 @@ def test_move_setpoints_equal_the_integer_reference(seed):
 def test_move_setpoints_are_clamped_into_the_position_limits():
     """A move past both limits (joint 0 up, joint 1 down): the setpoints follow the
     reference and stop at the limits in Q8 counts (RT_CLAMP_SETPOINTS), both ways."""
-    from hil.prediction import Runtime
+    from armloop.hil.prediction import Runtime
 
     model = bench_model(2, 200.0)
     move = poly_move(model, [3.2, -3.2], 1.0, degree=5)  # the limits are +-150 deg
@@ -217,9 +217,9 @@ def test_piece_pass_equals_the_c_expressions(shape):
     shift of 40 (no chained pass there: rt_fd_bits per joint)."""
     import struct
 
-    from codegen.firmware_build import FIRMWARE_TEST, build_firmware
-    from codegen.pieces_fixed import fd_widths
-    from hil.runtime_sim import run
+    from armloop.codegen.firmware_build import FIRMWARE_TEST, build_firmware
+    from armloop.codegen.pieces_fixed import fd_widths
+    from armloop.hil.runtime_sim import run
 
     model = _fd_model(*shape)
     n = model.n
@@ -300,7 +300,8 @@ def test_stop_of_two_moving_joints_matches_the_prediction(seed):
     """STOP in the tip line (both joints moving, at rest at different ticks): every
     tick's setpoint, duty and state as hil/prediction.py has them (the stop pieces are
     stepped by one rt_fd_step pass, a joint at rest as a piece that holds)."""
-    from hil.scenarios import Scenario, run_scenario, task_line
+    from armloop.hil.moves import task_line
+    from armloop.hil.scenarios import Scenario, run_scenario
 
     r = run_scenario(seed, Scenario("stop-line", "", 3.0, task_line, stop_at=0.9))
     f = r.figures

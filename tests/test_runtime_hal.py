@@ -8,10 +8,10 @@ import subprocess
 
 import pytest
 
-from codegen.build import ROOT, ToolMissing, require
+from armloop.codegen.build import FIRMWARE_DIR, ToolMissing, require
 
-RUNTIME = ROOT / "firmware" / "src" / "runtime"
-NATIVE_INCLUDE = ROOT / "firmware" / "native" / "include"
+RUNTIME = FIRMWARE_DIR / "src" / "runtime"
+NATIVE_INCLUDE = FIRMWARE_DIR / "native" / "include"
 
 PROGRAM = r"""
 #include <stdio.h>

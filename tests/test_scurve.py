@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host.errors import PlanningError
-from host.trajectory.pieces import polyval_derivs
-from host.trajectory.scurve import SCurveProfile, plan_scurve
-from host.trajectory.trapezoid import trapezoid_min_time
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.trajectory.pieces import polyval_derivs
+from armloop.host.model.trajectory.scurve import SCurveProfile, plan_scurve
+from armloop.host.model.trajectory.trapezoid import trapezoid_min_time
 from tests.test_trapezoid import (
     a_limits,
     assert_continuous,

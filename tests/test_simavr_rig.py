@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from codegen.build import SIMAVR_INCLUDE
-from hil.rig_build import (
+from armloop.codegen.build import SIMAVR_INCLUDE
+from armloop.hil.rig_build import (
     OPTIBOOT_DIR,
     BootloaderError,
     build_rig,
@@ -18,7 +18,7 @@ from hil.rig_build import (
     hex_ranges,
     optiboot_hex,
 )
-from hil.simavr_rig import RigFailure, RigOptions, SimavrRig, run_elf
+from armloop.hil.simavr_rig import RigFailure, RigOptions, SimavrRig, run_elf
 
 serial = pytest.importorskip("serial")
 
@@ -179,7 +179,7 @@ def test_rig_options_argv():
 
 
 def _stim_firmware(exit_at: int | None = None):
-    from hil.session import elf_symbols
+    from armloop.hil.session import elf_symbols
 
     defines = ["STIM"] + ([f"STIM_EXIT={exit_at}"] if exit_at is not None else [])
     fw = build_test_firmware(defines, "stim" if exit_at is None else f"stim-exit{exit_at}")
@@ -266,8 +266,8 @@ def test_the_rig_refuses_bad_stimulus(args):
 def test_real_runtime_at_the_pins_pushes_back_against_a_displacement():
     """The seed arm's firmware in lockstep: the rig reads its PWM/direction pins and
     drives its encoders; moved off its held pose, each joint is driven back."""
-    fb = pytest.importorskip("codegen.firmware_build")
-    from host.model import load_model
+    fb = pytest.importorskip("armloop.codegen.firmware_build")
+    from armloop.host.model.arm import load_model
     from tests.conftest import SEED_ARM
 
     fw = fb.build_firmware(load_model(SEED_ARM), "uno")

@@ -3,7 +3,7 @@
 ``board_native`` (codegen/native_board.py) runs the firmware's link layer, queue,
 safety and piece evaluation natively and records the setpoint of every tick; the
 setpoints of the RUN ticks must equal the integer reference of the pieces sent
-(``codegen.pieces_fixed.evaluate_ticks``, D0 >> 32): 0 LSB.
+(``armloop.codegen.pieces_fixed.evaluate_ticks``, D0 >> 32): 0 LSB.
 """
 
 from __future__ import annotations
@@ -14,15 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from codegen.pieces_fixed import evaluate_ticks
-from host.cli import main
-from host.errors import ArmloopError
-from host.link.messages import HandshakeError, State
-from host.link.streamer import BoardLink, TelemetryLog, fixed_pieces, stream_move
-from host.trajectory.planner import plan_move
+from armloop.codegen.pieces_fixed import evaluate_ticks
+from armloop.host.app.cli import main
+from armloop.host.link.messages import HandshakeError, State
+from armloop.host.link.streamer import BoardLink, TelemetryLog, fixed_pieces, stream_move
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.trajectory.planner import plan_move
 from tests.conftest import EXAMPLES, SEED_ARM, build_model
 
-native_board = pytest.importorskip("codegen.native_board")
+native_board = pytest.importorskip("armloop.codegen.native_board")
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def board_exe(seed_model):
 
 @pytest.fixture(scope="module")
 def seed_model():
-    from host.model import load_model
+    from armloop.host.model.arm import load_model
 
     return load_model(SEED_ARM)
 
@@ -111,8 +111,8 @@ def test_cli_stream_planned_csv_and_waypoints(board_exe, seed_model, tmp_path, c
                  "--profile", "scurve", "--csv", str(plan_csv)]) == 0
     wp = tmp_path / "poses.toml"
     wp.write_text("deg = true\ndwell = 0.1\nposes = [[0, 0], [20, 10], [0, -10]]\n")
-    from host.commands.stream import load_waypoints, refit_planned
-    from host.trajectory.waypoints import plan_waypoints_for_model
+    from armloop.host.app.commands.stream import load_waypoints, refit_planned
+    from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model
 
     for args, pp in (
         (["--planned", str(plan_csv)], refit_planned(plan_csv, seed_model)),
@@ -182,7 +182,7 @@ def test_monitor_replays_a_stream_telemetry_file(board_exe, seed_model, tmp_path
 
 
 def test_link_bench_figures(board_exe):
-    from host.link.bench_link import host_cost_per_piece, native_round_trip
+    from armloop.host.app.bench_link import host_cost_per_piece, native_round_trip
 
     host = host_cost_per_piece(repeats=1)
     assert host["pieces"] == 27 and host["frames"] == 158  # the 6-joint S-curve of the budget

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from host.link.framing import FrameDecoder
-from host.link.messages import (
+from armloop.host.link.framing import FrameDecoder
+from armloop.host.link.messages import (
     PROTOCOL_VERSION,
     Ack,
     AckStatus,
@@ -43,7 +43,7 @@ from host.link.messages import (
     rate_mhz,
     seq_relation,
 )
-from host.model import ArmModel
+from armloop.host.model.arm import ArmModel
 
 
 @dataclass
@@ -283,10 +283,9 @@ class BoardDouble(threading.Thread):
 
 # ----------------------------------------------------------------------------- tests
 
-from codegen.pieces_fixed import quantize_trajectory  # noqa: E402
-from host.errors import ArmloopError  # noqa: E402
-from host.link.messages import RTO_MIN_S, HandshakeError, MsgType  # noqa: E402
-from host.link.streamer import (  # noqa: E402
+from armloop.codegen.pieces_fixed import quantize_trajectory  # noqa: E402
+from armloop.host.link.messages import RTO_MIN_S, HandshakeError, MsgType  # noqa: E402
+from armloop.host.link.streamer import (  # noqa: E402
     BoardFaultError,
     BoardLink,
     BoardResetError,
@@ -297,8 +296,9 @@ from host.link.streamer import (  # noqa: E402
     TelemetryLog,
     stream_move,
 )
-from host.trajectory.planner import plan_move  # noqa: E402
-from host.trajectory.waypoints import plan_waypoints_for_model  # noqa: E402
+from armloop.host.model.errors import ArmloopError  # noqa: E402
+from armloop.host.model.trajectory.planner import plan_move  # noqa: E402
+from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model  # noqa: E402
 from tests.conftest import SEED_ARM as SEED  # noqa: E402
 
 
@@ -318,7 +318,7 @@ def many_pieces(model):
 
 
 def piece_frames(pieces):
-    from host.link.messages import move_messages
+    from armloop.host.link.messages import move_messages
 
     return [(m.start_tick, m.joint_first) for m in move_messages(pieces)]
 
@@ -549,7 +549,7 @@ def test_leftover_link_loss_is_cleared(seed_model):
 def test_ports_by_usb_id():
     from types import SimpleNamespace as P
 
-    from host.link.ports import board_port, classify_usb, find_boards
+    from armloop.hil.ports import board_port, classify_usb, find_boards
 
     assert classify_usb(0x2341, 0x0043) == "Arduino"  # Uno R3
     assert classify_usb(0x1A86, 0x7523) == "CH340"
@@ -569,7 +569,7 @@ def test_ports_by_usb_id():
 
 
 def test_waypoint_files(seed_model, tmp_path):
-    from host.commands.stream import load_waypoints
+    from armloop.host.app.commands.stream import load_waypoints
 
     f = tmp_path / "w.csv"
     f.write_text("shoulder,elbow\n0,0\n90,0\n45,-30\n")
@@ -588,8 +588,8 @@ def test_waypoint_files(seed_model, tmp_path):
 
 
 def test_planned_csv_refit_reproduces_the_plan(seed_model, tmp_path):
-    from host.cli import main
-    from host.commands.stream import REFIT_TOLERANCE_RAD, refit_planned
+    from armloop.host.app.cli import main
+    from armloop.host.app.commands.stream import REFIT_TOLERANCE_RAD, refit_planned
 
     for profile in ("trapezoid", "scurve", "quintic"):
         f = tmp_path / f"{profile}.csv"

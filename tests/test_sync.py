@@ -10,12 +10,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import host.trajectory.sync as sync
-from host.errors import PlanningError
-from host.model import load_model
-from host.trajectory.pieces import polyval_derivs
-from host.trajectory.sync import MERGE_TOL, plan_for_model, plan_joint_move
-from host.trajectory.trapezoid import plan_trapezoid
+import armloop.host.model.trajectory.sync as sync
+from armloop.host.model.arm import load_model
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.trajectory.pieces import polyval_derivs
+from armloop.host.model.trajectory.sync import MERGE_TOL, plan_for_model, plan_joint_move
+from armloop.host.model.trajectory.trapezoid import plan_trapezoid
 
 SEED_ARM = Path(__file__).resolve().parent.parent / "examples" / "seed_arm.toml"
 PROFILES = ("trapezoid", "quintic", "scurve")

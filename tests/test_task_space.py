@@ -11,11 +11,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from host.errors import PlanningError
-from host.kinematics import forward, ik_two_link, ik_two_link_both, joint_positions
-from host.model import load_model, model_from_dict
-from host.seedcheck.kinematics import midpoint_distance
-from host.trajectory.task_space import (
+from armloop.host.app.seedcheck.kinematics import midpoint_distance
+from armloop.host.model.arm import load_model, model_from_dict
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.kinematics import forward, ik_two_link, ik_two_link_both, joint_positions
+from armloop.host.model.trajectory.task_space import (
     _solve_grid,
     path_deviation,
     peak_rates,
@@ -272,7 +272,7 @@ def test_three_link_line_arrives_at_the_requested_pose():
 
 
 def test_peak_rates_exact_on_a_known_cubic():
-    from host.trajectory.pieces import Piece, PiecewisePolynomial
+    from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
 
     # q = 3τ² − 2τ³ on [0, 1]: qd = 6τ − 6τ², peak 1.5 at τ = ½; qdd = 6 − 12τ, peak 6
     traj = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 0.0, 3.0, -2.0]]))])

@@ -13,12 +13,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import host.seedcheck.trajectory  # noqa: F401  (registers the figures)
-from host.errors import PlanningError
-from host.seedcheck import _REGISTRY
-from host.trajectory.pieces import Piece, PiecewisePolynomial, polyval_derivs
-from host.trajectory.profile import Profile, plan_profile, profile_names
-from host.trajectory.trapezoid import plan_trapezoid
+import armloop.host.app.seedcheck.trajectory  # noqa: F401  (registers the figures)
+from armloop.host.app.seedcheck import _REGISTRY
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial, polyval_derivs
+from armloop.host.model.trajectory.profile import Profile, plan_profile, profile_names
+from armloop.host.model.trajectory.trapezoid import plan_trapezoid
 
 DQ90 = math.radians(90.0)
 
@@ -289,7 +289,7 @@ def test_stretched_properties(q0: float, dq: float, v: float, a: float, k: float
 # ----------------------------------------------------------------------------- seed figures
 
 TRAJECTORY_FIGURES = [
-    f for f in _REGISTRY.values() if f.compute.__module__ == "host.seedcheck.trajectory"
+    f for f in _REGISTRY.values() if f.compute.__module__ == "armloop.host.app.seedcheck.trajectory"
 ]
 
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from codegen import trig
-from codegen.build import ToolMissing
+from armloop.codegen import trig
+from armloop.codegen.build import ToolMissing
 
 ALL = np.arange(65536)
 EXACT_SIN = 32768.0 * np.sin(2.0 * np.pi * ALL / 65536.0)
@@ -75,7 +75,7 @@ def test_render_has_every_entry():
 
 
 def test_c_table_lookup_matches_reference_on_every_angle():
-    from hil.native import NativeLib
+    from armloop.hil.native import NativeLib
 
     try:
         lib = NativeLib()

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from host import analysis as A
-from host import tuning as T
-from host.cli import main
-from host.errors import ArmloopError
-from host.model import load_model, model_from_dict
+from armloop.host.app.cli import main
+from armloop.host.model import analysis as A
+from armloop.host.model import tuning as T
+from armloop.host.model.arm import load_model, model_from_dict
+from armloop.host.model.errors import ArmloopError
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED_ARM = ROOT / "examples" / "seed_arm.toml"

@@ -9,12 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import host.trajectory.waypoints as waypoints
-from host.errors import PlanningError
-from host.model import load_model
-from host.trajectory.pieces import polyval_derivs
-from host.trajectory.sync import plan_joint_move
-from host.trajectory.waypoints import plan_waypoints, plan_waypoints_for_model
+import armloop.host.model.trajectory.waypoints as waypoints
+from armloop.host.model.arm import load_model
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.trajectory.pieces import polyval_derivs
+from armloop.host.model.trajectory.sync import plan_joint_move
+from armloop.host.model.trajectory.waypoints import plan_waypoints, plan_waypoints_for_model
 
 SEED_ARM = Path(__file__).resolve().parent.parent / "examples" / "seed_arm.toml"
 POSES = np.radians([[0.0, 0.0], [90.0, 30.0], [45.0, -60.0], [45.0, -60.0], [-30.0, 0.0]])

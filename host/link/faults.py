@@ -24,9 +24,9 @@ import time
 import tty
 from dataclasses import dataclass, field
 
-from host.errors import ArmloopError
-from host.link.framing import FrameDecoder
-from host.link.messages import MsgType
+from armloop.host.link.framing import FrameDecoder
+from armloop.host.link.messages import MsgType
+from armloop.host.model.errors import ArmloopError
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from enum import IntEnum
 
 from cobs import cobs
 
-from host.errors import ArmloopError
-from host.link.crc import crc16
+from armloop.host.link.crc import crc16
+from armloop.host.model.errors import ArmloopError
 
 HEADER_SIZE = 4
 CRC_SIZE = 2

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from host.errors import ArmloopError
-from host.link.framing import (
+from armloop.codegen.pieces_fixed import quantize_trajectory
+from armloop.host.link.framing import (
     FLAGS_DEFINED,
     MAX_PAYLOAD,
     Frame,
@@ -26,10 +26,15 @@ from host.link.framing import (
     ProtocolError,
     encode_frame,
 )
+from armloop.host.model.arm import load_model
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.resources import example
+from armloop.host.model.trajectory.planner import plan_move
+from armloop.host.model.trajectory.sync import plan_joint_move
 
 if TYPE_CHECKING:
-    from codegen.pieces_fixed import FixedPiece
-    from host.model import ArmModel
+    from armloop.codegen.pieces_fixed import FixedPiece
+    from armloop.host.model.arm import ArmModel
 
 PROTOCOL_VERSION = 1
 
@@ -578,7 +583,6 @@ def _joints_frames(n: int) -> list[Joints]:
 
 def _case(name: str, pp: Any, n: int, counts_per_rad: float, rate_hz: float,
           capacity: float) -> dict[str, Any]:
-    from codegen.pieces_fixed import quantize_trajectory
 
     fixed = quantize_trajectory(pp, counts_per_rad, rate_hz)
     frames = move_messages(fixed)
@@ -631,16 +635,11 @@ def link_budget(baud: int = BAUD, limit: float = 0.30) -> dict[str, Any]:
     ``limit``. Also measures the host's encode cost per 6-joint piece (µs).
     """
     import math
-    from pathlib import Path
 
     import numpy as np
 
-    from host.model import load_model
-    from host.trajectory.planner import plan_move
-    from host.trajectory.sync import plan_joint_move
-
     capacity = baud / BITS_PER_BYTE
-    seed = load_model(Path(__file__).resolve().parents[2] / "examples" / "seed_arm.toml")
+    seed = load_model(example("seed_arm"))
     seed_cpr = seed.joints[0].encoder.counts / (2 * math.pi)
     cases = []
     mv = plan_move(seed, np.zeros(2), np.array([math.pi / 2, 0.0]), profile="trapezoid")

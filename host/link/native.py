@@ -8,8 +8,8 @@ the compiler, the flags and every source, so an unchanged build is reused (build
 * :func:`build_sanitized` — ASan/UBSan executable with ``decode`` and ``fuzz`` modes;
 * :func:`build_avr` — avr-gcc objects for the ATmega328P and their sizes.
 
-All builds use ``-Wall -Wextra -Werror`` and the build cache of :mod:`codegen.build`; a
-missing compiler raises its :class:`~codegen.build.ToolMissing` naming it.
+All builds use ``-Wall -Wextra -Werror`` and the build cache of :mod:`armloop.codegen.build`; a
+missing compiler raises its :class:`~armloop.codegen.build.ToolMissing` naming it.
 """
 
 from __future__ import annotations
@@ -20,15 +20,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from codegen.build import _cached as _cached_build
-from codegen.build import _key as _build_key
-from codegen.build import _run, _tool_identity, require
-from host.link.framing import Outcome
+from armloop.codegen.build import _cached as _cached_build
+from armloop.codegen.build import _key as _build_key
+from armloop.codegen.build import _run, _tool_identity, require
+from armloop.host.link.framing import Outcome
+from armloop.host.model.resources import firmware_dir
 
-ROOT = Path(__file__).resolve().parents[2]
-SRC = ROOT / "firmware" / "src"
+SRC = firmware_dir() / "src"
 LINK_SRC = SRC / "link"
-DRIVER = ROOT / "firmware" / "test" / "link_native.c"
+DRIVER = firmware_dir() / "test" / "link_native.c"
 
 WARN = ("-Wall", "-Wextra", "-Werror", "-std=c11")
 SHARED_FLAGS = (*WARN, "-O2", "-fPIC", "-shared")

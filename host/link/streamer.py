@@ -12,7 +12,7 @@ with another boot id or ``NAK(NO_SESSION)`` after the handshake mean the board w
 reset. :func:`stream_move` keeps the board's queue filled by its credits, sends
 ``START`` once enough of the move is queued, and waits until the board holds the end.
 
-Every failure is an :class:`~host.errors.ArmloopError` subclass with a clear message:
+Every failure is an :class:`~armloop.host.model.errors.ArmloopError` subclass with a clear message:
 the CLI exits non-zero. ``docs/protocol.md`` is the contract.
 """
 
@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
-from host.errors import ArmloopError
-from host.link.framing import FLAG_RETX, FrameDecoder, Outcome, ProtocolError
-from host.link.messages import (
+from armloop.codegen.pieces_fixed import fd_widths, quantize_trajectory, setpoint_q8
+from armloop.host.link.framing import FLAG_RETX, FrameDecoder, Outcome, ProtocolError
+from armloop.host.link.messages import (
     BAUD,
     HANDSHAKE_TIMEOUT_S,
     HEARTBEAT_PERIOD_S,
@@ -72,10 +72,13 @@ from host.link.messages import (
     decode_message,
     piece_messages,
 )
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.trajectory.pieces import Piece as PolyPiece
+from armloop.host.model.trajectory.pieces import PiecewisePolynomial
 
 if TYPE_CHECKING:
-    from codegen.pieces_fixed import FixedPiece
-    from host.model import ArmModel
+    from armloop.codegen.pieces_fixed import FixedPiece
+    from armloop.host.model.arm import ArmModel
 
 #: Polling granularity of the session loop (s): the serial read timeout.
 POLL_S = 0.002
@@ -900,7 +903,6 @@ def check_start(link: BoardLink, pieces: Sequence[FixedPiece], wait: float = 0.5
     n = len(pieces[0].diffs)
     if not link.wait_for(lambda: all(j in link.last_joints for j in range(n)), wait):
         return
-    from codegen.pieces_fixed import setpoint_q8
 
     bad = [j for j in range(n)
            if abs(setpoint_q8(pieces[0].diffs[j][0]) - link.last_joints[j][1])
@@ -1038,13 +1040,9 @@ def fixed_pieces(model: ArmModel, pp: Any) -> list[FixedPiece]:
     ``quantize_trajectory`` takes one counts-per-rad; joints with other encoders are
     scaled to it first (the coefficients change by the ratio of their counts, a power
     of two for binary encoders, so exactly). A piece whose differences leave the widths
-    the firmware keeps of them is refused (``codegen.pieces_fixed.check_fd_widths``).
+    the firmware keeps of them is refused (``armloop.codegen.pieces_fixed.check_fd_widths``).
     """
     import numpy as np
-
-    from codegen.pieces_fixed import fd_widths, quantize_trajectory
-    from host.trajectory.pieces import Piece as PolyPiece
-    from host.trajectory.pieces import PiecewisePolynomial
 
     counts = np.array([j.encoder.counts for j in model.joints], dtype=float)
     if pp.pieces[0].coeffs.shape[0] != model.n:

@@ -23,7 +23,7 @@
 
 #define LINK_FLAG_RETX 0x01u
 
-/* Outcomes of one candidate; the same numbers as host.link.framing.Outcome. */
+/* Outcomes of one candidate; the same numbers as armloop.host.link.framing.Outcome. */
 typedef enum {
     LINK_OK = 0,
     LINK_EMPTY = 1,

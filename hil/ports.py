@@ -1,0 +1,135 @@
+"""Which serial port the board is on: real boards by USB id, or the emulated Uno.
+
+:func:`find_boards` lists the ports whose USB vendor/product id is an Arduino's or a
+common USB-serial bridge's (CH340, FTDI, CP210x) via ``serial.tools.list_ports``.
+:func:`board_port` resolves a ``--port`` value for ``armloop stream`` and
+``armloop monitor``: a path is used as given; ``emulated`` starts the simavr rig's
+emulated Uno (``armloop.hil.simavr_rig``, board mode, paced to real time, reset when the port
+opens — the firmware is what ``armloop flash`` wrote to its flash file) for as long as
+the context lasts; without a value, the one real board found, else the emulated Uno if
+its flash file exists, else a clear error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from armloop.hil.simavr_rig import (
+    EMULATED_LINK_TIMEOUT_S,
+    RigOptions,
+    SimavrRig,
+    default_flash_file,
+)
+from armloop.host.model.errors import ArmloopError
+
+EMULATED = "emulated"
+
+#: USB vendor ids whose every product is an Arduino board.
+ARDUINO_VIDS = {0x2341: "Arduino", 0x2A03: "Arduino (arduino.org)", 0x1B4F: "SparkFun"}
+#: USB-serial bridges found on Uno/Nano clones: (vid, pid) -> name.
+BRIDGES = {
+    (0x1A86, 0x7523): "CH340",
+    (0x1A86, 0x5523): "CH341",
+    (0x1A86, 0x55D4): "CH9102",
+    (0x0403, 0x6001): "FTDI FT232R",
+    (0x0403, 0x6015): "FTDI FT231X",
+    (0x0403, 0x6014): "FTDI FT232H",
+    (0x10C4, 0xEA60): "Silicon Labs CP210x",
+}
+
+
+@dataclass(frozen=True)
+class BoardPort:
+    """A serial port that looks like a board: ``device`` path, what it is, USB ids."""
+
+    device: str
+    kind: str
+    description: str = ""
+    vid: int | None = None
+    pid: int | None = None
+
+
+def classify_usb(vid: int | None, pid: int | None) -> str | None:
+    """What a USB id is (``"Arduino"``, ``"CH340"``, ...), or None if not a board's."""
+    if vid is None:
+        return None
+    if vid in ARDUINO_VIDS:
+        return ARDUINO_VIDS[vid]
+    return BRIDGES.get((vid, pid if pid is not None else -1))
+
+
+def find_boards(ports: list | None = None) -> list[BoardPort]:
+    """Ports with a known board or bridge USB id (``ports``: list_ports entries, for tests)."""
+    if ports is None:
+        from serial.tools import list_ports
+
+        ports = list(list_ports.comports())
+    out = []
+    for p in ports:
+        kind = classify_usb(getattr(p, "vid", None), getattr(p, "pid", None))
+        if kind is not None:
+            out.append(BoardPort(p.device, kind, getattr(p, "description", "") or "",
+                                 p.vid, p.pid))
+    return sorted(out, key=lambda b: b.device)
+
+
+def emulated_flash_file() -> Path:
+    """The emulated Uno's flash image (``armloop flash`` writes it)."""
+
+    return default_flash_file()
+
+
+def link_options(port: str) -> dict:
+    """Options for :meth:`BoardLink.open` on ``port``: an emulated board started here gets
+    the longer wall-clock silence timeout (its heartbeats count emulated time)."""
+    if port in _EMULATED_PTYS:
+
+        return {"link_timeout": EMULATED_LINK_TIMEOUT_S}
+    return {}
+
+
+_EMULATED_PTYS: set[str] = set()
+
+
+@contextmanager
+def emulated_board(flash_file: str | Path | None = None) -> Iterator[str]:
+    """Start the emulated Uno (simavr, board mode, real-time, DTR reset on open); its pty."""
+
+    flash = Path(flash_file) if flash_file else emulated_flash_file()
+    if not flash.is_file():
+        raise ArmloopError(f"the emulated Uno has no firmware yet ({flash} is missing): "
+                           f"flash it with `armloop flash ARM.toml`")
+    with SimavrRig(board=True, flash_file=flash,
+                   options=RigOptions(realtime=True, reset_on_open=True)) as rig:
+        _EMULATED_PTYS.add(rig.pty)
+        try:
+            yield rig.pty
+        finally:
+            _EMULATED_PTYS.discard(rig.pty)
+
+
+@contextmanager
+def board_port(port: str | None, ports: list | None = None) -> Iterator[str]:
+    """Resolve ``--port``: a path as given, ``emulated``, or the default (see module doc)."""
+    if port and port != EMULATED:
+        yield port
+        return
+    if port is None:
+        boards = find_boards(ports)
+        if len(boards) == 1:
+            yield boards[0].device
+            return
+        if len(boards) > 1:
+            listing = ", ".join(f"{b.device} ({b.kind})" for b in boards)
+            raise ArmloopError(f"several boards are connected: {listing}; choose one with "
+                               f"--port")
+        if not emulated_flash_file().is_file():
+            raise ArmloopError("no board found (no Arduino, CH340, FTDI or CP210x USB serial "
+                               "port): connect one and pass --port PORT, or flash the "
+                               "emulated Uno with `armloop flash ARM.toml` and pass "
+                               "--port emulated")
+    with emulated_board() as pty:
+        yield pty

@@ -1,5 +1,0 @@
-"""Trajectory generation: profiles, synchronisation, waypoints, task-space paths.
-
-Every profile samples vectorised over times and exports polynomial pieces
-(:mod:`host.trajectory.pieces`), the only form the firmware evaluates.
-"""
