@@ -55,7 +55,9 @@ case "${1:-}" in
     test)
         shift
         say "lint (ruff)"
-        "$VENV/bin/ruff" check host codegen hil tests
+        "$VENV/bin/ruff" check host codegen hil tests setup.py
+        say "layer contract (import-linter)"
+        "$VENV/bin/lint-imports"
         say "tests (pytest)"
         exec "$VENV/bin/python" -m pytest "$@" ;;
     "") say "ready: $VENV/bin/armloop --help" ;;

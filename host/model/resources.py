@@ -45,6 +45,19 @@ def example(name: str) -> Path:
     return path
 
 
+def resolve_arm(text: str) -> str:
+    """An ``ARM.toml`` argument as a path: the file if it exists, else the shipped example
+    it names (``seed_arm``, ``six_joint_arm.toml`` or ``examples/seed_arm.toml``), else the
+    text unchanged (loading it then reports the missing file)."""
+    path = Path(text)
+    if path.exists() or path.suffix not in ("", ".toml") or len(path.parts) > 2:
+        return text
+    if len(path.parts) == 2 and path.parts[0] != "examples":
+        return text
+    candidate = examples_dir() / f"{path.name.removesuffix('.toml')}.toml"
+    return str(candidate) if candidate.is_file() else text
+
+
 def cache_dir() -> Path:
     """The folder builds are cached in (created on first use by the builders)."""
     explicit = os.environ.get("ARMLOOP_BUILD_DIR")

@@ -12,6 +12,7 @@ import numpy as np
 
 from armloop.host.model.arm import ArmModel, load_model
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.resources import resolve_arm
 
 
 def add_subcommand(sub: Any, name: str, help: str, description: str, example: str):
@@ -26,7 +27,9 @@ def add_subcommand(sub: Any, name: str, help: str, description: str, example: st
 
 
 def add_model_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("model", metavar="ARM.toml", help="arm description (docs/arm-format.md)")
+    parser.add_argument("model", metavar="ARM.toml", type=resolve_arm,
+                        help="arm description (docs/arm-format.md); a shipped example may be "
+                             "named instead of a path: seed_arm, six_joint_arm")
 
 
 def model_from_args(args: argparse.Namespace) -> ArmModel:

@@ -8,7 +8,7 @@ from pathlib import Path
 from armloop.host.app.commands._common import add_subcommand
 from armloop.host.app.demo import run_demo
 from armloop.host.model.arm import load_model
-from armloop.host.model.resources import example
+from armloop.host.model.resources import example, resolve_arm
 
 DEFAULT_MODEL = example("seed_arm")
 
@@ -27,6 +27,7 @@ def register(sub) -> None:
         example="armloop demo --out out/demo && xdg-open out/demo/report.md",
     )
     p.add_argument("model", nargs="?", default=str(DEFAULT_MODEL), metavar="ARM.toml",
+                   type=resolve_arm,
                    help="arm description (default: examples/seed_arm.toml)")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--port", help="run the last step on a real board at PORT (flashed with "

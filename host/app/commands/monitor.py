@@ -24,6 +24,7 @@ from armloop.host.link.streamer import BoardLink, TelemetryLog, _name
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plotting import pyplot, save_atomic
+from armloop.host.model.resources import resolve_arm
 
 PRINT_PERIOD_S = 0.2  # live lines on the terminal: 5 a second
 
@@ -42,7 +43,8 @@ def register(sub) -> None:
     )
     p.add_argument("--port", metavar="PORT", help="serial port, or 'emulated'")
     p.add_argument("--baud", type=int, default=250000, help="baud rate (default 250000)")
-    p.add_argument("--model", metavar="ARM.toml", help="the arm (checks the banner; SI units)")
+    p.add_argument("--model", metavar="ARM.toml", type=resolve_arm,
+                   help="the arm (checks the banner; SI units); a path or a shipped example")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--csv", metavar="FILE", help="write the telemetry to FILE")
     p.add_argument("--plot", metavar="FILE.png", help="plot measured vs desired per joint")
