@@ -2,7 +2,7 @@
 
 Three builds, each cached under ``<build dir>/link-<kind>-<key>/`` where the key hashes
 the compiler, the flags and every source, so an unchanged build is reused (build dir:
-``$ARMLOOP_BUILD_DIR`` or ``build/`` at the top of the checkout):
+the build cache, see ``armloop.host.model.resources.cache_dir``):
 
 * :func:`build_shared` — host gcc shared library for :class:`NativeLink` (ctypes);
 * :func:`build_sanitized` — ASan/UBSan executable with ``decode`` and ``fuzz`` modes;

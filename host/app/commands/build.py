@@ -38,7 +38,7 @@ def register(sub) -> None:
     p.add_argument("--board", default="uno", metavar="BOARD",
                    help="target board: uno, nano or mega (default: uno)")
     p.add_argument("--out", metavar="DIR", help="folder for the generated sources, ELF and "
-                   "hex (default: build/firmware-<model>-<board>)")
+                   "hex (default: firmware-<model>-<board> in the build cache, ~/.cache/armloop)")
     p.add_argument("--no-measure", dest="measure", action="store_false",
                    help="skip the simavr measurement of the control tick")
     p.add_argument("--json", action="store_true", help="machine-readable output")
