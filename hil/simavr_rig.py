@@ -361,7 +361,8 @@ def run_elf(elf: str | Path, timeout: float = 120.0, **options: Any) -> RigRepor
 
 
 def default_flash_file() -> Path:
-    """The emulated Uno's flash: ``$ARMLOOP_EMULATED_FLASH`` or emulated-uno/flash.bin in the build cache."""
+    """The emulated Uno's flash: ``$ARMLOOP_EMULATED_FLASH``, else emulated-uno/flash.bin in
+    the build cache."""
     env = os.environ.get("ARMLOOP_EMULATED_FLASH")
     if env:
         return Path(env)

@@ -28,7 +28,8 @@ def register(sub) -> None:
         "back to verify. With --port the board on that serial port is flashed (opening the "
         "port resets a Uno into its bootloader). Without --port the emulated Uno of the "
         "simavr rig is flashed: the rig runs Optiboot, resets when avrdude opens its pty "
-        "and keeps its flash in a file (--flash-file, default emulated-uno/flash.bin in the build cache), "
+        "and keeps its flash in a file (--flash-file, default emulated-uno/flash.bin in the "
+        "build cache), "
         "so the program is still there the next time the rig starts. --hex flashes a given "
         "Intel hex file instead of building.",
         example="armloop flash examples/seed_arm.toml --port /dev/ttyACM0",
@@ -42,7 +43,8 @@ def register(sub) -> None:
     p.add_argument("--baud", type=int, default=115200,
                    help="bootloader baud rate for a real port (default: 115200, Optiboot)")
     p.add_argument("--flash-file", metavar="FILE",
-                   help="the emulated Uno's flash image (default: emulated-uno/flash.bin in the build cache, ~/.cache/armloop)")
+                   help="the emulated Uno's flash image (default: emulated-uno/flash.bin in the "
+                        "build cache, ~/.cache/armloop)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run)
 
