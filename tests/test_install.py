@@ -26,9 +26,13 @@ pytestmark = pytest.mark.slow
 def installed(tmp_path_factory) -> Path:
     """A fresh venv with the wheel built from this checkout installed; its bin folder."""
     base = tmp_path_factory.mktemp("install")
+    # Built from a copy: setuptools writes build/ and *.egg-info beside the sources.
+    source = base / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "out", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis"))
     wheels = base / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels),
-                    str(ROOT)], check=True, cwd=base)
+                    str(source)], check=True, cwd=base)
     (wheel,) = wheels.glob("armloop-*.whl")
     env_dir = base / "venv"
     venv.create(env_dir, with_pip=True)
