@@ -1,7 +1,7 @@
 """Processor in the loop: the control step of the product firmware, through the link.
 
 :class:`PilControl` sends control-step vectors as ``PIL_STEP`` frames over a
-:class:`armloop.host.link.streamer.BoardLink` (pyserial, or any port it takes) to a board running
+:class:`armloop.host.link.session.BoardLink` (pyserial, or any port it takes) to a board running
 the product firmware, keeps up to ``window`` steps in flight (at most the protocol's
 window of 8), and collects each ``PIL_RESULT``. Three places run that firmware
 (:func:`open_pil`): the native board program on a pty (``native-board``), the real ELF on
@@ -61,6 +61,7 @@ from armloop.hil.native_control import (
     reference_control,
 )
 from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S, RigOptions, SimavrRig
+from armloop.host.link.errors import LinkError
 from armloop.host.link.messages import (
     WINDOW,
     AckStatus,
@@ -71,7 +72,7 @@ from armloop.host.link.messages import (
     State,
     TelemetryRate,
 )
-from armloop.host.link.streamer import POLL_S, BoardLink, LinkError
+from armloop.host.link.session import POLL_S, BoardLink
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import simulate
 from armloop.host.model.dynamics import gravity_torque

@@ -44,9 +44,12 @@ from armloop.hil.flash import flash_emulated
 from armloop.hil.moves import seed_move, task_line
 from armloop.hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
 from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
+from armloop.host.link.errors import LinkError
 from armloop.host.link.faults import FaultProxy
 from armloop.host.link.messages import Start, State, piece_messages
-from armloop.host.link.streamer import BoardLink, LinkError, TelemetryLog, fixed_pieces, stream_move
+from armloop.host.link.session import BoardLink
+from armloop.host.link.streamer import fixed_pieces, stream_move
+from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block, trapezoid_reference
 from armloop.host.model.errors import ArmloopError
@@ -186,12 +189,11 @@ class _HostPacer:
     cable, an underrun) are not paced.
     """
 
-    enabled = False  # the streamer's progress-bar protocol: nothing to print
-
     def __init__(self) -> None:
         self.pending = False
 
     def update(self, sent: int, total: int, done_ticks: int, ticks: int, state: str) -> None:
+        """The streamer's progress callback: pending while pieces are not all ACKed."""
         self.pending = sent < total
 
     def close(self) -> None:
@@ -320,10 +322,12 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
                     if mv.kind == "pull" and proxy is not None:
                         proxy.cut_after_start_s = mv.pull_after_s
                     sent += [(p, i == len(pieces) - 1) for i, p in enumerate(pieces)]
-                    out.result = stream_move(link, pieces, timeout=3 * duration + 20.0,
-                                             progress=pacer if mv.kind == "full" else None
-                                             ).as_dict()
-                    pacer.pending = False
+                    try:
+                        out.result = stream_move(
+                            link, pieces, timeout=3 * duration + 20.0,
+                            on_progress=pacer.update if mv.kind == "full" else None).as_dict()
+                    finally:
+                        pacer.close()
             except LinkError as exc:
                 out.error, out.error_type = str(exc), type(exc).__name__
             except ArmloopError as exc:

@@ -138,7 +138,8 @@ def _run_q8(record, n):
 
 
 def _stream(model, pieces, record, faults: Faults | None, seed=11):
-    from armloop.host.link.streamer import BoardLink, stream_move
+    from armloop.host.link.session import BoardLink
+    from armloop.host.link.streamer import stream_move
 
     with native_board.NativeBoard(model, fast=True, record=record) as board:
         if faults is None:

@@ -189,7 +189,7 @@ def test_results_survive_a_lossy_line():
         pytest.skip("host gcc not installed")
     from armloop.codegen.native_board import NativeBoard
     from armloop.host.link.faults import FaultProxy, Faults
-    from armloop.host.link.streamer import BoardLink
+    from armloop.host.link.session import BoardLink
 
     faults = Faults(drop=0.002, corrupt=0.002)
     with NativeBoard(SEED) as b, FaultProxy(b.port, to_board=faults, to_host=faults,

@@ -17,7 +17,9 @@ import pytest
 from armloop.codegen.pieces_fixed import evaluate_ticks
 from armloop.host.app.cli import main
 from armloop.host.link.messages import HandshakeError, State
-from armloop.host.link.streamer import BoardLink, TelemetryLog, fixed_pieces, stream_move
+from armloop.host.link.session import BoardLink
+from armloop.host.link.streamer import fixed_pieces, stream_move
+from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.planner import plan_move
 from tests.conftest import EXAMPLES, SEED_ARM, build_model

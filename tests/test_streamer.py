@@ -1,4 +1,5 @@
-"""Unit tests of the streamer (host/link/streamer.py) against a test double of the board.
+"""Unit tests of the board session and the streamer (host/link/session.py, streamer.py)
+against a test double of the board.
 
 The double (:class:`BoardDouble`) plays the protocol of docs/protocol.md over a pty
 pair (the streamer opens the slave with pyserial) with knobs to lose frames and ACKs,
@@ -284,18 +285,18 @@ class BoardDouble(threading.Thread):
 # ----------------------------------------------------------------------------- tests
 
 from armloop.codegen.pieces_fixed import quantize_trajectory  # noqa: E402
-from armloop.host.link.messages import RTO_MIN_S, HandshakeError, MsgType  # noqa: E402
-from armloop.host.link.streamer import (  # noqa: E402
+from armloop.host.link.errors import (  # noqa: E402
     BoardFaultError,
-    BoardLink,
     BoardResetError,
     LinkError,
     LinkLostError,
     MoveRefusedError,
-    RtoEstimator,
-    TelemetryLog,
-    stream_move,
 )
+from armloop.host.link.messages import RTO_MIN_S, HandshakeError, MsgType  # noqa: E402
+from armloop.host.link.session import BoardLink  # noqa: E402
+from armloop.host.link.streamer import stream_move  # noqa: E402
+from armloop.host.link.telemetry import TelemetryLog  # noqa: E402
+from armloop.host.link.transport import RtoEstimator  # noqa: E402
 from armloop.host.model.errors import ArmloopError  # noqa: E402
 from armloop.host.model.trajectory.planner import plan_move  # noqa: E402
 from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model  # noqa: E402

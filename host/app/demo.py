@@ -26,7 +26,9 @@ from armloop.hil.session import run_emulated_demo
 from armloop.host.app.commands.monitor import plot_telemetry, read_telemetry_csv
 from armloop.host.app.commands.sim import plot as plot_sim
 from armloop.host.app.seedcheck import run_all
-from armloop.host.link.streamer import BoardLink, TelemetryLog, fixed_pieces, stream_move
+from armloop.host.link.session import BoardLink
+from armloop.host.link.streamer import fixed_pieces, stream_move
+from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.analysis import analyze, bode_plot
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import (

@@ -19,8 +19,10 @@ from typing import Any
 
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import add_subcommand
+from armloop.host.link.errors import code_name
 from armloop.host.link.messages import Fault, FaultCode, State, Status
-from armloop.host.link.streamer import BoardLink, TelemetryLog, _name
+from armloop.host.link.session import BoardLink
+from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plotting import pyplot, save_atomic
@@ -167,12 +169,12 @@ def monitor(port: str, model: Any = None, model_name: str = "the model", baud: i
             if out is None:
                 return
             if isinstance(msg, Fault):
-                print(f"FAULT {_name(FaultCode, msg.code)} at tick {msg.tick} (joint "
+                print(f"FAULT {code_name(FaultCode, msg.code)} at tick {msg.tick} (joint "
                       f"{msg.joint}, detail {msg.detail})", file=out, flush=True)
             if isinstance(msg, Status) and msg.state != last_state:
                 last_state = msg.state
-                print(f"state {_name(State, msg.state)} (fault "
-                      f"{_name(FaultCode, msg.fault)}, queue {msg.queue_used}, overruns "
+                print(f"state {code_name(State, msg.state)} (fault "
+                      f"{code_name(FaultCode, msg.fault)}, queue {msg.queue_used}, overruns "
                       f"{msg.overruns}, rx bad crc {msg.rx_bad_crc})", file=out, flush=True)
 
         def on_row(row: dict[str, Any]) -> None:

@@ -27,7 +27,10 @@ from armloop.host.app.commands._common import (
     parse_joint_values,
     print_json,
 )
-from armloop.host.link.streamer import BoardLink, Progress, TelemetryLog, fixed_pieces, stream_move
+from armloop.host.app.progress import Progress
+from armloop.host.link.session import BoardLink
+from armloop.host.link.streamer import fixed_pieces, stream_move
+from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
@@ -330,7 +333,11 @@ def run(args: argparse.Namespace) -> int:
                       f"{b.queue_depth} pieces, {b.rate_mhz / 1000:g} Hz); {what}: "
                       f"{len(pieces)} pieces, {pp.duration:.3f} s", file=sys.stderr)
             link.prepare(clear_fault=args.clear_fault)
-            result = stream_move(link, pieces, Progress(sys.stderr))
+            bar = Progress(sys.stderr)
+            try:
+                result = stream_move(link, pieces, bar.update)
+            finally:
+                bar.close()
         finally:
             link.close()
             if args.telemetry:

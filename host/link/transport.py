@@ -1,0 +1,355 @@
+"""Reliable delivery of sequenced frames, without I/O (docs/protocol.md, window and credits).
+
+:class:`Transport` keeps the host's side of the board's sequence check: a window of 8
+unacknowledged frames with cumulative ACKs, go-back-N from the gap on a ``NAK``, an
+adaptive retransmission timeout (:class:`RtoEstimator`, Jacobson/Karels with Karn's
+rule, at least 25 ms) and the board's piece-slot credits. It reads no port and no
+clock: it is given the board's ``ACK``/``NAK``/``STATUS`` messages and the time (s),
+and returns the encoded frames to write (:meth:`Transport.transmit`,
+:meth:`Transport.service`) and what happened (:data:`Event`). The board session
+(:mod:`armloop.host.link.session`) does the I/O and turns events into errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from armloop.host.link.errors import LinkError, code_name
+from armloop.host.link.framing import FLAG_RETX, FrameDecoder, Outcome
+from armloop.host.link.messages import (
+    RETRY_LIMIT,
+    RTO_INITIAL_S,
+    RTO_MAX_S,
+    RTO_MIN_S,
+    SEQ_MOD,
+    WINDOW,
+    Ack,
+    AckStatus,
+    Message,
+    MsgType,
+    Nak,
+    NakReason,
+    State,
+    Status,
+)
+
+#: While the board's queue is full, a frame it refused is retried this often (s); the
+#: streamer asks for credits as often.
+CREDIT_PROBE_S = 0.02
+
+
+@dataclass
+class RtoEstimator:
+    """Adaptive retransmission timeout (RFC 6298 / Jacobson-Karels), in seconds.
+
+    :meth:`sample` takes one round-trip time of a frame sent only once (Karn);
+    :meth:`backoff` doubles the timeout after a timeout, up to ``ceiling``, until the
+    next sample. ``rto`` = clamp(SRTT + 4·RTTVAR, floor, ceiling) · 2**backoffs.
+    """
+
+    floor: float = RTO_MIN_S
+    ceiling: float = RTO_MAX_S
+    initial: float = RTO_INITIAL_S
+    srtt: float | None = None
+    rttvar: float = 0.0
+    backoffs: int = 0
+    samples: int = 0
+
+    @property
+    def base(self) -> float:
+        if self.srtt is None:
+            return min(max(self.initial, self.floor), self.ceiling)
+        return min(max(self.srtt + 4.0 * self.rttvar, self.floor), self.ceiling)
+
+    @property
+    def rto(self) -> float:
+        return min(self.base * (2.0 ** self.backoffs), self.ceiling)
+
+    def sample(self, r: float) -> None:
+        r = max(float(r), 0.0)
+        if self.srtt is None:
+            self.srtt, self.rttvar = r, r / 2.0
+        else:
+            self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - r)
+            self.srtt = 0.875 * self.srtt + 0.125 * r
+        self.samples += 1
+        self.backoffs = 0
+
+    def backoff(self) -> None:
+        if self.base * (2.0 ** self.backoffs) < self.ceiling:
+            self.backoffs += 1
+
+
+@dataclass
+class LinkStats:
+    """Counters of one session (host side)."""
+
+    frames_sent: int = 0
+    bytes_sent: int = 0
+    sequenced_sent: int = 0
+    retransmissions: int = 0
+    timeouts: int = 0
+    naks: dict[str, int] = field(default_factory=dict)
+    acks: int = 0
+    duplicate_acks: int = 0
+    heartbeats_sent: int = 0
+    frames_received: int = 0
+    bad_messages: int = 0
+    board_frames_lost: int = 0
+    rtt_samples: list[float] = field(default_factory=list)
+
+    def as_dict(self, decoder: FrameDecoder | None = None) -> dict[str, Any]:
+        d: dict[str, Any] = {k: v for k, v in self.__dict__.items() if k != "rtt_samples"}
+        if self.rtt_samples:
+            s = sorted(self.rtt_samples)
+            d["rtt_median_ms"] = 1e3 * s[len(s) // 2]
+            d["rtt_max_ms"] = 1e3 * s[-1]
+        if decoder is not None:
+            d["rx_rejects"] = {o.name.lower(): c for o, c in decoder.counts.items()
+                               if o not in (Outcome.OK, Outcome.EMPTY) and c}
+        return d
+
+
+@dataclass
+class Outstanding:
+    """A sequenced frame the board has not ACKed yet (``n``: unwrapped sequence number)."""
+
+    n: int
+    msg: Message
+    label: str
+    opens_slot: bool
+    sent: int = 0  # transmissions so far
+    first_sent: float = 0.0
+    last_sent: float = 0.0
+    timeouts: int = 0
+    pending: bool = True  # (re)transmission due
+    in_board: bool = False  # may have reached the board's sequence check
+    refused: bool = False  # answered NAK(QUEUE_FULL): retried every CREDIT_PROBE_S
+
+
+@dataclass(frozen=True)
+class Acked:
+    """The board accepted ``entry`` (one event per frame, oldest first)."""
+
+    entry: Outstanding
+
+
+@dataclass(frozen=True)
+class Refused:
+    """The board answered ``entry`` with a non-zero ACK ``status``, in board ``state``."""
+
+    entry: Outstanding
+    status: int
+    state: int
+
+
+@dataclass(frozen=True)
+class NoSession:
+    """``NAK(NO_SESSION)``: the board no longer knows the session (it was reset)."""
+
+
+@dataclass(frozen=True)
+class GaveUp:
+    """``entry`` timed out more than ``retries`` times: the link is lost."""
+
+    entry: Outstanding
+    retries: int
+
+
+Event = Acked | Refused | NoSession | GaveUp
+
+
+class Transport:
+    """The host's end of the sequenced link, fed messages and time (s), no I/O.
+
+    ``credits`` are the board's free piece slots as of the last count (``reset`` sets
+    them from the BANNER's queue depth). ``retry_limit``: timeouts of one frame before
+    :class:`GaveUp`. Sequence numbers are unwrapped (1, 2, ...); frames carry them
+    modulo ``SEQ_MOD``.
+    """
+
+    def __init__(self, retry_limit: int = RETRY_LIMIT, rto: RtoEstimator | None = None,
+                 stats: LinkStats | None = None, credits: int = 0) -> None:
+        self.retry_limit = retry_limit
+        self.rto = rto if rto is not None else RtoEstimator()
+        self.stats = stats if stats is not None else LinkStats()
+        self.credits = credits
+        self._credits_n = 0  # unwrapped seq the credits refer to
+        self._next_n = 1
+        self._acked_n = 0
+        self._window: list[Outstanding] = []
+
+    def reset(self, credits: int) -> None:
+        """Start a new session: sequence 1 next, nothing in flight, ``credits`` free slots."""
+        self._next_n, self._acked_n, self._credits_n = 1, 0, 0
+        self.credits = credits
+        self._window.clear()
+
+    # -- the window -----------------------------------------------------------------------
+
+    @property
+    def window(self) -> tuple[Outstanding, ...]:
+        """The frames not ACKed yet, oldest first."""
+        return tuple(self._window)
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._window)
+
+    def acked(self, n: int) -> bool:
+        """Whether sequence ``n`` (unwrapped) has been ACKed."""
+        return n <= self._acked_n
+
+    def free_slots(self) -> int:
+        """Piece slots the host may still open: the last credits less the slots opened by
+        frames that may have reached the board since those credits were counted."""
+        opened = sum(1 for e in self._window
+                     if e.opens_slot and e.in_board and e.n > self._credits_n)
+        return self.credits - opened
+
+    def can_send(self, opens_slot: bool) -> bool:
+        """Whether a new sequenced frame (one that opens a piece slot or not) may go now."""
+        if len(self._window) >= WINDOW:
+            return False
+        waiting = sum(1 for e in self._window if e.opens_slot and not e.in_board)
+        return not opens_slot or self.free_slots() - waiting >= 1
+
+    def queue(self, msg: Message, label: str = "", opens_slot: bool = False) -> int:
+        """Queue ``msg`` for reliable delivery (sent by the next :meth:`transmit`); its
+        unwrapped sequence number. :class:`LinkError` if the window is full."""
+        if not msg.SEQUENCED:
+            raise ValueError(f"{type(msg).__name__} is not a sequenced message")
+        if len(self._window) >= WINDOW:
+            raise LinkError("window full: wait for ACKs before sending more")
+        n = self._next_n
+        self._next_n += 1
+        self._window.append(Outstanding(n, msg, label or MsgType(msg.TYPE).name, opens_slot))
+        return n
+
+    # -- sending --------------------------------------------------------------------------
+
+    def transmit(self, now: float) -> list[bytes]:
+        """The frames due at time ``now`` (first sends and retransmissions, in sequence
+        order), marked sent. A frame that opens a piece slot waits for a credit, and
+        the frames after it wait with it."""
+        out: list[bytes] = []
+        for e in self._window:
+            if not e.pending:
+                continue
+            if (e.opens_slot and not e.in_board and self.free_slots() < 1
+                    and not (e.refused and now - e.last_sent >= CREDIT_PROBE_S)):
+                break  # no room on the board for a new slot yet: keep the order
+            e.refused = False
+            flags = FLAG_RETX if e.sent else 0
+            out.append(e.msg.encode(seq=e.n % SEQ_MOD, flags=flags))
+            if e.sent:
+                self.stats.retransmissions += 1
+            else:
+                e.first_sent = now
+                self.stats.sequenced_sent += 1
+            e.sent += 1
+            e.last_sent = now
+            e.pending = False
+            e.in_board = True
+        return out
+
+    def check_timeouts(self, now: float) -> list[Event]:
+        """Go back N if the oldest frame sent has waited an RTO by ``now``: it and the
+        frames after it become due, and the RTO backs off. :class:`GaveUp` (and nothing
+        marked) once that frame has timed out more than ``retry_limit`` times."""
+        sent = [e for e in self._window if e.sent and not e.pending]
+        if not sent:
+            return []
+        oldest = sent[0]
+        if now - oldest.last_sent < self.rto.rto:
+            return []
+        oldest.timeouts += 1
+        self.stats.timeouts += 1
+        if oldest.timeouts > self.retry_limit:
+            return [GaveUp(oldest, self.retry_limit)]
+        self.rto.backoff()
+        for e in self._window:
+            if e.n >= oldest.n and e.sent:
+                e.pending = True
+        return []
+
+    def service(self, now: float) -> tuple[list[bytes], list[Event]]:
+        """:meth:`check_timeouts`, then :meth:`transmit` unless the link was given up."""
+        events = self.check_timeouts(now)
+        if events:
+            return [], events
+        return self.transmit(now), []
+
+    # -- receiving ------------------------------------------------------------------------
+
+    def receive(self, msg: Message, now: float) -> list[Event]:
+        """Take a board message received at ``now``: ``ACK`` and ``NAK`` move the window,
+        ``STATUS`` may count credits; any other message is not the transport's."""
+        if isinstance(msg, Ack):
+            return self._on_ack(msg, now)
+        if isinstance(msg, Nak):
+            return self._on_nak(msg, now)
+        if isinstance(msg, Status):
+            # Pieces are consumed only while the board runs; otherwise the ACKs' credits
+            # are exact. A STATUS may predate frames in flight, so only when none are.
+            if msg.state in (State.RUN, State.STOPPING) and not any(
+                    e.in_board for e in self._window):
+                self.credits, self._credits_n = msg.credits, self._acked_n
+        return []
+
+    def _unwrap(self, seq: int) -> int:
+        ref = self._acked_n
+        d = (seq - ref) % SEQ_MOD
+        if d >= SEQ_MOD // 2:
+            d -= SEQ_MOD
+        return ref + d
+
+    def _on_ack(self, msg: Ack, now: float) -> list[Event]:
+        self.stats.acks += 1
+        n = self._unwrap(msg.seq)
+        if n >= self._credits_n:
+            self.credits, self._credits_n = msg.credits, n
+        if n <= self._acked_n:
+            self.stats.duplicate_acks += 1
+            return []
+        if n >= self._next_n:  # an ACK for something never sent: not ours
+            self.stats.bad_messages += 1
+            return []
+        acked = [e for e in self._window if e.n <= n]
+        self._window = [e for e in self._window if e.n > n]
+        self._acked_n = n
+        newest = acked[-1]
+        if newest.n == n and newest.sent == 1:  # Karn: only frames sent once
+            r = now - newest.first_sent
+            self.rto.sample(r)
+            self.stats.rtt_samples.append(r)
+        elif self.rto.backoffs:
+            self.rto.backoffs = 0
+        for e in self._window:
+            e.timeouts = 0
+        if msg.status != AckStatus.OK:
+            e = next((e for e in acked if e.n == n), newest)
+            return [Refused(e, msg.status, msg.state)]
+        return [Acked(e) for e in acked]
+
+    def _on_nak(self, msg: Nak, now: float) -> list[Event]:
+        reason = code_name(NakReason, msg.reason)
+        self.stats.naks[reason] = self.stats.naks.get(reason, 0) + 1
+        if msg.reason == NakReason.NO_SESSION:
+            return [NoSession()]
+        e_n = self._unwrap(msg.expected)
+        credits = 0 if msg.reason == NakReason.QUEUE_FULL else msg.credits
+        if e_n - 1 >= self._credits_n:
+            self.credits, self._credits_n = credits, e_n - 1
+        events: list[Event] = []
+        if e_n - 1 > self._acked_n and e_n - 1 < self._next_n:
+            # A NAK implies everything before `expected` was accepted.
+            events = self._on_ack(Ack((e_n - 1) % SEQ_MOD, msg.credits, AckStatus.OK,
+                                      State.HOLD), now)
+            self.stats.acks -= 1
+        for e in self._window:
+            if e.n >= e_n:
+                e.pending, e.in_board = True, False
+                e.refused = msg.reason == NakReason.QUEUE_FULL and e.n == e_n
+        return events
