@@ -16,7 +16,7 @@ import pytest
 
 from armloop.codegen.pieces_fixed import evaluate_ticks
 from armloop.host.app.cli import main
-from armloop.host.link.messages import HandshakeError, State
+from armloop.host.link.messages import WINDOW, HandshakeError, State
 from armloop.host.link.session import BoardLink
 from armloop.host.link.streamer import fixed_pieces, stream_move
 from armloop.host.link.telemetry import TelemetryLog
@@ -78,10 +78,11 @@ def test_seed_move_setpoints_equal_the_integer_reference(board_exe, seed_model, 
     assert np.array_equal(got, ref)  # 0 LSB
     assert result.final_state == "HOLD"
     # a clean line: nothing refused, corrupted or lost; a retransmission can only be an
-    # ACK later than the timeout on a busy machine (wall-clock timing, not the link)
+    # ACK later than the timeout on a busy machine (wall-clock timing, not the link), and
+    # each timeout resends the oldest frame and those after it: at most a window's worth
     st = result.stats
     assert st["naks"] == {} and st["bad_messages"] == 0 and st["board_frames_lost"] == 0
-    assert st["retransmissions"] <= st["timeouts"]
+    assert st["retransmissions"] <= WINDOW * st["timeouts"]
     # Ends at 90° of a 4096-count encoder in Q8 (D0 >> 32 floors: within one LSB below).
     assert 0 <= 1024 * 256 - got[-1, 0] <= 1
 
