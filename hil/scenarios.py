@@ -41,9 +41,10 @@ import numpy as np
 
 from armloop.codegen.firmware_build import build_firmware
 from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
+from armloop.codegen.runtime_ref import FAULT_NONE, LINK_LOSS, UNDERRUN
 from armloop.hil.cosim import CosimResult, cosimulate
 from armloop.hil.moves import seed_move, task_line
-from armloop.hil.prediction import FAULT_NONE, LINK_LOSS, UNDERRUN, ProbeDriver, predict
+from armloop.hil.prediction import ProbeDriver, predict
 from armloop.hil.runtime_sim import build_probe, parse_probe
 from armloop.hil.session import StreamMove, predict_session, run_session
 from armloop.host.model.arm import ArmModel

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from armloop.codegen.build import SIMAVR_INCLUDE
 from armloop.codegen.intref import torque_to_duty
 from armloop.codegen.quantize import quantize
+from armloop.codegen.runtime_ref import HOLD, RUN, STOPPING, UNDERRUN, Runtime
 from armloop.hil.cosim import (
     QUAD_RIG_OFFSET,
     cosimulate,
@@ -24,7 +25,7 @@ from armloop.hil.cosim import (
     rig_values,
     sensor_values,
 )
-from armloop.hil.prediction import HOLD, RUN, STOPPING, UNDERRUN, ProbeDriver, Runtime, predict
+from armloop.hil.prediction import ProbeDriver, predict
 from tests.conftest import SEED_ARM, build_model
 
 SEED = build_model()

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from armloop.codegen.build import SIMAVR_INCLUDE
-from armloop.hil.prediction import FAULT, HOLD, LINK_LOSS, RAM_WATCH, STOPPING, TickInputs
+from armloop.codegen.runtime_ref import FAULT, HOLD, LINK_LOSS, STOPPING
+from armloop.hil.prediction import RAM_WATCH, TickInputs
 from tests.conftest import build_model
 
 SEED = build_model()

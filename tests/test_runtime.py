@@ -14,6 +14,7 @@ from armloop.codegen.build import ToolMissing
 from armloop.codegen.firmware_build import check_isr_code, isr_findings
 from armloop.codegen.pieces_fixed import evaluate_ticks
 from armloop.codegen.quantize import gravity_coefficients, quantize
+from armloop.codegen.runtime_ref import Runtime
 from armloop.hil.cycles import F_CPU
 from armloop.host.model.arm import Pins, load_model, model_from_dict
 
@@ -154,8 +155,6 @@ def test_move_setpoints_equal_the_integer_reference(seed):
 def test_move_setpoints_are_clamped_into_the_position_limits():
     """A move past both limits (joint 0 up, joint 1 down): the setpoints follow the
     reference and stop at the limits in Q8 counts (RT_CLAMP_SETPOINTS), both ways."""
-    from armloop.hil.prediction import Runtime
-
     model = bench_model(2, 200.0)
     move = poly_move(model, [3.2, -3.2], 1.0, degree=5)  # the limits are +-150 deg
     total = sum(p.ticks for p in move)
@@ -298,7 +297,7 @@ def test_stop_decelerates_to_rest_and_holds(seed):
 
 def test_stop_of_two_moving_joints_matches_the_prediction(seed):
     """STOP in the tip line (both joints moving, at rest at different ticks): every
-    tick's setpoint, duty and state as hil/prediction.py has them (the stop pieces are
+    tick's setpoint, duty and state as codegen/runtime_ref.py has them (the stop pieces are
     stepped by one rt_fd_step pass, a joint at rest as a piece that holds)."""
     from armloop.hil.moves import task_line
     from armloop.hil.scenarios import Scenario, run_scenario
