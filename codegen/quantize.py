@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -98,7 +99,7 @@ class Gain:
     def k_bytes(self) -> int:
         return 1 if self.k < 1 << 8 else 2 if self.k < 1 << 16 else 3
 
-    @property
+    @cached_property
     def shape(self) -> Shape:
         nx = x_bytes_for(self.x_max)
         sb = self.shift // 8
