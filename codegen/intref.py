@@ -2,10 +2,13 @@
 
 Each function here has exactly the integer semantics of the C function of the same
 name (``templates/armloop_control.c.j2``), operation for operation: C shifts of
-negative values floor, every clamp and wrap where the C has one. The ``*_batch``
-functions are the same computations vectorised over many independent vectors with
-numpy (int64 holds every intermediate exactly), used for the 100,000-vector checks;
-they are checked against the scalar ones.
+negative values floor, every clamp and wrap where the C has one. The sequence of
+operations is written once (``_step``, ``_gravity``, ``_enable``) over words that are
+either Python ints or int64 numpy arrays, with the C semantics the two do not share in
+small helpers (``_wrap32``, ``_clamp``, ``_gain``, ``_select``). The public functions run
+it on Python ints (one call, as the runtime's reference makes every tick); the
+``*_batch`` functions run it on the columns of (vectors, n) arrays, element-wise, for the
+100,000-vector checks. Both are therefore the same computation, not two copies kept equal.
 
 Conversions between SI values and the integer formats, the error budgets of the
 integer step against the float reference, and :class:`IntegerController` (the integer
@@ -36,20 +39,136 @@ from armloop.host.model.arm import ArmModel
 MODE_LIMP, MODE_HOLD, MODE_TRACK = 0, 1, 2
 FF_GRAVITY, FF_DYNAMICS = 0x01, 0x02
 
+# ----------------------------------------------------------------------------- C semantics
+# The functions below are written once over "words": a Python int (one vector) or an int64
+# numpy array (the same word of many independent vectors, element-wise; int64 holds every
+# intermediate of the step exactly). ``+ - * & |``, comparisons and ``>>`` (arithmetic on
+# both, as gcc's on signed values) mean the same on either; these helpers are the rest.
 
-def _clamp(x: int, lim: int) -> int:
+Word = int | np.ndarray
+
+
+def _wrap32(x: Word) -> Word:
+    """``(int32_t)(uint32_t)x``: x modulo 2^32 into the int32 range."""
+    return wrap_np(x, 32) if isinstance(x, np.ndarray) else wrap(x, 32)
+
+
+def _clamp(x: Word, lim: int) -> Word:
+    """``ctl_clamp``/``CLAMP32``: x limited to ±lim (lim >= 0)."""
+    if isinstance(x, np.ndarray):
+        return np.clip(x, -lim, lim)
     return lim if x > lim else -lim if x < -lim else x
 
 
-def gain_np(g: Gain, x: np.ndarray) -> np.ndarray:
-    """Vectorised :meth:`Gain.apply`."""
-    return g.apply_np(x)
+def _gain(g: Gain, x: Word) -> Word:
+    """The constant-multiply stage ``g`` applied to x (its C expression)."""
+    return g.apply_np(x) if isinstance(x, np.ndarray) else g.apply(x)
 
 
-def _angle(jf: JointFormat, q_q8: int) -> int:
+def _select(cond, a: Word, b: Word) -> Word:
+    """``cond ? a : b``, element-wise when ``cond`` is a batch (a bool array)."""
+    if isinstance(cond, np.ndarray):
+        return np.where(cond, a, b)
+    return a if cond else b
+
+
+def _any(cond) -> bool:
+    """Whether ``cond`` holds for any vector: a term no vector selects need not be computed."""
+    return bool(cond.any()) if isinstance(cond, np.ndarray) else bool(cond)
+
+
+def _all(cond) -> bool:
+    """Whether ``cond`` holds for every vector."""
+    return bool(cond.all()) if isinstance(cond, np.ndarray) else bool(cond)
+
+
+def _cos_q15(phi: Word) -> Word:
+    """``ctl_cos_q15`` of a uint16 binary angle, Q15 (:func:`armloop.codegen.trig.cos_q15`)."""
+    if isinstance(phi, np.ndarray):
+        return sin_q15_np((phi + 0x4000) & 0xFFFF)
+    return cos_q15(phi)
+
+
+def _angle(jf: JointFormat, q_q8: Word) -> Word:
+    """The joint's uint16 binary angle: bits ``angle_shift..`` of the Q8 pose."""
     if jf.angle_shift > 0:
         return (q_q8 >> jf.angle_shift) & 0xFFFF
-    return wrap(q_q8 << -jf.angle_shift, 32) & 0xFFFF
+    return _wrap32(q_q8 << -jf.angle_shift) & 0xFFFF
+
+
+# ----------------------------------------------------------------------------- the C functions
+# Each takes and returns per-joint lists of words; the public functions below run them on
+# Python ints (one call) or on the columns of (vectors, n) arrays (a batch).
+
+
+def _gravity(f: Formats, q_q8: list) -> list:
+    phi = 0
+    link = []
+    for j, jf in enumerate(f.joints):
+        phi = (phi + _angle(jf, q_q8[j])) & 0xFFFF
+        link.append(_gain(jf.gravity, _cos_q15(phi)))
+    out = [0] * f.n
+    acc = 0
+    for m in range(f.n - 1, -1, -1):
+        acc = acc + link[m]
+        out[m] = acc
+    return out
+
+
+def _enable(f: Formats, torque: list, ff: list) -> list:
+    """The integral of ``armloop_control_enable``."""
+    return [_clamp(_wrap32(_wrap32(torque[j] - ff[j]) << 8), jf.i_limit)
+            for j, jf in enumerate(f.joints)]
+
+
+def _step(f: Formats, integral: list, deriv: list, prev: list, q_meas: list, q_des: list,
+          qd_des: list, qdd_des: list, mode: Word, ff_flags: Word) -> tuple[list, ...]:
+    """``armloop_control_step``, operation for operation: the one copy of its sequence.
+
+    Returns the new (integral, deriv, prev) and the outputs (duty, torque, ff). Where the
+    C branches on the mode or the flags, a batch computes both sides and selects per
+    vector; a side no vector takes is skipped (so one call runs the C's path only).
+    """
+    limp = mode == MODE_LIMP
+    zero = [0] * f.n
+    if _all(limp):
+        return zero, zero, list(q_meas), zero, zero, zero  # armloop_control_reset
+    grav = (ff_flags & FF_GRAVITY) != 0
+    dyn = ((ff_flags & FF_DYNAMICS) != 0) & (mode == MODE_TRACK)
+    ffg = _gravity(f, q_des) if _any(grav) else zero
+    res: tuple[list, ...] = ([], [], [], [], [], [])
+    for i, jf in enumerate(f.joints):
+        ff = _select(grav, ffg[i], 0)
+        if _any(dyn):
+            ff = ff + _select(dyn, _gain(jf.inertia, _clamp(qdd_des[i], jf.qdd_max))
+                              + _gain(jf.velocity, _clamp(qd_des[i], jf.qd_max)), 0)
+        y = q_meas[i]
+        e = _wrap32(q_des[i] - _wrap32(y << 8))
+        e = _clamp(e, jf.e_max)
+        dy = _clamp(_wrap32(y - prev[i]), jf.dy_max)
+        if jf.alpha:
+            x = _wrap32(-(dy * 256) - deriv[i])
+            d = _wrap32(deriv[i] + _gain(jf.alpha_stage, x))
+            dt = _gain(jf.kd, d)
+        else:
+            d = -(dy * 256)
+            dt = _gain(jf.kd_dy, -dy) if jf.kd_dy else _gain(jf.kd, d)
+        pt = _gain(jf.kp, e)
+        it = integral[i]
+        u = pt + (it >> 8) + dt + ff
+        lim = jf.torque_limit
+        pushing = ((u > lim) & (e > 0)) | ((u < -lim) & (e < 0))
+        it = _select(pushing, it, _clamp(it + _gain(jf.ki, e), jf.i_limit))
+        u = _clamp(pt + (it >> 8) + dt + ff, lim)
+        du = _clamp(_gain(jf.duty, u), jf.duty_limit)
+        if _any(limp):  # armloop_control_reset, outputs 0
+            it, d, du, u, ff = (_select(limp, 0, w) for w in (it, d, du, u, ff))
+        for out, word in zip(res, (it, d, y, du, u, ff), strict=True):
+            out.append(word)
+    return res
+
+
+# ----------------------------------------------------------------------------- one call
 
 
 @dataclass
@@ -71,33 +190,25 @@ class StepOutput:
     ff: list[int]
 
 
+def _ints(v) -> list[int]:
+    return [int(x) for x in v]
+
+
 def control_reset(f: Formats, q_meas) -> ControlState:
     """``armloop_control_reset``."""
-    return ControlState([0] * f.n, [0] * f.n, [int(v) for v in q_meas])
+    return ControlState([0] * f.n, [0] * f.n, _ints(q_meas))
 
 
 def control_enable(f: Formats, q_meas, torque, ff) -> ControlState:
     """``armloop_control_enable``: reset, then integral = clamp((torque - ff) << 8, ±i_limit)."""
     s = control_reset(f, q_meas)
-    for j, jf in enumerate(f.joints):
-        want = wrap(wrap(int(torque[j]) - int(ff[j]), 32) << 8, 32)
-        s.integral[j] = _clamp(want, jf.i_limit)
+    s.integral = _enable(f, _ints(torque), _ints(ff))
     return s
 
 
 def gravity(f: Formats, q_q8) -> list[int]:
     """``armloop_gravity``: g(q) in torque Q T from the pose in counts Q8."""
-    phi = 0
-    link = []
-    for j, jf in enumerate(f.joints):
-        phi = (phi + _angle(jf, int(q_q8[j]))) & 0xFFFF
-        link.append(jf.gravity.apply(cos_q15(phi)))
-    out = [0] * f.n
-    acc = 0
-    for m in range(f.n - 1, -1, -1):
-        acc += link[m]
-        out[m] = acc
-    return out
+    return _gravity(f, _ints(q_q8))
 
 
 def torque_to_duty(f: Formats, joint: int, torque: int) -> int:
@@ -110,40 +221,10 @@ def torque_to_duty(f: Formats, joint: int, torque: int) -> int:
 def control_step(f: Formats, s: ControlState, q_meas, q_des, qd_des, qdd_des,
                  mode: int = MODE_TRACK, ff_flags: int = FF_GRAVITY | FF_DYNAMICS) -> StepOutput:
     """``armloop_control_step``: updates ``s`` in place and returns the outputs."""
-    n = f.n
-    if mode == MODE_LIMP:
-        s.integral, s.deriv, s.prev = [0] * n, [0] * n, [int(v) for v in q_meas]
-        return StepOutput([0] * n, [0] * n, [0] * n)
-    ffg = gravity(f, q_des) if ff_flags & FF_GRAVITY else [0] * n
-    dyn = bool(ff_flags & FF_DYNAMICS) and mode == MODE_TRACK
-    out = StepOutput([0] * n, [0] * n, [0] * n)
-    for i, jf in enumerate(f.joints):
-        ff = ffg[i]
-        if dyn:
-            ff += jf.inertia.apply(_clamp(int(qdd_des[i]), jf.qdd_max))
-            ff += jf.velocity.apply(_clamp(int(qd_des[i]), jf.qd_max))
-        y = int(q_meas[i])
-        e = wrap(int(q_des[i]) - wrap(y << 8, 32), 32)
-        e = _clamp(e, jf.e_max)
-        dy = _clamp(wrap(y - s.prev[i], 32), jf.dy_max)
-        s.prev[i] = y
-        if jf.alpha:
-            x = wrap(-(dy * 256) - s.deriv[i], 32)
-            s.deriv[i] = wrap(s.deriv[i] + jf.alpha_stage.apply(x), 32)
-            dt = jf.kd.apply(s.deriv[i])
-        else:
-            s.deriv[i] = -(dy * 256)
-            dt = jf.kd_dy.apply(-dy) if jf.kd_dy else jf.kd.apply(s.deriv[i])
-        pt = jf.kp.apply(e)
-        u = pt + (s.integral[i] >> 8) + dt + ff
-        lim = jf.torque_limit
-        if not ((u > lim and e > 0) or (u < -lim and e < 0)):
-            s.integral[i] = _clamp(s.integral[i] + jf.ki.apply(e), jf.i_limit)
-        u = _clamp(pt + (s.integral[i] >> 8) + dt + ff, lim)
-        out.torque[i] = u
-        out.ff[i] = ff
-        out.duty[i] = _clamp(jf.duty.apply(u), jf.duty_limit)
-    return out
+    s.integral, s.deriv, s.prev, duty, torque, ff = _step(
+        f, _ints(s.integral), _ints(s.deriv), _ints(s.prev), _ints(q_meas), _ints(q_des),
+        _ints(qd_des), _ints(qdd_des), int(mode), int(ff_flags))
+    return StepOutput(duty, torque, ff)
 
 
 # ----------------------------------------------------------------------------- batches
@@ -161,75 +242,41 @@ class BatchState:
         return BatchState(self.integral.copy(), self.deriv.copy(), self.prev.copy())
 
 
-def _clamp_np(x: np.ndarray, lim) -> np.ndarray:
-    return np.clip(x, -np.asarray(lim), np.asarray(lim))
+def _columns(a) -> list[np.ndarray]:
+    return list(np.asarray(a, dtype=np.int64).T)
+
+
+def _stack(cols: list, v: int) -> np.ndarray:
+    return np.stack([np.broadcast_to(np.asarray(c, dtype=np.int64), (v,)) for c in cols],
+                    axis=1)
 
 
 def gravity_batch(f: Formats, q_q8: np.ndarray) -> np.ndarray:
-    """Vectorised :func:`gravity`: q_q8 (V, n) -> torque (V, n)."""
+    """:func:`gravity` of many poses: q_q8 (V, n) -> torque (V, n)."""
     q = np.asarray(q_q8, dtype=np.int64)
-    phi = np.zeros(q.shape[0], dtype=np.int64)
-    link = np.empty_like(q)
-    for j, jf in enumerate(f.joints):
-        if jf.angle_shift > 0:
-            a = (q[:, j] >> jf.angle_shift) & 0xFFFF
-        else:
-            a = wrap_np(q[:, j] << -jf.angle_shift, 32) & 0xFFFF
-        phi = (phi + a) & 0xFFFF
-        link[:, j] = gain_np(jf.gravity, sin_q15_np((phi + 0x4000) & 0xFFFF))
-    return np.cumsum(link[:, ::-1], axis=1)[:, ::-1]
+    return _stack(_gravity(f, _columns(q)), q.shape[0])
+
+
+def control_enable_batch(f: Formats, q_meas, torque, ff) -> BatchState:
+    """:func:`control_enable` of many vectors, each argument (V, n)."""
+    q = np.asarray(q_meas, dtype=np.int64)
+    integral = _stack(_enable(f, _columns(torque), _columns(ff)), q.shape[0])
+    return BatchState(integral, np.zeros_like(q), q.copy())
 
 
 def control_step_batch(f: Formats, s: BatchState, q_meas, q_des, qd_des, qdd_des, mode,
                        ff_flags) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vectorised :func:`control_step`; ``mode`` and ``ff_flags`` per vector (V,).
+    """:func:`control_step` of many vectors; ``mode`` and ``ff_flags`` per vector (V,).
 
     Updates ``s`` in place; returns (duty, torque, ff), each (V, n).
     """
     q_meas = np.asarray(q_meas, dtype=np.int64)
-    q_des = np.asarray(q_des, dtype=np.int64)
-    qd_des = np.asarray(qd_des, dtype=np.int64)
-    qdd_des = np.asarray(qdd_des, dtype=np.int64)
-    mode = np.asarray(mode, dtype=np.int64)
-    ff_flags = np.asarray(ff_flags, dtype=np.int64)
-    limp = mode == MODE_LIMP
-    grav = (ff_flags & FF_GRAVITY) != 0
-    dyn = ((ff_flags & FF_DYNAMICS) != 0) & (mode == MODE_TRACK)
-    ffg = gravity_batch(f, q_des)
     v = q_meas.shape[0]
-    duty = np.zeros((v, f.n), dtype=np.int64)
-    torque = np.zeros((v, f.n), dtype=np.int64)
-    ffo = np.zeros((v, f.n), dtype=np.int64)
-    for i, jf in enumerate(f.joints):
-        ff = np.where(grav, ffg[:, i], 0)
-        ff = ff + np.where(dyn, gain_np(jf.inertia, _clamp_np(qdd_des[:, i], jf.qdd_max))
-                           + gain_np(jf.velocity, _clamp_np(qd_des[:, i], jf.qd_max)), 0)
-        y = q_meas[:, i]
-        e = wrap_np(q_des[:, i] - wrap_np(y << 8, 32), 32)
-        e = _clamp_np(e, jf.e_max)
-        dy = _clamp_np(wrap_np(y - s.prev[:, i], 32), jf.dy_max)
-        if jf.alpha:
-            x = wrap_np(-(dy * 256) - s.deriv[:, i], 32)
-            deriv = wrap_np(s.deriv[:, i] + jf.alpha_stage.apply_np(x), 32)
-            dt = gain_np(jf.kd, deriv)
-        else:
-            deriv = -(dy * 256)
-            dt = gain_np(jf.kd_dy, -dy) if jf.kd_dy else gain_np(jf.kd, deriv)
-        pt = gain_np(jf.kp, e)
-        u = pt + (s.integral[:, i] >> 8) + dt + ff
-        lim = jf.torque_limit
-        pushing = ((u > lim) & (e > 0)) | ((u < -lim) & (e < 0))
-        integral = np.where(pushing, s.integral[:, i],
-                            _clamp_np(s.integral[:, i] + gain_np(jf.ki, e), jf.i_limit))
-        u = _clamp_np(pt + (integral >> 8) + dt + ff, lim)
-        du = _clamp_np(gain_np(jf.duty, u), jf.duty_limit)
-        s.integral[:, i] = np.where(limp, 0, integral)
-        s.deriv[:, i] = np.where(limp, 0, deriv)
-        s.prev[:, i] = y
-        torque[:, i] = np.where(limp, 0, u)
-        ffo[:, i] = np.where(limp, 0, ff)
-        duty[:, i] = np.where(limp, 0, du)
-    return duty, torque, ffo
+    res = _step(f, _columns(s.integral), _columns(s.deriv), _columns(s.prev),
+                _columns(q_meas), _columns(q_des), _columns(qd_des), _columns(qdd_des),
+                np.asarray(mode, dtype=np.int64), np.asarray(ff_flags, dtype=np.int64))
+    s.integral[:], s.deriv[:], s.prev[:], duty, torque, ff = (_stack(c, v) for c in res)
+    return duty, torque, ff
 
 
 # ----------------------------------------------------------------------------- conversions
@@ -348,6 +395,7 @@ __all__ = [
     "StepOutput",
     "accel_from_si",
     "control_enable",
+    "control_enable_batch",
     "control_reset",
     "control_step",
     "control_step_batch",

@@ -20,12 +20,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from armloop.codegen import build as cb
-from armloop.codegen.fixed import wrap_np
 from armloop.codegen.intref import (
     MODE_HOLD,
     MODE_LIMP,
     MODE_TRACK,
     BatchState,
+    control_enable_batch,
     control_step_batch,
     gravity_batch,
     torque_to_duty,
@@ -372,11 +372,10 @@ def check_target(target: ControlTarget, model: ArmModel, vectors: int = 100_000,
     tl = np.array([j.torque_limit for j in f.joints])
     tq = rng.integers(-tl, tl + 1, (nv, n))
     ffv = rng.integers(-tl, tl + 1, (nv, n))
-    il = np.array([j.i_limit for j in f.joints])
-    want = wrap_np(wrap_np(tq - ffv, 32) << 8, 32)
     zeros = np.zeros((nv, n), np.int64)
+    en = control_enable_batch(f, qm, tq, ffv)
     refs = {0: np.concatenate([zeros, zeros, qm], axis=1),
-            1: np.concatenate([np.clip(want, -il, il), zeros, qm], axis=1)}
+            1: np.concatenate([en.integral, en.deriv, en.prev], axis=1)}
     for kind, name in ((0, "armloop_control_reset"), (1, "armloop_control_enable")):
         s_got = target.enable(kind, qm, tq, ffv)
         result[name] = {"vectors": nv, "mismatches": int((s_got != refs[kind]).any(1).sum())}

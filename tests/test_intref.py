@@ -162,3 +162,42 @@ def test_matches_the_float_pid_on_a_known_sequence(seed_model, seed_f):
     rel = sum(abs(g.value - g.ratio) / g.ratio for g in (f.joints[0].kp, f.joints[0].kd,
                                                         f.joints[0].ki))
     assert worst < 8 * rel + 300 * 2**-27 + 10 * f.torque_lsb
+
+
+def test_batches_that_take_one_side_of_a_branch_match_single_calls(seed_f):
+    """All vectors LIMP, none with gravity, none with dynamics: the batch skips the side
+    no vector takes, as a single call does; the words stay those of single calls."""
+    f = seed_f
+    model_vec = control_vectors(load_model(EXAMPLES / "seed_arm.toml"), 40, seed=9)
+    r = np.arange(model_vec.state0.shape[0]) * model_vec.steps
+    n = f.n
+    for mode, ff in ((ir.MODE_LIMP, 3), (ir.MODE_TRACK, 0), (ir.MODE_HOLD, 3),
+                     (ir.MODE_TRACK, ir.FF_DYNAMICS)):
+        st = model_vec.state0
+        bs = ir.BatchState(st[:, :n].copy(), st[:, n:2 * n].copy(), st[:, 2 * n:].copy())
+        args = (model_vec.q_meas[r], model_vec.q_des[r], model_vec.qd_des[r],
+                model_vec.qdd_des[r])
+        duty, torque, ffo = ir.control_step_batch(f, bs, *args, np.full(len(r), mode),
+                                                  np.full(len(r), ff))
+        for a in range(len(r)):
+            s = ir.ControlState(list(map(int, st[a, :n])), list(map(int, st[a, n:2 * n])),
+                                list(map(int, st[a, 2 * n:])))
+            out = ir.control_step(f, s, *(x[a] for x in args), mode, ff)
+            assert (out.duty, out.torque, out.ff) == (list(duty[a]), list(torque[a]),
+                                                      list(ffo[a]))
+            assert s.integral + s.deriv + s.prev == list(bs.integral[a]) + list(
+                bs.deriv[a]) + list(bs.prev[a])
+
+
+def test_enable_batch_matches_single_calls(seed_f):
+    f = seed_f
+    rng = np.random.default_rng(4)
+    tl = np.array([j.torque_limit for j in f.joints])
+    q = rng.integers(-2**31, 2**31, (200, f.n))
+    tq = rng.integers(-tl, tl + 1, (200, f.n))
+    ff = rng.integers(-tl, tl + 1, (200, f.n))
+    b = ir.control_enable_batch(f, q, tq, ff)
+    for a in range(200):
+        s = ir.control_enable(f, q[a], tq[a], ff[a])
+        assert s.integral == list(b.integral[a]) and s.prev == list(b.prev[a])
+        assert s.deriv == list(b.deriv[a]) == [0] * f.n
