@@ -102,6 +102,7 @@ def _angle(jf: JointFormat, q_q8: Word) -> Word:
 
 
 def _gravity(f: Formats, q_q8: list) -> list:
+    """``gravity_into``: g(q) in torque Q T from the pose in counts Q8."""
     phi = 0
     link = []
     for j, jf in enumerate(f.joints):
