@@ -26,7 +26,7 @@ from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_traject
 from armloop.hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span, rig_spans
 from armloop.hil.simavr_rig import run_elf
 from armloop.host.model.arm import ArmModel, model_from_dict
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
 SPAN_TICK = 1  # firmware/src/runtime/isr.c: RT_SPAN_TICK
 CYCLE_BUDGET_PER_JOINT = 1000
@@ -223,7 +223,7 @@ def poly_move(model: ArmModel, delta: Sequence[float], duration: float, degree: 
     """
     s = {5: [0, 0, 0, 10, -15, 6], 3: [0, 0, 3, -2]}[5 if degree == 5 else 3]
     coeffs = np.array([[dq * c / duration**k for k, c in enumerate(s)] for dq in delta])
-    pp = PiecewisePolynomial([Piece(duration, coeffs)])
+    pp = PiecewisePolynomial([FloatPiece(duration, coeffs)])
     cpr = model.joints[0].encoder.counts / (2 * math.pi)
     return quantize_trajectory(pp, cpr, model.control.rate_hz, widths=fd_widths(model))
 

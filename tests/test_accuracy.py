@@ -107,9 +107,9 @@ def test_pieces_within_one_count_over_a_whole_move(arm):
 
 
 def _joint(pp, k):
-    from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+    from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
-    return PiecewisePolynomial([Piece(p.duration, p.coeffs[k:k + 1]) for p in pp.pieces])
+    return PiecewisePolynomial([FloatPiece(p.duration, p.coeffs[k:k + 1]) for p in pp.pieces])
 
 
 def test_closed_loop_seed_move_integer_tracks_like_float(seed_model):

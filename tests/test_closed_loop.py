@@ -23,7 +23,7 @@ from armloop.host.model.closed_loop import (
 )
 from armloop.host.model.control import PID, PlainPID
 from armloop.host.model.errors import ArmloopError
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 from tests.conftest import SEED_ARM
 
 COUNT = 2 * math.pi / 4096  # one 12-bit encoder count, rad
@@ -48,9 +48,9 @@ def seed_trapezoid(q0, q1, v_max=1.0, a_max=2.0) -> PiecewisePolynomial:
     qc = qa + vel * tc
     zero = np.zeros_like(q0)
     return PiecewisePolynomial([
-        Piece(ta, np.column_stack([q0, zero, 0.5 * acc])),
-        Piece(tc, np.column_stack([qa, vel, zero])),
-        Piece(ta, np.column_stack([qc, vel, -0.5 * acc])),
+        FloatPiece(ta, np.column_stack([q0, zero, 0.5 * acc])),
+        FloatPiece(tc, np.column_stack([qa, vel, zero])),
+        FloatPiece(ta, np.column_stack([qc, vel, -0.5 * acc])),
     ])
 
 

@@ -14,7 +14,7 @@ import pytest
 from armloop.codegen import fixed
 from armloop.codegen import pieces_fixed as pf
 from armloop.codegen.build import ToolMissing
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
 N_RANDOM = 100_000
 STEPS = 8
@@ -78,7 +78,7 @@ def _single_piece(duration: float, degree: int) -> PiecewisePolynomial:
     rng = np.random.default_rng(degree)
     k = np.arange(degree + 1)
     coeffs = rng.uniform(-1, 1, (2, degree + 1)) / duration**k
-    return PiecewisePolynomial([Piece(duration, coeffs)])
+    return PiecewisePolynomial([FloatPiece(duration, coeffs)])
 
 
 @pytest.mark.parametrize("degree", [3, 5])

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from armloop.codegen import pieces_fixed as pf
 from armloop.host.model.errors import PlanningError
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial, polyval_derivs
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial, polyval_derivs
 
 CPR_12BIT = 4096 / (2 * math.pi)
 Q40 = 2.0**pf.FD_FRAC_BITS
@@ -31,7 +31,7 @@ def random_trajectory(rng: np.random.Generator, n_joints: int, degree: int,
         k = np.arange(degree + 1)
         coeffs = rng.uniform(-1.0, 1.0, (n_joints, degree + 1)) / np.maximum(dur, 1e-3) ** k
         coeffs[:, 0] = q0
-        pieces.append(Piece(dur, coeffs))
+        pieces.append(FloatPiece(dur, coeffs))
         q0 = polyval_derivs(coeffs, np.array([dur]), 0)[:, 0]
         t += dur
     return PiecewisePolynomial(pieces)
@@ -106,7 +106,7 @@ def test_horner_position_tracks_float(seed, degree, total):
 
 def test_ramp_is_exact():
     # q = t rad, 1000 counts/rad, 1 kHz: one count per tick, exactly 2**40 per tick in Q40.
-    pp = PiecewisePolynomial([Piece(0.01, np.array([[0.0, 1.0]]))])
+    pp = PiecewisePolynomial([FloatPiece(0.01, np.array([[0.0, 1.0]]))])
     (fp,) = pf.quantize_trajectory(pp, 1000.0, 1000.0)
     assert (fp.start_tick, fp.ticks, fp.degree, fp.diffs) == (0, 11, 1, ((0, 2**40),))
     pos, vel = pf.evaluate_ticks([fp], velocity=True)
@@ -116,7 +116,7 @@ def test_ramp_is_exact():
 
 def test_parabola_is_exact():
     # q = t² rad, 1e6 counts/rad, 1 kHz: P(k) = k² counts → D = (0, 1, 2) counts.
-    pp = PiecewisePolynomial([Piece(0.005, np.array([[0.0, 0.0, 1.0]]))])
+    pp = PiecewisePolynomial([FloatPiece(0.005, np.array([[0.0, 0.0, 1.0]]))])
     (fp,) = pf.quantize_trajectory(pp, 1e6, 1000.0)
     assert fp.diffs == ((0, 2**40, 2**41),)
     assert pf.evaluate_ticks([fp])[:, 0].tolist() == [k * k * 2**40 for k in range(6)]
@@ -124,7 +124,7 @@ def test_parabola_is_exact():
 
 def test_constant_and_degree_detection():
     # A padded quintic whose high coefficients are zero is evaluated as degree 0.
-    pp = PiecewisePolynomial([Piece(2.0, np.array([[0.5, 0, 0, 0, 0, 0]]))])
+    pp = PiecewisePolynomial([FloatPiece(2.0, np.array([[0.5, 0, 0, 0, 0, 0]]))])
     fixed = pf.quantize_trajectory(pp, CPR_12BIT, 1000.0)
     assert len(fixed) == 1 and fixed[0].degree == 0 and fixed[0].ticks == 2001
     assert fixed[0].diffs == ((round(Fraction(0.5) * Fraction(CPR_12BIT) * 2**40),),)
@@ -132,11 +132,12 @@ def test_constant_and_degree_detection():
 
 def test_tick_ranges_known():
     # Breaks 0, 0.5, 0.75 s at 8 Hz: ticks 0-3 in piece 0, 4-6 in piece 1 (end tick included).
-    pp = PiecewisePolynomial([Piece(0.5, np.zeros((1, 2))), Piece(0.25, np.zeros((1, 2)))])
+    pp = PiecewisePolynomial([FloatPiece(0.5, np.zeros((1, 2))),
+                              FloatPiece(0.25, np.zeros((1, 2)))])
     assert pf.tick_ranges(pp, 8.0) == [(0, 0, 4), (1, 4, 3)]
     # A piece shorter than a tick may own none.
-    pp = PiecewisePolynomial([Piece(0.1, np.zeros((1, 2))), Piece(0.01, np.zeros((1, 2))),
-                              Piece(0.2, np.zeros((1, 2)))])
+    pp = PiecewisePolynomial([FloatPiece(0.1, np.zeros((1, 2))), FloatPiece(0.01, np.zeros((1, 2))),
+                              FloatPiece(0.2, np.zeros((1, 2)))])
     assert [r[0] for r in pf.tick_ranges(pp, 8.0)] == [0, 2]
 
 
@@ -180,11 +181,11 @@ def test_velocity_is_the_forward_difference():
 
 
 def test_position_out_of_format_is_a_planning_error():
-    pp = PiecewisePolynomial([Piece(1.0, np.array([[1e5, 0.0]]))])
+    pp = PiecewisePolynomial([FloatPiece(1.0, np.array([[1e5, 0.0]]))])
     with pytest.raises(PlanningError, match="counts"):
         pf.quantize_trajectory(pp, CPR_12BIT, 1000.0)
     with pytest.raises(PlanningError, match="rate"):
-        pf.quantize_trajectory(PiecewisePolynomial([Piece(1.0, np.zeros((1, 2)))]),
+        pf.quantize_trajectory(PiecewisePolynomial([FloatPiece(1.0, np.zeros((1, 2)))]),
                                CPR_12BIT, 0.0)
 
 
@@ -218,10 +219,10 @@ def test_horner_known():
 def test_range_check_sees_a_peak_inside_a_piece():
     # Zero at both ends, 5e6 counts in the middle: beyond the format's safe range.
     a = 5e6 / CPR_12BIT
-    pp = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 4 * a, -4 * a]]))])
+    pp = PiecewisePolynomial([FloatPiece(1.0, np.array([[0.0, 4 * a, -4 * a]]))])
     with pytest.raises(PlanningError, match="counts"):
         pf.quantize_trajectory(pp, CPR_12BIT, 1000.0)
-    small = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 4.0, -4.0]]))])
+    small = PiecewisePolynomial([FloatPiece(1.0, np.array([[0.0, 4.0, -4.0]]))])
     assert pf.quantize_trajectory(small, CPR_12BIT, 1000.0)[0].ticks == 1001
 
 
@@ -284,7 +285,7 @@ def test_a_piece_that_fits_its_widths_passes_and_one_that_leaves_them_is_refused
 
 
 def test_quantize_refuses_a_move_beyond_the_widths():
-    pp = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 0.5], [0.0, -30.0]]))])
+    pp = PiecewisePolynomial([FloatPiece(1.0, np.array([[0.0, 0.5], [0.0, -30.0]]))])
     fixed = pf.quantize_trajectory(pp, CPR_12BIT, 1000.0, widths=(6, 5, 5, 5, 5))
     assert fixed == pf.quantize_trajectory(pp, CPR_12BIT, 1000.0)
     # 30 rad/s at 1 kHz: 19.6 counts a tick, 2**44 in Q40, beyond W_1 = 5 bytes (2**39);

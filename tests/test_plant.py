@@ -17,7 +17,7 @@ from armloop.host.model.arm import load_model, model_from_dict
 from armloop.host.model.closed_loop import simulate
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plant import NONIDEALITIES, ArmPlant, default_nonideal, parse_nonideal
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 from tests.conftest import SEED_ARM
 
 J_DRIVE = 0.02  # kg·m², the single joint's drive inertia
@@ -169,7 +169,7 @@ def test_stick_slip_at_low_speed():
     friction 0.15 N·m falling to Coulomb 0.05 N·m: the joint sticks most of the time and
     slips in bursts many times the commanded speed. With viscous friction only it glides."""
     speed = 0.005
-    ramp = PiecewisePolynomial([Piece(4.0, np.array([[0.0, speed]]))])
+    ramp = PiecewisePolynomial([FloatPiece(4.0, np.array([[0.0, speed]]))])
     model = one_joint(coulomb=0.05, static=0.15, stribeck_velocity=0.01)
 
     def velocity(enabled):

@@ -272,10 +272,10 @@ def test_three_link_line_arrives_at_the_requested_pose():
 
 
 def test_peak_rates_exact_on_a_known_cubic():
-    from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+    from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
     # q = 3τ² − 2τ³ on [0, 1]: qd = 6τ − 6τ², peak 1.5 at τ = ½; qdd = 6 − 12τ, peak 6
-    traj = PiecewisePolynomial([Piece(1.0, np.array([[0.0, 0.0, 3.0, -2.0]]))])
+    traj = PiecewisePolynomial([FloatPiece(1.0, np.array([[0.0, 0.0, 3.0, -2.0]]))])
     v, a = peak_rates(traj)
     assert v[0] == pytest.approx(1.5, abs=1e-15)
     assert a[0] == pytest.approx(6.0, abs=1e-15)

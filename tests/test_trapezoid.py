@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 import armloop.host.app.seedcheck.trajectory  # noqa: F401  (registers the figures)
 from armloop.host.app.seedcheck import _REGISTRY
 from armloop.host.model.errors import PlanningError
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial, polyval_derivs
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial, polyval_derivs
 from armloop.host.model.trajectory.profile import Profile, plan_profile, profile_names
 from armloop.host.model.trajectory.trapezoid import plan_trapezoid
 
@@ -37,8 +37,8 @@ stretch = st.floats(1.0, 5.0)
 def as_poly(p: Profile) -> PiecewisePolynomial:
     pcs = p.pieces()
     if not pcs:
-        return PiecewisePolynomial([Piece(0.0, np.array([[p.q0]]))])
-    return PiecewisePolynomial([Piece(d, c[None, :]) for d, c in pcs])
+        return PiecewisePolynomial([FloatPiece(0.0, np.array([[p.q0]]))])
+    return PiecewisePolynomial([FloatPiece(d, c[None, :]) for d, c in pcs])
 
 
 def scales(p: Profile, j_max: float = 1.0) -> tuple[float, float, float, float]:

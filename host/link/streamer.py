@@ -27,8 +27,7 @@ from armloop.host.link.messages import START_LEAD_S, AckStatus, Piece, Start, St
 from armloop.host.link.session import POLL_S, BoardLink
 from armloop.host.link.transport import CREDIT_PROBE_S, Outstanding
 from armloop.host.model.errors import ArmloopError
-from armloop.host.model.trajectory.pieces import Piece as PolyPiece
-from armloop.host.model.trajectory.pieces import PiecewisePolynomial
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
 if TYPE_CHECKING:
     from armloop.codegen.pieces_fixed import FixedPiece
@@ -210,5 +209,5 @@ def fixed_pieces(model: ArmModel, pp: Any) -> list[FixedPiece]:
     cpr0 = counts[0] / (2 * math.pi)
     if np.any(counts != counts[0]):
         ratio = (counts / counts[0])[:, None]
-        pp = PiecewisePolynomial([PolyPiece(p.duration, p.coeffs * ratio) for p in pp.pieces])
+        pp = PiecewisePolynomial([FloatPiece(p.duration, p.coeffs * ratio) for p in pp.pieces])
     return quantize_trajectory(pp, cpr0, model.control.rate_hz, widths=fd_widths(model))

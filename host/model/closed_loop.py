@@ -27,7 +27,7 @@ from armloop.host.model.arm import ArmModel
 from armloop.host.model.control import PID
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plant import NONIDEALITIES, ArmPlant, parse_nonideal
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 from armloop.host.model.trajectory.sync import plan_for_model
 
 CONTROLLERS = ("p", "pd", "pid", "pd+gravity", "pid+gravity", "pd+computed-torque",
@@ -245,7 +245,7 @@ def _reference(reference: Any, n: int) -> tuple[PiecewisePolynomial, float]:
     target = np.asarray(reference, dtype=float)
     if target.shape != (n,) or not np.all(np.isfinite(target)):
         raise ArmloopError(f"reference: expected a trajectory or {n} finite joint angles")
-    return PiecewisePolynomial([Piece(0.0, target[:, None])]), 0.0
+    return PiecewisePolynomial([FloatPiece(0.0, target[:, None])]), 0.0
 
 
 def simulate(model: ArmModel, reference: Any, duration: float,

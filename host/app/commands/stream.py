@@ -33,7 +33,7 @@ from armloop.host.link.streamer import fixed_pieces, stream_move
 from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 from armloop.host.model.trajectory.planner import SPACES, plan_move
 from armloop.host.model.trajectory.profile import PROFILE_NAMES
 from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model
@@ -251,7 +251,7 @@ def refit_planned(path: str | Path, model: ArmModel) -> PiecewisePolynomial:
         deg = max(c.size for c in cs)
         return np.array([np.pad(c, (0, deg - c.size)) for c in cs])
 
-    pieces: list[Piece] = []
+    pieces: list[FloatPiece] = []
     i = 0
     last = t.size - 1
     while i < last:
@@ -278,7 +278,7 @@ def refit_planned(path: str | Path, model: ArmModel) -> PiecewisePolynomial:
                 bad_j = mid
             else:
                 good_j, good = mid, c
-        pieces.append(Piece(float(t[good_j] - t[i]), good))
+        pieces.append(FloatPiece(float(t[good_j] - t[i]), good))
         i = good_j
     return PiecewisePolynomial(pieces)
 

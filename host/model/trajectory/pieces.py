@@ -1,6 +1,6 @@
 """Polynomial pieces: the one trajectory representation the firmware evaluates.
 
-A trajectory is a sequence of :class:`Piece` s. Each piece has a duration (s) and, per
+A trajectory is a sequence of :class:`FloatPiece` s. Each piece has a duration (s) and, per
 joint, polynomial coefficients in *local* time τ ∈ [0, duration] (s), ascending powers:
 ``q_j(τ) = Σ_k coeffs[j, k] · τ**k`` (rad). Every piece starts from absolute values,
 so evaluating the pieces one after another never accumulates drift.
@@ -27,7 +27,7 @@ class Samples:
 
 
 @dataclass(frozen=True)
-class Piece:
+class FloatPiece:
     """One polynomial piece: ``duration`` in s, ``coeffs`` shape (n_joints, degree + 1)."""
 
     duration: float
@@ -84,15 +84,15 @@ def pad_degree(coeffs: np.ndarray, degree: int) -> np.ndarray:
 
 
 class PiecewisePolynomial:
-    """A multi-joint trajectory made of consecutive :class:`Piece` s, starting at t = 0."""
+    """A multi-joint trajectory made of consecutive :class:`FloatPiece` s, starting at t = 0."""
 
-    def __init__(self, pieces: Sequence[Piece]) -> None:
+    def __init__(self, pieces: Sequence[FloatPiece]) -> None:
         if not pieces:
             raise ValueError("a trajectory needs at least one piece")
         n = pieces[0].coeffs.shape[0]
         degree = max(p.degree for p in pieces)
-        self.pieces: list[Piece] = [
-            Piece(float(p.duration), pad_degree(p.coeffs, degree)) for p in pieces
+        self.pieces: list[FloatPiece] = [
+            FloatPiece(float(p.duration), pad_degree(p.coeffs, degree)) for p in pieces
         ]
         if any(p.coeffs.shape[0] != n for p in self.pieces):
             raise ValueError("all pieces must have the same number of joints")

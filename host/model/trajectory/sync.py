@@ -17,7 +17,7 @@ import numpy as np
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import PlanningError
 from armloop.host.model.trajectory.pieces import (
-    Piece,
+    FloatPiece,
     PiecewisePolynomial,
     Samples,
     shift_polynomial,
@@ -79,7 +79,7 @@ class JointTrajectory:
         """
         b = self.breaks()
         if b.size < 2:
-            return PiecewisePolynomial([Piece(0.0, self.q0[:, None])])
+            return PiecewisePolynomial([FloatPiece(0.0, self.q0[:, None])])
         per_joint = []
         for p in self.profiles:
             own = p.pieces()
@@ -96,7 +96,7 @@ class JointTrajectory:
                 i = int(np.clip(np.searchsorted(starts, mid, side="right") - 1, 0, len(starts) - 1))
                 c = np.pad(coeffs[i], (0, degree + 1 - coeffs[i].size))
                 rows.append(shift_polynomial(c, t0 - starts[i]))
-            out.append(Piece(float(t1 - t0), np.array(rows)))
+            out.append(FloatPiece(float(t1 - t0), np.array(rows)))
         return PiecewisePolynomial(out)
 
 

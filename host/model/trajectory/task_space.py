@@ -31,7 +31,7 @@ from armloop.host.model.kinematics import (
     singular_values,
     wrap_near,
 )
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial, polyval_derivs
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial, polyval_derivs
 
 
 @dataclass(frozen=True)
@@ -297,7 +297,7 @@ def _retime(s: np.ndarray, dq: np.ndarray, ddq: np.ndarray, v: np.ndarray,
     return x
 
 
-def _hermite_pieces(t: np.ndarray, q: np.ndarray, qd: np.ndarray) -> list[Piece]:
+def _hermite_pieces(t: np.ndarray, q: np.ndarray, qd: np.ndarray) -> list[FloatPiece]:
     """Cubic Hermite pieces through positions ``q`` and velocities ``qd`` at times ``t``."""
     pieces = []
     for k in range(t.size - 1):
@@ -305,12 +305,12 @@ def _hermite_pieces(t: np.ndarray, q: np.ndarray, qd: np.ndarray) -> list[Piece]
         q0, q1, v0, v1 = q[k], q[k + 1], qd[k], qd[k + 1]
         c2 = (3.0 * (q1 - q0) - h * (2.0 * v0 + v1)) / h**2
         c3 = (2.0 * (q0 - q1) + h * (v0 + v1)) / h**3
-        pieces.append(Piece(h, np.stack([q0, v0, c2, c3], axis=1)))
+        pieces.append(FloatPiece(h, np.stack([q0, v0, c2, c3], axis=1)))
     return pieces
 
 
 def _merge_knots(t: np.ndarray, q: np.ndarray, qd: np.ndarray, v_max: np.ndarray,
-                 a_max: np.ndarray, tol_q: float, max_span: int) -> list[Piece]:
+                 a_max: np.ndarray, tol_q: float, max_span: int) -> list[FloatPiece]:
     """Fewer, longer Hermite pieces through a subset of the knots.
 
     Greedy: each piece reaches the farthest knot (at most ``max_span`` knots on) for
@@ -318,7 +318,7 @@ def _merge_knots(t: np.ndarray, q: np.ndarray, qd: np.ndarray, v_max: np.ndarray
     the true joint limits. Fewer pieces mean fewer bytes on the link; every piece still
     starts from the exact knot values.
     """
-    pieces: list[Piece] = []
+    pieces: list[FloatPiece] = []
     i, last = 0, t.size - 1
     while i < last:
         best_j = i + 1

@@ -14,7 +14,7 @@ import numpy as np
 
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import PlanningError
-from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
+from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 from armloop.host.model.trajectory.sync import ArrayLike, JointTrajectory, plan_joint_move
 
 
@@ -89,12 +89,12 @@ def plan_waypoints(
     p = _poses(poses)
     d = _dwells(dwell, p.shape[0])
     n = p.shape[1]
-    pieces: list[Piece] = []
+    pieces: list[FloatPiece] = []
     moves, segments, arrivals, departures = [], [], [0.0], []
     t = 0.0
     for i in range(p.shape[0]):
         if d[i] > 0.0:
-            pieces.append(Piece(float(d[i]), p[i][:, None]))
+            pieces.append(FloatPiece(float(d[i]), p[i][:, None]))
             t += float(d[i])
         departures.append(t)
         if i == p.shape[0] - 1:
@@ -110,7 +110,7 @@ def plan_waypoints(
         t += move.duration
         arrivals.append(t)
     if not pieces:  # every pose equal, no dwell: the arm holds still for no time
-        pieces = [Piece(0.0, p[0].reshape(n, 1))]
+        pieces = [FloatPiece(0.0, p[0].reshape(n, 1))]
     return WaypointPlan(
         PiecewisePolynomial(pieces),
         tuple(moves),
