@@ -28,6 +28,8 @@ from armloop.host.model.resources import cache_dir, firmware_dir, package_path
 FIRMWARE_DIR = firmware_dir()
 FIRMWARE_SRC = FIRMWARE_DIR / "src"
 FIRMWARE_TEST = FIRMWARE_DIR / "test"
+#: The ports of the board interface (firmware/src/board.h, board_rom.h) beside the generic code.
+PORT_DIRS = (FIRMWARE_SRC / "avr", FIRMWARE_SRC / "native")
 HIL_DIR = package_path("armloop.hil")
 SIMAVR_INCLUDE = Path("/usr/include/simavr")
 
@@ -99,7 +101,8 @@ def _key(parts: Sequence[str], files: Sequence[Path], extra: Sequence[str] = ())
 
 
 def _headers() -> list[Path]:
-    return sorted(FIRMWARE_SRC.glob("*.h")) + sorted(FIRMWARE_TEST.glob("*.h"))
+    ports = [h for d in PORT_DIRS for h in sorted(d.glob("*.h"))]
+    return sorted(FIRMWARE_SRC.glob("*.h")) + ports + sorted(FIRMWARE_TEST.glob("*.h"))
 
 
 def _cached(name: str, key: str, build) -> tuple[Path, bool]:

@@ -1,5 +1,8 @@
 """Build the whole firmware for a board: generated sources + the static runtime.
 
+The static sources are ``firmware/src``'s generic runtime and link layer and the AVR port
+(``firmware/src/avr``), compiled together.
+
 ``build_firmware(model, board)`` renders the model's control code (``armloop.codegen.render``)
 and the runtime header ``armloop_runtime.h`` (pins, pin-change groups, PWM timers,
 limits, deceleration, queue depth: all from the model and the board file
@@ -47,9 +50,12 @@ from armloop.host.model.errors import ArmloopError
 BOARDS_DIR = FIRMWARE_DIR / "boards"
 RUNTIME_DIR = FIRMWARE_SRC / "runtime"
 LINK_DIR = FIRMWARE_SRC / "link"
+#: The AVR port of the board interface (firmware/src/board.h): Timer1 and the tick's
+#: vector, the encoder/ADC/PWM HAL, boot and main loop.
+AVR_DIR = FIRMWARE_SRC / "avr"
 #: The serial link layer and its codec, part of every firmware unless a test leaves it out.
 LINK_SOURCES = tuple(LINK_DIR / f"{s}.c" for s in ("crc16", "cobs", "frame", "uart", "linklayer"))
-#: Static sources of the firmware besides the runtime folder.
+#: Static sources of the firmware besides the runtime and AVR port folders.
 CORE_SOURCES = ("pieces.c", "trig.c")
 #: Generated sources compiled into the firmware (the float version is for the host only).
 GENERATED_C = ("armloop_control.c",)
@@ -257,8 +263,6 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
         "#ifndef ARMLOOP_RUNTIME_CONFIG_H",
         "#define ARMLOOP_RUNTIME_CONFIG_H",
         "",
-        "#include <avr/io.h>",
-        "",
         f'#define RT_BOARD_NAME "{board.name}"',
         f"#define RT_QUEUE_DEPTH {queue_depth(model, board)}",
         "",
@@ -403,12 +407,15 @@ def generated_files(model: ArmModel, board: Board) -> dict[str, str]:
 
 
 def static_sources(link: bool = True) -> list[Path]:
-    core = sorted(RUNTIME_DIR.glob("*.c")) + [FIRMWARE_SRC / s for s in CORE_SOURCES]
+    # by file name across the two folders: the order the link-time optimiser sees
+    core = (sorted([*RUNTIME_DIR.glob("*.c"), *AVR_DIR.glob("*.c")], key=lambda p: p.name)
+            + [FIRMWARE_SRC / s for s in CORE_SOURCES])
     return core + list(LINK_SOURCES) if link else core
 
 
 def _static_headers(link: bool = True) -> list[Path]:
-    headers = sorted(RUNTIME_DIR.glob("*.h")) + sorted(FIRMWARE_SRC.glob("*.h"))
+    headers = (sorted(RUNTIME_DIR.glob("*.h")) + sorted(AVR_DIR.glob("*.h"))
+               + sorted(FIRMWARE_SRC.glob("*.h")))
     return headers + sorted(LINK_DIR.glob("*.h")) if link else headers
 
 
@@ -443,7 +450,7 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
             (gen / fname).write_text(text, encoding="utf-8")
         elf = tmp / f"{name}.elf"
         _run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
-              f"-I{LINK_DIR}", f"-I{FIRMWARE_TEST}", *map(str, srcs),
+              f"-I{LINK_DIR}", f"-I{AVR_DIR}", f"-I{FIRMWARE_TEST}", *map(str, srcs),
               *(str(gen / g) for g in GENERATED_C), "-o", str(elf)])
         _run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
         (tmp / "size.txt").write_text(_run([size, "-A", str(elf)]))

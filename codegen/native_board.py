@@ -1,11 +1,11 @@
 """The native board program and the link layer in the AVR firmware.
 
-:func:`build_board_native` compiles ``board_native`` (``firmware/native/``) for a model:
-the generated sources (``armloop.codegen.render`` and the runtime header of a board, ``uno`` by
-default, so queue depth, limits and deceleration equal that board's firmware), the
-unchanged runtime (``isr.c``, ``safety.c``, ``queue.c``), the piece evaluator, the link
-codec and link layer (``firmware/src/link/``), on the native ``<avr/...>`` headers of
-``firmware/native/include``, with host gcc ``-Wall -Wextra -Werror`` — and with
+:func:`build_board_native` compiles ``board_native`` (``firmware/src/native/``) for a
+model: the generated sources (``armloop.codegen.render`` and the runtime header of a board,
+``uno`` by default, so queue depth, limits and deceleration equal that board's firmware), the
+generic runtime (``isr.c``, ``safety.c``, ``queue.c``), the piece evaluator, the link
+codec and link layer (``firmware/src/link/``), on the native port of the board interface
+(``firmware/src/board.h``), with host gcc ``-Wall -Wextra -Werror`` — and with
 ``sanitize=True`` an ASan/UBSan variant. Builds are cached under the build folder by a
 hash of the compiler, flags, sources and generated files.
 
@@ -28,7 +28,6 @@ from pathlib import Path
 import numpy as np
 
 from armloop.codegen.build import (
-    FIRMWARE_DIR,
     FIRMWARE_SRC,
     SANITIZE_FLAGS,
     _cached,
@@ -51,9 +50,9 @@ from armloop.codegen.firmware_build import (
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
 
-NATIVE_DIR = FIRMWARE_DIR / "native"
-#: Runtime sources the native program uses unchanged (main.c, timer.c and the HAL are
-#: the chip's; the native program has its own main loop and HAL).
+NATIVE_DIR = FIRMWARE_SRC / "native"
+#: The generic runtime sources (the AVR port's main.c, timer.c and HAL are the chip's;
+#: the native port has its own main loop and HAL).
 RUNTIME_SOURCES = tuple(RUNTIME_DIR / f"{s}.c" for s in ("isr", "safety", "queue"))
 NATIVE_SOURCES = (NATIVE_DIR / "hal_native.c", NATIVE_DIR / "board_native.c")
 NATIVE_FLAGS = ("-std=c11", "-O2", "-Wall", "-Wextra", "-Werror")
@@ -62,7 +61,7 @@ STARTUP_TIMEOUT_S = 10.0
 
 def _headers() -> list[Path]:
     return sorted([*LINK_DIR.glob("*.h"), *RUNTIME_DIR.glob("*.h"), *FIRMWARE_SRC.glob("*.h"),
-                   *(NATIVE_DIR / "include").rglob("*.h")])
+                   *NATIVE_DIR.glob("*.h")])
 
 
 def render_native_header(model: ArmModel, board_name: str = "uno") -> str:
@@ -114,8 +113,8 @@ def build_board_native(model: ArmModel, sanitize: bool = False, board: str = "un
         gen.mkdir()
         for fname, text in files.items():
             (gen / fname).write_text(text, encoding="utf-8")
-        _run([gcc, *flags, f"-I{NATIVE_DIR / 'include'}", f"-I{gen}", f"-I{FIRMWARE_SRC}",
-              f"-I{RUNTIME_DIR}", f"-I{LINK_DIR}", *map(str, srcs),
+        _run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
+              f"-I{LINK_DIR}", f"-I{NATIVE_DIR}", *map(str, srcs),
               str(gen / "armloop_control.c"), "-o", str(tmp / "board_native")])
 
     out, _ = _cached(name, key, build)

@@ -24,8 +24,9 @@ from armloop.host.model.errors import ArmloopError
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 GENERATED_SOURCES = ("armloop_model.h", "armloop_control.c", "armloop_control_float.c")
 REPORT = "codegen_report.md"
-#: Files of the firmware's static sources that the generated ones need beside them.
-STATIC_SOURCES = ("fixed.h", "trig.h", "trig.c")
+#: Files of the firmware's static sources that the generated ones need beside them
+#: (paths in firmware/src; trig.c reads its table through board_rom.h and a port's rom.h).
+STATIC_SOURCES = ("fixed.h", "trig.h", "trig.c", "board_rom.h", "avr/rom.h", "native/rom.h")
 
 
 def _env() -> jinja2.Environment:

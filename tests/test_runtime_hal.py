@@ -1,6 +1,6 @@
-"""HAL_DRIVE (firmware/src/runtime/hal.h) on every int16 duty, built with the host gcc on
-the native <avr/...> headers: the direction bit is the sign and the OCR gets |duty|
-bounded by ARMLOOP_PWM_TOP, for the byte-test form (TOP 255) and the general one."""
+"""HAL_DRIVE (firmware/src/avr/hal_drive.h, plain C) on every int16 duty, built with the
+host gcc: the direction bit is the sign and the OCR gets |duty| bounded by
+ARMLOOP_PWM_TOP, for the byte-test form (TOP 255) and the general one."""
 
 from __future__ import annotations
 
@@ -10,15 +10,11 @@ import pytest
 
 from armloop.codegen.build import FIRMWARE_DIR, ToolMissing, require
 
-RUNTIME = FIRMWARE_DIR / "src" / "runtime"
-NATIVE_INCLUDE = FIRMWARE_DIR / "native" / "include"
+AVR_PORT = FIRMWARE_DIR / "src" / "avr"
 
 PROGRAM = r"""
 #include <stdio.h>
-#include "hal.h"
-
-volatile uint8_t hal_encoder_errors;
-volatile uint8_t hal_pwm_sink[2 * ARMLOOP_N_JOINTS];
+#include "hal_drive.h"
 
 int main(void)
 {
@@ -49,11 +45,10 @@ def test_hal_drive_bounds_every_duty(tmp_path, top):
         pytest.skip(f"needs {e.tool}")
     (tmp_path / "armloop_model.h").write_text(
         f"#define ARMLOOP_N_JOINTS 1\n#define ARMLOOP_PWM_TOP {top}\n")
-    (tmp_path / "armloop_runtime.h").write_text("#define RT_N_QUAD 0\n#define RT_N_POT 0\n")
     (tmp_path / "t.c").write_text(PROGRAM)
     exe = tmp_path / "t"
     subprocess.run([gcc, "-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{tmp_path}",
-                    f"-I{NATIVE_INCLUDE}", f"-I{RUNTIME}", str(tmp_path / "t.c"), "-o", str(exe)],
+                    f"-I{AVR_PORT}", str(tmp_path / "t.c"), "-o", str(exe)],
                    check=True, capture_output=True)
     r = subprocess.run([str(exe)], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout

@@ -1,14 +1,10 @@
-/* Table sine: the table lives in flash (PROGMEM) on the AVR, in a const array elsewhere. */
+/* Table sine: the table lives in the board's flash (board_rom.h). */
 #include "trig.h"
 
-#ifdef __AVR__
-#include <avr/pgmspace.h>
-#define TRIG_TABLE_ATTR PROGMEM
-#define TRIG_READ(i) ((int16_t)pgm_read_word(&trig_sine_table[(i)]))
-#else
-#define TRIG_TABLE_ATTR
-#define TRIG_READ(i) (trig_sine_table[(i)])
-#endif
+#include "board_rom.h"
+
+#define TRIG_TABLE_ATTR BOARD_ROM
+#define TRIG_READ(i) ((int16_t)board_rom_read_u16(&trig_sine_table[(i)]))
 
 #include "trig_table.inc"
 

@@ -82,7 +82,8 @@ def render_bench(model: ArmModel, seed: int = 1):
 def _avr_build(name: str, files: dict[str, str]) -> tuple[Path, dict[str, int]]:
     gcc = cb.require("avr-gcc", "install gcc-avr and avr-libc")
     size = cb.require("avr-size", "install binutils-avr")
-    statics = [cb.FIRMWARE_SRC / s for s in ("fixed.h", "trig.h", "trig.c")]
+    statics = [cb.FIRMWARE_SRC / s for s in ("fixed.h", "trig.h", "trig.c", "board_rom.h",
+                                             "avr/rom.h")]
     key = cb._key(["avr-control-bench", cb._tool_identity(gcc), *cb.AVR_FLAGS], statics,
                   [files[k] for k in sorted(files)])
 

@@ -3,7 +3,7 @@
  *
  * AVR: USART_RX_vect stores each received byte in the receive ring; USART_UDRE_vect
  * moves the transmit ring into UDR0 and switches itself off when the ring is empty.
- * Native builds (firmware/native/) have the same rings; the board program moves bytes
+ * Native builds (firmware/src/native/) have the same rings; the board program moves bytes
  * between them and its pseudo-terminal with the uart_native_* calls.
  *
  * Each ring is single-producer/single-consumer with one-byte indices that count

@@ -1,4 +1,5 @@
-/* The control tick: Timer1 compare A, at the model's rate.
+/* The control tick, at the model's rate: the board's tick timer calls rt_tick (on the
+ * AVR, Timer1 compare A: src/avr/timer.c; natively, the board program's clock).
  *
  *   sensors -> piece evaluation (rt_fd_step) -> control step -> actuators
  *
@@ -8,38 +9,30 @@
  * or byte waits for a whole tick. The actuators are written and the exit stamp
  * taken with interrupts off; the overrun and cycle bookkeeping run with them on;
  * the tick's interrupt is unmasked with them off again, just before the return.
- * A tick still running at the next compare match is an overrun: counted, and the
- * late tick runs as soon as this one returns.
+ * A tick still running when the next is due is an overrun: counted, and the late
+ * tick runs as soon as this one returns.
  *
- * Timing: TCNT1 at entry and at exit gives the tick's cycles on the chip (in
- * units of the Timer1 prescaler, counted from the compare match, so interrupt
- * latency is included). For simavr, the vector writes span id RT_SPAN_TICK to
- * GPIOR0 as its first instruction and to GPIOR1 just before reti, so the cycle
- * runner measures the whole interrupt, register saves included. */
-#include <avr/interrupt.h>
-#include <avr/io.h>
-
+ * Timing: the board's cycle stamp at entry and at exit gives the tick's cycles on the
+ * chip (board_stamp: Timer1 counts on the AVR, counted from the compare match, so
+ * interrupt latency is included). The board interface is board.h. */
 #include "fd_step.h"
 #include "hal.h"
 #include "pieces.h"
 #include "queue.h"
 #include "runtime.h"
 #include "safety.h"
-#include "timer.h"
-
-#define RT_SPAN_TICK 1
 
 /* -DRT_PROFILE: simavr spans 2..5 around the stages of the tick (benches only). */
 #ifdef RT_PROFILE
-#define RT_MARK_BEGIN(id) (GPIOR0 = (id))
-#define RT_MARK_END(id) (GPIOR1 = (id))
+#define RT_MARK_BEGIN(id) board_mark_begin(id)
+#define RT_MARK_END(id) board_mark_end(id)
 #else
 #define RT_MARK_BEGIN(id) ((void)0)
 #define RT_MARK_END(id) ((void)0)
 #endif
 
 volatile uint32_t rt_tick_count;
-/* The tick's Timer1 counts (cycles = counts << RT_TIMER1_SHIFT, for the status): 16 bits
+/* The tick's timer counts (cycles = counts << BOARD_STAMP_SHIFT, for the status): 16 bits
  * when a tick and one wrap fit them, so the tick's bookkeeping is 16-bit. */
 #if 2UL * (ARMLOOP_TIMER1_TOP + 1UL) <= 65536UL
 typedef uint16_t rt_counts_t;
@@ -70,13 +63,13 @@ static __attribute__((noinline)) void run_pieces(void)
 
 void rt_tick(void)
 {
-    uint16_t t0 = timer_count();
+    uint16_t t0 = board_stamp();
     uint16_t t1;
     uint8_t f0, f1, j;
 
     HAL_READ_SENSORS(rt_in.q_meas);
-    timer_tick_irq_off();
-    sei();
+    board_tick_irq_off();
+    board_irq_on();
 
     rt_tick_count++;
     RT_MARK_BEGIN(2);
@@ -118,20 +111,20 @@ void rt_tick(void)
     RT_MARK_BEGIN(5);
     safety_limit_outputs(&out);
 
-    cli();
+    board_irq_off();
     HAL_WRITE_ACTUATORS(out.duty);
 
     /* Exit stamp; a compare match between the reads would pair a pre-wrap count
      * with a set flag, so read the count again when the flag changed. */
-    f0 = timer_tick_pending();
-    t1 = timer_count();
-    f1 = timer_tick_pending();
+    f0 = board_tick_pending();
+    t1 = board_stamp();
+    f1 = board_tick_pending();
     if (f1 != f0) {
-        t1 = timer_count();
+        t1 = board_stamp();
     }
     /* The bookkeeping with interrupts on (the tick's own still masked), so the
      * encoders' pin changes wait only for the actuator writes and the epilogue. */
-    sei();
+    board_irq_on();
     safety_overrun(f1 != 0);
     {
         rt_counts_t c = (rt_counts_t)((rt_counts_t)t1 - t0); /* wraps back with the period */
@@ -143,73 +136,17 @@ void rt_tick(void)
             isr_counts_worst = c;
         }
     }
-    cli();
-    timer_tick_irq_on();
+    board_irq_off();
+    board_tick_irq_on();
     RT_MARK_END(5);
-}
-
-/* The vector: span marker first, the call-clobbered registers saved by hand around
- * a plain call of rt_tick (which saves what it uses of the rest), marker, reti. */
-ISR(TIMER1_COMPA_vect, ISR_NAKED)
-{
-    __asm__ __volatile__(
-        "push r24\n\t"
-        "ldi r24, %[id]\n\t"
-        "out %[g0], r24\n\t"
-        "in r24, __SREG__\n\t"
-        "push r24\n\t"
-#ifdef __AVR_HAVE_RAMPZ__
-        "in r24, __RAMPZ__\n\t"
-        "push r24\n\t"
-#endif
-        "push r0\n\t"
-        "push r1\n\t"
-        "clr __zero_reg__\n\t"
-        "push r18\n\t"
-        "push r19\n\t"
-        "push r20\n\t"
-        "push r21\n\t"
-        "push r22\n\t"
-        "push r23\n\t"
-        "push r25\n\t"
-        "push r26\n\t"
-        "push r27\n\t"
-        "push r30\n\t"
-        "push r31\n\t"
-        "call rt_tick\n\t"
-        "pop r31\n\t"
-        "pop r30\n\t"
-        "pop r27\n\t"
-        "pop r26\n\t"
-        "pop r25\n\t"
-        "pop r23\n\t"
-        "pop r22\n\t"
-        "pop r21\n\t"
-        "pop r20\n\t"
-        "pop r19\n\t"
-        "pop r18\n\t"
-        "pop r1\n\t"
-        "pop r0\n\t"
-#ifdef __AVR_HAVE_RAMPZ__
-        "pop r24\n\t"
-        "out __RAMPZ__, r24\n\t"
-#endif
-        "pop r24\n\t"
-        "out __SREG__, r24\n\t"
-        "ldi r24, %[id]\n\t"
-        "out %[g1], r24\n\t"
-        "pop r24\n\t"
-        "reti\n\t"
-        :
-        : [id] "M"(RT_SPAN_TICK), [g0] "I"(_SFR_IO_ADDR(GPIOR0)), [g1] "I"(_SFR_IO_ADDR(GPIOR1)));
 }
 
 void rt_get_status(rt_status_t *st)
 {
     uint8_t j;
     rt_counts_t last, worst;
-    uint8_t sreg = SREG;
-    cli();
+    board_irq_t sreg = board_irq_save();
+    board_irq_off();
     st->tick = rt_tick_count;
     st->traj_next = 0;
     if (rt_s.state == RT_STATE_RUN) {
@@ -233,16 +170,16 @@ void rt_get_status(rt_status_t *st)
         st->duty[j] = out.duty[j];
         st->torque[j] = out.torque[j];
     }
-    SREG = sreg;
+    board_irq_restore(sreg);
     /* counts to cycles with interrupts on: the encoders' pin changes wait for the copy only */
-    st->isr_cycles_last = (uint32_t)last << RT_TIMER1_SHIFT;
-    st->isr_cycles_worst = (uint32_t)worst << RT_TIMER1_SHIFT;
+    st->isr_cycles_last = (uint32_t)last << BOARD_STAMP_SHIFT;
+    st->isr_cycles_worst = (uint32_t)worst << BOARD_STAMP_SHIFT;
 }
 
 void rt_reset_worst(void)
 {
-    uint8_t sreg = SREG;
-    cli();
+    board_irq_t sreg = board_irq_save();
+    board_irq_off();
     isr_counts_worst = 0;
-    SREG = sreg;
+    board_irq_restore(sreg);
 }

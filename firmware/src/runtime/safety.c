@@ -3,10 +3,6 @@
 
 #include <string.h>
 
-#include <avr/interrupt.h>
-#include <avr/pgmspace.h>
-#include <util/atomic.h>
-
 #include "fixed.h"
 #include "fd_bits.h"
 #include "fd_step.h"
@@ -34,7 +30,7 @@ static rt_slot_t *start_slot;
 
 /* Deceleration per joint, counts/tick^2 in Q40 (a_max of the model): [j][0] = -a_max for
  * a joint moving up, [j][1] = +a_max for one moving down. */
-static const int64_t decel_q40[ARMLOOP_N_JOINTS][2] PROGMEM = RT_DECEL_STOP_Q40;
+static const int64_t decel_q40[ARMLOOP_N_JOINTS][2] BOARD_ROM = RT_DECEL_STOP_Q40;
 
 #define ALL_JOINTS ((uint8_t)((1u << ARMLOOP_N_JOINTS) - 1u))
 _Static_assert(ARMLOOP_N_JOINTS >= 1 && ARMLOOP_N_JOINTS <= 8, "one bit per joint in a byte");
@@ -116,8 +112,8 @@ static void stop_piece_hold(pieces_fd_t *p, int32_t q)
 static inline void stop_decel(pieces_fd_t *p, const int64_t *a)
 {
     uint32_t lo, hi;
-    memcpy_P(&lo, a, sizeof lo);
-    memcpy_P(&hi, (const uint8_t *)a + 4, sizeof hi);
+    board_rom_copy(&lo, a, sizeof lo);
+    board_rom_copy(&hi, (const uint8_t *)a + 4, sizeof hi);
     put_low(&p->d[2], lo, hi, STOP_D2_BYTES);
 }
 #endif
@@ -363,7 +359,7 @@ static __attribute__((noinline)) uint8_t boot_and_requests(void)
         rt_s.booted = 1;
         hold_measured();
         rt_s.state = RT_STATE_HOLD;
-        if (rt_s.reset_cause & _BV(WDRF)) {
+        if (rt_s.reset_cause & BOARD_RESET_WATCHDOG) {
             safety_fault(RT_FAULT_WATCHDOG_RESET, 0xFFu);
         }
     }
@@ -516,7 +512,7 @@ void rt_safety_init(uint8_t reset_cause)
 uint8_t rt_cmd_start(void)
 {
     uint8_t r = RT_OK;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    BOARD_ATOMIC
     {
         rt_slot_t *s;
         if (rt_s.state != RT_STATE_HOLD) {
@@ -535,7 +531,7 @@ uint8_t rt_cmd_start(void)
 /* Post a request: the flag and its bit in req_any with interrupts off (see req_any). */
 static void post(volatile uint8_t *req, uint8_t bit)
 {
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    BOARD_ATOMIC
     {
         *req = 1;
         req_any = (uint8_t)(req_any | bit);
@@ -565,7 +561,7 @@ uint8_t rt_cmd_limp(uint32_t confirm)
 uint8_t rt_cmd_clear_fault(uint8_t code)
 {
     uint8_t st, fault;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    BOARD_ATOMIC
     {
         st = rt_s.state;
         fault = rt_s.fault;

@@ -4,10 +4,10 @@
  *   board_native --pty [--fast] [--record FILE] [--plant ideal|hold] [--pose C,C,...]
  *                [--boot-id N] [--max-ticks N]
  *
- * The unchanged runtime sources (isr.c's rt_tick, safety.c, queue.c) and the link layer
- * run on the native <avr/...> headers of firmware/native/include. One thread: the main
- * loop moves bytes between the pty and the UART rings, calls rt_link_poll(), and runs
- * rt_tick() from a virtual clock:
+ * The generic runtime sources (isr.c's rt_tick, safety.c, queue.c) and the link layer
+ * run on the native port of the board interface (board.h, native/board_port.h). One
+ * thread: the main loop moves bytes between the pty and the UART rings, calls
+ * rt_link_poll(), and runs rt_tick() from a virtual clock:
  *   default  in real time at the model's rate (Timer1's exact period; ppoll for bytes
  *            until the deadline, clock_nanosleep to it);
  *   --fast   free-running: one tick whenever a pass of the loop read nothing.
@@ -46,7 +46,6 @@
 #include "uart.h"
 
 #define N ARMLOOP_N_JOINTS
-#define RESET_POWER_ON 0x01u
 
 static volatile sig_atomic_t quit;
 static uint64_t t0_ns;
@@ -308,7 +307,7 @@ int main(int argc, char **argv)
                 ARMLOOP_F_CPU;
     t0_ns = mono_ns();
     hal_init();
-    rt_safety_init(RESET_POWER_ON);
+    rt_safety_init(BOARD_RESET_POWER_ON);
     rt_link_init();
 
     printf("{\"pty\": \"%s\", \"pid\": %ld, \"boot_id\": %lu, \"rate_mhz\": %llu, "

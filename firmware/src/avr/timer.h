@@ -8,6 +8,8 @@
 
 #include <stdint.h>
 
+#include <avr/io.h>
+
 #include "armloop_model.h"
 
 #if ARMLOOP_TIMER1_PRESCALER == 1
@@ -31,9 +33,6 @@
 /* Start Timer1 in CTC mode with the compare-A interrupt enabled. */
 void timer_init(void);
 
-#ifdef __AVR__
-#include <avr/io.h>
-
 /* Timer1 counts since the last compare match. Call with interrupts off (16-bit read). */
 static inline uint16_t timer_count(void)
 {
@@ -55,7 +54,6 @@ static inline void timer_tick_irq_on(void)
 {
     TIMSK1 = (uint8_t)(TIMSK1 | _BV(OCIE1A));
 }
-#endif
 
 /* CPU cycles from count t0 to count t1 of the same or the next period (wrapped once). */
 static inline uint32_t timer_cycles(uint16_t t0, uint16_t t1, uint8_t wrapped)
