@@ -407,7 +407,8 @@ def generated_files(model: ArmModel, board: Board) -> dict[str, str]:
 
 
 def static_sources(link: bool = True) -> list[Path]:
-    # by file name across the two folders: the order the link-time optimiser sees
+    # by file name across the two folders: the link-time optimiser's input order, which
+    # the tick's code depends on (avr/isr_vector.c is named to follow runtime/isr.c)
     core = (sorted([*RUNTIME_DIR.glob("*.c"), *AVR_DIR.glob("*.c")], key=lambda p: p.name)
             + [FIRMWARE_SRC / s for s in CORE_SOURCES])
     return core + list(LINK_SOURCES) if link else core

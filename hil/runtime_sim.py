@@ -28,7 +28,7 @@ from armloop.hil.simavr_rig import run_elf
 from armloop.host.model.arm import ArmModel, model_from_dict
 from armloop.host.model.trajectory.pieces import Piece, PiecewisePolynomial
 
-SPAN_TICK = 1  # firmware/src/avr/timer.c: RT_SPAN_TICK
+SPAN_TICK = 1  # firmware/src/avr/isr_vector.c: RT_SPAN_TICK
 CYCLE_BUDGET_PER_JOINT = 1000
 CPU_SHARE_BUDGET = 0.40
 STATES = {0: "LIMP", 1: "HOLD", 2: "RUN", 3: "STOPPING", 4: "FAULT"}

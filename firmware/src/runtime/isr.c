@@ -1,5 +1,5 @@
 /* The control tick, at the model's rate: the board's tick timer calls rt_tick (on the
- * AVR, Timer1 compare A: src/avr/timer.c; natively, the board program's clock).
+ * AVR, Timer1 compare A: src/avr/isr_vector.c; natively, the board program's clock).
  *
  *   sensors -> piece evaluation (rt_fd_step) -> control step -> actuators
  *
