@@ -2,7 +2,7 @@
  * common H-bridges take) on timers other than Timer1, which is the control timer; a
  * direction pin per joint. The generated RT_PWM_INIT sets the output pins, the
  * compare outputs and starts the timers with every OCR at 0 (no torque until the
- * first tick decides). See hal.h. */
+ * first tick decides). See hal.h and hal_drive.h. */
 #include "hal.h"
 
 volatile uint8_t hal_pwm_sink[2 * ARMLOOP_N_JOINTS];
