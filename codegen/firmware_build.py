@@ -39,6 +39,7 @@ from armloop.codegen.build import (
     require,
 )
 from armloop.codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
+from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
 from armloop.codegen.quantize import quantize
 from armloop.codegen.render import render
 from armloop.host.model.arm import ArmModel, Joint, PinRef
@@ -399,6 +400,7 @@ def generated_files(model: ArmModel, board: Board) -> dict[str, str]:
     """Every generated file for this model and board: name -> text."""
     files = render(model)
     files["armloop_runtime.h"] = render_runtime_header(model, board)
+    files[PROTOCOL_HEADER] = render_protocol_header()
     return files
 
 

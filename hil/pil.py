@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from armloop.codegen import protocol as P
 from armloop.codegen.firmware_build import build_firmware
 from armloop.codegen.intref import (
     FF_DYNAMICS,
@@ -79,9 +80,10 @@ from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.planner import plan_move
 
 #: Control word: bits 0-7 mode, 8-15 feed-forward flags, bit 16 reset the PIL state first.
-PIL_RESET = 0x10000
+PIL_RESET = P.CONSTANTS_BY_NAME["PIL_RESET"]
 #: Inputs and outputs a PIL_STEP / PIL_RESULT frame can carry.
-MAX_INPUTS, MAX_OUTPUTS = 14, 13
+MAX_INPUTS = P.message("PIL_STEP").max_items
+MAX_OUTPUTS = P.message("PIL_RESULT").max_items
 TARGETS = ("native-board", "simavr", "serial")
 #: Steps per sequence of the random and edge vectors (the first is the reset).
 SEQUENCE_STEPS = 16

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from armloop.codegen import protocol as P
 from armloop.codegen.fixed import wrap
 from armloop.codegen.intref import (
     FF_DYNAMICS,
@@ -41,10 +42,13 @@ from armloop.hil.cosim import CosimResult, PinPlant, build_result, firmware_coun
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
 
-LIMP, HOLD, RUN, STOPPING, FAULT = "LIMP", "HOLD", "RUN", "STOPPING", "FAULT"
-FAULT_NONE, UNDERRUN, LINK_LOSS, OVERRUN, POSITION_LIMIT = 0, 1, 2, 3, 4
-TRACKING, ESTOP, ENCODER, WATCHDOG_RESET = 5, 6, 7, 8
-OK, BAD_STATE, NOT_AT_START = 0, 2, 5
+# board states by name; fault codes and command results (ACK status): the protocol table's
+_STATE, _FAULT, _ACK = P.codes("State"), P.codes("FaultCode"), P.codes("AckStatus")
+LIMP, HOLD, RUN, STOPPING, FAULT = sorted(_STATE, key=_STATE.__getitem__)
+FAULT_NONE, UNDERRUN, LINK_LOSS = _FAULT["NONE"], _FAULT["UNDERRUN"], _FAULT["LINK_LOSS"]
+OVERRUN, POSITION_LIMIT, TRACKING = _FAULT["OVERRUN"], _FAULT["POSITION_LIMIT"], _FAULT["TRACKING"]
+ESTOP, ENCODER, WATCHDOG_RESET = _FAULT["ESTOP"], _FAULT["ENCODER"], _FAULT["WATCHDOG_RESET"]
+OK, BAD_STATE, NOT_AT_START = _ACK["OK"], _ACK["BAD_STATE"], _ACK["NOT_AT_START"]
 LIMIT_MARGIN_DEG = 2.0  # armloop.codegen.firmware_build.LIMIT_MARGIN_DEG
 
 

@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 from armloop.codegen import intref
 from armloop.codegen.firmware_build import load_board, queue_depth
 from armloop.codegen.pieces_fixed import FixedPiece, evaluate_ticks, quantize_trajectory
+from armloop.codegen.protocol import protocol_hash_bytes
 from armloop.codegen.quantize import quantize
 from armloop.host.link.framing import FrameDecoder, Header, encode_frame, frame_body
 from armloop.host.link.messages import (
@@ -215,7 +216,8 @@ def test_banner_matches_the_model(board):
     b, link, _ = board
     banner = link.hello(session=0x5A5A)
     check_banner(banner, SEED, "seed_arm.toml")  # version, hash, joints, rate
-    assert banner.version == PROTOCOL_VERSION == 1
+    assert banner.version == PROTOCOL_VERSION == 2
+    assert banner.protocol_hash == protocol_hash_bytes()  # the table the host speaks
     assert banner.session == 0x5A5A
     assert banner.boot_id == 0xB007 == b.info["boot_id"]
     assert banner.model_hash == model_hash_prefix(SEED)

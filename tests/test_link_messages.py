@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 
@@ -11,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from armloop.codegen.pieces_fixed import quantize_trajectory
+from armloop.codegen.protocol import message, protocol_hash, protocol_hash_bytes
 from armloop.host.link.framing import (
     MAX_PAYLOAD,
     MAX_WIRE,
@@ -110,7 +112,7 @@ def test_every_type_is_registered_once():
 @pytest.mark.parametrize(("msg", "size"), [
     (Hello(), 4), (HostHeartbeat(), 4), (EStop(), 0), (Start(), 0), (Stop(), 0),
     (Limp(), 4), (ClearFault(), 1), (TelemetryRate(), 4),
-    (Banner(1, 0, 0, bytes(16), 1, 200000, 2, 8, 58, 1, 1), 35),
+    (Banner(1, 0, 0, bytes(16), 1, 200000, 2, 8, 58, 1, 1), 43),
     (Ack(1, 2), 5), (Nak(1, 1, 0), 4), (BoardHeartbeat(0, 0, 0), 9),
     (Status(0, 0, 0, 0, 0), 30), (Fault(1, 0, 4, 0), 11),
     (Joints(0, 0, ((0, 0, 0),) * 5), 56), (PilStep((0,) * 14), 57),
@@ -131,7 +133,8 @@ def test_known_layouts():
     b = Banner(1, 7, 0xDEADBEEF, bytes(range(16)), 1, 200000, 2, 8, 58, 1, 2)
     raw = b.pack()
     assert raw[4:8] == bytes.fromhex("efbeadde") and raw[8:24] == bytes(range(16))
-    assert raw[26:30] == (200000).to_bytes(4, "little") and raw[30:] == bytes([2, 8, 58, 1, 2])
+    assert raw[26:30] == (200000).to_bytes(4, "little") and raw[30:35] == bytes([2, 8, 58, 1, 2])
+    assert raw[35:] == protocol_hash_bytes()
 
 
 def _frame(t: int, payload: bytes, flags: int = 0) -> Frame:
@@ -243,7 +246,10 @@ def test_check_banner(seed_model):
     assert model_hash_prefix(seed_model).hex() == seed_model.model_hash()[:32]
     assert rate_mhz(seed_model.control.rate_hz) == 200000
     cases = [
-        (dict(version=2), "protocol v2, this host v1: rebuild the firmware"),
+        (dict(version=1), "protocol v1, this host v2: rebuild and flash the firmware with "
+                          "this armloop: `armloop flash ARM.toml`"),
+        (dict(protocol_hash=bytes(8)), "built for link protocol 0000000000000000, this host "
+                                       f"speaks {protocol_hash()}.*`armloop flash ARM.toml`"),
         (dict(model_hash=bytes(16)), "regenerate the firmware from arm.toml and flash it"),
         (dict(n_joints=3), "drives 3 joints"),
         (dict(rate_mhz=1000000), "1000 Hz, arm.toml at 200 Hz"),
@@ -251,6 +257,30 @@ def test_check_banner(seed_model):
     for change, text in cases:
         with pytest.raises(HandshakeError, match=text):
             check_banner(_banner(seed_model, **change), seed_model, "arm.toml")
+
+
+def test_banner_of_another_protocol_version_is_refused_with_the_fix(seed_model):
+    # a v1 board's 35-byte BANNER: no protocol hash, another layout
+    old = struct.pack("<HHI16sHIBBBBB", 1, 9, 3, model_hash_prefix(seed_model), 1,
+                      rate_mhz(seed_model.control.rate_hz), seed_model.n, 8, MAX_PAYLOAD, 1, 2)
+    with pytest.raises(HandshakeError, match="protocol v1, this host v2: rebuild and flash "
+                                             "the firmware with this armloop"):
+        decode_message(_frame(int(MsgType.BANNER), old))
+
+
+def test_message_layouts_are_the_tables():
+    for cls in MESSAGES.values():
+        spec = message(MsgType(cls.TYPE).name)
+        assert cls.SPEC is spec and cls.SEQUENCED == spec.sequenced
+        if cls is Piece:
+            assert (Piece._HEAD.size, Piece._ITEM_SIZE) == (spec.size, spec.item_size)
+        elif spec.variable:
+            assert (cls.HEAD.size, cls.ITEM.size) == (spec.size, spec.item_size)
+            assert cls.MAX == spec.max_items
+        else:
+            assert struct.calcsize("<" + cls.FORMAT) == spec.size
+            assert [f.name for f in dataclasses.fields(cls)] == [f.name for f in spec.fields]
+    assert {int(t) for t in MsgType} == set(MESSAGES)
 
 
 # ----------------------------------------------------------------------------- budget

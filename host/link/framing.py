@@ -14,18 +14,20 @@ from enum import IntEnum
 
 from cobs import cobs
 
+from armloop.codegen import protocol as P
 from armloop.host.link.crc import crc16
 from armloop.host.model.errors import ArmloopError
 
-HEADER_SIZE = 4
-CRC_SIZE = 2
-MAX_FRAME = 64  # decoded bytes: header + payload + CRC
-MAX_PAYLOAD = MAX_FRAME - HEADER_SIZE - CRC_SIZE  # 58
-MIN_FRAME = HEADER_SIZE + CRC_SIZE  # 6
-MAX_ENCODED = MAX_FRAME + 1  # COBS adds one byte per started 254-byte block: 65
-MAX_WIRE = MAX_ENCODED + 1  # with the delimiter: 66
+# sizes and flags: the protocol table's (armloop.codegen.protocol)
+HEADER_SIZE = P.HEADER_SIZE
+CRC_SIZE = P.CRC_SIZE
+MAX_FRAME = P.MAX_FRAME  # decoded bytes: header + payload + CRC
+MAX_PAYLOAD = P.MAX_PAYLOAD  # 58
+MIN_FRAME = P.MIN_FRAME  # 6
+MAX_ENCODED = P.MAX_ENCODED  # COBS adds one byte per started 254-byte block: 65
+MAX_WIRE = P.MAX_WIRE  # with the delimiter: 66
 
-FLAG_RETX = 0x01
+FLAG_RETX = P.FLAG_RETX
 FLAGS_DEFINED = FLAG_RETX
 
 _HEADER = struct.Struct("<BBH")
@@ -35,15 +37,9 @@ class ProtocolError(ArmloopError):
     """A frame or message that breaks the link protocol (docs/protocol.md)."""
 
 
-class Outcome(IntEnum):
-    """What the receiver made of one delimited candidate; the C uses the same numbers."""
-
-    OK = 0
-    EMPTY = 1
-    TOO_LONG = 2
-    BAD_COBS = 3
-    TOO_SHORT = 4
-    BAD_CRC = 5
+Outcome = IntEnum("Outcome", P.codes("Outcome"), module=__name__)
+Outcome.__doc__ = ("What the receiver made of one delimited candidate (the table's codes, "
+                   "which the C uses too).")
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,8 @@
 """Link messages: one dataclass per message of docs/protocol.md, packed with ``struct``.
 
+Codes, layouts and sizes come from the protocol table (:mod:`armloop.codegen.protocol`);
+the dataclasses here are the Python API over it.
+
 Every message has ``pack() -> bytes`` (its payload), ``unpack(payload)`` (a clear
 :class:`ProtocolError` on a wrong length or reserved bits) and ``encode(seq, flags)``
 (the wire frame). :func:`decode_message` turns a good :class:`Frame` into its message.
@@ -17,6 +20,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from armloop.codegen import protocol as P
 from armloop.codegen.pieces_fixed import quantize_trajectory
 from armloop.host.link.framing import (
     FLAGS_DEFINED,
@@ -36,7 +40,8 @@ if TYPE_CHECKING:
     from armloop.codegen.pieces_fixed import FixedPiece
     from armloop.host.model.arm import ArmModel
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = P.PROTOCOL_VERSION
+PROTOCOL_HASH_BYTES = P.PROTOCOL_HASH_BYTES
 
 BAUD = 250000
 BITS_PER_BYTE = 10  # 8N1: start, 8 data bits, stop
@@ -46,82 +51,32 @@ RTO_MAX_S = 0.25  # half the link timeout: a retransmission always comes before 
 RTO_INITIAL_S = 0.1
 RETRY_LIMIT = 60  # a 66-byte frame at 2 % byte faults: p(lost 60 times) < 1e-6
 HEARTBEAT_PERIOD_S = 0.05  # host; ten chances per 500 ms link timeout
-LINK_TIMEOUT_S = 0.5
+LINK_TIMEOUT_S = P.CONSTANTS_BY_NAME["LINK_TIMEOUT_MS"] / 1000
 HELLO_PERIOD_S = 0.25
 HANDSHAKE_TIMEOUT_S = 3.0
 START_LEAD_S = 0.25
 ESTOP_REPEAT = 3
-JOINTS_PERIOD_S = 0.02  # default telemetry periods
-STATUS_PERIOD_S = 0.1
-LIMP_CONFIRM = 0x504D494C  # ASCII "LIMP", little-endian
-MODEL_HASH_BYTES = 16
+JOINTS_PERIOD_S = P.CONSTANTS_BY_NAME["JOINTS_PERIOD_MS"] / 1000  # default telemetry periods
+STATUS_PERIOD_S = P.CONSTANTS_BY_NAME["STATUS_PERIOD_MS"] / 1000
+LIMP_CONFIRM = P.CONSTANTS_BY_NAME["LIMP_CONFIRM"]  # ASCII "LIMP", little-endian
+MODEL_HASH_BYTES = P.MODEL_HASH_BYTES
 MAX_DEGREE = 5
-PIECE_HEADER = 10  # bytes before the differences in a PIECE payload
-PIECE_FLAG_LAST = 0x01
+PIECE_HEADER = P.message("PIECE").size  # bytes before the differences in a PIECE payload
+PIECE_FLAG_LAST = P.CONSTANTS_BY_NAME["PIECE_FLAG_LAST"]
 SEQ_MOD = 1 << 16
 
-
-class MsgType(IntEnum):
-    HELLO = 0x01
-    HEARTBEAT = 0x02
-    ESTOP = 0x03
-    PIECE = 0x10
-    START = 0x11
-    STOP = 0x12
-    LIMP = 0x13
-    CLEAR_FAULT = 0x14
-    TELEMETRY_RATE = 0x15
-    PIL_STEP = 0x16
-    BANNER = 0x81
-    ACK = 0x82
-    NAK = 0x83
-    BOARD_HEARTBEAT = 0x84
-    STATUS = 0x85
-    JOINTS = 0x86
-    FAULT = 0x87
-    PIL_RESULT = 0x88
-
-
-class State(IntEnum):
-    LIMP = 0
-    HOLD = 1
-    RUN = 2
-    STOPPING = 3
-    FAULT = 4
-
-
-class AckStatus(IntEnum):
-    OK = 0
-    BAD_MESSAGE = 1
-    BAD_STATE = 2
-    BAD_PIECE = 3
-    DISCONTINUOUS = 4
-    NOT_AT_START = 5
-    BAD_CONFIRM = 6
-
-
-class NakReason(IntEnum):
-    GAP = 1
-    QUEUE_FULL = 2
-    NO_SESSION = 3
-
-
-class FaultCode(IntEnum):
-    NONE = 0
-    UNDERRUN = 1
-    LINK_LOSS = 2
-    OVERRUN = 3
-    POSITION_LIMIT = 4
-    TRACKING = 5
-    ESTOP = 6
-    ENCODER = 7
-    WATCHDOG_RESET = 8
-
-
-class BoardKind(IntEnum):
-    UNO = 1
-    NATIVE = 2
-    SIMAVR = 3
+MsgType = IntEnum("MsgType", [(m.name, m.code) for m in P.MESSAGES], module=__name__)
+MsgType.__doc__ = "Message codes (the protocol table's)."
+State = IntEnum("State", P.codes("State"), module=__name__)
+State.__doc__ = "Board states."
+AckStatus = IntEnum("AckStatus", P.codes("AckStatus"), module=__name__)
+AckStatus.__doc__ = "ACK status codes."
+NakReason = IntEnum("NakReason", P.codes("NakReason"), module=__name__)
+NakReason.__doc__ = "NAK reasons."
+FaultCode = IntEnum("FaultCode", P.codes("FaultCode"), module=__name__)
+FaultCode.__doc__ = "Fault codes (FAULT, STATUS)."
+BoardKind = IntEnum("BoardKind", P.codes("BoardKind"), module=__name__)
+BoardKind.__doc__ = "BANNER board kinds."
 
 
 class HandshakeError(ArmloopError):
@@ -132,10 +87,20 @@ class HandshakeError(ArmloopError):
 
 
 class Message:
-    """Base of all messages: ``TYPE``, whether it is ``SEQUENCED``, pack/unpack/encode."""
+    """Base of all messages: ``TYPE``, whether it is ``SEQUENCED``, pack/unpack/encode.
+
+    ``SPEC`` is the message's entry in the protocol table; ``SEQUENCED`` comes from it.
+    """
 
     TYPE: ClassVar[int]
     SEQUENCED: ClassVar[bool] = False
+    SPEC: ClassVar[P.Message]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "TYPE" in cls.__dict__:
+            cls.SPEC = P.message(MsgType(cls.TYPE).name)
+            cls.SEQUENCED = cls.SPEC.sequenced
 
     def pack(self) -> bytes:
         raise NotImplementedError
@@ -154,9 +119,15 @@ class Message:
 
 
 class _Fixed(Message):
-    """A message with one fixed ``struct`` layout ``FORMAT`` over its dataclass fields."""
+    """A message with one fixed ``struct`` layout ``FORMAT`` (the table's) over its
+    dataclass fields."""
 
     FORMAT: ClassVar[str] = ""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "TYPE" in cls.__dict__:
+            cls.FORMAT = cls.SPEC.format
 
     def pack(self) -> bytes:
         values = [getattr(self, f.name) for f in dataclasses.fields(self)]  # type: ignore
@@ -178,7 +149,6 @@ class _Fixed(Message):
 @dataclass(frozen=True)
 class Hello(_Fixed):
     TYPE = MsgType.HELLO
-    FORMAT = "HH"
     version: int = PROTOCOL_VERSION
     session: int = 1
 
@@ -186,43 +156,33 @@ class Hello(_Fixed):
 @dataclass(frozen=True)
 class HostHeartbeat(_Fixed):
     TYPE = MsgType.HEARTBEAT
-    FORMAT = "I"
     host_ms: int = 0
 
 
 @dataclass(frozen=True)
 class EStop(_Fixed):
     TYPE = MsgType.ESTOP
-    FORMAT = ""
 
 
 @dataclass(frozen=True)
 class Start(_Fixed):
     TYPE = MsgType.START
-    SEQUENCED = True
-    FORMAT = ""
 
 
 @dataclass(frozen=True)
 class Stop(_Fixed):
     TYPE = MsgType.STOP
-    SEQUENCED = True
-    FORMAT = ""
 
 
 @dataclass(frozen=True)
 class Limp(_Fixed):
     TYPE = MsgType.LIMP
-    SEQUENCED = True
-    FORMAT = "I"
     confirm: int = LIMP_CONFIRM
 
 
 @dataclass(frozen=True)
 class ClearFault(_Fixed):
     TYPE = MsgType.CLEAR_FAULT
-    SEQUENCED = True
-    FORMAT = "B"
     code: int = 0
 
 
@@ -231,18 +191,16 @@ class TelemetryRate(_Fixed):
     """Control ticks between reports; 0 switches a report off."""
 
     TYPE = MsgType.TELEMETRY_RATE
-    SEQUENCED = True
-    FORMAT = "HH"
     joints_period: int = 0
     status_period: int = 0
 
 
 @dataclass(frozen=True)
 class Banner(_Fixed):
-    """Boot banner and answer to HELLO. ``rate_mhz``: control rate in mHz."""
+    """Boot banner and answer to HELLO. ``rate_mhz``: control rate in mHz;
+    ``protocol_hash``: the board's :func:`armloop.codegen.protocol.protocol_hash` (bytes)."""
 
     TYPE = MsgType.BANNER
-    FORMAT = "HHI16sHIBBBBB"
     version: int
     session: int
     boot_id: int
@@ -254,18 +212,29 @@ class Banner(_Fixed):
     max_payload: int
     state: int
     reset_cause: int
+    protocol_hash: bytes = P.protocol_hash_bytes()
 
     def pack(self) -> bytes:
-        if len(self.model_hash) != MODEL_HASH_BYTES:  # struct would pad or cut silently
-            raise ProtocolError(f"BANNER model_hash must be {MODEL_HASH_BYTES} bytes, got "
-                                f"{len(self.model_hash)}")
+        for name, want in (("model_hash", MODEL_HASH_BYTES),
+                           ("protocol_hash", PROTOCOL_HASH_BYTES)):
+            if len(getattr(self, name)) != want:  # struct would pad or cut silently
+                raise ProtocolError(f"BANNER {name} must be {want} bytes, got "
+                                    f"{len(getattr(self, name))}")
         return super().pack()
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> Message:
+        """A BANNER of another protocol version has another layout: :class:`HandshakeError`
+        saying how to fix it, instead of a length error."""
+        version = struct.unpack_from("<H", payload)[0] if len(payload) >= 2 else 0
+        if 1 <= version != PROTOCOL_VERSION and len(payload) != cls.SPEC.size:
+            raise HandshakeError(_version_refusal(version))
+        return super().unpack(payload)
 
 
 @dataclass(frozen=True)
 class Ack(_Fixed):
     TYPE = MsgType.ACK
-    FORMAT = "HBBB"
     seq: int
     credits: int
     status: int = AckStatus.OK
@@ -275,7 +244,6 @@ class Ack(_Fixed):
 @dataclass(frozen=True)
 class Nak(_Fixed):
     TYPE = MsgType.NAK
-    FORMAT = "HBB"
     expected: int
     reason: int
     credits: int
@@ -284,7 +252,6 @@ class Nak(_Fixed):
 @dataclass(frozen=True)
 class BoardHeartbeat(_Fixed):
     TYPE = MsgType.BOARD_HEARTBEAT
-    FORMAT = "IIB"
     boot_id: int
     tick: int
     state: int
@@ -295,7 +262,6 @@ class Status(_Fixed):
     """Board status; the u16 counters wrap, ``isr_worst_cycles`` saturates."""
 
     TYPE = MsgType.STATUS
-    FORMAT = "IBBBB" + "H" * 11
     tick: int
     state: int
     fault: int
@@ -317,7 +283,6 @@ class Status(_Fixed):
 @dataclass(frozen=True)
 class Fault(_Fixed):
     TYPE = MsgType.FAULT
-    FORMAT = "BBBIi"
     code: int
     joint: int
     state: int
@@ -339,7 +304,6 @@ class Piece(Message):
     """
 
     TYPE = MsgType.PIECE
-    SEQUENCED = True
     start_tick: int
     ticks: int
     degree: int
@@ -347,7 +311,9 @@ class Piece(Message):
     diffs: tuple[tuple[int, ...], ...]
     last: bool = False
 
-    _HEAD: ClassVar[struct.Struct] = struct.Struct("<IHBBBB")
+    _HEAD: ClassVar[struct.Struct] = struct.Struct("<" + P.message("PIECE").format)
+    _ITEM: ClassVar[str] = P.message("PIECE").item_format
+    _ITEM_SIZE: ClassVar[int] = P.message("PIECE").item_size
 
     def pack(self) -> bytes:
         count = len(self.diffs)
@@ -359,7 +325,7 @@ class Piece(Message):
         if any(len(d) != self.degree + 1 for d in self.diffs):
             raise ProtocolError(f"PIECE of degree {self.degree} needs {self.degree + 1} "
                                 f"differences per joint")
-        size = PIECE_HEADER + 8 * count * (self.degree + 1)
+        size = PIECE_HEADER + self._ITEM_SIZE * count * (self.degree + 1)
         if size > MAX_PAYLOAD:
             raise ProtocolError(f"PIECE of {count} joints of degree {self.degree} needs "
                                 f"{size} bytes > {MAX_PAYLOAD}: at most "
@@ -368,7 +334,7 @@ class Piece(Message):
         try:
             return self._HEAD.pack(self.start_tick, self.ticks, self.degree, self.joint_first,
                                    count, PIECE_FLAG_LAST if self.last else 0
-                                   ) + struct.pack(f"<{len(flat)}q", *flat)
+                                   ) + struct.pack(f"<{len(flat)}{self._ITEM}", *flat)
         except struct.error as exc:
             raise ProtocolError(f"PIECE: a field is out of range: {exc}") from None
 
@@ -380,18 +346,55 @@ class Piece(Message):
         start, ticks, degree, first, count, flags = cls._HEAD.unpack(payload[:PIECE_HEADER])
         if flags & ~PIECE_FLAG_LAST:
             raise ProtocolError(f"PIECE flags 0x{flags:02x} set reserved bits")
-        want = PIECE_HEADER + 8 * count * (degree + 1)
+        want = PIECE_HEADER + cls._ITEM_SIZE * count * (degree + 1)
         if len(payload) != want:
             raise ProtocolError(f"PIECE of {count} joints of degree {degree} must be {want} "
                                 f"bytes, got {len(payload)}")
-        flat = struct.unpack(f"<{count * (degree + 1)}q", payload[PIECE_HEADER:])
+        flat = struct.unpack(f"<{count * (degree + 1)}{cls._ITEM}", payload[PIECE_HEADER:])
         k = degree + 1
         diffs = tuple(tuple(flat[j * k:(j + 1) * k]) for j in range(count))
         return cls(start, ticks, degree, first, diffs, bool(flags & PIECE_FLAG_LAST))
 
 
+class _Variable(Message):
+    """A message of a fixed part (``SPEC.fields``, its last field the item count) and that
+    many items (``SPEC.items``), all laid out by the table."""
+
+    HEAD: ClassVar[struct.Struct]
+    ITEM: ClassVar[struct.Struct]
+    MAX: ClassVar[int]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "TYPE" in cls.__dict__:
+            cls.HEAD = struct.Struct("<" + cls.SPEC.format)
+            cls.ITEM = struct.Struct("<" + cls.SPEC.item_format)
+            cls.MAX = cls.SPEC.max_items
+
+    def _pack(self, head: Sequence[int], items: Sequence[Sequence[int]]) -> bytes:
+        _count_checked(self._name(), len(items), self.MAX)
+        try:
+            return self.HEAD.pack(*head, len(items)) + b"".join(self.ITEM.pack(*i)
+                                                                for i in items)
+        except struct.error as exc:
+            raise ProtocolError(f"{self._name()}: a field is out of range: {exc}") from None
+
+    @classmethod
+    def _unpack(cls, payload: bytes) -> tuple[tuple[int, ...], list[tuple[int, ...]]]:
+        """The fixed fields but the count, and the items."""
+        if len(payload) < cls.HEAD.size:
+            raise ProtocolError(f"{cls._name()} payload must be at least {cls.HEAD.size} "
+                                f"bytes, got {len(payload)}")
+        *head, count = cls.HEAD.unpack_from(payload)
+        if len(payload) != cls.HEAD.size + cls.ITEM.size * count:
+            raise ProtocolError(f"{cls._name()} payload of {len(payload)} bytes does not "
+                                f"match its count {count}")
+        return tuple(head), [cls.ITEM.unpack_from(payload, cls.HEAD.size + cls.ITEM.size * j)
+                             for j in range(count)]
+
+
 @dataclass(frozen=True)
-class Joints(Message):
+class Joints(_Variable):
     """Joint telemetry: per joint (q, q_des, effort) — counts Q8, counts Q8, ±32767."""
 
     TYPE = MsgType.JOINTS
@@ -399,55 +402,33 @@ class Joints(Message):
     joint_first: int
     joints: tuple[tuple[int, int, int], ...]
 
-    MAX: ClassVar[int] = (MAX_PAYLOAD - 6) // 10
-
     def pack(self) -> bytes:
-        _count_checked("JOINTS", len(self.joints), self.MAX)
-        try:
-            return struct.pack("<IBB", self.tick, self.joint_first, len(self.joints)) + b"".join(
-                struct.pack("<iih", *j) for j in self.joints)
-        except struct.error as exc:
-            raise ProtocolError(f"JOINTS: a field is out of range: {exc}") from None
+        return self._pack((self.tick, self.joint_first), self.joints)
 
     @classmethod
     def unpack(cls, payload: bytes) -> Joints:
-        if len(payload) < 6:
-            raise ProtocolError(f"JOINTS payload must be at least 6 bytes, got {len(payload)}")
-        tick, first, count = struct.unpack("<IBB", payload[:6])
-        if len(payload) != 6 + 10 * count:
-            raise ProtocolError(f"JOINTS of {count} joints must be {6 + 10 * count} bytes, "
-                                f"got {len(payload)}")
-        return cls(tick, first, tuple(struct.unpack_from("<iih", payload, 6 + 10 * j)
-                                      for j in range(count)))
+        (tick, first), items = cls._unpack(payload)
+        return cls(tick, first, tuple(items))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
-class PilStep(Message):
+class PilStep(_Variable):
     """Inputs of one control step (int32, in the generated step's signature order)."""
 
     TYPE = MsgType.PIL_STEP
-    SEQUENCED = True
     inputs: tuple[int, ...]
 
-    MAX: ClassVar[int] = (MAX_PAYLOAD - 1) // 4
-
     def pack(self) -> bytes:
-        _count_checked("PIL_STEP", len(self.inputs), self.MAX)
-        try:
-            return struct.pack(f"<B{len(self.inputs)}i", len(self.inputs), *self.inputs)
-        except struct.error as exc:
-            raise ProtocolError(f"PIL_STEP: an input is out of int32 range: {exc}") from None
+        return self._pack((), [(v,) for v in self.inputs])
 
     @classmethod
     def unpack(cls, payload: bytes) -> PilStep:
-        if not payload or len(payload) != 1 + 4 * payload[0]:
-            raise ProtocolError(f"PIL_STEP payload of {len(payload)} bytes does not match "
-                                f"its count")
-        return cls(struct.unpack(f"<{payload[0]}i", payload[1:]))
+        _, items = cls._unpack(payload)
+        return cls(tuple(v for (v,) in items))
 
 
 @dataclass(frozen=True)
-class PilResult(Message):
+class PilResult(_Variable):
     """Outputs of one control step and its measured cycles."""
 
     TYPE = MsgType.PIL_RESULT
@@ -455,23 +436,13 @@ class PilResult(Message):
     cycles: int
     outputs: tuple[int, ...]
 
-    MAX: ClassVar[int] = (MAX_PAYLOAD - 5) // 4
-
     def pack(self) -> bytes:
-        _count_checked("PIL_RESULT", len(self.outputs), self.MAX)
-        try:
-            return struct.pack(f"<HHB{len(self.outputs)}i", self.seq, self.cycles,
-                               len(self.outputs), *self.outputs)
-        except struct.error as exc:
-            raise ProtocolError(f"PIL_RESULT: a field is out of range: {exc}") from None
+        return self._pack((self.seq, self.cycles), [(v,) for v in self.outputs])
 
     @classmethod
     def unpack(cls, payload: bytes) -> PilResult:
-        if len(payload) < 5 or len(payload) != 5 + 4 * payload[4]:
-            raise ProtocolError(f"PIL_RESULT payload of {len(payload)} bytes does not match "
-                                f"its count")
-        seq, cycles, n = struct.unpack("<HHB", payload[:5])
-        return cls(seq, cycles, struct.unpack(f"<{n}i", payload[5:]))
+        (seq, cycles), items = cls._unpack(payload)
+        return cls(seq, cycles, tuple(v for (v,) in items))
 
 
 MESSAGES: dict[int, type[Message]] = {
@@ -538,17 +509,27 @@ def rate_mhz(rate_hz: float) -> int:
     return round(rate_hz * 1000)
 
 
+FLASH_FIX = "rebuild and flash the firmware with this armloop: `armloop flash ARM.toml`"
+
+
+def _version_refusal(version: int) -> str:
+    return (f"the board's firmware speaks link protocol v{version}, this host "
+            f"v{PROTOCOL_VERSION}: {FLASH_FIX}")
+
+
 def check_banner(banner: Banner, model: ArmModel, model_name: str = "the model") -> None:
     """Refuse a board whose firmware does not match this host and this model.
 
-    Checks protocol version, model hash, joint count and control rate, in this order;
-    raises :class:`HandshakeError` saying how to fix it.
+    Checks protocol version, protocol hash, model hash, joint count and control rate, in
+    this order; raises :class:`HandshakeError` saying how to fix it.
     """
     if banner.version != PROTOCOL_VERSION:
+        raise HandshakeError(_version_refusal(banner.version))
+    if banner.protocol_hash != P.protocol_hash_bytes():
         raise HandshakeError(
-            f"the board's firmware speaks link protocol v{banner.version}, this host "
-            f"v{PROTOCOL_VERSION}: rebuild the firmware with this version of armloop and "
-            f"flash it")
+            f"the board's firmware was built for link protocol {banner.protocol_hash.hex()}, "
+            f"this host speaks {P.protocol_hash()} (same version v{PROTOCOL_VERSION}, another "
+            f"table): {FLASH_FIX}")
     want = model_hash_prefix(model)
     if banner.model_hash != want:
         raise HandshakeError(

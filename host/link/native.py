@@ -23,6 +23,7 @@ from pathlib import Path
 from armloop.codegen.build import _cached as _cached_build
 from armloop.codegen.build import _key as _build_key
 from armloop.codegen.build import _run, _tool_identity, require
+from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
 from armloop.host.link.framing import Outcome
 from armloop.host.model.resources import firmware_dir
 
@@ -51,7 +52,15 @@ def _compiler(name: str) -> str:
 
 
 def _key(cc: str, flags: Sequence[str], files: Sequence[Path]) -> str:
-    return _build_key([_tool_identity(cc), *flags], files)
+    return _build_key([_tool_identity(cc), *flags], files, [render_protocol_header()])
+
+
+def _generated(tmp: Path) -> str:
+    """Write the generated protocol header into ``tmp/gen``; the ``-I`` flag for it."""
+    gen = tmp / "gen"
+    gen.mkdir(exist_ok=True)
+    (gen / PROTOCOL_HEADER).write_text(render_protocol_header(), encoding="utf-8")
+    return f"-I{gen}"
 
 
 def _cached(kind: str, key: str, build) -> Path:
@@ -68,7 +77,7 @@ def build_shared() -> Path:
     files = [*_sources(), *_headers(), DRIVER]
 
     def build(tmp: Path) -> None:
-        _run([cc, *SHARED_FLAGS, f"-I{SRC}", str(DRIVER), *map(str, _sources()),
+        _run([cc, *SHARED_FLAGS, _generated(tmp), f"-I{SRC}", str(DRIVER), *map(str, _sources()),
               "-o", str(tmp / "liblink_native.so")])
 
     return _cached("shared", _key(cc, SHARED_FLAGS, files), build) / "liblink_native.so"
@@ -80,7 +89,7 @@ def build_sanitized() -> Path:
     files = [*_sources(), *_headers(), DRIVER]
 
     def build(tmp: Path) -> None:
-        _run([cc, *SANITIZE_FLAGS, f"-I{SRC}", str(DRIVER), *map(str, _sources()),
+        _run([cc, *SANITIZE_FLAGS, _generated(tmp), f"-I{SRC}", str(DRIVER), *map(str, _sources()),
               "-o", str(tmp / "link_native")])
 
     return _cached("asan", _key(cc, SANITIZE_FLAGS, files), build) / "link_native"
@@ -118,11 +127,13 @@ def build_avr() -> AvrSize:
     files = [*_sources(), *_headers()]
 
     def build(tmp: Path) -> None:
+        gen = _generated(tmp)
         for src in _sources():
-            _run([cc, *AVR_FLAGS, f"-I{SRC}", "-c", str(src), "-o", str(tmp / f"{src.stem}.o")])
+            _run([cc, *AVR_FLAGS, gen, f"-I{SRC}", "-c", str(src), "-o",
+                  str(tmp / f"{src.stem}.o")])
         probe = tmp / "probe.c"
         probe.write_text(_PROBE)
-        _run([cc, *AVR_FLAGS, f"-I{SRC}", "-c", str(probe), "-o", str(tmp / "probe.o")])
+        _run([cc, *AVR_FLAGS, gen, f"-I{SRC}", "-c", str(probe), "-o", str(tmp / "probe.o")])
 
     out = _cached("avr", _key(cc, AVR_FLAGS, files), build)
     sizes = _avr_size(sorted(out.glob("*.o")))

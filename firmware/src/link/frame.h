@@ -13,25 +13,18 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define LINK_HEADER_SIZE 4u
-#define LINK_CRC_SIZE 2u
-#define LINK_MAX_FRAME 64u
-#define LINK_MIN_FRAME (LINK_HEADER_SIZE + LINK_CRC_SIZE)
-#define LINK_MAX_PAYLOAD (LINK_MAX_FRAME - LINK_MIN_FRAME)
-#define LINK_MAX_ENCODED (LINK_MAX_FRAME + 1u)
-#define LINK_MAX_WIRE (LINK_MAX_ENCODED + 1u)
+/* Sizes (LINK_HEADER_SIZE, LINK_MAX_FRAME, ...), LINK_FLAG_RETX and the outcome codes. */
+#include "armloop_protocol.h"
 
-#define LINK_FLAG_RETX 0x01u
-
-/* Outcomes of one candidate; the same numbers as armloop.host.link.framing.Outcome. */
+/* Outcomes of one candidate (the table's Outcome codes). */
 typedef enum {
-    LINK_OK = 0,
-    LINK_EMPTY = 1,
-    LINK_TOO_LONG = 2,
-    LINK_BAD_COBS = 3,
-    LINK_TOO_SHORT = 4,
-    LINK_BAD_CRC = 5,
-    LINK_OUTCOMES = 6,
+    LINK_OK = LINK_OUTCOME_OK,
+    LINK_EMPTY = LINK_OUTCOME_EMPTY,
+    LINK_TOO_LONG = LINK_OUTCOME_TOO_LONG,
+    LINK_BAD_COBS = LINK_OUTCOME_BAD_COBS,
+    LINK_TOO_SHORT = LINK_OUTCOME_TOO_SHORT,
+    LINK_BAD_CRC = LINK_OUTCOME_BAD_CRC,
+    LINK_OUTCOMES = LINK_OUTCOME_COUNT,
     LINK_PENDING = 0xFF /* no delimiter yet */
 } link_outcome_t;
 

@@ -24,7 +24,9 @@
 #endif
 
 #define SEQ_NONE 0xFFFFFFFFUL
-#define ACK_WIRE 13u /* an ACK frame on the wire */
+/* Wire bytes of a frame with a payload of n bytes (COBS adds one, then the delimiter). */
+#define WIRE_OF(n) (LINK_MIN_FRAME + (n) + 2u)
+#define ACK_WIRE WIRE_OF(LINK_ACK_SIZE) /* an ACK frame on the wire */
 /* Room the answers to one received frame may need: PIL_RESULT + ACK. */
 #define ANSWER_ROOM (LINK_MAX_WIRE + ACK_WIRE)
 /* Poll result of the piece handler: the frame is not consumed (NAK QUEUE_FULL). */
@@ -37,6 +39,7 @@
                  1ULL) / 2ULL))
 
 static const char model_hash_hex[] PROGMEM = ARMLOOP_MODEL_HASH;
+static const uint8_t protocol_hash[LINK_PROTOCOL_HASH_BYTES] PROGMEM = LINK_PROTOCOL_HASH_INIT;
 
 static link_decoder_t dec;
 static uint8_t msg[LINK_MAX_PAYLOAD];
@@ -72,7 +75,7 @@ static uint16_t n_gaps, n_dups, n_bad_message, n_underruns;
 #if LINK_PIL_SUPPORTED
 static armloop_state_t pil_state;
 static uint32_t pil_seq = SEQ_NONE;
-static uint8_t pil_result[5u + 4u * LINK_PIL_OUTPUTS];
+static uint8_t pil_result[LINK_PIL_RESULT_SIZE + LINK_PIL_RESULT_ITEM_SIZE * LINK_PIL_OUTPUTS];
 #endif
 
 /* ----------------------------------------------------------------------------- bytes */
@@ -134,40 +137,43 @@ static uint8_t state_now(void)
 
 static void send_ack(uint16_t seq, uint8_t status)
 {
-    msg[0] = (uint8_t)seq;
-    msg[1] = (uint8_t)(seq >> 8);
-    msg[2] = credits();
-    msg[3] = status;
-    msg[4] = state_now();
-    send(LINK_MSG_ACK, msg, 5);
+    put16(msg + LINK_ACK_AT_SEQ, seq);
+    msg[LINK_ACK_AT_CREDITS] = credits();
+    msg[LINK_ACK_AT_STATUS] = status;
+    msg[LINK_ACK_AT_STATE] = state_now();
+    send(LINK_MSG_ACK, msg, LINK_ACK_SIZE);
 }
 
 static void send_nak(uint16_t want, uint8_t reason)
 {
-    put16(msg, want);
-    msg[2] = reason;
-    msg[3] = credits();
-    send(LINK_MSG_NAK, msg, 4);
+    put16(msg + LINK_NAK_AT_EXPECTED, want);
+    msg[LINK_NAK_AT_REASON] = reason;
+    msg[LINK_NAK_AT_CREDITS] = credits();
+    send(LINK_MSG_NAK, msg, LINK_NAK_SIZE);
 }
 
 static uint8_t send_banner(void)
 {
     uint8_t i;
-    put16(msg, LINK_PROTOCOL_VERSION);
-    put16(msg + 2, session_id);
-    put32(msg + 4, boot_id);
-    for (i = 0; i < 16u; i++) {
-        msg[8 + i] = (uint8_t)(hex_nibble((char)LINK_HASH_BYTE(&model_hash_hex[2 * i])) << 4 |
-                               hex_nibble((char)LINK_HASH_BYTE(&model_hash_hex[2 * i + 1])));
+    put16(msg + LINK_BANNER_AT_VERSION, LINK_PROTOCOL_VERSION);
+    put16(msg + LINK_BANNER_AT_SESSION, session_id);
+    put32(msg + LINK_BANNER_AT_BOOT_ID, boot_id);
+    for (i = 0; i < LINK_MODEL_HASH_BYTES; i++) {
+        msg[LINK_BANNER_AT_MODEL_HASH + i] =
+            (uint8_t)(hex_nibble((char)LINK_HASH_BYTE(&model_hash_hex[2 * i])) << 4 |
+                      hex_nibble((char)LINK_HASH_BYTE(&model_hash_hex[2 * i + 1])));
     }
-    put16(msg + 24, LINK_BOARD_KIND);
-    put32(msg + 26, LINK_RATE_MHZ);
-    msg[30] = ARMLOOP_N_JOINTS;
-    msg[31] = RT_QUEUE_DEPTH;
-    msg[32] = LINK_MAX_PAYLOAD;
-    msg[33] = state_now();
-    msg[34] = st.reset_cause;
-    return send(LINK_MSG_BANNER, msg, 35);
+    put16(msg + LINK_BANNER_AT_BOARD, LINK_BOARD_KIND);
+    put32(msg + LINK_BANNER_AT_RATE_MHZ, LINK_RATE_MHZ);
+    msg[LINK_BANNER_AT_N_JOINTS] = ARMLOOP_N_JOINTS;
+    msg[LINK_BANNER_AT_QUEUE_DEPTH] = RT_QUEUE_DEPTH;
+    msg[LINK_BANNER_AT_MAX_PAYLOAD] = LINK_MAX_PAYLOAD;
+    msg[LINK_BANNER_AT_STATE] = state_now();
+    msg[LINK_BANNER_AT_RESET_CAUSE] = st.reset_cause;
+    for (i = 0; i < LINK_PROTOCOL_HASH_BYTES; i++) {
+        msg[LINK_BANNER_AT_PROTOCOL_HASH + i] = LINK_HASH_BYTE(&protocol_hash[i]);
+    }
+    return send(LINK_MSG_BANNER, msg, LINK_BANNER_SIZE);
 }
 
 /* Commanded torque as +-32767 of the joint's limit (main loop: division allowed). */
@@ -191,30 +197,32 @@ static uint8_t send_joints(void)
 {
     uint8_t first = 0;
     /* all frames or none, so a report is never half sent */
-    uint8_t frames = (uint8_t)((ARMLOOP_N_JOINTS + 4u) / 5u);
-    if (uart_tx_free() < (uint8_t)(frames * (6u + 50u + 8u))) {
+    uint8_t frames = (uint8_t)((ARMLOOP_N_JOINTS + LINK_JOINTS_MAX_ITEMS - 1u) /
+                               LINK_JOINTS_MAX_ITEMS);
+    if (uart_tx_free() < (uint8_t)(frames * WIRE_OF(LINK_JOINTS_SIZE + LINK_JOINTS_ITEM_SIZE *
+                                                     LINK_JOINTS_MAX_ITEMS))) {
         return 0;
     }
     while (first < ARMLOOP_N_JOINTS) {
         uint8_t left = (uint8_t)(ARMLOOP_N_JOINTS - first);
-        uint8_t count = left > 5u ? 5u : left;
+        uint8_t count = left > LINK_JOINTS_MAX_ITEMS ? LINK_JOINTS_MAX_ITEMS : left;
         uint8_t j;
-        put32(msg, st.tick);
-        msg[4] = first;
-        msg[5] = count;
+        put32(msg + LINK_JOINTS_AT_TICK, st.tick);
+        msg[LINK_JOINTS_AT_JOINT_FIRST] = first;
+        msg[LINK_JOINTS_AT_COUNT] = count;
         for (j = 0; j < count; j++) {
-            uint8_t *p = msg + 6 + 10u * j;
+            uint8_t *p = msg + LINK_JOINTS_SIZE + LINK_JOINTS_ITEM_SIZE * j;
             int32_t lim;
 #if defined(__AVR__)
             memcpy_P(&lim, &torque_limit[first + j], sizeof lim);
 #else
             lim = torque_limit[first + j];
 #endif
-            put32(p, (uint32_t)st.q_meas[first + j] << 8);
-            put32(p + 4, (uint32_t)st.setpoint_q8[first + j]);
-            put16(p + 8, (uint16_t)effort(st.torque[first + j], lim));
+            put32(p + LINK_JOINTS_ITEM_AT_Q, (uint32_t)st.q_meas[first + j] << 8);
+            put32(p + LINK_JOINTS_ITEM_AT_Q_DES, (uint32_t)st.setpoint_q8[first + j]);
+            put16(p + LINK_JOINTS_ITEM_AT_EFFORT, (uint16_t)effort(st.torque[first + j], lim));
         }
-        send(LINK_MSG_JOINTS, msg, (uint8_t)(6u + 10u * count));
+        send(LINK_MSG_JOINTS, msg, (uint8_t)(LINK_JOINTS_SIZE + LINK_JOINTS_ITEM_SIZE * count));
         first = (uint8_t)(first + count);
     }
     return 1;
@@ -223,41 +231,42 @@ static uint8_t send_joints(void)
 static uint8_t send_status(void)
 {
     const uint32_t *c = dec.counts;
-    put32(msg, st.tick);
-    msg[4] = st.state;
-    msg[5] = st.fault;
-    msg[6] = st.queue_used;
-    msg[7] = credits();
-    put16(msg + 8, st.overruns);
-    put16(msg + 10, (uint16_t)(st.isr_cycles_worst > 0xFFFFu ? 0xFFFFu : st.isr_cycles_worst));
-    put16(msg + 12, n_underruns);
-    put16(msg + 14, (uint16_t)c[LINK_OK]);
-    put16(msg + 16, (uint16_t)c[LINK_BAD_COBS]);
-    put16(msg + 18, (uint16_t)c[LINK_BAD_CRC]);
-    put16(msg + 20, (uint16_t)c[LINK_TOO_LONG]);
-    put16(msg + 22, (uint16_t)c[LINK_TOO_SHORT]);
-    put16(msg + 24, n_gaps);
-    put16(msg + 26, n_dups);
-    put16(msg + 28, n_bad_message);
-    return send(LINK_MSG_STATUS, msg, 30);
+    put32(msg + LINK_STATUS_AT_TICK, st.tick);
+    msg[LINK_STATUS_AT_STATE] = st.state;
+    msg[LINK_STATUS_AT_FAULT] = st.fault;
+    msg[LINK_STATUS_AT_QUEUE_USED] = st.queue_used;
+    msg[LINK_STATUS_AT_CREDITS] = credits();
+    put16(msg + LINK_STATUS_AT_OVERRUNS, st.overruns);
+    put16(msg + LINK_STATUS_AT_ISR_WORST_CYCLES,
+          (uint16_t)(st.isr_cycles_worst > 0xFFFFu ? 0xFFFFu : st.isr_cycles_worst));
+    put16(msg + LINK_STATUS_AT_UNDERRUNS, n_underruns);
+    put16(msg + LINK_STATUS_AT_RX_OK, (uint16_t)c[LINK_OK]);
+    put16(msg + LINK_STATUS_AT_RX_BAD_COBS, (uint16_t)c[LINK_BAD_COBS]);
+    put16(msg + LINK_STATUS_AT_RX_BAD_CRC, (uint16_t)c[LINK_BAD_CRC]);
+    put16(msg + LINK_STATUS_AT_RX_TOO_LONG, (uint16_t)c[LINK_TOO_LONG]);
+    put16(msg + LINK_STATUS_AT_RX_TOO_SHORT, (uint16_t)c[LINK_TOO_SHORT]);
+    put16(msg + LINK_STATUS_AT_RX_GAPS, n_gaps);
+    put16(msg + LINK_STATUS_AT_RX_DUPS, n_dups);
+    put16(msg + LINK_STATUS_AT_RX_BAD_MESSAGE, n_bad_message);
+    return send(LINK_MSG_STATUS, msg, LINK_STATUS_SIZE);
 }
 
 static uint8_t send_fault(void)
 {
-    msg[0] = st.fault;
-    msg[1] = st.fault_joint;
-    msg[2] = st.state;
-    put32(msg + 3, st.tick);
-    put32(msg + 7, 0); /* detail: the runtime keeps none yet */
-    return send(LINK_MSG_FAULT, msg, 11);
+    msg[LINK_FAULT_AT_CODE] = st.fault;
+    msg[LINK_FAULT_AT_JOINT] = st.fault_joint;
+    msg[LINK_FAULT_AT_STATE] = st.state;
+    put32(msg + LINK_FAULT_AT_TICK, st.tick);
+    put32(msg + LINK_FAULT_AT_DETAIL, 0); /* detail: the runtime keeps none yet */
+    return send(LINK_MSG_FAULT, msg, LINK_FAULT_SIZE);
 }
 
 static void send_heartbeat(void)
 {
-    put32(msg, boot_id);
-    put32(msg + 4, st.tick);
-    msg[8] = st.state;
-    send(LINK_MSG_BOARD_HEARTBEAT, msg, 9);
+    put32(msg + LINK_BOARD_HEARTBEAT_AT_BOOT_ID, boot_id);
+    put32(msg + LINK_BOARD_HEARTBEAT_AT_TICK, st.tick);
+    msg[LINK_BOARD_HEARTBEAT_AT_STATE] = st.state;
+    send(LINK_MSG_BOARD_HEARTBEAT, msg, LINK_BOARD_HEARTBEAT_SIZE);
 }
 
 /* ----------------------------------------------------------------------------- pieces */
@@ -304,26 +313,26 @@ static uint8_t on_piece(const link_frame_t *f)
     uint8_t degree, first, count, flags, j;
     rt_slot_t *s;
 
-    if (f->payload_len < 10u) {
+    if (f->payload_len < LINK_PIECE_SIZE) {
         return LINK_ACK_BAD_MESSAGE;
     }
-    start = get32(p);
-    ticks = get16(p + 4);
-    degree = p[6];
-    first = p[7];
-    count = p[8];
-    flags = p[9];
+    start = get32(p + LINK_PIECE_AT_START_TICK);
+    ticks = get16(p + LINK_PIECE_AT_TICKS);
+    degree = p[LINK_PIECE_AT_DEGREE];
+    first = p[LINK_PIECE_AT_JOINT_FIRST];
+    count = p[LINK_PIECE_AT_COUNT];
+    flags = p[LINK_PIECE_AT_FLAGS];
     if (flags & (uint8_t)~RT_PIECE_LAST) {
         return LINK_ACK_BAD_MESSAGE;
     }
     if (degree > PIECES_MAX_DEGREE) {
         return LINK_ACK_BAD_PIECE;
     }
-    if (f->payload_len != 10u + 8u * count * (degree + 1u)) {
+    if (f->payload_len != LINK_PIECE_SIZE + LINK_PIECE_ITEM_SIZE * count * (degree + 1u)) {
         return LINK_ACK_BAD_MESSAGE;
     }
     if (ticks == 0 || count == 0 || (uint16_t)first + count > ARMLOOP_N_JOINTS ||
-        !diffs_fit(p + 10, count, degree)) {
+        !diffs_fit(p + LINK_PIECE_SIZE, count, degree)) {
         return LINK_ACK_BAD_PIECE;
     }
     if (asm_next == 0) {
@@ -355,7 +364,8 @@ static uint8_t on_piece(const link_frame_t *f)
         int64_t d[PIECES_MAX_DEGREE + 1];
         uint8_t i;
         for (i = 0; i <= degree; i++) {
-            const uint8_t *b = p + 10u + 8u * ((uint16_t)j * (degree + 1u) + i);
+            const uint8_t *b =
+                p + LINK_PIECE_SIZE + LINK_PIECE_ITEM_SIZE * ((uint16_t)j * (degree + 1u) + i);
             d[i] = (int64_t)((uint64_t)get32(b) | (uint64_t)get32(b + 4) << 32);
         }
         pieces_fd_load(&s->joint[first + j], d, degree);
@@ -400,33 +410,37 @@ static uint8_t on_pil(const link_frame_t *f)
     uint32_t word;
     uint16_t cycles;
 
-    if (f->payload_len < 1u || f->payload[0] != LINK_PIL_INPUTS ||
-        f->payload_len != 1u + 4u * LINK_PIL_INPUTS) {
+    if (f->payload_len < LINK_PIL_STEP_SIZE || f->payload[LINK_PIL_STEP_AT_COUNT] != LINK_PIL_INPUTS ||
+        f->payload_len != LINK_PIL_STEP_SIZE + LINK_PIL_STEP_ITEM_SIZE * LINK_PIL_INPUTS) {
         return LINK_ACK_BAD_MESSAGE;
     }
     if (state_now() != RT_STATE_LIMP) {
         return LINK_ACK_BAD_STATE;
     }
+    p += LINK_PIL_STEP_SIZE;
     for (j = 0; j < n; j++) {
-        in.q_meas[j] = (int32_t)get32(p + 1 + 4u * j);
-        in.q_des[j] = (int32_t)get32(p + 1 + 4u * (n + j));
-        in.qd_des[j] = (int32_t)get32(p + 1 + 4u * (2u * n + j));
-        in.qdd_des[j] = (int32_t)get32(p + 1 + 4u * (3u * n + j));
+        in.q_meas[j] = (int32_t)get32(p + LINK_PIL_STEP_ITEM_SIZE * j);
+        in.q_des[j] = (int32_t)get32(p + LINK_PIL_STEP_ITEM_SIZE * (n + j));
+        in.qd_des[j] = (int32_t)get32(p + LINK_PIL_STEP_ITEM_SIZE * (2u * n + j));
+        in.qdd_des[j] = (int32_t)get32(p + LINK_PIL_STEP_ITEM_SIZE * (3u * n + j));
     }
-    word = get32(p + 1 + 16u * n);
+    word = get32(p + LINK_PIL_STEP_ITEM_SIZE * 4u * n);
     in.mode = (uint8_t)word;
     in.ff = (uint8_t)(word >> 8);
     if (word & LINK_PIL_RESET) {
         armloop_control_reset(&pil_state, in.q_meas);
     }
     cycles = pil_run(&in, &out);
-    put16(pil_result, f->seq);
-    put16(pil_result + 2, cycles);
-    pil_result[4] = LINK_PIL_OUTPUTS;
-    for (j = 0; j < n; j++) {
-        put32(pil_result + 5 + 4u * j, (uint32_t)(int32_t)out.duty[j]);
-        put32(pil_result + 5 + 4u * (n + j), (uint32_t)out.torque[j]);
-        put32(pil_result + 5 + 4u * (2u * n + j), (uint32_t)out.ff[j]);
+    put16(pil_result + LINK_PIL_RESULT_AT_SEQ, f->seq);
+    put16(pil_result + LINK_PIL_RESULT_AT_CYCLES, cycles);
+    pil_result[LINK_PIL_RESULT_AT_COUNT] = LINK_PIL_OUTPUTS;
+    {
+        uint8_t *o = pil_result + LINK_PIL_RESULT_SIZE;
+        for (j = 0; j < n; j++) {
+            put32(o + LINK_PIL_RESULT_ITEM_SIZE * j, (uint32_t)(int32_t)out.duty[j]);
+            put32(o + LINK_PIL_RESULT_ITEM_SIZE * (n + j), (uint32_t)out.torque[j]);
+            put32(o + LINK_PIL_RESULT_ITEM_SIZE * (2u * n + j), (uint32_t)out.ff[j]);
+        }
     }
     pil_seq = f->seq;
     send(LINK_MSG_PIL_RESULT, pil_result, sizeof pil_result);
@@ -438,7 +452,7 @@ static uint8_t on_pil(const link_frame_t *f)
 
 static uint8_t is_sequenced(uint8_t type)
 {
-    return type >= LINK_MSG_PIECE && type <= LINK_MSG_PIL_STEP;
+    return type >= LINK_SEQ_FIRST && type <= LINK_SEQ_LAST;
 }
 
 static uint8_t run_sequenced(const link_frame_t *f)
@@ -449,23 +463,25 @@ static uint8_t run_sequenced(const link_frame_t *f)
     case LINK_MSG_PIECE:
         return on_piece(f);
     case LINK_MSG_START:
-        return len == 0 ? rt_cmd_start() : LINK_ACK_BAD_MESSAGE;
+        return len == LINK_START_SIZE ? rt_cmd_start() : LINK_ACK_BAD_MESSAGE;
     case LINK_MSG_STOP:
-        if (len != 0) {
+        if (len != LINK_STOP_SIZE) {
             return LINK_ACK_BAD_MESSAGE;
         }
         discard_assembly();
         return rt_cmd_stop();
     case LINK_MSG_LIMP:
-        return len == 4 ? rt_cmd_limp(get32(p)) : LINK_ACK_BAD_MESSAGE;
+        return len == LINK_LIMP_SIZE ? rt_cmd_limp(get32(p + LINK_LIMP_AT_CONFIRM))
+                                     : LINK_ACK_BAD_MESSAGE;
     case LINK_MSG_CLEAR_FAULT:
-        return len == 1 ? rt_cmd_clear_fault(p[0]) : LINK_ACK_BAD_MESSAGE;
+        return len == LINK_CLEAR_FAULT_SIZE ? rt_cmd_clear_fault(p[LINK_CLEAR_FAULT_AT_CODE])
+                                            : LINK_ACK_BAD_MESSAGE;
     case LINK_MSG_TELEMETRY_RATE:
-        if (len != 4) {
+        if (len != LINK_TELEMETRY_RATE_SIZE) {
             return LINK_ACK_BAD_MESSAGE;
         }
-        joints_period = get16(p);
-        status_period = get16(p + 2);
+        joints_period = get16(p + LINK_TELEMETRY_RATE_AT_JOINTS_PERIOD);
+        status_period = get16(p + LINK_TELEMETRY_RATE_AT_STATUS_PERIOD);
         return LINK_ACK_OK;
     case LINK_MSG_PIL_STEP:
 #if LINK_PIL_SUPPORTED
@@ -525,7 +541,7 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
 static void on_hello(const link_frame_t *f)
 {
     session_open = 1;
-    session_id = get16(f->payload + 2);
+    session_id = get16(f->payload + LINK_HELLO_AT_SESSION);
     expected = 1;
     last_status = LINK_ACK_OK;
     gap_naked = 0;
@@ -561,18 +577,18 @@ static void on_frame(const link_frame_t *f)
     }
     switch (f->type) {
     case LINK_MSG_HELLO:
-        if (f->payload_len == 4) {
+        if (f->payload_len == LINK_HELLO_SIZE) {
             on_hello(f);
             return;
         }
         break;
     case LINK_MSG_HEARTBEAT:
-        if (f->payload_len == 4) {
+        if (f->payload_len == LINK_HEARTBEAT_SIZE) {
             return; /* a sign of life, nothing more */
         }
         break;
     case LINK_MSG_ESTOP:
-        if (f->payload_len == 0) {
+        if (f->payload_len == LINK_ESTOP_SIZE) {
             rt_cmd_estop();
             discard_assembly();
             return;

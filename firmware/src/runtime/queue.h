@@ -30,7 +30,8 @@
 #error "RT_QUEUE_DEPTH must be a power of two between 1 and 128"
 #endif
 
-#define RT_PIECE_LAST 0x01u
+/* RT_PIECE_LAST: armloop_protocol.h */
+#include "armloop_protocol.h"
 
 typedef struct {
     pieces_fd_t joint[ARMLOOP_N_JOINTS]; /* evaluated in place by the ISR */

@@ -15,31 +15,16 @@
 #include "armloop_model.h"
 #include "armloop_runtime.h"
 
-/* Board states (docs/protocol.md, "Board states"). */
-#define RT_STATE_LIMP 0u
-#define RT_STATE_HOLD 1u
-#define RT_STATE_RUN 2u
-#define RT_STATE_STOPPING 3u
-#define RT_STATE_FAULT 4u
+/* Board states RT_STATE_*, fault codes RT_FAULT_*, RT_LIMP_CONFIRM and RT_PIECE_LAST:
+ * generated from the protocol table (docs/protocol.md). */
+#include "armloop_protocol.h"
 
-/* Fault codes (docs/protocol.md section 5). */
-#define RT_FAULT_NONE 0u
-#define RT_FAULT_UNDERRUN 1u
-#define RT_FAULT_LINK_LOSS 2u
-#define RT_FAULT_OVERRUN 3u
-#define RT_FAULT_POSITION_LIMIT 4u
-#define RT_FAULT_TRACKING 5u
-#define RT_FAULT_ESTOP 6u
-#define RT_FAULT_ENCODER 7u
-#define RT_FAULT_WATCHDOG_RESET 8u
+/* Command results are ACK status codes (LINK_ACK_*). */
+#define RT_OK LINK_ACK_OK
+#define RT_BAD_STATE LINK_ACK_BAD_STATE
+#define RT_NOT_AT_START LINK_ACK_NOT_AT_START
+#define RT_BAD_CONFIRM LINK_ACK_BAD_CONFIRM
 
-/* Command results (the ACK status codes of docs/protocol.md). */
-#define RT_OK 0u
-#define RT_BAD_STATE 2u
-#define RT_NOT_AT_START 5u
-#define RT_BAD_CONFIRM 6u
-
-#define RT_LIMP_CONFIRM 0x504D494CUL /* "LIMP" */
 /* Consecutive overrunning ticks that latch RT_FAULT_OVERRUN. */
 #define RT_OVERRUN_FAULT_TICKS 8u
 
