@@ -18,7 +18,7 @@ import numpy as np
 from armloop.codegen.native_board import NativeBoard
 from armloop.codegen.pieces_fixed import quantize_trajectory
 from armloop.host.link.framing import FrameDecoder
-from armloop.host.link.messages import MESSAGES, Ack, Banner, move_messages
+from armloop.host.link.messages import MESSAGES, PROTOCOL_VERSION, Ack, Banner, move_messages
 from armloop.host.link.streamer import BoardLink
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ArmloopError
@@ -80,7 +80,7 @@ def host_cost_per_piece(repeats: int = 5) -> dict[str, float]:
 
     def session() -> None:
         link = BoardLink(_LoopbackPort())
-        link.banner = Banner(1, 1, 1, bytes(16), 2, 1000000, 6, 8, 58, 1, 1)
+        link.banner = Banner(PROTOCOL_VERSION, 1, 1, bytes(16), 2, 1000000, 6, 8, 58, 1, 1)
         link.credits = 1 << 30
         for m in frames:
             while not link.can_send(False):
