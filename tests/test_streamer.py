@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from armloop.host.link.framing import FrameDecoder
+from armloop.host.link.framing import FrameDecoder, Header, encode_frame
 from armloop.host.link.messages import (
     PROTOCOL_VERSION,
     Ack,
@@ -376,7 +376,10 @@ def test_handshake_and_banner(seed_model):
 
 
 @pytest.mark.parametrize("override, words", [
-    ({"version": 2}, ["protocol v2", "this host v1", "rebuild the firmware", "flash"]),
+    ({"version": 1}, ["protocol v1", "this host v2", "rebuild and flash the firmware",
+                      "`armloop flash ARM.toml`"]),
+    ({"protocol_hash": bytes(8)}, ["built for link protocol 0000000000000000",
+                                   "rebuild and flash the firmware", "`armloop flash ARM.toml`"]),
     ({"model_hash": bytes(16)}, ["generated from model 0000", "seed_arm.toml hashes to",
                                  "regenerate the firmware from seed_arm.toml", "flash"]),
     ({"n_joints": 3}, ["drives 3 joints", "has 2", "regenerate"]),
@@ -388,6 +391,29 @@ def test_handshake_refuses_a_mismatched_board(seed_model, override, words):
             connect(board, seed_model)
     for w in words:
         assert w in str(exc.value)
+
+
+class _OldBanner:
+    """A protocol v1 board's BANNER: 35 bytes, no protocol hash."""
+
+    def __init__(self, banner: Banner) -> None:
+        self.payload = (1).to_bytes(2, "little") + banner.pack()[2:35]
+
+    def encode(self, seq: int = 0, flags: int = 0) -> bytes:
+        return encode_frame(Header(int(MsgType.BANNER), flags, seq), self.payload)
+
+
+class OldFirmwareDouble(BoardDouble):
+    def _banner(self, session: int):  # type: ignore[override]
+        return _OldBanner(super()._banner(session))
+
+
+def test_handshake_refuses_a_board_of_the_old_protocol_with_the_fix(seed_model):
+    with OldFirmwareDouble(seed_model) as board:
+        with pytest.raises(HandshakeError, match="protocol v1, this host v2: rebuild and flash "
+                                                 "the firmware with this armloop: `armloop "
+                                                 "flash ARM.toml`"):
+            connect(board, seed_model, handshake_timeout=2.0)
 
 
 def test_handshake_times_out_clearly(seed_model):
