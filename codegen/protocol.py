@@ -160,6 +160,7 @@ CONSTANTS: tuple[Constant, ...] = (
     Constant("MAX_WIRE", "LINK_MAX_WIRE", MAX_WIRE),
     Constant("FLAG_RETX", "LINK_FLAG_RETX", FLAG_RETX, hex=True),
     Constant("MODEL_HASH_BYTES", "LINK_MODEL_HASH_BYTES", MODEL_HASH_BYTES),
+    Constant("BAUD", "LINK_DEFAULT_BAUD", 250000),  # 8N1; exact at 16 MHz
     Constant("PIECE_FLAG_LAST", "RT_PIECE_LAST", 0x01, hex=True),
     Constant("LIMP_CONFIRM", "RT_LIMP_CONFIRM", 0x504D494C, hex=True),  # "LIMP", LE
     Constant("PIL_RESET", "LINK_PIL_RESET", 0x10000, hex=True),  # PIL_STEP control word

@@ -44,7 +44,9 @@ from armloop.host.model.closed_loop import Block
 
 # board states by name; fault codes and command results (ACK status): the protocol table's
 _STATE, _FAULT, _ACK = P.codes("State"), P.codes("FaultCode"), P.codes("AckStatus")
-LIMP, HOLD, RUN, STOPPING, FAULT = sorted(_STATE, key=_STATE.__getitem__)
+LIMP, HOLD, RUN, STOPPING, FAULT = "LIMP", "HOLD", "RUN", "STOPPING", "FAULT"
+if {LIMP, HOLD, RUN, STOPPING, FAULT} != set(_STATE):
+    raise ImportError(f"the runtime's states {sorted(_STATE)} are not the prediction's")
 FAULT_NONE, UNDERRUN, LINK_LOSS = _FAULT["NONE"], _FAULT["UNDERRUN"], _FAULT["LINK_LOSS"]
 OVERRUN, POSITION_LIMIT, TRACKING = _FAULT["OVERRUN"], _FAULT["POSITION_LIMIT"], _FAULT["TRACKING"]
 ESTOP, ENCODER, WATCHDOG_RESET = _FAULT["ESTOP"], _FAULT["ENCODER"], _FAULT["WATCHDOG_RESET"]

@@ -43,7 +43,7 @@ if TYPE_CHECKING:
 PROTOCOL_VERSION = P.PROTOCOL_VERSION
 PROTOCOL_HASH_BYTES = P.PROTOCOL_HASH_BYTES
 
-BAUD = 250000
+BAUD = P.CONSTANTS_BY_NAME["BAUD"]
 BITS_PER_BYTE = 10  # 8N1: start, 8 data bits, stop
 WINDOW = 8  # sequenced frames in flight
 RTO_MIN_S = 0.025  # USB serial adapters hold bytes up to 16 ms

@@ -13,16 +13,18 @@
  * 2.5 ms of bytes at 250000 baud (longer than any control tick plus one frame's
  * processing), the transmit ring two of the largest frames.
  *
- * Baud: LINK_BAUD (default 250000, exact at 16 MHz). U2X is used only when it gives a
- * smaller rate error (e.g. 115200); otherwise the 16-sample receiver is kept, which
- * tolerates more clock error and noise. */
+ * Baud: LINK_BAUD (default LINK_DEFAULT_BAUD of the protocol table: 250000, exact at
+ * 16 MHz). U2X is used only when it gives a smaller rate error (e.g. 115200); otherwise
+ * the 16-sample receiver is kept, which tolerates more clock error and noise. */
 #ifndef ARMLOOP_LINK_UART_H
 #define ARMLOOP_LINK_UART_H
 
 #include <stdint.h>
 
+#include "armloop_protocol.h"
+
 #ifndef LINK_BAUD
-#define LINK_BAUD 250000UL
+#define LINK_BAUD LINK_DEFAULT_BAUD
 #endif
 
 #define UART_RX_SIZE 64u
