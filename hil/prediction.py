@@ -22,8 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from armloop.codegen import protocol as P
 from armloop.codegen.pieces_fixed import FixedPiece
-from armloop.codegen.runtime_ref import FAULT, HOLD, LIMP, RUN, STOPPING, Runtime, Slot
+from armloop.codegen.runtime_ref import HOLD, Runtime, Slot
 from armloop.hil.cosim import CosimResult, PinPlant, build_result, firmware_counts, power_up_values
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
@@ -56,7 +57,8 @@ RAM_WATCH: tuple[tuple[str | None, str, int, int], ...] = (
     (None, "rt_tick_count", 4, 0), (None, "rt_s", 2, -9),
 )
 _REQUESTS = ("start", "stop", "estop", "limp", "clear", "link_lost")
-STATE_CODES = {0: LIMP, 1: HOLD, 2: RUN, 3: STOPPING, 4: FAULT}
+#: board state code -> name, from the protocol table
+STATE_CODES = {code: name for name, code in P.codes("State").items()}
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,6 @@ from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plotting import pyplot, save_atomic
 from armloop.host.model.trajectory.pieces import PiecewisePolynomial
 
-STATE_NAMES = {0: "LIMP", 1: "HOLD", 2: "RUN", 3: "STOPPING", 4: "FAULT"}
 HOLD_COUNTS = 2  # the boot hold must stay within this many counts once settled
 SETTLE_S = 0.5  # the hold is judged from this time on
 
