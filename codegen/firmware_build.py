@@ -29,22 +29,22 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from armloop.codegen.build import (
-    FIRMWARE_DIR,
-    FIRMWARE_SRC,
-    FIRMWARE_TEST,
-    BuildError,
-    _cached,
-    _key,
-    _parse_size,
-    _run,
-    _tool_identity,
-    require,
-)
 from armloop.codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
 from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
 from armloop.codegen.quantize import quantize
 from armloop.codegen.render import render
+from armloop.codegen.toolchain import (
+    FIRMWARE_DIR,
+    FIRMWARE_SRC,
+    FIRMWARE_TEST,
+    BuildError,
+    cache_key,
+    cached_build,
+    parse_size,
+    require,
+    run,
+    tool_identity,
+)
 from armloop.host.model.arm import ArmModel, Joint, PinRef
 from armloop.host.model.errors import ArmloopError
 
@@ -443,7 +443,7 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
     srcs = static_sources(link) + [Path(p) for p in extra_sources if Path(p) not in LINK_SOURCES]
     flags = [f"-mmcu={board.mcu}", f"-DF_CPU={board.f_cpu}UL", *FIRMWARE_FLAGS, *extra_flags]
     headers = _static_headers(link) + (sorted(FIRMWARE_TEST.glob("*.h")) if extra_sources else [])
-    key = _key(["firmware", board.name, _tool_identity(gcc), *flags], srcs + headers,
+    key = cache_key(["firmware", board.name, tool_identity(gcc), *flags], srcs + headers,
                [f"{k}\0{v}" for k, v in sorted(files.items())])
 
     def build(tmp: Path) -> None:
@@ -452,16 +452,16 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
         for fname, text in files.items():
             (gen / fname).write_text(text, encoding="utf-8")
         elf = tmp / f"{name}.elf"
-        _run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
+        run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
               f"-I{LINK_DIR}", f"-I{AVR_DIR}", f"-I{FIRMWARE_TEST}", *map(str, srcs),
               *(str(gen / g) for g in GENERATED_C), "-o", str(elf)])
-        _run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
-        (tmp / "size.txt").write_text(_run([size, "-A", str(elf)]))
+        run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
+        (tmp / "size.txt").write_text(run([size, "-A", str(elf)]))
 
-    folder, cached = _cached(f"fw-{name}-{board.name}", key, build)
+    folder, cached = cached_build(f"fw-{name}-{board.name}", key, build)
     if out_dir is not None:
         folder = _publish(folder, Path(out_dir))
-    sections = _parse_size((folder / "size.txt").read_text())
+    sections = parse_size((folder / "size.txt").read_text())
     flash = sections.get(".text", 0) + sections.get(".data", 0)
     ram = sections.get(".data", 0) + sections.get(".bss", 0) + sections.get(".noinit", 0)
     fw = FirmwareBuild(board.name, folder / f"{name}.elf", folder / f"{name}.hex", flash, ram,
@@ -568,5 +568,5 @@ def check_isr_code(elf: Path, root: str = "rt_tick") -> dict:
     """:func:`isr_findings` of a firmware ELF (avr-objdump and avr-nm)."""
     objdump = require("avr-objdump", "install binutils-avr")
     nm = require("avr-nm", "install binutils-avr")
-    symbols = {ln.split()[-1] for ln in _run([nm, str(elf)]).splitlines() if ln.strip()}
-    return isr_findings(_run([objdump, "-d", str(elf)]), symbols, root)
+    symbols = {ln.split()[-1] for ln in run([nm, str(elf)]).splitlines() if ln.strip()}
+    return isr_findings(run([objdump, "-d", str(elf)]), symbols, root)

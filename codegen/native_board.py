@@ -27,15 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-from armloop.codegen.build import (
-    FIRMWARE_SRC,
-    SANITIZE_FLAGS,
-    _cached,
-    _key,
-    _run,
-    _tool_identity,
-    require,
-)
 from armloop.codegen.firmware_build import (
     CORE_SOURCES,
     LINK_DIR,
@@ -46,6 +37,15 @@ from armloop.codegen.firmware_build import (
     generated_files,
     load_board,
     resolve_pins,
+)
+from armloop.codegen.toolchain import (
+    FIRMWARE_SRC,
+    SANITIZE_FLAGS,
+    cache_key,
+    cached_build,
+    require,
+    run,
+    tool_identity,
 )
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
@@ -59,7 +59,7 @@ NATIVE_FLAGS = ("-std=c11", "-O2", "-Wall", "-Wextra", "-Werror")
 STARTUP_TIMEOUT_S = 10.0
 
 
-def _headers() -> list[Path]:
+def _board_headers() -> list[Path]:
     return sorted([*LINK_DIR.glob("*.h"), *RUNTIME_DIR.glob("*.h"), *FIRMWARE_SRC.glob("*.h"),
                    *NATIVE_DIR.glob("*.h")])
 
@@ -105,7 +105,7 @@ def build_board_native(model: ArmModel, sanitize: bool = False, board: str = "un
     srcs = [*RUNTIME_SOURCES, *(FIRMWARE_SRC / s for s in CORE_SOURCES), *LINK_SOURCES,
             *NATIVE_SOURCES]
     name = "board-native-asan" if sanitize else "board-native"
-    key = _key([name, board, _tool_identity(gcc), *flags], srcs + _headers(),
+    key = cache_key([name, board, tool_identity(gcc), *flags], srcs + _board_headers(),
                [f"{k}\0{v}" for k, v in sorted(files.items())])
 
     def build(tmp: Path) -> None:
@@ -113,11 +113,11 @@ def build_board_native(model: ArmModel, sanitize: bool = False, board: str = "un
         gen.mkdir()
         for fname, text in files.items():
             (gen / fname).write_text(text, encoding="utf-8")
-        _run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
+        run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
               f"-I{LINK_DIR}", f"-I{NATIVE_DIR}", *map(str, srcs),
               str(gen / "armloop_control.c"), "-o", str(tmp / "board_native")])
 
-    out, _ = _cached(name, key, build)
+    out, _ = cached_build(name, key, build)
     return out / "board_native"
 
 

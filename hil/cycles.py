@@ -15,12 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from armloop.codegen.build import (
+from armloop.codegen.pieces_fixed import fd_step, horner_eval
+from armloop.codegen.toolchain import (
     ATMEGA328P_FLASH,
     ATMEGA328P_RAM,
     build_avr,
 )
-from armloop.codegen.pieces_fixed import fd_step, horner_eval
 from armloop.codegen.trig import cos_q15, sin_q15
 from armloop.hil.simavr_rig import run_elf as rig_run_elf
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from armloop.codegen.build import require
+from armloop.codegen.toolchain import require
 from armloop.hil.simavr_rig import RigOptions, SimavrRig, default_flash_file
 from armloop.host.model.errors import ArmloopError
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import struct
 
-from armloop.codegen import build as cb
+from armloop.codegen import toolchain as tc
 from armloop.codegen.mulstage import c_functions, edge_vectors, random_vectors, reference
 from armloop.codegen.render import _env
 from armloop.hil.cycles import SimavrError, run_elf
@@ -39,16 +39,16 @@ def simavr_check(shapes, randoms: int = 2000, seed: int = 0x2545F491) -> dict:
                      "k_type": k_type, "k_mask": mask})
     src = _env().get_template("avr_mul_check.c.j2").render(
         seed=seed, functions=c_functions(shapes), routines=rows)
-    gcc = cb.require("avr-gcc", "install gcc-avr and avr-libc")
-    key = cb._key(["avr-mul-check", cb._tool_identity(gcc), *cb.AVR_FLAGS],
-                  [cb.FIRMWARE_SRC / "fixed.h"], [src])
+    gcc = tc.require("avr-gcc", "install gcc-avr and avr-libc")
+    key = tc.cache_key(["avr-mul-check", tc.tool_identity(gcc), *tc.AVR_FLAGS],
+                  [tc.FIRMWARE_SRC / "fixed.h"], [src])
 
     def build(tmp):
         (tmp / "mul_check.c").write_text(src)
-        cb._run([gcc, *cb.AVR_FLAGS, f"-I{cb.FIRMWARE_SRC}", str(tmp / "mul_check.c"),
+        tc.run([gcc, *tc.AVR_FLAGS, f"-I{tc.FIRMWARE_SRC}", str(tmp / "mul_check.c"),
                  "-o", str(tmp / "mul_check.elf")])
 
-    out, _ = cb._cached("avr-mul-check", key, build)
+    out, _ = tc.cached_build("avr-mul-check", key, build)
     run = run_elf(out / "mul_check.elf")
     total = sum(len(r["edges"]) + randoms for r in rows)
     if run.status != "done" or run.exit_code != 0:

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from armloop.codegen.build import build_native_exe, build_native_lib
 from armloop.codegen.pieces_fixed import MAX_DEGREE
+from armloop.codegen.toolchain import build_native_exe, build_native_lib
 
 NDIFF = MAX_DEGREE + 1
 

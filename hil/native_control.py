@@ -19,7 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from armloop.codegen import build as cb
+from armloop.codegen import toolchain as tc
 from armloop.codegen.intref import (
     MODE_HOLD,
     MODE_LIMP,
@@ -44,13 +44,13 @@ def _ptr(a: np.ndarray, ctype) -> Any:
 
 
 def _build(model: ArmModel, sanitize: bool) -> Path:
-    gcc = cb.require("gcc", "install the host C compiler")
+    gcc = tc.require("gcc", "install the host C compiler")
     files = render(model)
     batch = render_native_batch(model)
-    flags = cb.SANITIZE_FLAGS if sanitize else cb.NATIVE_LIB_FLAGS
+    flags = tc.SANITIZE_FLAGS if sanitize else tc.NATIVE_LIB_FLAGS
     name = "control-asan" if sanitize else "control-lib"
-    statics = [cb.FIRMWARE_SRC / s for s in STATIC_SOURCES]
-    key = cb._key([name, cb._tool_identity(gcc), *flags], statics,
+    statics = [tc.FIRMWARE_SRC / s for s in STATIC_SOURCES]
+    key = tc.cache_key([name, tc.tool_identity(gcc), *flags], statics,
                   [files[k] for k in sorted(files)] + [batch])
 
     def build(tmp: Path) -> None:
@@ -59,13 +59,13 @@ def _build(model: ArmModel, sanitize: bool) -> Path:
         for fname, text in files.items():
             (gen / fname).write_text(text)
         (gen / "native_batch.c").write_text(batch)
-        srcs = [gen / "armloop_control.c", gen / "native_batch.c", cb.FIRMWARE_SRC / "trig.c"]
+        srcs = [gen / "armloop_control.c", gen / "native_batch.c", tc.FIRMWARE_SRC / "trig.c"]
         out = tmp / ("control_asan" if sanitize else "libarmloop_control.so")
         extra = ["-DARMLOOP_BATCH_MAIN"] if sanitize else []
-        cb._run([gcc, *flags, *extra, f"-I{gen}", f"-I{cb.FIRMWARE_SRC}", *map(str, srcs),
+        tc.run([gcc, *flags, *extra, f"-I{gen}", f"-I{tc.FIRMWARE_SRC}", *map(str, srcs),
                  "-o", str(out)])
 
-    out, _ = cb._cached(name, key, build)
+    out, _ = tc.cached_build(name, key, build)
     return out / ("control_asan" if sanitize else "libarmloop_control.so")
 
 

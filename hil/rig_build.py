@@ -1,7 +1,7 @@
 """Builds for the simavr HIL rig: the harness (``hil/rig/*.c`` against libsimavr), the
 Optiboot bootloader of the emulated Uno, and the rig's small test firmware.
 
-All three live in the build cache of :mod:`armloop.codegen.build` (keyed on compiler, flags
+All three live in the build cache of :mod:`armloop.codegen.toolchain` (keyed on compiler, flags
 and sources, reused when unchanged).
 
 Optiboot: Debian's ``arduino-core-avr`` ships ``optiboot_atmega328.hex``, but that
@@ -20,15 +20,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from armloop.codegen.build import (
+from armloop.codegen.toolchain import (
     HIL_DIR,
     SIMAVR_INCLUDE,
     ToolMissing,
-    _cached,
-    _key,
-    _run,
-    _tool_identity,
+    cache_key,
+    cached_build,
     require,
+    run,
+    tool_identity,
 )
 from armloop.host.model.errors import ArmloopError
 
@@ -65,14 +65,14 @@ def build_rig() -> Path:
                           "install libsimavr-dev")
     srcs = [RIG_DIR / s for s in RIG_SOURCES]
     headers = sorted(RIG_DIR.glob("*.h"))
-    key = _key(["simavr-rig", _tool_identity(gcc), *RIG_FLAGS, *RIG_LIBS], srcs + headers)
+    key = cache_key(["simavr-rig", tool_identity(gcc), *RIG_FLAGS, *RIG_LIBS], srcs + headers)
 
     def build(tmp: Path) -> None:
-        _run([gcc, *RIG_FLAGS, "-isystem", str(SIMAVR_INCLUDE), "-isystem",
+        run([gcc, *RIG_FLAGS, "-isystem", str(SIMAVR_INCLUDE), "-isystem",
               str(SIMAVR_INCLUDE / "parts"), f"-I{RIG_DIR}", *map(str, srcs), "-o",
               str(tmp / "rig"), *RIG_LIBS])
 
-    out, _ = _cached("simavr-rig", key, build)
+    out, _ = cached_build("simavr-rig", key, build)
     return out / "rig"
 
 
@@ -126,7 +126,7 @@ def optiboot_hex(source_dir: Path = OPTIBOOT_DIR) -> Path:
     gcc = require("avr-gcc", "install gcc-avr and avr-libc")
     objcopy = require("avr-objcopy", "install binutils-avr")
     deps = [src] + sorted(source_dir.glob("*.h"))
-    key = _key(["optiboot", _tool_identity(gcc), *OPTIBOOT_FLAGS, *OPTIBOOT_LDFLAGS], deps)
+    key = cache_key(["optiboot", tool_identity(gcc), *OPTIBOOT_FLAGS, *OPTIBOOT_LDFLAGS], deps)
 
     def build(tmp: Path) -> None:
         work = tmp / "src"
@@ -134,13 +134,13 @@ def optiboot_hex(source_dir: Path = OPTIBOOT_DIR) -> Path:
         for f in deps:
             shutil.copy(f, work / f.name)
         elf = tmp / "optiboot_atmega328.elf"
-        _run([gcc, *OPTIBOOT_FLAGS, *OPTIBOOT_LDFLAGS, str(work / "optiboot.c"), "-o", str(elf)])
+        run([gcc, *OPTIBOOT_FLAGS, *OPTIBOOT_LDFLAGS, str(work / "optiboot.c"), "-o", str(elf)])
         hexf = tmp / "optiboot_atmega328.hex"
-        _run([objcopy, "-j", ".text", "-j", ".data", "-j", ".version", "--set-section-flags",
+        run([objcopy, "-j", ".text", "-j", ".data", "-j", ".version", "--set-section-flags",
               ".version=alloc,load", "-O", "ihex", str(elf), str(hexf)])
         check_bootloader(hexf)
 
-    out, _ = _cached("optiboot", key, build)
+    out, _ = cached_build("optiboot", key, build)
     return out / "optiboot_atmega328.hex"
 
 
@@ -155,12 +155,12 @@ def build_test_firmware(defines: Sequence[str] = (), name: str = "testfw") -> Te
     gcc = require("avr-gcc", "install gcc-avr and avr-libc")
     objcopy = require("avr-objcopy", "install binutils-avr")
     flags = [*AVR_TEST_FLAGS, *(f"-D{d}" for d in defines)]
-    key = _key(["rig-testfw", _tool_identity(gcc), *flags], [TEST_FIRMWARE])
+    key = cache_key(["rig-testfw", tool_identity(gcc), *flags], [TEST_FIRMWARE])
 
     def build(tmp: Path) -> None:
         elf = tmp / f"{name}.elf"
-        _run([gcc, *flags, str(TEST_FIRMWARE), "-o", str(elf)])
-        _run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
+        run([gcc, *flags, str(TEST_FIRMWARE), "-o", str(elf)])
+        run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
 
-    out, _ = _cached(f"rig-{name}", key, build)
+    out, _ = cached_build(f"rig-{name}", key, build)
     return TestFirmware(out / f"{name}.elf", out / f"{name}.hex")

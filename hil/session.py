@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from armloop.codegen.build import require
 from armloop.codegen.firmware_build import CLONE_SUFFIX, build_firmware
 from armloop.codegen.pieces_fixed import FixedPiece
+from armloop.codegen.toolchain import require
 from armloop.hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
 from armloop.hil.flash import flash_emulated
 from armloop.hil.moves import seed_move, task_line

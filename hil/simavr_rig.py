@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from armloop.codegen.build import build_dir
+from armloop.codegen.toolchain import build_dir
 from armloop.hil.rig_build import build_rig, optiboot_hex
 from armloop.host.model.errors import ArmloopError
 

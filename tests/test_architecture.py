@@ -97,9 +97,9 @@ def test_no_import_circles(graph):
 
 def test_the_circle_check_finds_a_circle():
     g = _build()
-    g.add_import(importer="armloop.codegen.render", imported="armloop.codegen.build")
-    g.add_import(importer="armloop.codegen.build", imported="armloop.codegen.render")
-    assert ["armloop.codegen.build", "armloop.codegen.render"] in _cycles(_module_edges(g))
+    g.add_import(importer="armloop.codegen.render", imported="armloop.codegen.toolchain")
+    g.add_import(importer="armloop.codegen.toolchain", imported="armloop.codegen.render")
+    assert ["armloop.codegen.toolchain", "armloop.codegen.render"] in _cycles(_module_edges(g))
 
 
 def _deferred_armloop_imports(path: Path) -> list[str]:

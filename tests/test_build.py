@@ -7,7 +7,6 @@ import json
 
 import pytest
 
-from armloop.codegen.build import ToolMissing, require
 from armloop.codegen.firmware_build import (
     BoardError,
     BudgetError,
@@ -19,6 +18,7 @@ from armloop.codegen.firmware_build import (
     render_runtime_header,
     resolve_pins,
 )
+from armloop.codegen.toolchain import ToolMissing, require
 from armloop.host.app.cli import main
 from armloop.host.model.arm import Pins, load_model, model_from_dict
 from armloop.host.model.errors import ModelError

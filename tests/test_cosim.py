@@ -12,10 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from armloop.codegen.build import SIMAVR_INCLUDE
 from armloop.codegen.intref import torque_to_duty
 from armloop.codegen.quantize import quantize
 from armloop.codegen.runtime_ref import HOLD, RUN, STOPPING, UNDERRUN, Runtime
+from armloop.codegen.toolchain import SIMAVR_INCLUDE
 from armloop.hil.cosim import (
     QUAD_RIG_OFFSET,
     cosimulate,

@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
-from armloop.codegen.build import SIMAVR_INCLUDE
 from armloop.codegen.runtime_ref import FAULT, HOLD, LINK_LOSS, STOPPING
+from armloop.codegen.toolchain import SIMAVR_INCLUDE
 from armloop.hil.prediction import RAM_WATCH, TickInputs
 from tests.conftest import build_model
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from armloop.codegen import fixed
-from armloop.codegen.build import ToolMissing
+from armloop.codegen.toolchain import ToolMissing
 
 I32 = st.integers(-(2**31), 2**31 - 1)
 I64 = st.integers(-(2**63), 2**63 - 1)

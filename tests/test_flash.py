@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from armloop.codegen.build import SIMAVR_INCLUDE
+from armloop.codegen.toolchain import SIMAVR_INCLUDE
 from armloop.hil.flash import FlashError, avrdude_command, flash_emulated, flash_port
 from armloop.hil.rig_build import OPTIBOOT_DIR, build_test_firmware
 from armloop.hil.simavr_rig import RigOptions, SimavrRig

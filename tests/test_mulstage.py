@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from armloop.codegen import build as cb
+from armloop.codegen import toolchain as tc
 from armloop.codegen.fixed import mulhi_s32_u16
 from armloop.codegen.mulstage import (
     Shape,
@@ -101,15 +101,15 @@ def native_shapes():
     for s in ALL_SHAPES:
         src += (f"int32_t call_{s.name}(int32_t x, uint32_t k) "
                 f"{{ return {s.name}(({s.x_type})x, ({s.k_type})k); }}\n")
-    gcc = cb.require("gcc")
-    flags = list(cb.NATIVE_LIB_FLAGS)
-    key = cb._key(["mulstage-native", cb._tool_identity(gcc), *flags], [], [src])
+    gcc = tc.require("gcc")
+    flags = list(tc.NATIVE_LIB_FLAGS)
+    key = tc.cache_key(["mulstage-native", tc.tool_identity(gcc), *flags], [], [src])
 
     def build(tmp):
         (tmp / "m.c").write_text(src)
-        cb._run([gcc, *flags, str(tmp / "m.c"), "-o", str(tmp / "libm.so")])
+        tc.run([gcc, *flags, str(tmp / "m.c"), "-o", str(tmp / "libm.so")])
 
-    out, _ = cb._cached("mulstage-native", key, build)
+    out, _ = tc.cached_build("mulstage-native", key, build)
     lib = ctypes.CDLL(str(out / "libm.so"))
     fns = {}
     for s in ALL_SHAPES:
@@ -135,7 +135,7 @@ def test_plain_c_matches_reference(native_shapes):
 def avr_result():
     try:
         return simavr_check(ALL_SHAPES, randoms=1000)
-    except cb.ToolMissing as e:
+    except tc.ToolMissing as e:
         pytest.skip(str(e))
 
 

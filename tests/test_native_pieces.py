@@ -13,7 +13,7 @@ import pytest
 
 from armloop.codegen import fixed
 from armloop.codegen import pieces_fixed as pf
-from armloop.codegen.build import ToolMissing
+from armloop.codegen.toolchain import ToolMissing
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
 N_RANDOM = 100_000

@@ -11,7 +11,7 @@ import jinja2
 import pytest
 
 from armloop.codegen import render as rd
-from armloop.codegen.build import ATMEGA328P_FLASH, FIRMWARE_SRC
+from armloop.codegen.toolchain import ATMEGA328P_FLASH, FIRMWARE_SRC
 from armloop.host.app.cli import main
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ArmloopError
@@ -133,8 +133,8 @@ def test_generated_c_compiles_host_and_avr(arm, tmp_path):
 def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
     """Tier 4 for the control step: the real AVR code on the emulated chip, 0 mismatches,
     and its worst cycles within the estimate quantize() uses to refuse rates."""
-    from armloop.codegen.build import SIMAVR_INCLUDE, ToolMissing
     from armloop.codegen.quantize import STEP_CYCLES_BASE, STEP_CYCLES_PER_JOINT
+    from armloop.codegen.toolchain import SIMAVR_INCLUDE, ToolMissing
 
     if not shutil.which("avr-gcc") or not (SIMAVR_INCLUDE / "sim_avr.h").exists():
         pytest.skip("avr-gcc or simavr is not installed")
@@ -154,7 +154,7 @@ def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
 
 def test_bench_whole_tick_figures():
     """``armloop bench``'s whole-tick figures: the move and the move stopped halfway."""
-    from armloop.codegen.build import SIMAVR_INCLUDE
+    from armloop.codegen.toolchain import SIMAVR_INCLUDE
 
     if not shutil.which("avr-gcc") or not (SIMAVR_INCLUDE / "sim_avr.h").exists():
         pytest.skip("avr-gcc or simavr is not installed")

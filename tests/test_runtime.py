@@ -10,11 +10,11 @@ import math
 import numpy as np
 import pytest
 
-from armloop.codegen.build import ToolMissing
 from armloop.codegen.firmware_build import check_isr_code, isr_findings
 from armloop.codegen.pieces_fixed import evaluate_ticks
 from armloop.codegen.quantize import gravity_coefficients, quantize
 from armloop.codegen.runtime_ref import Runtime
+from armloop.codegen.toolchain import ToolMissing
 from armloop.hil.cycles import F_CPU
 from armloop.host.model.arm import Pins, load_model, model_from_dict
 

@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from armloop.codegen.build import FIRMWARE_DIR, ToolMissing, require
+from armloop.codegen.toolchain import FIRMWARE_DIR, ToolMissing, require
 
 AVR_PORT = FIRMWARE_DIR / "src" / "avr"
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from armloop.codegen.build import SIMAVR_INCLUDE
+from armloop.codegen.toolchain import SIMAVR_INCLUDE
 from armloop.hil.rig_build import (
     OPTIBOOT_DIR,
     BootloaderError,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from armloop.codegen import trig
-from armloop.codegen.build import ToolMissing
+from armloop.codegen.toolchain import ToolMissing
 
 ALL = np.arange(65536)
 EXACT_SIN = 32768.0 * np.sin(2.0 * np.pi * ALL / 65536.0)

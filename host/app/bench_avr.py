@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from armloop.codegen import build as cb
+from armloop.codegen import toolchain as tc
 from armloop.codegen.fixed import wrap
 from armloop.codegen.intref import gravity_batch
 from armloop.codegen.mulstage import _xorshift32
@@ -80,11 +80,11 @@ def render_bench(model: ArmModel, seed: int = 1):
 
 
 def _avr_build(name: str, files: dict[str, str]) -> tuple[Path, dict[str, int]]:
-    gcc = cb.require("avr-gcc", "install gcc-avr and avr-libc")
-    size = cb.require("avr-size", "install binutils-avr")
-    statics = [cb.FIRMWARE_SRC / s for s in ("fixed.h", "trig.h", "trig.c", "board_rom.h",
+    gcc = tc.require("avr-gcc", "install gcc-avr and avr-libc")
+    size = tc.require("avr-size", "install binutils-avr")
+    statics = [tc.FIRMWARE_SRC / s for s in ("fixed.h", "trig.h", "trig.c", "board_rom.h",
                                              "avr/rom.h")]
-    key = cb._key(["avr-control-bench", cb._tool_identity(gcc), *cb.AVR_FLAGS], statics,
+    key = tc.cache_key(["avr-control-bench", tc.tool_identity(gcc), *tc.AVR_FLAGS], statics,
                   [files[k] for k in sorted(files)])
 
     def build(tmp: Path) -> None:
@@ -92,22 +92,22 @@ def _avr_build(name: str, files: dict[str, str]) -> tuple[Path, dict[str, int]]:
         gen.mkdir()
         for fname, text in files.items():
             (gen / fname).write_text(text)
-        inc = [f"-I{gen}", f"-I{cb.FIRMWARE_SRC}"]
+        inc = [f"-I{gen}", f"-I{tc.FIRMWARE_SRC}"]
         objs = {}
         for src in ("armloop_control.c", "armloop_control_float.c", "avr_control_bench.c"):
             obj = tmp / (src[:-2] + ".o")
-            cb._run([gcc, *cb.AVR_FLAGS, *inc, "-c", str(gen / src), "-o", str(obj)])
+            tc.run([gcc, *tc.AVR_FLAGS, *inc, "-c", str(gen / src), "-o", str(obj)])
             objs[src] = obj
         trig = tmp / "trig.o"
-        cb._run([gcc, *cb.AVR_FLAGS, *inc, "-c", str(cb.FIRMWARE_SRC / "trig.c"), "-o",
+        tc.run([gcc, *tc.AVR_FLAGS, *inc, "-c", str(tc.FIRMWARE_SRC / "trig.c"), "-o",
                  str(trig)])
         elf = tmp / "bench.elf"
-        cb._run([gcc, *cb.AVR_FLAGS, *map(str, objs.values()), str(trig), "-o", str(elf),
+        tc.run([gcc, *tc.AVR_FLAGS, *map(str, objs.values()), str(trig), "-o", str(elf),
                  "-lm"])
         lines = []
         for label, path in (("control", objs["armloop_control.c"]), ("trig", trig),
                             ("float", objs["armloop_control_float.c"]), ("elf", elf)):
-            sec = cb._parse_size(cb._run([size, "-A", str(path)]))
+            sec = tc.parse_size(tc.run([size, "-A", str(path)]))
             text = sum(v for k, v in sec.items() if k.startswith(".text"))
             data = sum(v for k, v in sec.items() if k.startswith(".data"))
             bss = sum(v for k, v in sec.items() if k.startswith(".bss"))
@@ -115,7 +115,7 @@ def _avr_build(name: str, files: dict[str, str]) -> tuple[Path, dict[str, int]]:
             lines.append(f"{label} {text + data + rodata} {data + bss}")
         (tmp / "sizes.txt").write_text("\n".join(lines) + "\n")
 
-    out, _ = cb._cached(name, key, build)
+    out, _ = tc.cached_build(name, key, build)
     sizes = {}
     for line in (out / "sizes.txt").read_text().splitlines():
         label, flash, ram = line.split()

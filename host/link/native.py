@@ -8,8 +8,8 @@ the build cache, see ``armloop.host.model.resources.cache_dir``):
 * :func:`build_sanitized` — ASan/UBSan executable with ``decode`` and ``fuzz`` modes;
 * :func:`build_avr` — avr-gcc objects for the ATmega328P and their sizes.
 
-All builds use ``-Wall -Wextra -Werror`` and the build cache of :mod:`armloop.codegen.build`; a
-missing compiler raises its :class:`~armloop.codegen.build.ToolMissing` naming it.
+All builds use ``-Wall -Wextra -Werror`` and the build cache of :mod:`armloop.codegen.toolchain`; a
+missing compiler raises its :class:`~armloop.codegen.toolchain.ToolMissing` naming it.
 """
 
 from __future__ import annotations
@@ -20,10 +20,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from armloop.codegen.build import _cached as _cached_build
-from armloop.codegen.build import _key as _build_key
-from armloop.codegen.build import _run, _tool_identity, require
 from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
+from armloop.codegen.toolchain import cache_key, cached_build, require, run, tool_identity
 from armloop.host.link.framing import Outcome
 from armloop.host.model.resources import firmware_dir
 
@@ -52,7 +50,7 @@ def _compiler(name: str) -> str:
 
 
 def _key(cc: str, flags: Sequence[str], files: Sequence[Path]) -> str:
-    return _build_key([_tool_identity(cc), *flags], files, [render_protocol_header()])
+    return cache_key([tool_identity(cc), *flags], files, [render_protocol_header()])
 
 
 def _generated(tmp: Path) -> str:
@@ -64,7 +62,7 @@ def _generated(tmp: Path) -> str:
 
 
 def _cached(kind: str, key: str, build) -> Path:
-    return _cached_build(f"link-{kind}", key, build)[0]
+    return cached_build(f"link-{kind}", key, build)[0]
 
 
 def _headers() -> list[Path]:
@@ -77,7 +75,7 @@ def build_shared() -> Path:
     files = [*_sources(), *_headers(), DRIVER]
 
     def build(tmp: Path) -> None:
-        _run([cc, *SHARED_FLAGS, _generated(tmp), f"-I{SRC}", str(DRIVER), *map(str, _sources()),
+        run([cc, *SHARED_FLAGS, _generated(tmp), f"-I{SRC}", str(DRIVER), *map(str, _sources()),
               "-o", str(tmp / "liblink_native.so")])
 
     return _cached("shared", _key(cc, SHARED_FLAGS, files), build) / "liblink_native.so"
@@ -89,7 +87,7 @@ def build_sanitized() -> Path:
     files = [*_sources(), *_headers(), DRIVER]
 
     def build(tmp: Path) -> None:
-        _run([cc, *SANITIZE_FLAGS, _generated(tmp), f"-I{SRC}", str(DRIVER), *map(str, _sources()),
+        run([cc, *SANITIZE_FLAGS, _generated(tmp), f"-I{SRC}", str(DRIVER), *map(str, _sources()),
               "-o", str(tmp / "link_native")])
 
     return _cached("asan", _key(cc, SANITIZE_FLAGS, files), build) / "link_native"
@@ -108,7 +106,7 @@ class AvrSize:
 
 
 def _avr_size(objs: Sequence[Path]) -> dict[str, tuple[int, int, int]]:
-    out = _run([_compiler("avr-size"), *map(str, objs)])
+    out = run([_compiler("avr-size"), *map(str, objs)])
     sizes = {}
     for line in out.splitlines()[1:]:
         text, data, bss, *_rest, name = line.split()
@@ -129,11 +127,11 @@ def build_avr() -> AvrSize:
     def build(tmp: Path) -> None:
         gen = _generated(tmp)
         for src in _sources():
-            _run([cc, *AVR_FLAGS, gen, f"-I{SRC}", "-c", str(src), "-o",
+            run([cc, *AVR_FLAGS, gen, f"-I{SRC}", "-c", str(src), "-o",
                   str(tmp / f"{src.stem}.o")])
         probe = tmp / "probe.c"
         probe.write_text(_PROBE)
-        _run([cc, *AVR_FLAGS, gen, f"-I{SRC}", "-c", str(probe), "-o", str(tmp / "probe.o")])
+        run([cc, *AVR_FLAGS, gen, f"-I{SRC}", "-c", str(probe), "-o", str(tmp / "probe.o")])
 
     out = _cached("avr", _key(cc, AVR_FLAGS, files), build)
     sizes = _avr_size(sorted(out.glob("*.o")))

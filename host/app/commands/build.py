@@ -7,8 +7,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from armloop.codegen.build import ToolMissing, build_dir
 from armloop.codegen.firmware_build import build_firmware, check_isr_code, load_board
+from armloop.codegen.toolchain import ToolMissing, build_dir
 from armloop.hil.runtime_sim import measure_model
 from armloop.host.app.commands._common import (
     add_model_argument,

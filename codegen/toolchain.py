@@ -1,5 +1,13 @@
-"""Builds of the firmware's C: AVR ELF/hex (avr-gcc), native shared library and
-sanitized executable (host gcc), and the simavr runner.
+"""The toolchain, in one place: the compilers (avr-gcc, host gcc), their flags, where the
+firmware's sources are, and the build cache every build of armloop goes through.
+
+Public: :func:`require` (a tool on PATH, or :class:`ToolMissing` naming its Debian
+package), :func:`run` (a command; :class:`BuildError` with its output when it fails),
+:func:`cache_key`, :func:`tool_identity` and :func:`cached_build` (the cache), the flag
+sets (``AVR_FLAGS``, ``NATIVE_LIB_FLAGS``, ``SANITIZE_FLAGS``), and the builds of the
+integer kernels: :func:`build_avr`, :func:`build_native_lib`, :func:`build_native_exe`.
+The product firmware's build is :mod:`armloop.codegen.firmware_build`, the rig's
+:mod:`armloop.hil.rig_build`; both use these.
 
 Every build lands in ``<build dir>/<name>-<key>/`` where the key hashes the
 compiler, the flags and the content of every source and header involved, so an
@@ -84,29 +92,35 @@ def require(tool: str, hint: str = "") -> str:
     return path
 
 
-def _tool_identity(path: str) -> str:
+def tool_identity(path: str) -> str:
+    """A compiler's identity for cache keys: its path, size and modification time."""
     st = os.stat(path)
     return f"{path}:{st.st_size}:{st.st_mtime_ns}"
 
 
-def _key(parts: Sequence[str], files: Sequence[Path], extra: Sequence[str] = ()) -> str:
+def cache_key(parts: Sequence[str], files: Sequence[Path], extra: Sequence[str] = ()) -> str:
+    """16 hex digits hashing ``parts`` (tool, flags), the path and content of each file in
+    the order given, and ``extra`` (generated text). Order counts: with ``-flto`` the code
+    gcc emits depends on the order of the sources, so a reordering is a new build."""
     h = hashlib.sha256()
     for p in parts:
         h.update(p.encode() + b"\0")
-    for f in sorted(set(files)):
+    for f in dict.fromkeys(files):
         h.update(str(f).encode() + b"\0" + f.read_bytes() + b"\0")
     for e in extra:
         h.update(e.encode() + b"\0")
     return h.hexdigest()[:16]
 
 
-def _headers() -> list[Path]:
+def firmware_headers() -> list[Path]:
+    """The firmware's shared headers (generic, ports, test programs), for cache keys."""
     ports = [h for d in PORT_DIRS for h in sorted(d.glob("*.h"))]
     return sorted(FIRMWARE_SRC.glob("*.h")) + ports + sorted(FIRMWARE_TEST.glob("*.h"))
 
 
-def _cached(name: str, key: str, build) -> tuple[Path, bool]:
-    """Return the cache folder for (name, key), running ``build(tmp)`` if it is absent."""
+def cached_build(name: str, key: str, build) -> tuple[Path, bool]:
+    """The cache folder for (name, key) and whether it was there already; if absent,
+    ``build(tmp)`` fills a temporary folder that is then renamed into place."""
     out = build_dir() / f"{name}-{key}"
     if (out / ".complete").exists():
         return out, True
@@ -126,7 +140,8 @@ def _cached(name: str, key: str, build) -> tuple[Path, bool]:
     return out, False
 
 
-def _run(cmd: Sequence[str]) -> str:
+def run(cmd: Sequence[str]) -> str:
+    """Run a build command; its stdout, or :class:`BuildError` with its stderr."""
     proc = subprocess.run(list(cmd), capture_output=True, text=True)
     if proc.returncode != 0:
         raise BuildError(f"{Path(cmd[0]).name} failed ({proc.returncode}):\n"
@@ -152,24 +167,25 @@ def build_avr(name: str = "avr_bench", test_sources: Sequence[str] = ("avr_bench
     size = require("avr-size", "install binutils-avr")
     srcs = _sources(test_sources)
     all_flags = [*AVR_FLAGS, *flags]
-    key = _key(["avr", _tool_identity(gcc), *all_flags], srcs + _headers(), [render_table_c()])
+    key = cache_key(["avr", tool_identity(gcc), *all_flags], srcs + firmware_headers(),
+                    [render_table_c()])
 
     def build(tmp: Path) -> None:
         _write_generated(tmp)
         elf = tmp / f"{name}.elf"
-        _run([gcc, *all_flags, f"-I{FIRMWARE_SRC}", f"-I{tmp / 'gen'}", *map(str, srcs),
+        run([gcc, *all_flags, f"-I{FIRMWARE_SRC}", f"-I{tmp / 'gen'}", *map(str, srcs),
               "-o", str(elf)])
-        _run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
-        (tmp / "size.txt").write_text(_run([size, "-A", str(elf)]))
+        run([objcopy, "-O", "ihex", "-R", ".eeprom", str(elf), str(tmp / f"{name}.hex")])
+        (tmp / "size.txt").write_text(run([size, "-A", str(elf)]))
 
-    out, cached = _cached(name, key, build)
-    sections = _parse_size((out / "size.txt").read_text())
+    out, cached = cached_build(name, key, build)
+    sections = parse_size((out / "size.txt").read_text())
     flash = sections.get(".text", 0) + sections.get(".data", 0)
     ram = sections.get(".data", 0) + sections.get(".bss", 0) + sections.get(".noinit", 0)
     return AvrBuild(out / f"{name}.elf", out / f"{name}.hex", flash, ram, cached)
 
 
-def _parse_size(text: str) -> dict[str, int]:
+def parse_size(text: str) -> dict[str, int]:
     out = {}
     for line in text.splitlines():
         m = re.match(r"^(\.\S+)\s+(\d+)\s+\d+", line)
@@ -184,15 +200,15 @@ def build_native_lib(sanitize: bool = False) -> Path:
         raise ValueError("sanitized builds are executables: use build_native_exe()")
     gcc = require("gcc", "install the host C compiler")
     srcs = _sources(["native_api.c"])
-    key = _key(["native-lib", _tool_identity(gcc), *NATIVE_LIB_FLAGS], srcs + _headers(),
-               [render_table_c()])
+    key = cache_key(["native-lib", tool_identity(gcc), *NATIVE_LIB_FLAGS],
+                    srcs + firmware_headers(), [render_table_c()])
 
     def build(tmp: Path) -> None:
         _write_generated(tmp)
-        _run([gcc, *NATIVE_LIB_FLAGS, f"-I{FIRMWARE_SRC}", f"-I{FIRMWARE_TEST}",
+        run([gcc, *NATIVE_LIB_FLAGS, f"-I{FIRMWARE_SRC}", f"-I{FIRMWARE_TEST}",
               f"-I{tmp / 'gen'}", *map(str, srcs), "-o", str(tmp / "libarmloop_native.so")])
 
-    out, _ = _cached("native-lib", key, build)
+    out, _ = cached_build("native-lib", key, build)
     return out / "libarmloop_native.so"
 
 
@@ -200,13 +216,13 @@ def build_native_exe() -> Path:
     """ASan/UBSan executable of the core sources + ``native_api.c`` + ``native_main.c``."""
     gcc = require("gcc", "install the host C compiler")
     srcs = _sources(["native_api.c", "native_main.c"])
-    key = _key(["native-asan", _tool_identity(gcc), *SANITIZE_FLAGS], srcs + _headers(),
-               [render_table_c()])
+    key = cache_key(["native-asan", tool_identity(gcc), *SANITIZE_FLAGS],
+                    srcs + firmware_headers(), [render_table_c()])
 
     def build(tmp: Path) -> None:
         _write_generated(tmp)
-        _run([gcc, *SANITIZE_FLAGS, f"-I{FIRMWARE_SRC}", f"-I{FIRMWARE_TEST}",
+        run([gcc, *SANITIZE_FLAGS, f"-I{FIRMWARE_SRC}", f"-I{FIRMWARE_TEST}",
               f"-I{tmp / 'gen'}", *map(str, srcs), "-o", str(tmp / "native_asan")])
 
-    out, _ = _cached("native-asan", key, build)
+    out, _ = cached_build("native-asan", key, build)
     return out / "native_asan"
