@@ -201,6 +201,6 @@ def generate(model: ArmModel, out_dir: str | Path) -> list[Path]:
 
 
 def render_native_batch(model: ArmModel) -> str:
-    """The host-only batch driver of the generated step (``hil/native_control.py``)."""
+    """The host-only batch driver of the generated step (``hil/targets/native_control.py``)."""
     f = quantize(model)
     return _env().get_template("native_batch.c.j2").render(context(f, model))

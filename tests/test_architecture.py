@@ -99,7 +99,7 @@ def test_the_circle_check_finds_a_circle():
     g = _build()
     g.add_import(importer="armloop.codegen.render", imported="armloop.codegen.toolchain")
     g.add_import(importer="armloop.codegen.toolchain", imported="armloop.codegen.render")
-    assert ["armloop.codegen.toolchain", "armloop.codegen.render"] in _cycles(_module_edges(g))
+    assert ["armloop.codegen.render", "armloop.codegen.toolchain"] in _cycles(_module_edges(g))
 
 
 def _deferred_armloop_imports(path: Path) -> list[str]:

@@ -106,7 +106,7 @@ def test_proxy_forwards_both_ways_and_the_cable_can_be_pulled():
 
 # ----------------------------------------------------------------------------- end to end
 
-native_board = pytest.importorskip("armloop.codegen.native_board")
+native_board = pytest.importorskip("armloop.hil.targets.native_board")
 
 
 @pytest.fixture(scope="module")

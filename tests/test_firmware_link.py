@@ -1,6 +1,6 @@
 """The board's link layer (firmware/src/link/linklayer.c) against the Python messages.
 
-``board_native`` (codegen/native_board.py) runs the firmware's link layer, queue,
+``board_native`` (hil/targets/native_board.py) runs the firmware's link layer, queue,
 safety, piece evaluation and control step on a pty; pyserial talks to it with
 host/link/framing.py and messages.py only. The same link layer is built into the AVR
 firmware, checked against the Uno's budget, and its boot banner decoded on simavr.
@@ -168,7 +168,7 @@ class Link:
 @pytest.fixture
 def board(tmp_path):
     """A real-time native board of the seed arm, its record file and a host link."""
-    from armloop.codegen.native_board import NativeBoard
+    from armloop.hil.targets.native_board import NativeBoard
 
     rec = tmp_path / "ticks.bin"
     with NativeBoard(SEED, record=rec, boot_id=0xB007) as b:
@@ -179,7 +179,7 @@ def board(tmp_path):
 
 @pytest.fixture
 def fast_board(tmp_path):
-    from armloop.codegen.native_board import NativeBoard
+    from armloop.hil.targets.native_board import NativeBoard
 
     rec = tmp_path / "ticks.bin"
     with NativeBoard(SEED, fast=True, record=rec) as b:
@@ -198,7 +198,7 @@ def send_move(link: Link, pieces: list[FixedPiece]) -> list[Ack]:
 
 def run_setpoints(rec: Path) -> np.ndarray:
     """The recorded setpoints of the RUN ticks (state RUN, or the run's final tick)."""
-    from armloop.codegen.native_board import read_record
+    from armloop.hil.targets.native_board import read_record
 
     r = read_record(rec, SEED.n)
     mode = r["mode"]
@@ -395,7 +395,7 @@ def test_sequence_rule_matches_the_protocol(steps):
     Each step sends a harmless sequenced frame (TELEMETRY_RATE 0, 0) at ``expected +
     step``; the Python model of section 3 predicts every ACK and NAK.
     """
-    from armloop.codegen.native_board import NativeBoard
+    from armloop.hil.targets.native_board import NativeBoard
 
     global _SHARED
     if _SHARED is None:
@@ -498,7 +498,7 @@ def test_pieces_sent_while_stopping_leave_the_stop_alone(board):
     in the ring): pieces queued while it decelerates fill the ring, not the stop, which
     decelerates at a_max to rest; after a flush the next move, through every ring position
     (the exchanged one too), runs with the integer reference's setpoints."""
-    from armloop.codegen.native_board import read_record
+    from armloop.hil.targets.native_board import read_record
 
     _, link, rec = board
     depth = link.hello().queue_depth
@@ -552,7 +552,7 @@ def test_pieces_sent_while_stopping_leave_the_stop_alone(board):
 def test_a_stop_with_every_joint_at_rest_holds_at_once(board):
     """STOP while the running piece holds still (D1 = 0 for every joint): no joint to
     decelerate, so the tick that takes the stop ends in HOLD, at the same pose."""
-    from armloop.codegen.native_board import read_record
+    from armloop.hil.targets.native_board import read_record
     from armloop.host.link.messages import Piece
 
     _, link, rec = board
@@ -581,7 +581,7 @@ def test_a_stop_with_every_joint_at_rest_holds_at_once(board):
 @needs_gcc
 def test_host_silence_stops_the_move_and_holds(board):
     _, link, rec = board
-    from armloop.codegen.native_board import read_record
+    from armloop.hil.targets.native_board import read_record
 
     link.hello()
     link.send(TelemetryRate(0, 0))
@@ -674,7 +674,7 @@ def test_pil_steps_match_the_integer_reference_exactly_once(fast_board):
 
 @needs_gcc
 def test_sanitized_board_runs_a_move(tmp_path):
-    from armloop.codegen.native_board import NativeBoard
+    from armloop.hil.targets.native_board import NativeBoard
 
     rec = tmp_path / "ticks.bin"
     with NativeBoard(SEED, fast=True, record=rec, sanitize=True) as b:
@@ -702,7 +702,7 @@ def test_sanitized_board_runs_a_move(tmp_path):
 @needs_avr
 def test_avr_firmware_with_the_link_layer_fits_the_uno():
     from armloop.codegen.firmware_build import check_isr_code
-    from armloop.codegen.native_board import build_link_firmware
+    from armloop.hil.targets.native_board import build_link_firmware
 
     fw = build_link_firmware(SEED, "uno")
     assert fw.flash <= fw.flash_budget and fw.ram <= fw.ram_budget
@@ -716,8 +716,8 @@ def test_avr_firmware_with_the_link_layer_fits_the_uno():
 @pytest.mark.skipif(not Path("/usr/include/simavr/sim_avr.h").exists(),
                     reason="simavr headers not installed")
 def test_avr_firmware_prints_its_banner_on_simavr():
-    from armloop.codegen.native_board import build_link_firmware
     from armloop.hil.runtime_sim import run
+    from armloop.hil.targets.native_board import build_link_firmware
 
     fw = build_link_firmware(SEED, "uno")
     r = run(fw.elf, int(0.35 * 16e6))

@@ -18,7 +18,7 @@ I16 = st.integers(-(2**15), 2**15 - 1)
 
 @pytest.fixture(scope="module")
 def lib():
-    from armloop.hil.native import NativeLib
+    from armloop.hil.targets.native_kernels import NativeLib
 
     try:
         return NativeLib()

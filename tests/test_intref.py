@@ -10,7 +10,7 @@ import pytest
 
 from armloop.codegen import intref as ir
 from armloop.codegen.quantize import quantize
-from armloop.hil.native_control import control_vectors, reference_control
+from armloop.hil.targets.native_control import control_vectors, reference_control
 from armloop.host.model.arm import load_model
 from armloop.host.model.control import PID
 from tests.conftest import EXAMPLES, build_model

@@ -19,6 +19,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from armloop.host.link.c_codec import run_sanitized
 from armloop.host.link.framing import (
     MAX_PAYLOAD,
     Frame,
@@ -27,7 +28,6 @@ from armloop.host.link.framing import (
     Outcome,
     encode_frame,
 )
-from armloop.host.link.native import run_sanitized
 
 INPUTS = 1_000_000
 SEED = 0x5EED

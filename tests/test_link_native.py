@@ -10,9 +10,9 @@ from cobs import cobs
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from armloop.host.link.c_codec import NativeLink, build_avr, run_sanitized
 from armloop.host.link.crc import crc16
 from armloop.host.link.framing import MAX_PAYLOAD, FrameDecoder, Header, Outcome, encode_frame
-from armloop.host.link.native import NativeLink, build_avr, run_sanitized
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="host gcc is not installed")
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from armloop.codegen.quantize import quantize
-from armloop.hil import native_control as nc
+from armloop.hil.targets import native_control as nc
 from armloop.host.app.cli import main
 from armloop.host.app.commands import hil as hil_cmd
 from armloop.host.model.arm import load_model

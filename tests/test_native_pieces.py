@@ -24,7 +24,7 @@ CPR_12BIT = 4096 / (2 * math.pi)
 
 @pytest.fixture(scope="module", params=["plain", "sanitized"])
 def target(request):
-    from armloop.hil.native import NativeLib, SanitizedExe
+    from armloop.hil.targets.native_kernels import NativeLib, SanitizedExe
 
     try:
         return NativeLib() if request.param == "plain" else SanitizedExe()
@@ -149,7 +149,7 @@ def test_fixed_helpers_are_free_of_undefined_behaviour(target):
 
 
 def test_sanitized_harness_reports_failure():
-    from armloop.hil.native import SanitizedExe
+    from armloop.hil.targets.native_kernels import SanitizedExe
 
     try:
         exe = SanitizedExe()

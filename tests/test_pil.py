@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 
 from armloop.codegen import intref
 from armloop.codegen.quantize import quantize
-from armloop.hil import pil as P
+from armloop.hil.targets import pil as P
 from armloop.host.model.arm import load_model, model_from_dict
 
 pytest.importorskip("serial")
@@ -187,7 +187,7 @@ def test_any_sequence_matches_the_scalar_reference(native_board, seq):
 def test_results_survive_a_lossy_line():
     if not HAVE_GCC:
         pytest.skip("host gcc not installed")
-    from armloop.codegen.native_board import NativeBoard
+    from armloop.hil.targets.native_board import NativeBoard
     from armloop.host.link.faults import FaultProxy, Faults
     from armloop.host.link.session import BoardLink
 

@@ -1,6 +1,6 @@
 """End to end: the host streamer against the real native board program over a pty.
 
-``board_native`` (codegen/native_board.py) runs the firmware's link layer, queue,
+``board_native`` (hil/targets/native_board.py) runs the firmware's link layer, queue,
 safety and piece evaluation natively and records the setpoint of every tick; the
 setpoints of the RUN ticks must equal the integer reference of the pieces sent
 (``armloop.codegen.pieces_fixed.evaluate_ticks``, D0 >> 32): 0 LSB.
@@ -24,7 +24,7 @@ from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.planner import plan_move
 from tests.conftest import EXAMPLES, SEED_ARM, build_model
 
-native_board = pytest.importorskip("armloop.codegen.native_board")
+native_board = pytest.importorskip("armloop.hil.targets.native_board")
 
 
 @pytest.fixture(scope="module")

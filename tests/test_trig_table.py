@@ -75,7 +75,7 @@ def test_render_has_every_entry():
 
 
 def test_c_table_lookup_matches_reference_on_every_angle():
-    from armloop.hil.native import NativeLib
+    from armloop.hil.targets.native_kernels import NativeLib
 
     try:
         lib = NativeLib()

@@ -27,8 +27,8 @@ from armloop.codegen.quantize import F_CPU, quantize
 from armloop.codegen.render import _env, context, render
 from armloop.hil.cycles import SimavrError, run_elf
 from armloop.hil.mul_check import simavr_check
-from armloop.hil.native_control import control_vectors, reference_control
 from armloop.hil.runtime_sim import measure_isr
+from armloop.hil.targets.native_control import control_vectors, reference_control
 from armloop.host.app.bench import section
 from armloop.host.model.arm import ArmModel, model_from_dict
 from armloop.host.model.resources import example

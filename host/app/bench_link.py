@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from armloop.codegen.native_board import NativeBoard
 from armloop.codegen.pieces_fixed import quantize_trajectory
+from armloop.hil.targets.native_board import NativeBoard
 from armloop.host.link.framing import FrameDecoder
 from armloop.host.link.messages import MESSAGES, PROTOCOL_VERSION, Ack, Banner, move_messages
 from armloop.host.link.session import BoardLink

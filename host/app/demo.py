@@ -20,9 +20,9 @@ import numpy as np
 
 from armloop.codegen.firmware_build import build_firmware, check_isr_code, load_board
 from armloop.hil.flash import flash_port
-from armloop.hil.native_control import NativeControl, check_target
 from armloop.hil.runtime_sim import measure_model
 from armloop.hil.session import run_emulated_demo
+from armloop.hil.targets.native_control import NativeControl, check_target
 from armloop.host.app.commands.monitor import plot_telemetry, read_telemetry_csv
 from armloop.host.app.commands.sim import plot as plot_sim
 from armloop.host.app.seedcheck import run_all

@@ -5,9 +5,15 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable
 
-from armloop.hil.native_control import NativeControl, SanitizedControl, check_target
-from armloop.hil.pil import check_pil, pil_supported, pil_target, rate_text, require_supported
 from armloop.hil.scenarios import run_all, write_report
+from armloop.hil.targets.native_control import NativeControl, SanitizedControl, check_target
+from armloop.hil.targets.pil import (
+    check_pil,
+    pil_supported,
+    pil_target,
+    rate_text,
+    require_supported,
+)
 from armloop.host.app.commands._common import (
     add_model_argument,
     add_subcommand,
@@ -33,9 +39,10 @@ def _simavr(model: ArmModel):
     return None
 
 
-#: Target name -> factory of a ``armloop.hil.native_control.ControlTarget``. The simavr and serial
-#: targets of the HIL rig register here too (``simavr`` runs the closed-loop scenarios and
-#: the PIL vectors; ``native-board`` and ``serial`` the PIL vectors, ``armloop.hil.pil``).
+#: Target name -> factory of a ``armloop.hil.targets.native_control.ControlTarget``. The
+#: simavr and serial targets of the HIL rig register here too (``simavr`` runs the
+#: closed-loop scenarios and the PIL vectors; ``native-board`` and ``serial`` the PIL
+#: vectors, ``armloop.hil.targets.pil``).
 TARGETS: dict[str, Callable[[ArmModel], object]] = {
     "native": _native,
     "native-sanitized": _native_sanitized,
@@ -171,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _pil_part(args: argparse.Namespace, model: ArmModel, target: str) -> dict:
-    """PIL vectors through the link on ``target`` (``armloop.hil.pil.check_pil``), or why not."""
+    """PIL vectors through the link on ``target`` (``armloop.hil.targets.pil.check_pil``), or
+    why not."""
 
     if not pil_supported(model.n):
         return {"skipped": f"{model.n} joints: PIL frames carry arms of at most 3 joints"}

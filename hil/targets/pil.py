@@ -53,15 +53,15 @@ from armloop.codegen.intref import (
     q8_from_rad,
     velocity_from_si,
 )
-from armloop.codegen.native_board import NativeBoard
 from armloop.codegen.quantize import Formats, quantize
-from armloop.hil.native_control import (
+from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S, RigOptions, SimavrRig
+from armloop.hil.targets.native_board import NativeBoard
+from armloop.hil.targets.native_control import (
     ControlBatch,
     ControlVectors,
     control_vectors,
     reference_control,
 )
-from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S, RigOptions, SimavrRig
 from armloop.host.link.errors import LinkError
 from armloop.host.link.messages import (
     WINDOW,
@@ -252,8 +252,8 @@ def pil_vectors(model: ArmModel, vectors: int, seed: int = 1,
                 trajectory_moves: int = 2) -> PilVectors:
     """About ``vectors`` control-step calls for PIL: ``trajectory_moves`` closed-loop planned
     moves, an eighth in windup sequences, the rest random and edge sequences of
-    :data:`SEQUENCE_STEPS` (:func:`armloop.hil.native_control.control_vectors`, a quarter of them
-    edge cases) — every sequence from the reset state."""
+    :data:`SEQUENCE_STEPS` (:func:`armloop.hil.targets.native_control.control_vectors`, a
+    quarter of them edge cases) — every sequence from the reset state."""
     require_supported(model)
     n = model.n
     groups: list[tuple[str, ControlVectors]] = []
