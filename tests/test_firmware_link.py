@@ -337,7 +337,7 @@ def test_a_piece_beyond_the_difference_widths_is_refused(board):
     (RT_FD_BYTES_k: its bytes from W_k up are the sign); otherwise BAD_PIECE, nothing
     stored, the slot still free. The edges of each width are accepted."""
     from armloop.codegen.pieces_fixed import fd_widths
-    from armloop.host.link.messages import Piece
+    from armloop.host.link.messages import PieceMessage
 
     _, link, _ = board
     depth = link.hello().queue_depth
@@ -345,7 +345,7 @@ def test_a_piece_beyond_the_difference_widths_is_refused(board):
     assert w[0] < 8 and w[1] < w[0]
 
     def send(diffs, degree, first=0, ticks=10):
-        link.send(Piece(0, ticks, degree, first, diffs))
+        link.send(PieceMessage(0, ticks, degree, first, diffs))
         return link.expect(Ack)
 
     top1, top2 = 1 << (8 * w[0] - 1), 1 << (8 * w[1] - 1)
@@ -553,13 +553,13 @@ def test_a_stop_with_every_joint_at_rest_holds_at_once(board):
     """STOP while the running piece holds still (D1 = 0 for every joint): no joint to
     decelerate, so the tick that takes the stop ends in HOLD, at the same pose."""
     from armloop.hil.targets.native_board import read_record
-    from armloop.host.link.messages import Piece
+    from armloop.host.link.messages import PieceMessage
 
     _, link, rec = board
     link.hello()
     link.pump(0.05)
     held = [int(x) for x in read_record(rec, SEED.n)["q_des"][-1]]
-    link.send(Piece(0, 1000, 0, 0, tuple((h << 32,) for h in held), last=True))
+    link.send(PieceMessage(0, 1000, 0, 0, tuple((h << 32,) for h in held), last=True))
     assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK
     link.send(Start())
     assert link.expect(Ack, where=lambda a: a.seq == link.seq).status == AckStatus.OK

@@ -37,7 +37,7 @@ from armloop.host.link.messages import (
     Limp,
     MsgType,
     Nak,
-    Piece,
+    PieceMessage,
     PilResult,
     PilStep,
     Start,
@@ -68,7 +68,7 @@ def pieces(draw):
     count = draw(st.integers(1, joints_per_frame(degree)))
     diffs = tuple(tuple(draw(st.lists(i64, min_size=degree + 1, max_size=degree + 1)))
                   for _ in range(count))
-    return Piece(draw(u32), draw(st.integers(1, 65535)), degree, draw(u8), diffs,
+    return PieceMessage(draw(u32), draw(st.integers(1, 65535)), degree, draw(u8), diffs,
                  draw(st.booleans()))
 
 
@@ -127,7 +127,7 @@ def test_known_layouts():
     assert Limp().pack() == b"LIMP"
     assert Ack(0x0102, 3, 0, 2).pack() == bytes.fromhex("0201030002")
     assert Nak(0xFFFE, 1, 7).pack() == bytes.fromhex("feff0107")
-    p = Piece(0x01020304, 500, 1, 2, ((-1, 2), (3, -(2**63))), last=True)
+    p = PieceMessage(0x01020304, 500, 1, 2, ((-1, 2), (3, -(2**63))), last=True)
     assert p.pack() == (bytes.fromhex("04030201" "f401" "01" "02" "02" "01")
                         + struct.pack("<4q", -1, 2, 3, -(2**63)))
     b = Banner(1, 7, 0xDEADBEEF, bytes(range(16)), 1, 200000, 2, 8, 58, 1, 2)
@@ -152,7 +152,7 @@ def test_wrong_length_is_refused(cls):
 
 
 def test_malformed_variable_messages_are_refused():
-    good = Piece(0, 10, 2, 0, ((1, 2, 3),)).pack()
+    good = PieceMessage(0, 10, 2, 0, ((1, 2, 3),)).pack()
     for bad in (good[:-1], good + b"\0", good[:9]):
         with pytest.raises(ProtocolError, match="PIECE"):
             decode_message(_frame(MsgType.PIECE, bad))
@@ -175,15 +175,15 @@ def test_unknown_type_and_reserved_flags_are_refused():
 
 def test_refuses_to_pack_out_of_range():
     with pytest.raises(ProtocolError, match="at most 2 joints"):
-        Piece(0, 1, 2, 0, ((0, 0, 0),) * 3).pack()
+        PieceMessage(0, 1, 2, 0, ((0, 0, 0),) * 3).pack()
     with pytest.raises(ProtocolError, match="degree 6"):
-        Piece(0, 1, 6, 0, ((0,) * 7,)).pack()
+        PieceMessage(0, 1, 6, 0, ((0,) * 7,)).pack()
     with pytest.raises(ProtocolError, match="differences per joint"):
-        Piece(0, 1, 2, 0, ((0, 0),)).pack()
+        PieceMessage(0, 1, 2, 0, ((0, 0),)).pack()
     with pytest.raises(ProtocolError, match="one tick"):
-        Piece(0, 0, 0, 0, ((0,),)).pack()
+        PieceMessage(0, 0, 0, 0, ((0,),)).pack()
     with pytest.raises(ProtocolError, match="out of range"):
-        Piece(0, 1, 0, 0, ((2**63,),)).pack()
+        PieceMessage(0, 1, 0, 0, ((2**63,),)).pack()
     with pytest.raises(ProtocolError, match="out of range"):
         Ack(70000, 0).pack()
     with pytest.raises(ProtocolError, match="model_hash"):
@@ -272,8 +272,8 @@ def test_message_layouts_are_the_tables():
     for cls in MESSAGES.values():
         spec = message(MsgType(cls.TYPE).name)
         assert cls.SPEC is spec and cls.SEQUENCED == spec.sequenced
-        if cls is Piece:
-            assert (Piece._HEAD.size, Piece._ITEM_SIZE) == (spec.size, spec.item_size)
+        if cls is PieceMessage:
+            assert (PieceMessage._HEAD.size, PieceMessage._ITEM_SIZE) == (spec.size, spec.item_size)
         elif spec.variable:
             assert (cls.HEAD.size, cls.ITEM.size) == (spec.size, spec.item_size)
             assert cls.MAX == spec.max_items

@@ -21,7 +21,7 @@ from armloop.host.link.messages import (
     AckStatus,
     Nak,
     NakReason,
-    Piece,
+    PieceMessage,
     Start,
     State,
     Status,
@@ -57,8 +57,8 @@ def acked_ns(events):
     return [e.entry.n for e in events]
 
 
-def piece(k: int) -> Piece:
-    return Piece(start_tick=10 * k, ticks=10, degree=0, joint_first=0, diffs=((k,),))
+def piece(k: int) -> PieceMessage:
+    return PieceMessage(start_tick=10 * k, ticks=10, degree=0, joint_first=0, diffs=((k,),))
 
 
 def fast_transport(**kw) -> Transport:

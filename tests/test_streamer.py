@@ -34,7 +34,7 @@ from armloop.host.link.messages import (
     Joints,
     Nak,
     NakReason,
-    Piece,
+    PieceMessage,
     Start,
     State,
     Status,
@@ -86,9 +86,9 @@ class BoardDouble(threading.Thread):
         self.gap_naked_for: int | None = None
         self.state = State.FAULT if self.k.boot_fault else State.HOLD
         self.fault = self.k.boot_fault
-        self.queue: list[list[Piece]] = []
-        self.slot: list[Piece] = []
-        self.running: list[Piece] | None = None
+        self.queue: list[list[PieceMessage]] = []
+        self.slot: list[PieceMessage] = []
+        self.running: list[PieceMessage] | None = None
         self.run_left = 0
         self.tx = 0
         self.tick = 0
@@ -249,7 +249,7 @@ class BoardDouble(threading.Thread):
             self._silent = True
 
     def _process(self, msg) -> int | None:
-        if isinstance(msg, Piece):
+        if isinstance(msg, PieceMessage):
             if msg.joint_first == 0:
                 if self.credits() < 1:
                     return None

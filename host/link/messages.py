@@ -296,7 +296,7 @@ def _count_checked(name: str, n: int, limit: int) -> None:
 
 
 @dataclass(frozen=True)
-class Piece(Message):
+class PieceMessage(Message):
     """Part of one trajectory piece: forward differences of joints ``joint_first..``.
 
     ``diffs[j]`` = D0..D_degree of joint ``joint_first + j`` (int64, encoder counts with
@@ -339,7 +339,7 @@ class Piece(Message):
             raise ProtocolError(f"PIECE: a field is out of range: {exc}") from None
 
     @classmethod
-    def unpack(cls, payload: bytes) -> Piece:
+    def unpack(cls, payload: bytes) -> PieceMessage:
         if len(payload) < PIECE_HEADER:
             raise ProtocolError(f"PIECE payload must be at least {PIECE_HEADER} bytes, got "
                                 f"{len(payload)}")
@@ -447,7 +447,7 @@ class PilResult(_Variable):
 
 MESSAGES: dict[int, type[Message]] = {
     int(cls.TYPE): cls
-    for cls in (Hello, HostHeartbeat, EStop, Piece, Start, Stop, Limp, ClearFault,
+    for cls in (Hello, HostHeartbeat, EStop, PieceMessage, Start, Stop, Limp, ClearFault,
                 TelemetryRate, PilStep, Banner, Ack, Nak, BoardHeartbeat, Status, Joints,
                 Fault, PilResult)
 }
@@ -480,20 +480,21 @@ def joints_per_frame(degree: int) -> int:
     return (MAX_PAYLOAD - PIECE_HEADER) // (8 * (degree + 1))
 
 
-def piece_messages(piece: FixedPiece, last: bool = False, tick_offset: int = 0) -> list[Piece]:
+def piece_messages(piece: FixedPiece, last: bool = False,
+                   tick_offset: int = 0) -> list[PieceMessage]:
     """The PIECE frames of one fixed-point piece: joints in order, as many per frame as fit."""
     per = joints_per_frame(piece.degree)
     out = []
     for first in range(0, len(piece.diffs), per):
         diffs = tuple(tuple(int(v) for v in d) for d in piece.diffs[first:first + per])
-        out.append(Piece(piece.start_tick + tick_offset, piece.ticks, piece.degree, first,
+        out.append(PieceMessage(piece.start_tick + tick_offset, piece.ticks, piece.degree, first,
                          diffs, last))
     return out
 
 
-def move_messages(pieces: Sequence[FixedPiece], tick_offset: int = 0) -> list[Piece]:
+def move_messages(pieces: Sequence[FixedPiece], tick_offset: int = 0) -> list[PieceMessage]:
     """All PIECE frames of a move; the frames of its final piece carry ``LAST``."""
-    out: list[Piece] = []
+    out: list[PieceMessage] = []
     for i, p in enumerate(pieces):
         out += piece_messages(p, last=i == len(pieces) - 1, tick_offset=tick_offset)
     return out
@@ -592,7 +593,7 @@ def _case(name: str, pp: Any, n: int, counts_per_rad: float, rate_hz: float,
     }
 
 
-def _encode_cost(frames: Sequence[Piece], pieces: int) -> tuple[float, float]:
+def _encode_cost(frames: Sequence[PieceMessage], pieces: int) -> tuple[float, float]:
     best = float("inf")
     for _ in range(5):
         t0 = time.perf_counter()

@@ -23,7 +23,14 @@ from armloop.host.link.errors import (
     LinkLostError,
     MoveRefusedError,
 )
-from armloop.host.link.messages import START_LEAD_S, AckStatus, Piece, Start, State, piece_messages
+from armloop.host.link.messages import (
+    START_LEAD_S,
+    AckStatus,
+    PieceMessage,
+    Start,
+    State,
+    piece_messages,
+)
 from armloop.host.link.session import POLL_S, BoardLink
 from armloop.host.link.transport import CREDIT_PROBE_S, Outstanding
 from armloop.host.model.errors import ArmloopError
@@ -100,7 +107,7 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
         raise LinkError("no handshake yet: open the link with BoardLink.open")
     rate = link.banner.rate_mhz / 1000.0
     total_ticks = sum(p.ticks for p in pieces)
-    frames: list[tuple[int, Piece]] = []  # (piece index, frame)
+    frames: list[tuple[int, PieceMessage]] = []  # (piece index, frame)
     for i, p in enumerate(pieces):
         frames += [(i, m) for m in piece_messages(p, last=i == len(pieces) - 1)]
     last_frame = {i: k for k, (i, _) in enumerate(frames)}
