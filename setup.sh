@@ -6,7 +6,7 @@
 #   ./setup.sh                  install everything only
 #
 # Idempotent: Debian packages are installed only when missing, and the virtual
-# environment (.venv) is rebuilt only when pyproject.toml changes.
+# environment (.venv) is rebuilt only when pyproject.toml or setup.py changes.
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -36,7 +36,7 @@ install_debian() {
 install_python() {
     local stamp="$VENV/.armloop-installed"
     local want
-    want=$(sha256sum pyproject.toml | cut -c1-16)
+    want=$(cat pyproject.toml setup.py | sha256sum | cut -c1-16)
     if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x "$VENV/bin/armloop" ]; then
         return 0
     fi

@@ -11,6 +11,7 @@ from armloop.host.model.trajectory.pieces import Samples
 
 def pyplot():
     """matplotlib's pyplot on the Agg backend (files only, no display needed)."""
+    # Deferred: matplotlib takes ~0.5 s to import and only the plotting commands need it.
     import matplotlib
 
     matplotlib.use("Agg")
