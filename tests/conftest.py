@@ -1,35 +1,88 @@
-"""Shared fixtures: the example arms and a model builder for tests."""
+"""Shared fixtures (the seed model) and the tool tiers' skip hook.
+
+A test marked ``native``, ``avr``, ``simavr`` or ``board`` (declared in pyproject.toml)
+is skipped when its tier's requirements are missing; the reason names what is missing and
+the Debian package that brings it. Each tier is checked once per run.
+"""
 
 from __future__ import annotations
 
-import copy
-import tomllib
+import os
+import shutil
+from collections.abc import Callable
+from ctypes.util import find_library
 from pathlib import Path
 
 import pytest
 from hypothesis import settings
 
-from armloop.host.model.arm import ArmModel, load_model, model_from_dict
+from armloop.codegen.build import SIMAVR_INCLUDE
+from armloop.hil.rig_build import OPTIBOOT_DIR
+from armloop.host.model.arm import ArmModel, load_model
+from tests.support import SEED_ARM
 
-ROOT = Path(__file__).resolve().parent.parent
-EXAMPLES = ROOT / "examples"
-SEED_ARM = EXAMPLES / "seed_arm.toml"
+pytest_plugins = ["pytester"]
 
 settings.register_profile("armloop", derandomize=True, deadline=None, max_examples=200)
 settings.load_profile("armloop")
 
-
-def seed_arm_dict() -> dict:
-    """The seed arm as a plain dict, to modify in tests."""
-    return tomllib.loads(SEED_ARM.read_text())
+AVR_LIBC_INCLUDE = Path("/usr/lib/avr/include")
 
 
-def build_model(mutate=None) -> ArmModel:
-    """The seed arm, optionally changed by ``mutate(dict)`` first."""
-    data = copy.deepcopy(seed_arm_dict())
-    if mutate is not None:
-        mutate(data)
-    return model_from_dict(data, "test.toml")
+def _tool(name: str) -> Callable[[], bool]:
+    return lambda: shutil.which(name) is not None
+
+
+def _file(path: Path) -> Callable[[], bool]:
+    return path.exists
+
+
+# (what, is it there, where it comes from), in the order a tier checks them
+GCC = ("gcc", _tool("gcc"), "apt install gcc")
+AVR_GCC = ("avr-gcc", _tool("avr-gcc"), "apt install gcc-avr avr-libc")
+AVR_LIBC = ("avr-libc headers", _file(AVR_LIBC_INCLUDE / "avr" / "io.h"),
+            "apt install gcc-avr avr-libc")
+SIMAVR = ("simavr headers and libraries",
+          lambda: ((SIMAVR_INCLUDE / "sim_avr.h").exists()
+                   and (SIMAVR_INCLUDE / "parts" / "uart_pty.h").exists()
+                   and find_library("simavr") is not None),
+          "apt install simavr libsimavr-dev libelf-dev avrdude")
+LIBELF = ("libelf headers", _file(Path("/usr/include/libelf.h")),
+          "apt install simavr libsimavr-dev libelf-dev avrdude")
+AVRDUDE = ("avrdude", _tool("avrdude"), "apt install simavr libsimavr-dev libelf-dev avrdude")
+OPTIBOOT = ("Optiboot source", _file(OPTIBOOT_DIR / "optiboot.c"), "apt install arduino-core-avr")
+PORT = ("a real board", lambda: bool(os.environ.get("ARMLOOP_TEST_PORT")),
+        "set ARMLOOP_TEST_PORT=/dev/ttyACM0")
+
+TIERS = {
+    "native": (GCC,),
+    "avr": (AVR_GCC, AVR_LIBC),
+    # the emulated Uno boots through Optiboot, built from arduino-core-avr's source
+    "simavr": (AVR_GCC, AVR_LIBC, GCC, SIMAVR, LIBELF, AVRDUDE, OPTIBOOT),
+    "board": (PORT,),
+}
+
+_MISSING = pytest.StashKey[dict[str, str]]()
+
+
+def tier_missing(tier: str) -> str:
+    """What ``tier`` lacks on this machine, with how to get it; empty when it has it all."""
+    lacking: dict[str, list[str]] = {}
+    for what, present, remedy in TIERS[tier]:
+        if not present():
+            lacking.setdefault(remedy, []).append(what)
+    return "; ".join(f"{', '.join(whats)} missing ({remedy})" for remedy, whats in lacking.items())
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Skip a tier-marked test before its fixtures build anything, if the tier is missing."""
+    checked = item.config.stash.setdefault(_MISSING, {})
+    for tier in dict.fromkeys(m.name for m in item.iter_markers() if m.name in TIERS):
+        if tier not in checked:
+            checked[tier] = tier_missing(tier)
+        if checked[tier]:
+            pytest.skip(f"{tier} tier: {checked[tier]}")
 
 
 @pytest.fixture(scope="session")

@@ -9,7 +9,7 @@ import math
 import pytest
 
 from armloop.host.app.cli import main
-from tests.conftest import SEED_ARM
+from tests.support import SEED_ARM
 
 
 def run(capsys, *argv):

@@ -24,7 +24,7 @@ from armloop.host.model.closed_loop import (
 from armloop.host.model.control import PID, PlainPID
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
-from tests.conftest import SEED_ARM
+from tests.support import SEED_ARM
 
 COUNT = 2 * math.pi / 4096  # one 12-bit encoder count, rad
 IDEAL = ("viscous",)

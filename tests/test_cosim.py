@@ -26,7 +26,7 @@ from armloop.hil.cosim import (
     sensor_values,
 )
 from armloop.hil.prediction import ProbeDriver, predict
-from tests.conftest import SEED_ARM, build_model
+from tests.support import SEED_ARM, build_model
 
 SEED = build_model()
 F = quantize(SEED)

@@ -22,7 +22,7 @@ from armloop.host.model.dynamics import (
     potential_energy,
 )
 from armloop.host.model.errors import ArmloopError
-from tests.conftest import build_model
+from tests.support import build_model
 
 G = 9.81
 M1, M2, M_TIP, L1, L2 = 0.15, 0.10, 0.40, 0.20, 0.15

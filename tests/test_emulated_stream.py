@@ -12,7 +12,7 @@ import pytest
 from armloop.codegen.build import SIMAVR_INCLUDE
 from armloop.codegen.runtime_ref import FAULT, HOLD, LINK_LOSS, STOPPING
 from armloop.hil.prediction import RAM_WATCH, TickInputs
-from tests.conftest import build_model
+from tests.support import build_model
 
 SEED = build_model()
 CPR = 4096 / (2 * math.pi)

@@ -112,7 +112,7 @@ native_board = pytest.importorskip("armloop.codegen.native_board")
 @pytest.fixture(scope="module")
 def seed_model():
     from armloop.host.model.arm import load_model
-    from tests.conftest import SEED_ARM
+    from tests.support import SEED_ARM
 
     model = load_model(SEED_ARM)
     try:
@@ -183,7 +183,7 @@ def test_pulled_cable_mid_move(seed_model, tmp_path, capsys):
     """The cable goes 0.3 s after START: the board (real time) notices after 500 ms,
     decelerates at a_max and holds with LINK_LOSS latched; the host exits non-zero."""
     from armloop.host.app.cli import main
-    from tests.conftest import SEED_ARM
+    from tests.support import SEED_ARM
 
     rec = tmp_path / "run.bin"
     with native_board.NativeBoard(seed_model, record=rec) as board:

@@ -16,7 +16,7 @@ from armloop.hil.flash import FlashError, avrdude_command, flash_emulated, flash
 from armloop.hil.rig_build import OPTIBOOT_DIR, build_test_firmware
 from armloop.hil.simavr_rig import RigOptions, SimavrRig
 from armloop.host.app.cli import main
-from tests.conftest import SEED_ARM
+from tests.support import SEED_ARM
 
 serial = pytest.importorskip("serial")
 

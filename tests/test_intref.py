@@ -13,7 +13,7 @@ from armloop.codegen.quantize import quantize
 from armloop.hil.native_control import control_vectors, reference_control
 from armloop.host.model.arm import load_model
 from armloop.host.model.control import PID
-from tests.conftest import EXAMPLES, build_model
+from tests.support import EXAMPLES, build_model
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import pytest
 
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ModelError
-from tests.conftest import SEED_ARM, build_model
+from tests.support import SEED_ARM, build_model
 
 
 def test_seed_arm_matches_the_seed_article(seed_model):

@@ -14,7 +14,7 @@ from armloop.hil import native_control as nc
 from armloop.host.app.cli import main
 from armloop.host.app.commands import hil as hil_cmd
 from armloop.host.model.arm import load_model
-from tests.conftest import EXAMPLES, SEED_ARM
+from tests.support import EXAMPLES, SEED_ARM
 
 if shutil.which("gcc") is None:
     pytest.skip("gcc is not installed", allow_module_level=True)

@@ -18,7 +18,7 @@ from armloop.host.model.closed_loop import simulate
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plant import NONIDEALITIES, ArmPlant, default_nonideal, parse_nonideal
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
-from tests.conftest import SEED_ARM
+from tests.support import SEED_ARM
 
 J_DRIVE = 0.02  # kg·m², the single joint's drive inertia
 B_DRIVE = 0.05  # N·m·s/rad
@@ -253,7 +253,7 @@ def test_small_inverse_matches_numpy(n, seed_value):
 
 def test_three_joint_chain_matches_host_dynamics():
     """The fitted rigid terms beyond two joints (three relative-angle cosines)."""
-    from tests.conftest import build_model
+    from tests.support import build_model
 
     def add_wrist(d):
         wrist = dict(d["joint"][1], name="wrist", link={"length": 0.08, "mass": 0.05})

@@ -21,7 +21,7 @@ from armloop.codegen.quantize import (
 )
 from armloop.host.model.arm import load_model
 from armloop.host.model.dynamics import gravity_torque
-from tests.conftest import EXAMPLES, build_model
+from tests.support import EXAMPLES, build_model
 
 SIX = EXAMPLES / "six_joint_arm.toml"
 

@@ -15,7 +15,7 @@ from armloop.codegen.build import ATMEGA328P_FLASH, FIRMWARE_SRC
 from armloop.host.app.cli import main
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ArmloopError
-from tests.conftest import EXAMPLES, SEED_ARM, build_model
+from tests.support import EXAMPLES, SEED_ARM, build_model
 
 SIX = EXAMPLES / "six_joint_arm.toml"
 WARN = ["-Wall", "-Wextra", "-Werror", "-std=c11"]

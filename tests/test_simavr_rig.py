@@ -268,7 +268,7 @@ def test_real_runtime_at_the_pins_pushes_back_against_a_displacement():
     drives its encoders; moved off its held pose, each joint is driven back."""
     fb = pytest.importorskip("armloop.codegen.firmware_build")
     from armloop.host.model.arm import load_model
-    from tests.conftest import SEED_ARM
+    from tests.support import SEED_ARM
 
     fw = fb.build_firmware(load_model(SEED_ARM), "uno")
     # the seed arm's wiring on the Uno (examples/seed_arm.toml, firmware/boards/uno.toml)

@@ -22,7 +22,7 @@ from armloop.host.link.streamer import fixed_pieces, stream_move
 from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.planner import plan_move
-from tests.conftest import EXAMPLES, SEED_ARM, build_model
+from tests.support import EXAMPLES, SEED_ARM, build_model
 
 native_board = pytest.importorskip("armloop.codegen.native_board")
 

@@ -300,7 +300,7 @@ from armloop.host.link.transport import RtoEstimator  # noqa: E402
 from armloop.host.model.errors import ArmloopError  # noqa: E402
 from armloop.host.model.trajectory.planner import plan_move  # noqa: E402
 from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model  # noqa: E402
-from tests.conftest import SEED_ARM as SEED  # noqa: E402
+from tests.support import SEED_ARM as SEED  # noqa: E402
 
 
 def seed_pieces(model):
