@@ -2,18 +2,10 @@
 
 from __future__ import annotations
 
-import shutil
-
 import pytest
 
 from armloop.codegen import build
 from armloop.hil import cycles
-
-for tool in ("avr-gcc", "avr-objcopy", "avr-size", "gcc"):
-    if shutil.which(tool) is None:
-        pytest.skip(f"{tool} is not installed", allow_module_level=True)
-if not (build.SIMAVR_INCLUDE / "sim_avr.h").exists():
-    pytest.skip("simavr headers are not installed (libsimavr-dev)", allow_module_level=True)
 
 
 @pytest.fixture(scope="module")
@@ -21,6 +13,7 @@ def bench():
     return cycles.measure()
 
 
+@pytest.mark.avr
 def test_avr_build_fits_the_board():
     b = build.build_avr()
     assert b.elf.exists() and b.hex.exists()
@@ -29,23 +22,27 @@ def test_avr_build_fits_the_board():
     assert 0 < b.ram < build.ATMEGA328P_RAM // 2
 
 
+@pytest.mark.avr
 def test_second_build_is_cached():
     build.build_avr()
     assert build.build_avr().cached
 
 
+@pytest.mark.avr
 def test_build_error_is_reported(tmp_path, monkeypatch):
     monkeypatch.setenv("ARMLOOP_BUILD_DIR", str(tmp_path))
     with pytest.raises(build.BuildError, match="avr-gcc"):
         build.build_avr(name="bad", flags=("-DBENCH_FD_VECTORS=\"x\"",))
 
 
+@pytest.mark.simavr
 def test_simavr_computes_the_reference_integers(bench):
     assert bench["vectors"] == {"fd": 240 + 6, "horner": 240, "trig": 400}  # + 6 chained joints
     assert bench["mismatches"] == {"fd": 0, "horner": 0, "trig": 0}
     assert bench["unmatched_markers"] == 0
 
 
+@pytest.mark.simavr
 def test_cycle_counts_are_within_budget(bench):
     c = bench["cycles"]
     assert c["marker_overhead"]["max"] <= 2
@@ -64,6 +61,7 @@ def test_cycle_counts_are_within_budget(bench):
     assert bench["budget"]["fd_degree5_6_joints_cpu_share"] < 0.5 * cycles.CPU_SHARE_BUDGET
 
 
+@pytest.mark.simavr
 def test_a_hang_is_a_timeout():
     run = cycles.run_elf(build.build_avr().elf, max_cycles=100_000)
     assert run.status == "timeout"

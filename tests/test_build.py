@@ -7,7 +7,6 @@ import json
 
 import pytest
 
-from armloop.codegen.build import ToolMissing, require
 from armloop.codegen.firmware_build import (
     BoardError,
     BudgetError,
@@ -22,18 +21,12 @@ from armloop.codegen.firmware_build import (
 from armloop.host.app.cli import main
 from armloop.host.model.arm import Pins, load_model, model_from_dict
 from armloop.host.model.errors import ModelError
-
-try:
-    require("avr-gcc")
-    HAVE_AVR = True
-except ToolMissing:  # pragma: no cover - depends on the machine
-    HAVE_AVR = False
-needs_avr = pytest.mark.skipif(not HAVE_AVR, reason="avr-gcc not installed")
+from tests.support import SEED_ARM
 
 
 @pytest.fixture(scope="module")
 def seed():
-    return load_model("examples/seed_arm.toml")
+    return load_model(SEED_ARM)
 
 
 def _wired(model, *pins: Pins):
@@ -146,7 +139,7 @@ def test_queue_depth_follows_the_ram():
     assert queue_depth(bench_model(6), mega) == 8
 
 
-@needs_avr
+@pytest.mark.avr
 @pytest.mark.parametrize("board", ["uno", "nano"])
 def test_build_seed(seed, board, tmp_path):
     fw = build_firmware(seed, board, tmp_path / "out")
@@ -156,7 +149,7 @@ def test_build_seed(seed, board, tmp_path):
     assert 0 < fw.flash <= fw.flash_budget and 0 < fw.ram <= fw.ram_budget
 
 
-@needs_avr
+@pytest.mark.avr
 def test_build_mega_and_six_joints_refused_on_an_uno():
     from armloop.hil.runtime_sim import bench_model
 
@@ -172,14 +165,14 @@ def test_build_mega_and_six_joints_refused_on_an_uno():
         build_firmware(m, "uno")
 
 
-@needs_avr
+@pytest.mark.avr
 def test_over_budget_is_refused(seed):
     tiny = dataclasses.replace(load_board("uno"), flash=4000, name="tiny")
     with pytest.raises(BudgetError, match="does not fit the tiny: flash \\d+ bytes > 4000"):
         build_firmware(seed, tiny)
 
 
-@needs_avr
+@pytest.mark.simavr  # it measures the ISR on the emulated chip
 def test_cli_build(tmp_path, capsys):
     out = tmp_path / "fw"
     rc = main(["build", "examples/seed_arm.toml", "--board", "uno", "--out", str(out),

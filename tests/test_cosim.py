@@ -4,7 +4,6 @@ plant, and the same loop predicted in Python, tick for tick."""
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from armloop.codegen.build import SIMAVR_INCLUDE
 from armloop.codegen.intref import torque_to_duty
 from armloop.codegen.quantize import quantize
 from armloop.codegen.runtime_ref import HOLD, RUN, STOPPING, UNDERRUN, Runtime
@@ -30,12 +28,6 @@ from tests.support import SEED_ARM, build_model
 
 SEED = build_model()
 F = quantize(SEED)
-
-needs_simavr = pytest.mark.skipif(
-    not ((SIMAVR_INCLUDE / "sim_avr.h").exists() and shutil.which("gcc")
-         and shutil.which("avr-gcc")),
-    reason="needs libsimavr-dev (headers in /usr/include/simavr), gcc and gcc-avr")
-
 
 # ----------------------------------------------------------------------------- the pins
 
@@ -160,7 +152,7 @@ def hold_run():
     return emu, pred
 
 
-@needs_simavr
+@pytest.mark.simavr
 def test_boot_hold_matches_the_prediction_at_every_tick(hold_run):
     emu, pred = hold_run
     assert len(emu.tick_duty) == 200 and emu.report.ok
@@ -169,7 +161,7 @@ def test_boot_hold_matches_the_prediction_at_every_tick(hold_run):
     assert emu.status["first_read_plant"] == [0, 0]  # the power-up read was the true one
 
 
-@needs_simavr
+@pytest.mark.simavr
 def test_boot_hold_holds_under_gravity(hold_run):
     emu, _ = hold_run
     c = emu.tick_counts
@@ -180,7 +172,7 @@ def test_boot_hold_holds_under_gravity(hold_run):
     assert g > 0 and abs(emu.tick_applied[-1][0] - g) < 1e-12
 
 
-@needs_simavr
+@pytest.mark.simavr
 def test_the_firmware_reads_the_counts_the_rig_was_told():
     """Both directions on both joints through the probe's status report."""
     from armloop.hil.runtime_sim import build_probe, parse_probe
@@ -204,7 +196,7 @@ def test_the_firmware_reads_the_counts_the_rig_was_told():
 # ----------------------------------------------------------------------------- scenarios
 
 
-@needs_simavr
+@pytest.mark.simavr
 def test_seed_move_on_the_emulated_board_matches_the_prediction():
     from armloop.hil.scenarios import run_scenario
 
@@ -220,7 +212,7 @@ def test_seed_move_on_the_emulated_board_matches_the_prediction():
     assert r.emulated.status["q_meas"] == r.emulated.tick_counts[-1].tolist()
 
 
-@needs_simavr
+@pytest.mark.simavr
 def test_hil_simavr_command_writes_a_report(tmp_path, capsys):
     from armloop.host.app.cli import main
 

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
+
 from armloop.host.app.cli import main
 
 
+@pytest.mark.simavr
 def test_demo_writes_report_and_plots(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--quiet", "--out", str(out)]) == 0

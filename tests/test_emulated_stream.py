@@ -4,24 +4,16 @@ streamer over the UART pty, the plant at the pins, and the Python prediction of 
 from __future__ import annotations
 
 import math
-import shutil
 
 import numpy as np
 import pytest
 
-from armloop.codegen.build import SIMAVR_INCLUDE
 from armloop.codegen.runtime_ref import FAULT, HOLD, LINK_LOSS, STOPPING
 from armloop.hil.prediction import RAM_WATCH, TickInputs
 from tests.support import build_model
 
 SEED = build_model()
 CPR = 4096 / (2 * math.pi)
-
-needs_simavr = pytest.mark.skipif(
-    not ((SIMAVR_INCLUDE / "sim_avr.h").exists() and shutil.which("gcc")
-         and shutil.which("avr-gcc") and shutil.which("avrdude")),
-    reason="needs libsimavr-dev, gcc, gcc-avr and avrdude")
-
 
 def test_tick_inputs_decode_known_cases():
     # start and link_lost pending, head 7 tail 5 (wrapping indices), tick 0x01020304, RUN
@@ -37,7 +29,7 @@ def test_tick_inputs_decode_known_cases():
         TickInputs.decode(mem[:-1])
 
 
-@needs_simavr
+@pytest.mark.avr
 def test_runtime_watches_come_from_the_elf():
     from armloop.codegen.firmware_build import build_firmware
     from armloop.hil.session import elf_symbols, runtime_watches
@@ -85,7 +77,7 @@ def seed_session():
     return s, p, drv
 
 
-@needs_simavr
+@pytest.mark.simavr
 def test_streamed_seed_move_matches_the_prediction_at_every_tick(seed_session):
     s, p, drv = seed_session
     e = s.emulated
@@ -106,7 +98,7 @@ def test_streamed_seed_move_matches_the_prediction_at_every_tick(seed_session):
     assert len(s.telemetry) > 50  # JOINTS rows recorded by the streamer
 
 
-@needs_simavr
+@pytest.mark.simavr
 def test_link_pulled_mid_move_decelerates_and_holds():
     from armloop.hil.moves import seed_move
     from armloop.hil.session import StreamMove, predict_session, run_session

@@ -18,6 +18,7 @@ import tty
 import numpy as np
 import pytest
 
+from armloop.codegen import native_board
 from armloop.host.link.faults import FaultProxy, Faults, _Direction
 from armloop.host.link.messages import FaultCode, State
 from armloop.host.model.errors import ArmloopError
@@ -106,19 +107,13 @@ def test_proxy_forwards_both_ways_and_the_cable_can_be_pulled():
 
 # ----------------------------------------------------------------------------- end to end
 
-native_board = pytest.importorskip("armloop.codegen.native_board")
-
-
 @pytest.fixture(scope="module")
 def seed_model():
     from armloop.host.model.arm import load_model
     from tests.support import SEED_ARM
 
     model = load_model(SEED_ARM)
-    try:
-        native_board.build_board_native(model)
-    except ArmloopError as exc:
-        pytest.skip(f"native board not buildable here: {exc}")
+    native_board.build_board_native(model)
     return model
 
 
@@ -162,6 +157,7 @@ def _stream(model, pieces, record, faults: Faults | None, seed=11):
             return result, proxy.counts
 
 
+@pytest.mark.native
 def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
     from armloop.codegen.pieces_fixed import evaluate_ticks
 
@@ -179,6 +175,7 @@ def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
     assert clean.stats["retransmissions"] == 0
 
 
+@pytest.mark.native
 def test_pulled_cable_mid_move(seed_model, tmp_path, capsys):
     """The cable goes 0.3 s after START: the board (real time) notices after 500 ms,
     decelerates at a_max and holds with LINK_LOSS latched; the host exits non-zero."""

@@ -9,12 +9,12 @@ firmware, checked against the Uno's budget, and its boot banner decoded on simav
 from __future__ import annotations
 
 import math
-import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import serial
 from cobs import cobs
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -57,17 +57,11 @@ from armloop.host.link.messages import (
     rate_mhz,
 )
 from armloop.host.model.arm import load_model
+from tests.support import SEED_ARM
 
-serial = pytest.importorskip("serial")
-
-ROOT = Path(__file__).resolve().parents[1]
-SEED = load_model(ROOT / "examples" / "seed_arm.toml")
+SEED = load_model(SEED_ARM)
 CPR = SEED.joints[0].encoder.counts / (2 * math.pi)
 RATE = SEED.control.rate_hz
-
-needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="host gcc not installed")
-needs_avr = pytest.mark.skipif(shutil.which("avr-gcc") is None, reason="avr-gcc not installed")
-
 
 def seed_move(delta_deg: float = 90.0) -> list[FixedPiece]:
     """The seed's shoulder move from rest at 0 (trapezoid: quadratic and linear pieces)."""
@@ -211,7 +205,7 @@ def run_setpoints(rec: Path) -> np.ndarray:
 # ----------------------------------------------------------------------------- handshake
 
 
-@needs_gcc
+@pytest.mark.native
 def test_banner_matches_the_model(board):
     b, link, _ = board
     banner = link.hello(session=0x5A5A)
@@ -229,7 +223,7 @@ def test_banner_matches_the_model(board):
     assert banner.state in (State.LIMP, State.HOLD)
 
 
-@needs_gcc
+@pytest.mark.native
 def test_sequenced_frames_without_a_session_are_refused(board):
     _, link, _ = board
     link.send(Start(), seq=1)
@@ -240,7 +234,7 @@ def test_sequenced_frames_without_a_session_are_refused(board):
 # ----------------------------------------------------------------------------- pieces
 
 
-@needs_gcc
+@pytest.mark.native
 def test_pieces_are_acknowledged_with_credits(board):
     _, link, _ = board
     banner = link.hello()
@@ -260,7 +254,7 @@ def test_pieces_are_acknowledged_with_credits(board):
     assert (s.queue_used, s.credits) == (len(pieces), depth - len(pieces))
 
 
-@needs_gcc
+@pytest.mark.native
 def test_a_gap_is_naked_once_with_the_expected_seq(board):
     _, link, _ = board
     link.hello()
@@ -280,7 +274,7 @@ def test_a_gap_is_naked_once_with_the_expected_seq(board):
     assert not [m for m in link.inbox if isinstance(m, Nak)]
 
 
-@needs_gcc
+@pytest.mark.native
 def test_a_duplicate_is_reacknowledged_and_not_applied_twice(board):
     _, link, _ = board
     depth = link.hello().queue_depth
@@ -294,7 +288,7 @@ def test_a_duplicate_is_reacknowledged_and_not_applied_twice(board):
     assert (s.rx_dups, s.queue_used) == (1, 1)
 
 
-@needs_gcc
+@pytest.mark.native
 def test_a_bad_crc_frame_is_counted_and_ignored(board):
     _, link, _ = board
     link.hello()
@@ -308,7 +302,7 @@ def test_a_bad_crc_frame_is_counted_and_ignored(board):
     assert s.rx_ok >= 3 and s.rx_bad_message == 0
 
 
-@needs_gcc
+@pytest.mark.native
 def test_refusals_carry_their_status(board):
     _, link, _ = board
     depth = link.hello().queue_depth
@@ -331,7 +325,7 @@ def test_refusals_carry_their_status(board):
     assert link.status().rx_bad_message == 2
 
 
-@needs_gcc
+@pytest.mark.native
 def test_a_piece_beyond_the_difference_widths_is_refused(board):
     """The link layer loads D1..Dd only if each fits the bytes the piece pass keeps of it
     (RT_FD_BYTES_k: its bytes from W_k up are the sign); otherwise BAD_PIECE, nothing
@@ -365,7 +359,7 @@ def test_a_piece_beyond_the_difference_widths_is_refused(board):
     assert link.status().queue_used == 1
 
 
-@needs_gcc
+@pytest.mark.native
 def test_a_full_queue_naks_and_does_not_consume(board):
     _, link, _ = board
     depth = link.hello().queue_depth
@@ -386,7 +380,7 @@ _SEQ_STEPS = st.lists(st.sampled_from([0, 0, 0, 1, 2, 3, -1, -2, -40000]), min_s
                       max_size=12)
 
 
-@needs_gcc
+@pytest.mark.native
 @settings(derandomize=True, max_examples=15, deadline=None)
 @given(steps=_SEQ_STEPS)
 def test_sequence_rule_matches_the_protocol(steps):
@@ -441,7 +435,7 @@ def _stop_shared():
 # ----------------------------------------------------------------------------- reports
 
 
-@needs_gcc
+@pytest.mark.native
 def test_telemetry_arrives_at_the_configured_rate(board):
     _, link, _ = board
     link.hello()
@@ -460,7 +454,7 @@ def test_telemetry_arrives_at_the_configured_rate(board):
     assert effort > 0
 
 
-@needs_gcc
+@pytest.mark.native
 def test_board_heartbeats_when_it_has_nothing_else_to_say(board):
     _, link, _ = board
     link.hello()
@@ -474,7 +468,7 @@ def test_board_heartbeats_when_it_has_nothing_else_to_say(board):
 # ----------------------------------------------------------------------------- execution
 
 
-@needs_gcc
+@pytest.mark.native
 @pytest.mark.parametrize("make", [seed_move, quintic_move], ids=["trapezoid", "quintic"])
 def test_executed_setpoints_equal_the_integer_reference(fast_board, make):
     _, link, rec = fast_board
@@ -492,7 +486,7 @@ def test_executed_setpoints_equal_the_integer_reference(fast_board, make):
     assert link.status().fault == FaultCode.NONE
 
 
-@needs_gcc
+@pytest.mark.native
 def test_pieces_sent_while_stopping_leave_the_stop_alone(board):
     """A STOP keeps the running slot as the stop pieces (the queue's spare takes its place
     in the ring): pieces queued while it decelerates fill the ring, not the stop, which
@@ -548,7 +542,7 @@ def test_pieces_sent_while_stopping_leave_the_stop_alone(board):
     assert link.status().fault == FaultCode.NONE
 
 
-@needs_gcc
+@pytest.mark.native
 def test_a_stop_with_every_joint_at_rest_holds_at_once(board):
     """STOP while the running piece holds still (D1 = 0 for every joint): no joint to
     decelerate, so the tick that takes the stop ends in HOLD, at the same pose."""
@@ -578,7 +572,7 @@ def test_a_stop_with_every_joint_at_rest_holds_at_once(board):
     assert link.status().fault == FaultCode.NONE
 
 
-@needs_gcc
+@pytest.mark.native
 def test_host_silence_stops_the_move_and_holds(board):
     _, link, rec = board
     from armloop.codegen.native_board import read_record
@@ -618,7 +612,7 @@ def test_host_silence_stops_the_move_and_holds(board):
     assert after["q_des"][0, 0] < want[-1, 0]   # short of the goal
 
 
-@needs_gcc
+@pytest.mark.native
 def test_estop_latches_and_holds(fast_board):
     _, link, rec = fast_board
     link.hello()
@@ -634,7 +628,7 @@ def test_estop_latches_and_holds(fast_board):
 # ----------------------------------------------------------------------------- PIL
 
 
-@needs_gcc
+@pytest.mark.native
 def test_pil_steps_match_the_integer_reference_exactly_once(fast_board):
     _, link, _ = fast_board
     link.hello()
@@ -672,7 +666,7 @@ def test_pil_steps_match_the_integer_reference_exactly_once(fast_board):
 # ----------------------------------------------------------------------------- sanitizers
 
 
-@needs_gcc
+@pytest.mark.native
 def test_sanitized_board_runs_a_move(tmp_path):
     from armloop.codegen.native_board import NativeBoard
 
@@ -699,7 +693,7 @@ def test_sanitized_board_runs_a_move(tmp_path):
 # ----------------------------------------------------------------------------- AVR
 
 
-@needs_avr
+@pytest.mark.avr
 def test_avr_firmware_with_the_link_layer_fits_the_uno():
     from armloop.codegen.firmware_build import check_isr_code
     from armloop.codegen.native_board import build_link_firmware
@@ -712,9 +706,7 @@ def test_avr_firmware_with_the_link_layer_fits_the_uno():
     assert not any(f.startswith(("rt_link", "link_", "uart_")) for f in found["reachable"])
 
 
-@needs_avr
-@pytest.mark.skipif(not Path("/usr/include/simavr/sim_avr.h").exists(),
-                    reason="simavr headers not installed")
+@pytest.mark.simavr
 def test_avr_firmware_prints_its_banner_on_simavr():
     from armloop.codegen.native_board import build_link_firmware
     from armloop.hil.runtime_sim import run

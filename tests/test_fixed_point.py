@@ -8,7 +8,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from armloop.codegen import fixed
-from armloop.codegen.build import ToolMissing
 
 I32 = st.integers(-(2**31), 2**31 - 1)
 I64 = st.integers(-(2**63), 2**63 - 1)
@@ -20,10 +19,7 @@ I16 = st.integers(-(2**15), 2**15 - 1)
 def lib():
     from armloop.hil.native import NativeLib
 
-    try:
-        return NativeLib()
-    except ToolMissing as e:
-        pytest.skip(f"native build needs {e.tool}")
+    return NativeLib()
 
 
 # The integer reference of each fx_batch32 op, element by element.
@@ -59,6 +55,7 @@ OPS32 = ("add_wrap32", "sub_wrap32", "shl_wrap32", "add_sat32", "rshr32", "asr32
          "mulhi_s32_u16", "div32", "mod32", "mul16x16", "sat16", "add_wrap16")
 
 
+@pytest.mark.native
 @pytest.mark.parametrize("op", OPS32)
 @settings(derandomize=True, max_examples=60, deadline=None)
 @given(pairs=st.lists(st.tuples(I32, I32), min_size=1, max_size=200))
@@ -70,6 +67,7 @@ def test_fx32_matches_c(lib, op, pairs):
     assert got.tolist() == ref
 
 
+@pytest.mark.native
 @settings(derandomize=True, max_examples=60, deadline=None)
 @given(pairs=st.lists(st.tuples(I64, I64), min_size=1, max_size=200))
 def test_fx64_matches_c(lib, pairs):
@@ -82,6 +80,7 @@ def test_fx64_matches_c(lib, pairs):
         fixed.asr(int(x), int(y) & 63, 64) for x, y in zip(a, b, strict=True)]
 
 
+@pytest.mark.native
 def test_fx32_edge_vectors_match_c(lib):
     edges = [0, 1, -1, 2, -2, 255, 256, 32767, 32768, -32768, -32769, 65535, 65536,
              2**31 - 1, -(2**31), 2**30, -(2**30)]

@@ -6,25 +6,16 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import pytest
+import serial
 
-from armloop.codegen.build import SIMAVR_INCLUDE
 from armloop.hil.flash import FlashError, avrdude_command, flash_emulated, flash_port
-from armloop.hil.rig_build import OPTIBOOT_DIR, build_test_firmware
+from armloop.hil.rig_build import build_test_firmware
 from armloop.hil.simavr_rig import RigOptions, SimavrRig
 from armloop.host.app.cli import main
 from tests.support import SEED_ARM
-
-serial = pytest.importorskip("serial")
-
-pytestmark = pytest.mark.skipif(
-    not ((SIMAVR_INCLUDE / "sim_avr.h").exists() and shutil.which("gcc")
-         and shutil.which("avr-gcc") and shutil.which("avrdude")
-         and (OPTIBOOT_DIR / "optiboot.c").exists()),
-    reason="needs libsimavr-dev, gcc, gcc-avr, avrdude and arduino-core-avr (Optiboot)")
 
 TIMEOUT = 120.0
 
@@ -49,6 +40,7 @@ def _banner(flash: Path) -> bytes:
     return line
 
 
+@pytest.mark.simavr
 def test_flash_the_emulated_uno_verify_and_persist(tmp_path: Path):
     flash = tmp_path / "uno.bin"
     first = build_test_firmware(["BANNER=\"first\""], "flash-first")
@@ -82,6 +74,7 @@ def test_flash_refuses_a_missing_or_bad_hex(tmp_path: Path):
         flash_emulated(bad, tmp_path / "f.bin")
 
 
+@pytest.mark.simavr  # avrdude comes with this tier
 def test_avrdude_command_for_an_uno(tmp_path: Path):
     cmd = avrdude_command(tmp_path / "a.hex", "/dev/ttyACM0")
     assert cmd[1:] == ["-c", "arduino", "-p", "m328p", "-b", "115200", "-P", "/dev/ttyACM0",
@@ -89,6 +82,7 @@ def test_avrdude_command_for_an_uno(tmp_path: Path):
     assert "-V" in avrdude_command("a.hex", "p", verify=False)
 
 
+@pytest.mark.simavr
 def test_cli_flash_hex_to_the_emulated_uno(tmp_path: Path, capsys):
     fw = build_test_firmware(["BANNER=\"cli\""], "flash-cli")
     flash = tmp_path / "uno.bin"
@@ -102,8 +96,8 @@ def test_cli_flash_hex_to_the_emulated_uno(tmp_path: Path, capsys):
     assert _banner(flash) == b"cli mcusr=00\n"
 
 
+@pytest.mark.simavr
 def test_cli_flash_builds_the_firmware_and_it_runs(tmp_path: Path, capsys):
-    pytest.importorskip("armloop.codegen.firmware_build")
     flash = tmp_path / "uno.bin"
     code = main(["flash", str(SEED_ARM), "--flash-file", str(flash), "--json"])
     info = json.loads(capsys.readouterr().out)
@@ -131,9 +125,8 @@ def test_cli_flash_errors_are_clean(tmp_path: Path, capsys):
     assert "give its --port" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not os.environ.get("ARMLOOP_TEST_PORT"),
-                    reason="no real board attached (set ARMLOOP_TEST_PORT=/dev/ttyACM0 to flash "
-                           "a real Uno)")
+@pytest.mark.board
+@pytest.mark.avr
 def test_flash_a_real_uno():
     fw = build_test_firmware(["BANNER=\"real\""], "flash-real")
     res = flash_port(fw.hex, os.environ["ARMLOOP_TEST_PORT"])

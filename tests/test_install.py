@@ -69,9 +69,9 @@ def test_seed_check_and_generate_from_any_folder(installed, tmp_path):
     assert (tmp_path / "gen" / "armloop_control.c").is_file()
 
 
+@pytest.mark.avr
+@pytest.mark.native
 def test_build_and_native_hil_from_any_folder(installed, tmp_path):
-    if shutil.which("avr-gcc") is None or shutil.which("gcc") is None:
-        pytest.skip("avr-gcc and gcc are needed to build the firmware")
     r = _run(installed, tmp_path, "build", "seed_arm", "--board", "uno", "--out", "fw")
     assert r.returncode == 0, r.stderr
     assert list((tmp_path / "fw").glob("*.hex"))

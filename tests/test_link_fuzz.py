@@ -13,7 +13,6 @@ outcome, that the decoder's state stays in bounds, and that a valid frame after
 from __future__ import annotations
 
 import random
-import shutil
 
 import pytest
 from hypothesis import given, settings
@@ -42,7 +41,7 @@ def _parse(text: str) -> dict[str, int | list[int]]:
     return out
 
 
-@pytest.mark.skipif(shutil.which("gcc") is None, reason="host gcc is not installed")
+@pytest.mark.native
 def test_million_inputs_under_sanitizers():
     proc = run_sanitized(["fuzz", str(INPUTS), str(SEED)], timeout=300)
     err = proc.stderr.decode()
@@ -60,7 +59,7 @@ def test_million_inputs_under_sanitizers():
     assert r["bytes"] > 50 * INPUTS
 
 
-@pytest.mark.skipif(shutil.which("gcc") is None, reason="host gcc is not installed")
+@pytest.mark.native
 def test_harness_rejects_bad_arguments():
     proc = run_sanitized(["fuzz", "1"], timeout=60)
     assert proc.returncode == 2 and b"usage" in proc.stderr

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import random
-import shutil
 
 import pytest
 from cobs import cobs
@@ -14,18 +13,18 @@ from armloop.host.link.crc import crc16
 from armloop.host.link.framing import MAX_PAYLOAD, FrameDecoder, Header, Outcome, encode_frame
 from armloop.host.link.native import NativeLink, build_avr, run_sanitized
 
-pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="host gcc is not installed")
-
 
 @pytest.fixture(scope="module")
 def c() -> NativeLink:
     return NativeLink()
 
 
+@pytest.mark.native
 def test_crc_check_value(c):
     assert c.crc16(b"123456789") == 0x29B1
 
 
+@pytest.mark.native
 @settings(derandomize=True, max_examples=300)
 @given(st.binary(max_size=300))
 def test_crc_equals_python(c, data):
@@ -35,12 +34,14 @@ def test_crc_equals_python(c, data):
 @settings(derandomize=True, max_examples=300)
 @given(st.one_of(st.binary(max_size=700),
                  st.binary(min_size=250, max_size=520).map(lambda b: b.replace(b"\0", b"\1"))))
+@pytest.mark.native
 def test_cobs_equals_python(c, data):
     enc = c.cobs_encode(data)
     assert enc == cobs.encode(data)  # runs of 254 non-zero bytes included
     assert c.cobs_decode(enc) == data
 
 
+@pytest.mark.native
 @settings(derandomize=True, max_examples=500)
 @given(st.binary(max_size=80).map(lambda b: b.replace(b"\0", b"\x03")))
 def test_cobs_decode_accepts_and_rejects_as_python(c, candidate):
@@ -54,10 +55,12 @@ def test_cobs_decode_accepts_and_rejects_as_python(c, candidate):
 @settings(derandomize=True, max_examples=400)
 @given(st.integers(0, 255), st.integers(0, 255), st.integers(0, 65535),
        st.binary(max_size=MAX_PAYLOAD))
+@pytest.mark.native
 def test_frame_encode_is_byte_identical(c, t, flags, seq, payload):
     assert c.frame_encode(t, flags, seq, payload) == encode_frame(Header(t, flags, seq), payload)
 
 
+@pytest.mark.native
 def test_frame_encode_refuses_long_payloads(c):
     assert c.frame_encode(1, 0, 0, bytes(MAX_PAYLOAD + 1)) == b""
 
@@ -107,6 +110,7 @@ def _in_order(data: bytes) -> list[Outcome]:
     return _python_outcomes(data, [b - a for a, b in zip([0, *cuts], cuts, strict=False)])[0]
 
 
+@pytest.mark.native
 @pytest.mark.parametrize("seed", range(6))
 def test_decoder_decides_as_python(c, seed):
     rnd = random.Random(seed)
@@ -131,6 +135,7 @@ def test_decoder_decides_as_python(c, seed):
     assert table["ok"] >= 15 and all(table[o.name.lower()] > 0 for o in Outcome)
 
 
+@pytest.mark.native
 def test_last_frame_fields(c):
     c.reset()
     wire = encode_frame(Header(0x85, 1, 0xBEEF), b"\x00status\x00")
@@ -139,6 +144,7 @@ def test_last_frame_fields(c):
     assert c.last_frame() == (0x85, 1, 0xBEEF, b"\x00status\x00")
 
 
+@pytest.mark.native
 def test_sanitized_decoder_prints_the_same_decisions():
     data = _stream(random.Random(99), 300)
     proc = run_sanitized(["decode"], stdin=data, timeout=60)
@@ -154,8 +160,7 @@ def test_sanitized_decoder_prints_the_same_decisions():
     assert counts.split()[1:] == [str(dec.delimiters)] + [str(dec.counts[o]) for o in Outcome]
 
 
-@pytest.mark.skipif(shutil.which("avr-gcc") is None,
-                    reason="avr-gcc is not installed: the AVR build of the codec is not checked")
+@pytest.mark.avr
 def test_builds_for_the_atmega328p():
     size = build_avr()  # -mmcu=atmega328p -Os -Wall -Wextra -Werror
     assert set(size.objects) == {"cobs", "crc16", "frame"}

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import ctypes
-import shutil
 
 import numpy as np
 import pytest
@@ -95,8 +94,6 @@ def test_random_vectors_are_reproducible_and_cover_magnitudes():
 
 @pytest.fixture(scope="module")
 def native_shapes():
-    if shutil.which("gcc") is None:
-        pytest.skip("gcc is not installed")
     src = "#include <stdint.h>\n" + c_functions(ALL_SHAPES)
     for s in ALL_SHAPES:
         src += (f"int32_t call_{s.name}(int32_t x, uint32_t k) "
@@ -120,6 +117,7 @@ def native_shapes():
     return fns
 
 
+@pytest.mark.native
 def test_plain_c_matches_reference(native_shapes):
     bad = 0
     for r, s in enumerate(ALL_SHAPES):
@@ -133,18 +131,17 @@ def test_plain_c_matches_reference(native_shapes):
 
 @pytest.fixture(scope="module")
 def avr_result():
-    try:
-        return simavr_check(ALL_SHAPES, randoms=1000)
-    except cb.ToolMissing as e:
-        pytest.skip(str(e))
+    return simavr_check(ALL_SHAPES, randoms=1000)
 
 
+@pytest.mark.simavr
 def test_avr_asm_matches_reference_bit_for_bit(avr_result):
     # every shape plus fx_mulhi_s32_u16: 88 edge pairs and 1,000 random pairs each
     assert avr_result["vectors"] == (len(ALL_SHAPES) + 1) * (88 + 1000)
     assert avr_result["mismatches"] == 0
 
 
+@pytest.mark.simavr
 def test_avr_asm_cycles(avr_result):
     cyc = avr_result["cycles_max"]
     # the hardware-MUL routine against ~100 cycles of the 16x16 -> 32 helper calls

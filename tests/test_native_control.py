@@ -4,7 +4,6 @@ integer reference: 0 mismatches over >= 100,000 random and edge vectors per func
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -14,12 +13,9 @@ from armloop.hil import native_control as nc
 from armloop.host.app.cli import main
 from armloop.host.app.commands import hil as hil_cmd
 from armloop.host.model.arm import load_model
-from tests.support import EXAMPLES, SEED_ARM
+from tests.support import SEED_ARM, SIX_ARM
 
-if shutil.which("gcc") is None:
-    pytest.skip("gcc is not installed", allow_module_level=True)
-
-ARMS = {"seed": SEED_ARM, "six": EXAMPLES / "six_joint_arm.toml"}
+ARMS = {"seed": SEED_ARM, "six": SIX_ARM}
 
 
 @pytest.fixture(scope="module", params=sorted(ARMS))
@@ -27,6 +23,7 @@ def arm(request):
     return load_model(ARMS[request.param])
 
 
+@pytest.mark.native
 def test_every_function_bit_exact_100k(arm):
     result = nc.check_target(nc.NativeControl(arm), arm, vectors=100_000, seed=11)
     assert set(result) == set(nc.FUNCTIONS)
@@ -35,6 +32,7 @@ def test_every_function_bit_exact_100k(arm):
         assert r["mismatches"] == 0, (name, r)
 
 
+@pytest.mark.native
 def test_sanitized_build_bit_exact(arm):
     result = nc.check_target(nc.SanitizedControl(arm), arm, vectors=12_000, seed=12)
     assert all(r["mismatches"] == 0 for r in result.values()), result
@@ -56,6 +54,7 @@ def test_edge_vectors_reach_the_clamps(arm):
     assert set(np.unique(vec.mode)) == {0, 1, 2} and set(np.unique(vec.ff)) == {0, 1, 2, 3}
 
 
+@pytest.mark.native
 def test_a_wrong_result_is_counted():
     """A target that differs in one LSB of one output is caught (the check can fail)."""
     model = load_model(SEED_ARM)
@@ -77,6 +76,7 @@ def test_a_wrong_result_is_counted():
     assert result["armloop_control_step"]["mismatches"] == 0
 
 
+@pytest.mark.native
 def test_hil_command_json_and_exit_code(capsys, monkeypatch):
     assert main(["hil", str(SEED_ARM), "--target", "native", "--vectors", "2000", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)

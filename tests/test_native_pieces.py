@@ -13,7 +13,6 @@ import pytest
 
 from armloop.codegen import fixed
 from armloop.codegen import pieces_fixed as pf
-from armloop.codegen.build import ToolMissing
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
 N_RANDOM = 100_000
@@ -21,15 +20,14 @@ STEPS = 8
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 CPR_12BIT = 4096 / (2 * math.pi)
 
+pytestmark = pytest.mark.native
+
 
 @pytest.fixture(scope="module", params=["plain", "sanitized"])
 def target(request):
     from armloop.hil.native import NativeLib, SanitizedExe
 
-    try:
-        return NativeLib() if request.param == "plain" else SanitizedExe()
-    except ToolMissing as e:
-        pytest.skip(f"native build needs {e.tool}")
+    return NativeLib() if request.param == "plain" else SanitizedExe()
 
 
 def random_diffs(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -151,9 +149,6 @@ def test_fixed_helpers_are_free_of_undefined_behaviour(target):
 def test_sanitized_harness_reports_failure():
     from armloop.hil.native import SanitizedExe
 
-    try:
-        exe = SanitizedExe()
-    except ToolMissing as e:
-        pytest.skip(f"native build needs {e.tool}")
+    exe = SanitizedExe()
     with pytest.raises(RuntimeError, match="short read"):
         exe._call(np.array([1, 10, 1], dtype="<u4").tobytes())  # arrays missing

@@ -12,9 +12,7 @@ from __future__ import annotations
 import copy
 import json
 import os
-import shutil
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,28 +23,20 @@ from armloop.codegen import intref
 from armloop.codegen.quantize import quantize
 from armloop.hil import pil as P
 from armloop.host.model.arm import load_model, model_from_dict
+from tests.support import SEED_ARM as SEED_PATH
+from tests.support import SIX_ARM
 
-pytest.importorskip("serial")
-
-ROOT = Path(__file__).resolve().parents[1]
-SEED_PATH = ROOT / "examples" / "seed_arm.toml"
 SEED = load_model(SEED_PATH)
 F = quantize(SEED)
 TEST_PORT = os.environ.get("ARMLOOP_TEST_PORT", "")
-HAVE_GCC = shutil.which("gcc") is not None
-HAVE_SIMAVR = (shutil.which("avr-gcc") is not None
-               and Path("/usr/include/simavr/sim_avr.h").exists())
 #: Control-step vectors per target in the bulk test (the emulated Uno is the slow one).
 VECTORS = {"native-board": 8_000, "simavr": 4_000, "serial": 4_000}
 
 TARGETS = [
-    pytest.param("native-board", marks=pytest.mark.skipif(not HAVE_GCC,
-                                                          reason="host gcc not installed")),
-    pytest.param("simavr", marks=pytest.mark.skipif(
-        not HAVE_SIMAVR, reason="avr-gcc or the simavr headers not installed")),
-    pytest.param("serial", marks=pytest.mark.skipif(
-        not TEST_PORT, reason="serial target absent: no real board (set ARMLOOP_TEST_PORT to "
-        "the port of a board running the seed arm's firmware)")),
+    pytest.param("native-board", marks=pytest.mark.native),
+    pytest.param("simavr", marks=pytest.mark.simavr),
+    # a board running the seed arm's firmware
+    pytest.param("serial", marks=pytest.mark.board),
 ]
 
 
@@ -161,8 +151,6 @@ def test_gravity_through_the_step_at_limits_and_half_turns(board):
 
 @pytest.fixture(scope="module")
 def native_board():
-    if not HAVE_GCC:
-        pytest.skip("host gcc not installed")
     with P.pil_target(SEED, "native-board") as target:
         yield target
 
@@ -175,6 +163,7 @@ step_row = st.tuples(
     st.integers(0, 3))
 
 
+@pytest.mark.native
 @settings(derandomize=True, max_examples=60, deadline=None)
 @given(st.lists(step_row, min_size=1, max_size=8))
 def test_any_sequence_matches_the_scalar_reference(native_board, seq):
@@ -184,9 +173,8 @@ def test_any_sequence_matches_the_scalar_reference(native_board, seq):
     np.testing.assert_array_equal(got, scalar_reference(rows, 2))
 
 
+@pytest.mark.native
 def test_results_survive_a_lossy_line():
-    if not HAVE_GCC:
-        pytest.skip("host gcc not installed")
     from armloop.codegen.native_board import NativeBoard
     from armloop.host.link.faults import FaultProxy, Faults
     from armloop.host.link.session import BoardLink
@@ -203,12 +191,11 @@ def test_results_survive_a_lossy_line():
     assert r["stats"]["link"]["retransmissions"] > 0
 
 
+@pytest.mark.native
+@pytest.mark.simavr
 def test_three_joint_arm_on_the_native_board_and_the_emulated_uno():
     model = three_joint_arm()
-    targets = (["native-board"] if HAVE_GCC else []) + (["simavr"] if HAVE_SIMAVR else [])
-    if not targets:
-        pytest.skip("no target: neither host gcc nor simavr installed")
-    for name in targets:
+    for name in ("native-board", "simavr"):
         with P.pil_target(model, name) as target:
             # the closed-loop move once, natively; the emulated Uno gets the other kinds
             native = name == "native-board"
@@ -260,11 +247,12 @@ def test_pil_limit_and_uart_window(n, supported, window):
 
 
 def test_six_joint_arm_is_refused_with_the_reason():
-    six = load_model(ROOT / "examples" / "six_joint_arm.toml")
+    six = load_model(SIX_ARM)
     with pytest.raises(P.PilError, match="at most 3 joints"):
         P.pil_vectors(six, 100)
 
 
+@pytest.mark.native
 def test_a_state_pil_cannot_set_is_refused(native_board):
     vec = P.windup_vectors(SEED, 1)
     state0 = vec.state0.copy()
@@ -281,9 +269,8 @@ def test_a_state_pil_cannot_set_is_refused(native_board):
 # ----------------------------------------------------------------------------- CLI
 
 
+@pytest.mark.native
 def test_cli_native_board_json(capsys):
-    if not HAVE_GCC:
-        pytest.skip("host gcc not installed")
     from armloop.host.app.cli import main
 
     rc = main(["hil", str(SEED_PATH), "--target", "native-board", "--vectors", "1500",
@@ -314,7 +301,7 @@ def test_cli_serial_pil_needs_the_limp_confirmation(capsys):
 def test_cli_six_joints_over_pil_is_a_clean_error(capsys):
     from armloop.host.app.cli import main
 
-    rc = main(["hil", str(ROOT / "examples" / "six_joint_arm.toml"), "--target",
+    rc = main(["hil", str(SIX_ARM), "--target",
                "native-board"])
     assert rc == 2
     assert "at most 3 joints" in capsys.readouterr().err

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 
 import pytest
@@ -79,7 +78,7 @@ def test_header_declares_every_entry():
         assert int(defined[c.c_name].rstrip("uUL"), 0) == c.value
 
 
-@pytest.mark.skipif(shutil.which("gcc") is None, reason="host gcc not installed")
+@pytest.mark.native
 def test_header_compiles(tmp_path):
     (tmp_path / P.PROTOCOL_HEADER).write_text(P.render_protocol_header())
     src = tmp_path / "probe.c"

@@ -15,9 +15,9 @@ from armloop.codegen.build import ATMEGA328P_FLASH, FIRMWARE_SRC
 from armloop.host.app.cli import main
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ArmloopError
-from tests.support import EXAMPLES, SEED_ARM, build_model
+from tests.support import SEED_ARM, build_model
+from tests.support import SIX_ARM as SIX
 
-SIX = EXAMPLES / "six_joint_arm.toml"
 WARN = ["-Wall", "-Wextra", "-Werror", "-std=c11"]
 
 
@@ -112,15 +112,14 @@ def _compile(cc: str, flags: list[str], gen: Path, src: str, out: Path) -> None:
     assert proc.returncode == 0, proc.stderr
 
 
+@pytest.mark.native
+@pytest.mark.avr
 @pytest.mark.parametrize("arm", [SEED_ARM, SIX], ids=["seed", "six"])
 def test_generated_c_compiles_host_and_avr(arm, tmp_path):
     gen = tmp_path / "gen"
     rd.generate(load_model(arm), gen)
-    if shutil.which("gcc"):
-        for src in ("armloop_control.c", "armloop_control_float.c"):
-            _compile("gcc", ["-O2"], gen, src, tmp_path / "h.o")
-    if not shutil.which("avr-gcc"):
-        pytest.skip("avr-gcc is not installed")
+    for src in ("armloop_control.c", "armloop_control_float.c"):
+        _compile("gcc", ["-O2"], gen, src, tmp_path / "h.o")
     _compile("avr-gcc", ["-mmcu=atmega328p", "-Os"], gen, "armloop_control.c", tmp_path / "a.o")
     _compile("avr-gcc", ["-mmcu=atmega328p", "-Os"], gen, "armloop_control_float.c",
              tmp_path / "f.o")
@@ -130,21 +129,15 @@ def test_generated_c_compiles_host_and_avr(arm, tmp_path):
     assert 0 < text < ATMEGA328P_FLASH // 2  # leaves the Uno room for the runtime
 
 
+@pytest.mark.simavr
 def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
     """Tier 4 for the control step: the real AVR code on the emulated chip, 0 mismatches,
     and its worst cycles within the estimate quantize() uses to refuse rates."""
-    from armloop.codegen.build import SIMAVR_INCLUDE, ToolMissing
     from armloop.codegen.quantize import STEP_CYCLES_BASE, STEP_CYCLES_PER_JOINT
-
-    if not shutil.which("avr-gcc") or not (SIMAVR_INCLUDE / "sim_avr.h").exists():
-        pytest.skip("avr-gcc or simavr is not installed")
     from armloop.host.app.bench_avr import measure_control_step
 
     for n in (1, 6):
-        try:
-            r = measure_control_step(n)
-        except ToolMissing as exc:
-            pytest.skip(str(exc))
+        r = measure_control_step(n)
         assert r["vectors"] == 48 and r["mismatches_vs_integer_reference"] == 0
         # the inlined table cosine and every gravity stage, on 1,000 poses on the chip
         assert r["gravity_poses"] == 1000 and r["gravity_mismatches_vs_integer_reference"] == 0
@@ -152,12 +145,9 @@ def test_control_step_on_simavr_bit_exact_and_within_the_cycle_estimate():
         assert r["float_to_fixed_ratio"] > 2  # what the fixed-point design buys
 
 
+@pytest.mark.simavr
 def test_bench_whole_tick_figures():
     """``armloop bench``'s whole-tick figures: the move and the move stopped halfway."""
-    from armloop.codegen.build import SIMAVR_INCLUDE
-
-    if not shutil.which("avr-gcc") or not (SIMAVR_INCLUDE / "sim_avr.h").exists():
-        pytest.skip("avr-gcc or simavr is not installed")
     from armloop.host.app.bench_avr import measure_whole_tick
 
     r = measure_whole_tick(1)

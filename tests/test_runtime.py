@@ -10,27 +10,20 @@ import math
 import numpy as np
 import pytest
 
-from armloop.codegen.build import ToolMissing
 from armloop.codegen.firmware_build import check_isr_code, isr_findings
 from armloop.codegen.pieces_fixed import evaluate_ticks
 from armloop.codegen.quantize import gravity_coefficients, quantize
 from armloop.codegen.runtime_ref import Runtime
 from armloop.hil.cycles import F_CPU
+from armloop.hil.runtime_sim import (
+    bench_model,
+    build_probe,
+    measure_isr,
+    poly_move,
+    run_probe,
+)
 from armloop.host.model.arm import Pins, load_model, model_from_dict
-
-try:
-    from armloop.hil.rig_build import build_rig
-    from armloop.hil.runtime_sim import (
-        bench_model,
-        build_probe,
-        measure_isr,
-        poly_move,
-        run_probe,
-    )
-
-    build_rig()
-except ToolMissing as exc:  # pragma: no cover - depends on the machine
-    pytest.skip(f"simavr rig unavailable: {exc}", allow_module_level=True)
+from tests.support import SEED_ARM
 
 # data-space addresses on the ATmega328P
 OCR0A, OCR0B, PORTB, PORTD = 0x47, 0x48, 0x25, 0x2B
@@ -38,7 +31,7 @@ OCR0A, OCR0B, PORTB, PORTD = 0x47, 0x48, 0x25, 0x2B
 
 @pytest.fixture(scope="module")
 def seed():
-    return load_model("examples/seed_arm.toml")
+    return load_model(SEED_ARM)
 
 
 def _gravity_nm(model, q):
@@ -48,6 +41,7 @@ def _gravity_nm(model, q):
     return [sum(g[m] * math.cos(phi[m]) for m in range(k, model.n)) for k in range(model.n)]
 
 
+@pytest.mark.simavr
 def test_boot_ticks_at_the_model_rate(seed):
     ticks = 30
     fw = build_probe(seed, ticks)
@@ -61,6 +55,7 @@ def test_boot_ticks_at_the_model_rate(seed):
     assert rec.status.reset_cause & 0x01  # power-on reset seen (simavr sets PORF)
 
 
+@pytest.mark.simavr
 def test_tick_rate_at_1khz():
     model = bench_model(1, 1000.0)
     fw = build_probe(model, 200)
@@ -68,6 +63,7 @@ def test_tick_rate_at_1khz():
     assert 200 * 16000 <= r.cycles < 201 * 16000
 
 
+@pytest.mark.simavr
 def test_boot_holds_the_measured_pose_with_gravity(seed):
     """Quadrature counts start at 0: shoulder horizontal, elbow straight, the worst load."""
     fw = build_probe(seed, 20)
@@ -89,6 +85,7 @@ def test_boot_holds_the_measured_pose_with_gravity(seed):
     assert bool(r.peeks[PORTB] & 0x01) == (st.duty[1] >= 0)
 
 
+@pytest.mark.simavr
 def test_boot_holds_a_potentiometer_pose(seed):
     """Elbow on a 10-bit potentiometer at A2 reading 640: 128 counts = 45 degrees."""
     elbow = seed.joints[1]
@@ -109,6 +106,7 @@ def test_boot_holds_a_potentiometer_pose(seed):
         assert st.torque[k] / 2**f.torque_bits == pytest.approx(want[k], abs=1e-3)
 
 
+@pytest.mark.simavr
 def test_quadrature_decoding(seed):
     """Pin-change decoding: 100 steps forward on the shoulder, 37 back on the elbow."""
     fw = build_probe(seed, 12)
@@ -120,6 +118,7 @@ def test_quadrature_decoding(seed):
     assert rec.status.fault == 0
 
 
+@pytest.mark.simavr
 def test_quadrature_edges_too_fast_are_counted_and_latch_a_fault(seed):
     """An edge every 300 cycles is followed exactly; every 200, edges are missed, and
     each missed edge shows as an invalid transition: counted, fault ENCODER (7)."""
@@ -136,6 +135,7 @@ def _reference_q8(move):
     return (d0 >> 32).astype(np.int64)
 
 
+@pytest.mark.simavr
 def test_move_setpoints_equal_the_integer_reference(seed):
     move = poly_move(seed, [0.6, -0.8], 1.5, degree=5)
     total = sum(p.ticks for p in move)
@@ -152,6 +152,7 @@ def test_move_setpoints_equal_the_integer_reference(seed):
     assert st.setpoint_q8 == tuple(ref[-1])
 
 
+@pytest.mark.simavr
 def test_move_setpoints_are_clamped_into_the_position_limits():
     """A move past both limits (joint 0 up, joint 1 down): the setpoints follow the
     reference and stop at the limits in Q8 counts (RT_CLAMP_SETPOINTS), both ways."""
@@ -205,6 +206,7 @@ def test_piece_pass_shapes_cover_several_shifts():
     assert all(s % 8 == 0 and 0 <= s <= 40 for pair in shifts for s in pair)
 
 
+@pytest.mark.simavr
 @pytest.mark.parametrize("shape", FD_SHAPES)
 def test_piece_pass_equals_the_c_expressions(shape):
     """rt_fd_step (fd_step.h) on the chip, for every degree and random differences (those
@@ -274,6 +276,7 @@ def test_piece_pass_equals_the_c_expressions(shape):
     assert u[pos:pos + 1] == b"E" and trials == 12
 
 
+@pytest.mark.simavr
 def test_stop_decelerates_to_rest_and_holds(seed):
     move = poly_move(seed, [0.8, 0.8], 2.0, degree=5)
     fw = build_probe(seed, 300, move, trace=True, defines={"PROBE_STOP_AT": 150})
@@ -295,6 +298,7 @@ def test_stop_decelerates_to_rest_and_holds(seed):
     assert len(stopping) < 0.5 * 200
 
 
+@pytest.mark.simavr
 def test_stop_of_two_moving_joints_matches_the_prediction(seed):
     """STOP in the tip line (both joints moving, at rest at different ticks): every
     tick's setpoint, duty and state as codegen/runtime_ref.py has them (the stop pieces are
@@ -309,6 +313,7 @@ def test_stop_of_two_moving_joints_matches_the_prediction(seed):
     assert f["state_mismatches"] == 0 and "STOPPING" in r.emulated.tick_state
 
 
+@pytest.mark.simavr
 def test_estop_holds_with_torque_and_latches(seed):
     move = poly_move(seed, [0.8, 0.8], 2.0, degree=5)
     fw = build_probe(seed, 200, move, defines={"PROBE_ESTOP_AT": 120})
@@ -318,6 +323,7 @@ def test_estop_holds_with_torque_and_latches(seed):
     assert any(d != 0 for d in st.duty)  # holding against gravity, never limp
 
 
+@pytest.mark.simavr
 def test_limp_only_on_command(seed):
     fw = build_probe(seed, 40, defines={"PROBE_LIMP_AT": 20})
     r, rec = run_probe(fw, 2, 1.0, peek=[OCR0A, OCR0B])
@@ -325,6 +331,7 @@ def test_limp_only_on_command(seed):
     assert rec.status.duty == (0, 0) and r.peeks[OCR0A] == 0 and r.peeks[OCR0B] == 0
 
 
+@pytest.mark.simavr
 def test_underrun_stops_and_latches(seed):
     move = poly_move(seed, [0.3, 0.3], 0.5, degree=3)
     total = sum(p.ticks for p in move)
@@ -335,6 +342,7 @@ def test_underrun_stops_and_latches(seed):
     assert any(d != 0 for d in st.duty)
 
 
+@pytest.mark.avr
 def test_isr_has_no_float_division_or_allocation(seed):
     fw = build_probe(seed, 10)
     found = check_isr_code(fw.elf)
@@ -389,6 +397,7 @@ def cycles():
     return {n: measure_isr(n, stages=(n == 6), stop=(n == 6)) for n in (1, 2, 4, 6)}
 
 
+@pytest.mark.simavr
 def test_isr_cycles_for_1_2_4_6_joints(cycles):
     for m in cycles.values():
         assert m["start_result"] == 0 and m["final_state"] == "HOLD"
@@ -402,6 +411,7 @@ def test_isr_cycles_for_1_2_4_6_joints(cycles):
     assert worst == sorted(worst)
 
 
+@pytest.mark.simavr
 def test_isr_cycles_of_a_stopped_move(cycles):
     """The move stopped halfway decelerates to HOLD without an overrun; the stop's ticks
     are measured like the move's."""
@@ -411,6 +421,7 @@ def test_isr_cycles_of_a_stopped_move(cycles):
     assert m["stop_cpu_share"] == round(m["stop_worst_cycles"] / m["tick_cycles"], 4)
 
 
+@pytest.mark.simavr
 def test_runtime_share_of_the_tick_per_joint(cycles):
     """Everything but the generated control step stays within 1,000 cycles per joint."""
     m = cycles[6]

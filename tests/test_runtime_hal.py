@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from armloop.codegen.build import FIRMWARE_DIR, ToolMissing, require
+from armloop.codegen.build import FIRMWARE_DIR, require
 
 AVR_PORT = FIRMWARE_DIR / "src" / "avr"
 
@@ -37,12 +37,10 @@ int main(void)
 """
 
 
+@pytest.mark.native
 @pytest.mark.parametrize("top", [255, 200])
 def test_hal_drive_bounds_every_duty(tmp_path, top):
-    try:
-        gcc = require("gcc", "install the host C compiler")
-    except ToolMissing as e:
-        pytest.skip(f"needs {e.tool}")
+    gcc = require("gcc", "install the host C compiler")
     (tmp_path / "armloop_model.h").write_text(
         f"#define ARMLOOP_N_JOINTS 1\n#define ARMLOOP_PWM_TOP {top}\n")
     (tmp_path / "t.c").write_text(PROGRAM)

@@ -3,12 +3,11 @@ reports crashes and hangs as failures, and measures the tick's cycles and jitter
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
+import serial
 
-from armloop.codegen.build import SIMAVR_INCLUDE
 from armloop.hil.rig_build import (
     OPTIBOOT_DIR,
     BootloaderError,
@@ -20,23 +19,18 @@ from armloop.hil.rig_build import (
 )
 from armloop.hil.simavr_rig import RigFailure, RigOptions, SimavrRig, run_elf
 
-serial = pytest.importorskip("serial")
-
-pytestmark = pytest.mark.skipif(
-    not ((SIMAVR_INCLUDE / "sim_avr.h").exists() and shutil.which("gcc")
-         and shutil.which("avr-gcc")),
-    reason="needs libsimavr-dev (headers in /usr/include/simavr), gcc and gcc-avr")
-
 TICK = 16_000  # testfw: Timer1 CTC, OCR1A 1999, prescaler 8
 TIMEOUT = 120.0  # generous: a loaded 2-core machine
 
 
+@pytest.mark.simavr
 def test_rig_builds_and_is_cached():
     rig = build_rig()
     assert rig.is_file() and rig.stat().st_mode & 0o111
     assert build_rig() == rig
 
 
+@pytest.mark.simavr
 def test_banner_and_echo_through_pyserial_on_the_pty():
     fw = build_test_firmware(["BANNER=\"rig-banner\""], "banner")
     # held in reset until the port is open, so the banner cannot be flushed away
@@ -52,6 +46,7 @@ def test_banner_and_echo_through_pyserial_on_the_pty():
     assert report.resets["external"] == 1
 
 
+@pytest.mark.simavr
 def test_reset_on_open_resets_the_chip_like_the_uno():
     fw = build_test_firmware(["BANNER=\"open\""], "open")
     with SimavrRig(fw.elf, reset_on_open=True, hold=False) as rig:
@@ -62,6 +57,7 @@ def test_reset_on_open_resets_the_chip_like_the_uno():
         rig.quit()
 
 
+@pytest.mark.simavr
 def test_a_crashing_firmware_is_a_failure():
     fw = build_test_firmware(["CRASH"], "crash")
     report = run_elf(fw.elf, TIMEOUT)
@@ -70,6 +66,7 @@ def test_a_crashing_firmware_is_a_failure():
         rig.wait_event("never", TIMEOUT)
 
 
+@pytest.mark.simavr
 def test_a_hanging_firmware_is_a_failure():
     fw = build_test_firmware(["TICK", "HANG"], "hang")
     report = run_elf(fw.elf, TIMEOUT, hang_periods=20)
@@ -82,6 +79,7 @@ def test_a_hanging_firmware_is_a_failure():
     assert stuck.status == "hang" and "stuck at one instruction" in stuck.reason
 
 
+@pytest.mark.simavr
 def test_no_first_tick_is_a_hang():
     fw = build_test_firmware([], "notick")
     report = run_elf(fw.elf, TIMEOUT, first_tick_cycles=10 * TICK)
@@ -89,6 +87,7 @@ def test_no_first_tick_is_a_hang():
     assert report.cycles >= 10 * TICK
 
 
+@pytest.mark.simavr
 def test_tick_cycles_and_jitter_are_reported():
     fw = build_test_firmware(["TICK", "EXIT_AFTER=200"], "tick200")
     report = run_elf(fw.elf, TIMEOUT, hang_periods=20)
@@ -108,6 +107,7 @@ def test_tick_cycles_and_jitter_are_reported():
     assert report.cycles == pytest.approx(200 * TICK, rel=0.01)
 
 
+@pytest.mark.simavr
 def test_stats_while_running_and_pacing_switch():
     fw = build_test_firmware(["TICK"], "tick")
     with SimavrRig(fw.elf, hang_periods=20) as rig:
@@ -124,6 +124,7 @@ def test_stats_while_running_and_pacing_switch():
         assert rig.quit().ok
 
 
+@pytest.mark.simavr
 def test_the_rig_refuses_bad_arguments():
     import subprocess
 
@@ -145,9 +146,8 @@ def test_debians_optiboot_hex_does_not_fit_the_boot_section():
         check_bootloader(shipped)
 
 
+@pytest.mark.simavr
 def test_optiboot_built_from_source_fits(tmp_path: Path):
-    if not (OPTIBOOT_DIR / "optiboot.c").exists():
-        pytest.skip("arduino-core-avr (Optiboot source) is not installed")
     hexf = optiboot_hex()
     check_bootloader(hexf)
     ranges = hex_ranges(hexf)
@@ -193,6 +193,7 @@ def _s16(lo: int, hi: int) -> int:
     return v - (1 << 16) if v >> 15 else v
 
 
+@pytest.mark.simavr
 def test_adc_option_holds_channels_at_a_voltage(tmp_path: Path):
     fw, _ = _stim_firmware()
     log = tmp_path / "uart.bin"
@@ -203,6 +204,7 @@ def test_adc_option_holds_channels_at_a_voltage(tmp_path: Path):
     assert log.read_bytes() == b"testfw mcusr=01\nadc=640 204\n"
 
 
+@pytest.mark.simavr
 def test_quad_option_steps_at_its_period_from_its_first_cycle():
     """100 steps forward, one every 1000 cycles from cycle 50000: the firmware counts
     them all, the edges are evenly spaced, and the 100th lands at 50000 + 99 x 1000."""
@@ -223,6 +225,7 @@ def test_quad_option_steps_at_its_period_from_its_first_cycle():
     assert abs(span["min"] - 1000) <= 4
 
 
+@pytest.mark.simavr
 def test_quad_option_both_directions_on_two_ports():
     fw, at = _stim_firmware()
     c = at["stim_count"]
@@ -234,6 +237,7 @@ def test_quad_option_both_directions_on_two_ports():
     assert p[at["stim_errors"]] == 0 and p[at["stim_rest"]] == 0x17
 
 
+@pytest.mark.simavr
 def test_peek_option_reports_data_space_bytes_at_the_end():
     fw, _ = _stim_firmware()
     OCR0A, PORTB = 0x47, 0x25
@@ -249,6 +253,7 @@ def test_peek_option_reports_data_space_bytes_at_the_end():
     ["--quad", "E:0:1:10:100:0"], ["--quad", "D:2:2:10:100:0"], ["--quad", "D:2:4:10:0:0"],
     ["--adc", "8:100"], ["--peek", "0x900"], ["--peek", "x"],
 ])
+@pytest.mark.simavr
 def test_the_rig_refuses_bad_stimulus(args):
     import subprocess
 
@@ -263,10 +268,11 @@ def test_the_rig_refuses_bad_stimulus(args):
 # ----------------------------------------------------------------------------- the pins
 
 
+@pytest.mark.simavr
 def test_real_runtime_at_the_pins_pushes_back_against_a_displacement():
     """The seed arm's firmware in lockstep: the rig reads its PWM/direction pins and
     drives its encoders; moved off its held pose, each joint is driven back."""
-    fb = pytest.importorskip("armloop.codegen.firmware_build")
+    from armloop.codegen import firmware_build as fb
     from armloop.host.model.arm import load_model
     from tests.support import SEED_ARM
 

@@ -14,25 +14,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from armloop.codegen import native_board
 from armloop.codegen.pieces_fixed import evaluate_ticks
 from armloop.host.app.cli import main
 from armloop.host.link.messages import WINDOW, HandshakeError, State
 from armloop.host.link.session import BoardLink
 from armloop.host.link.streamer import fixed_pieces, stream_move
 from armloop.host.link.telemetry import TelemetryLog
-from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.planner import plan_move
 from tests.support import EXAMPLES, SEED_ARM, build_model
 
-native_board = pytest.importorskip("armloop.codegen.native_board")
+pytestmark = pytest.mark.native
 
 
 @pytest.fixture(scope="module")
 def board_exe(seed_model):
-    try:
-        return native_board.build_board_native(seed_model)
-    except ArmloopError as exc:  # no host compiler: the tier is absent
-        pytest.skip(f"native board not buildable here: {exc}")
+    return native_board.build_board_native(seed_model)
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from armloop.codegen import trig
-from armloop.codegen.build import ToolMissing
 
 ALL = np.arange(65536)
 EXACT_SIN = 32768.0 * np.sin(2.0 * np.pi * ALL / 65536.0)
@@ -74,13 +73,11 @@ def test_render_has_every_entry():
         trig.sine_table())
 
 
+@pytest.mark.native
 def test_c_table_lookup_matches_reference_on_every_angle():
     from armloop.hil.native import NativeLib
 
-    try:
-        lib = NativeLib()
-    except ToolMissing as e:
-        pytest.skip(f"native build needs {e.tool}")
+    lib = NativeLib()
     s, c = lib.trig(ALL.astype(np.uint16))
     assert np.array_equal(s.astype(np.int64), trig.sin_q15_np(ALL))
     assert np.array_equal(c.astype(np.int64), trig.sin_q15_np((ALL + 0x4000) & 0xFFFF))
