@@ -15,9 +15,9 @@ from armloop.host.model import dynamics
 from armloop.host.model.arm import load_model
 from armloop.host.model.closed_loop import FeedbackController, simulate, trapezoid_reference
 from armloop.host.model.control import PID
-from tests.support import EXAMPLES, SEED_ARM
+from tests.support import SEED_ARM, SIX_ARM
 
-ARMS = {"seed": SEED_ARM, "six": EXAMPLES / "six_joint_arm.toml"}
+ARMS = {"seed": SEED_ARM, "six": SIX_ARM}
 
 
 @pytest.fixture(scope="module", params=sorted(ARMS))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,9 +17,7 @@ from armloop.host.model.arm import load_model
 from armloop.host.model.control import PID
 from armloop.host.model.dynamics import gravity_torque, mass_matrix
 from armloop.host.model.errors import ArmloopError
-
-ROOT = Path(__file__).resolve().parents[1]
-SEED_ARM = ROOT / "examples" / "seed_arm.toml"
+from tests.support import SEED_ARM
 
 
 @pytest.fixture(scope="module")

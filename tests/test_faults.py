@@ -22,6 +22,7 @@ from armloop.codegen import native_board
 from armloop.host.link.faults import FaultProxy, Faults, _Direction
 from armloop.host.link.messages import FaultCode, State
 from armloop.host.model.errors import ArmloopError
+from tests.support import raw_pty as _pty
 
 # ----------------------------------------------------------------------------- unit
 
@@ -60,13 +61,6 @@ def test_delay_keeps_order_and_holds_the_rest():
 def test_rates_are_checked():
     with pytest.raises(ArmloopError, match="drop must be within 0..1"):
         Faults(drop=1.5)
-
-
-def _pty():
-    m, s = os.openpty()
-    tty.setraw(s)
-    tty.setraw(m)
-    return m, s, os.ttyname(s)
 
 
 def _read(fd, n, timeout=5.0):

@@ -11,6 +11,7 @@ import pytest
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ModelError
 from tests.support import SEED_ARM, build_model
+from tests.support import set_key as _set
 
 
 def test_seed_arm_matches_the_seed_article(seed_model):
@@ -28,15 +29,6 @@ def test_seed_arm_matches_the_seed_article(seed_model):
         assert j.drive.torque_limit == 8.0
     assert m.control.rate_hz == 200.0
     assert math.isclose(m.reach, 0.35)
-
-
-def _set(path, value):
-    def mutate(d):
-        node = d
-        for key in path[:-1]:
-            node = node[key]
-        node[path[-1]] = value
-    return mutate
 
 
 def _delete(path):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from fractions import Fraction
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +13,7 @@ from hypothesis import strategies as st
 from armloop.codegen import pieces_fixed as pf
 from armloop.host.model.errors import PlanningError
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial, polyval_derivs
+from tests.support import SEED_ARM
 
 CPR_12BIT = 4096 / (2 * math.pi)
 Q40 = 2.0**pf.FD_FRAC_BITS
@@ -253,7 +253,7 @@ def test_fd_bytes_and_widths_known():
     from armloop.hil.runtime_sim import bench_model
     from armloop.host.model.arm import load_model
 
-    seed = load_model(Path(__file__).resolve().parents[1] / "examples" / "seed_arm.toml")
+    seed = load_model(SEED_ARM)
     # seed: v_max 1 rad/s, 4096 counts, 200 Hz: 3.3 counts/tick, twice that < 2**43 in Q40
     assert pf.fd_widths(seed) == (6, 5, 5, 5, 5)
     assert pf.fd_widths(bench_model(6, 1000.0)) == (6, 5, 5, 5, 5)

@@ -21,9 +21,9 @@ from armloop.codegen.quantize import (
 )
 from armloop.host.model.arm import load_model
 from armloop.host.model.dynamics import gravity_torque
-from tests.support import EXAMPLES, build_model
-
-SIX = EXAMPLES / "six_joint_arm.toml"
+from tests.support import SIX_ARM as SIX
+from tests.support import build_model
+from tests.support import set_key as _set
 
 
 def test_seed_arm_formats(seed_model):
@@ -161,15 +161,6 @@ def test_gravity_coefficients_give_the_float_gravity(seed_model):
 def test_seed_gravity_coefficient_is_the_seed_sum(seed_model):
     # shoulder horizontal: g·(m1 L1/2 + m2 L1 + m2 L2/2 + m_tip (L1 + L2)) = 1.7903 N·m
     assert sum(gravity_coefficients(seed_model)) == pytest.approx(1.7903, abs=5e-5)
-
-
-def _set(path, value):
-    def mutate(d):
-        t = d
-        for k in path[:-1]:
-            t = t[k]
-        t[path[-1]] = value
-    return mutate
 
 
 def test_rate_timer1_cannot_make_is_refused():

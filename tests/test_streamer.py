@@ -14,7 +14,6 @@ import os
 import select
 import threading
 import time
-import tty
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +44,7 @@ from armloop.host.link.messages import (
     seq_relation,
 )
 from armloop.host.model.arm import ArmModel
+from tests.support import raw_pty
 
 
 @dataclass
@@ -76,9 +76,7 @@ class BoardDouble(threading.Thread):
         self.speed = speed
         self.k = knobs or Knobs()
         self.banner_overrides = banner_overrides or {}
-        self.master, slave = os.openpty()
-        tty.setraw(slave)
-        self.port = os.ttyname(slave)
+        self.master, slave, self.port = raw_pty()
         self._slave = slave
         self.decoder = FrameDecoder()
         self.session: int | None = None

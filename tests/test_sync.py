@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,8 +15,8 @@ from armloop.host.model.errors import PlanningError
 from armloop.host.model.trajectory.pieces import polyval_derivs
 from armloop.host.model.trajectory.sync import MERGE_TOL, plan_for_model, plan_joint_move
 from armloop.host.model.trajectory.trapezoid import plan_trapezoid
+from tests.support import SEED_ARM
 
-SEED_ARM = Path(__file__).resolve().parent.parent / "examples" / "seed_arm.toml"
 PROFILES = ("trapezoid", "quintic", "scurve")
 
 

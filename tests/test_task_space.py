@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -22,8 +21,8 @@ from armloop.host.model.trajectory.task_space import (
     plan_line,
     segment_distance,
 )
+from tests.support import SEED_ARM
 
-SEED_ARM = Path(__file__).resolve().parent.parent / "examples" / "seed_arm.toml"
 MODEL = load_model(SEED_ARM)
 L = MODEL.lengths
 Q_START = np.radians([30.0, 45.0])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,9 +14,7 @@ from armloop.host.model import analysis as A
 from armloop.host.model import tuning as T
 from armloop.host.model.arm import load_model, model_from_dict
 from armloop.host.model.errors import ArmloopError
-
-ROOT = Path(__file__).resolve().parents[1]
-SEED_ARM = ROOT / "examples" / "seed_arm.toml"
+from tests.support import SEED_ARM
 
 
 @pytest.fixture(scope="module")

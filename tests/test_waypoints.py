@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -15,8 +13,8 @@ from armloop.host.model.errors import PlanningError
 from armloop.host.model.trajectory.pieces import polyval_derivs
 from armloop.host.model.trajectory.sync import plan_joint_move
 from armloop.host.model.trajectory.waypoints import plan_waypoints, plan_waypoints_for_model
+from tests.support import SEED_ARM
 
-SEED_ARM = Path(__file__).resolve().parent.parent / "examples" / "seed_arm.toml"
 POSES = np.radians([[0.0, 0.0], [90.0, 30.0], [45.0, -60.0], [45.0, -60.0], [-30.0, 0.0]])
 
 
