@@ -2,7 +2,7 @@
 
 A test marked ``native``, ``avr``, ``simavr`` or ``board`` (declared in pyproject.toml)
 is skipped when its tier's requirements are missing; the reason names what is missing and
-the Debian package that brings it. Each tier is checked once per run.
+the Debian package that brings it. Each tier is checked once per run, at collection.
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ LIBELF = ("libelf headers", _file(Path("/usr/include/libelf.h")),
           "apt install simavr libsimavr-dev libelf-dev avrdude")
 AVRDUDE = ("avrdude", _tool("avrdude"), "apt install simavr libsimavr-dev libelf-dev avrdude")
 OPTIBOOT = ("Optiboot source", _file(OPTIBOOT_DIR / "optiboot.c"), "apt install arduino-core-avr")
-PORT = ("a real board", lambda: bool(os.environ.get("ARMLOOP_TEST_PORT")),
-        "set ARMLOOP_TEST_PORT=/dev/ttyACM0")
+PORT = ("ARMLOOP_TEST_PORT", lambda: bool(os.environ.get("ARMLOOP_TEST_PORT")),
+        "set ARMLOOP_TEST_PORT=/dev/ttyACM0 to a real board's port")
 
 TIERS = {
     "native": (GCC,),
@@ -74,15 +74,19 @@ def tier_missing(tier: str) -> str:
     return "; ".join(f"{', '.join(whats)} missing ({remedy})" for remedy, whats in lacking.items())
 
 
-@pytest.hookimpl(tryfirst=True)
-def pytest_runtest_setup(item: pytest.Item) -> None:
-    """Skip a tier-marked test before its fixtures build anything, if the tier is missing."""
-    checked = item.config.stash.setdefault(_MISSING, {})
-    for tier in dict.fromkeys(m.name for m in item.iter_markers() if m.name in TIERS):
-        if tier not in checked:
-            checked[tier] = tier_missing(tier)
-        if checked[tier]:
-            pytest.skip(f"{tier} tier: {checked[tier]}")
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark each test of a missing tier skipped: the skip then happens before its fixtures
+    build anything, and the report points at the test."""
+    checked = config.stash.setdefault(_MISSING, {})
+    for item in items:
+        reasons = []
+        for tier in dict.fromkeys(m.name for m in item.iter_markers() if m.name in TIERS):
+            if tier not in checked:
+                checked[tier] = tier_missing(tier)
+            if checked[tier]:
+                reasons.append(f"{tier} tier: {checked[tier]}")
+        if reasons:
+            item.add_marker(pytest.mark.skip(reason="; ".join(reasons)))
 
 
 @pytest.fixture(scope="session")
