@@ -18,9 +18,11 @@ import tty
 import numpy as np
 import pytest
 
+from armloop.hil.targets import native_board
 from armloop.host.link.faults import FaultProxy, Faults, _Direction
 from armloop.host.link.messages import FaultCode, State
 from armloop.host.model.errors import ArmloopError
+from tests.support import raw_pty as _pty
 
 # ----------------------------------------------------------------------------- unit
 
@@ -61,13 +63,6 @@ def test_rates_are_checked():
         Faults(drop=1.5)
 
 
-def _pty():
-    m, s = os.openpty()
-    tty.setraw(s)
-    tty.setraw(m)
-    return m, s, os.ttyname(s)
-
-
 def _read(fd, n, timeout=5.0):
     out = b""
     end = time.monotonic() + timeout
@@ -106,19 +101,13 @@ def test_proxy_forwards_both_ways_and_the_cable_can_be_pulled():
 
 # ----------------------------------------------------------------------------- end to end
 
-native_board = pytest.importorskip("armloop.hil.targets.native_board")
-
-
 @pytest.fixture(scope="module")
 def seed_model():
     from armloop.host.model.arm import load_model
-    from tests.conftest import SEED_ARM
+    from tests.support import SEED_ARM
 
     model = load_model(SEED_ARM)
-    try:
-        native_board.build_board_native(model)
-    except ArmloopError as exc:
-        pytest.skip(f"native board not buildable here: {exc}")
+    native_board.build_board_native(model)
     return model
 
 
@@ -162,6 +151,7 @@ def _stream(model, pieces, record, faults: Faults | None, seed=11):
             return result, proxy.counts
 
 
+@pytest.mark.native
 def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
     from armloop.codegen.pieces_fixed import evaluate_ticks
 
@@ -179,11 +169,12 @@ def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
     assert clean.stats["retransmissions"] == 0
 
 
+@pytest.mark.native
 def test_pulled_cable_mid_move(seed_model, tmp_path, capsys):
     """The cable goes 0.3 s after START: the board (real time) notices after 500 ms,
     decelerates at a_max and holds with LINK_LOSS latched; the host exits non-zero."""
     from armloop.host.app.cli import main
-    from tests.conftest import SEED_ARM
+    from tests.support import SEED_ARM
 
     rec = tmp_path / "run.bin"
     with native_board.NativeBoard(seed_model, record=rec) as board:

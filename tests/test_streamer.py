@@ -14,7 +14,6 @@ import os
 import select
 import threading
 import time
-import tty
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +44,7 @@ from armloop.host.link.messages import (
     seq_relation,
 )
 from armloop.host.model.arm import ArmModel
+from tests.support import raw_pty
 
 
 @dataclass
@@ -76,9 +76,7 @@ class BoardDouble(threading.Thread):
         self.speed = speed
         self.k = knobs or Knobs()
         self.banner_overrides = banner_overrides or {}
-        self.master, slave = os.openpty()
-        tty.setraw(slave)
-        self.port = os.ttyname(slave)
+        self.master, slave, self.port = raw_pty()
         self._slave = slave
         self.decoder = FrameDecoder()
         self.session: int | None = None
@@ -300,7 +298,7 @@ from armloop.host.link.transport import RtoEstimator  # noqa: E402
 from armloop.host.model.errors import ArmloopError  # noqa: E402
 from armloop.host.model.trajectory.planner import plan_move  # noqa: E402
 from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model  # noqa: E402
-from tests.conftest import SEED_ARM as SEED  # noqa: E402
+from tests.support import SEED_ARM as SEED  # noqa: E402
 
 
 def seed_pieces(model):
