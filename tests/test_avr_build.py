@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from armloop.codegen import build
+from armloop.codegen import toolchain as build
 from armloop.hil import cycles
 
 
