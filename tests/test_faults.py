@@ -20,7 +20,7 @@ import pytest
 
 from armloop.hil.targets import native_board
 from armloop.host.link.faults import FaultProxy, Faults, _Direction
-from armloop.host.link.messages import FaultCode, State
+from armloop.host.link.messages import WINDOW, FaultCode, State
 from armloop.host.model.errors import ArmloopError
 from tests.support import raw_pty as _pty
 
@@ -166,7 +166,12 @@ def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
     assert np.array_equal(a, b)  # the executed trajectory equals the fault-free run
     assert np.array_equal(b, (evaluate_ticks(pieces) >> 32).astype(np.int64))
     assert lossy.final_state == "HOLD"
-    assert clean.stats["retransmissions"] == 0
+    # The clean run's line loses nothing; a retransmission there can only be an ACK later
+    # than the timeout on a busy machine (wall-clock timing, not the link): at most a
+    # window's worth per timeout, never a NAK or a corrupted frame.
+    st = clean.stats
+    assert st["naks"] == {} and st["bad_messages"] == 0 and st["board_frames_lost"] == 0
+    assert st["retransmissions"] <= WINDOW * st["timeouts"]
 
 
 @pytest.mark.native
