@@ -9,6 +9,7 @@ are they renamed into place, so an error leaves nothing half-written.
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -49,7 +50,6 @@ def _angle_expr(shift: int, i: int) -> str:
 
 
 def _floats(model: ArmModel, f: Formats) -> dict[str, str]:
-    import math
 
     def row(values) -> str:
         return ", ".join(f"{float(v)!r}f" if "e" not in repr(float(v)) else f"{v:.9e}f"

@@ -17,6 +17,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from serial.tools import list_ports
+
 from armloop.hil.simavr_rig import (
     EMULATED_LINK_TIMEOUT_S,
     RigOptions,
@@ -64,7 +66,6 @@ def classify_usb(vid: int | None, pid: int | None) -> str | None:
 def find_boards(ports: list | None = None) -> list[BoardPort]:
     """Ports with a known board or bridge USB id (``ports``: list_ports entries, for tests)."""
     if ports is None:
-        from serial.tools import list_ports
 
         ports = list(list_ports.comports())
     out = []

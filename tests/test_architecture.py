@@ -129,7 +129,28 @@ def test_armloop_imports_are_at_module_top():
     assert deferred == []
 
 
+def _uncommented_deferred_imports(path: Path) -> list[str]:
+    """Any import inside a function without a ``# Deferred:`` comment on the line above."""
+    text = path.read_text()
+    lines = text.splitlines()
+    tree = ast.parse(text)
+    top = {id(n) for node in tree.body for n in ast.walk(node)
+           if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
+    return [f"{path}:{node.lineno}" for node in ast.walk(tree)
+            if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in top
+            and not lines[node.lineno - 2].strip().startswith("# Deferred:")]
+
+
+def test_other_imports_in_functions_say_why():
+    """Only optional heavy dependencies are imported where used, each with its reason."""
+    files = [p for folder in SOURCE_FOLDERS.values() for p in sorted((ROOT / folder).rglob("*.py"))]
+    assert [hit for p in files for hit in _uncommented_deferred_imports(p)] == []
+
+
 def test_the_deferred_import_check_sees_one(tmp_path):
     src = tmp_path / "m.py"
     src.write_text("def f():\n    from armloop.host.model.arm import load_model\n")
     assert _deferred_armloop_imports(src) == [f"{src}:2"]
+    src.write_text("def f():\n    import math\n\n\ndef g():\n    # Deferred: slow\n"
+                   "    import json\n")
+    assert _uncommented_deferred_imports(src) == [f"{src}:2"]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import selectors
 import signal
 import subprocess
 from collections.abc import Sequence
@@ -168,7 +169,6 @@ class NativeBoard:
         self.port: str = self.info["pty"]
 
     def _first_line(self) -> str:
-        import selectors
 
         sel = selectors.DefaultSelector()
         sel.register(self.proc.stdout, selectors.EVENT_READ)

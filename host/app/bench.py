@@ -7,6 +7,7 @@ shared and noisy: compare figures as ratios measured in one run, not across runs
 
 from __future__ import annotations
 
+import importlib
 import statistics
 import time
 from collections.abc import Callable
@@ -44,7 +45,6 @@ def sections() -> dict[str, tuple[str, Section]]:
 
 
 def _load_builtin() -> None:
-    import importlib
 
     for mod in ("armloop.host.app.bench", "armloop.host.app.bench_avr"):
         try:
@@ -152,7 +152,6 @@ def bench_rig(quick: bool) -> dict[str, Any]:
     """The seed arm's firmware run free on the rig for a few emulated seconds (holding its
     boot pose): worst and mean tick cycles, start jitter, and emulated s per wall s;
     then the same with the plant co-simulated at the pins (lockstep)."""
-    import time
 
 
     model = load_model(example("seed_arm"))

@@ -13,12 +13,15 @@ into ``PIECE`` frames, the handshake check and the bandwidth budget.
 from __future__ import annotations
 
 import dataclasses
+import math
 import struct
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
 
 from armloop.codegen import protocol as P
 from armloop.codegen.pieces_fixed import quantize_trajectory
@@ -616,9 +619,7 @@ def link_budget(baud: int = BAUD, limit: float = 0.30) -> dict[str, Any]:
     ``baud / 10`` bytes/s; ``within_limit`` compares the joint-space cases with
     ``limit``. Also measures the host's encode cost per 6-joint piece (µs).
     """
-    import math
 
-    import numpy as np
 
     capacity = baud / BITS_PER_BYTE
     seed = load_model(example("seed_arm"))

@@ -17,7 +17,7 @@ import json
 import math
 import tomllib
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -246,7 +246,6 @@ class ArmModel:
 
     def with_gains(self, joint: int, **changes: float) -> ArmModel:
         """A copy with some gains of one joint replaced (used by tuning)."""
-        from dataclasses import replace
 
         joints = list(self.joints)
         joints[joint] = replace(joints[joint], gains=replace(joints[joint].gains, **changes))

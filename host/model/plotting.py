@@ -15,6 +15,7 @@ def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
+    # Deferred: pyplot must be imported after the backend is chosen.
     import matplotlib.pyplot as plt
 
     return plt

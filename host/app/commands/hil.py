@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import time
 from collections.abc import Callable
 
 from armloop.hil.scenarios import run_all, write_report
@@ -96,7 +97,6 @@ def register(sub) -> None:
 
 
 def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
-    import time
 
 
     pil = _pil_part(args, model, "simavr")

@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import add_subcommand
 from armloop.host.link.errors import code_name
@@ -91,7 +93,6 @@ def read_telemetry_csv(path: str | Path) -> tuple[list[str], dict[str, list[floa
 def plot_telemetry(names: list[str], cols: dict[str, list[float]], path: str | Path,
                    title: str = "") -> Path:
     """Measured vs desired position and the effort of each joint, against time (PNG)."""
-    import numpy as np
 
     plt = pyplot()
     si = all(f"{n}.q" in cols for n in names)
