@@ -44,6 +44,7 @@ from armloop.codegen.toolchain import (
     require,
     run,
     tool_identity,
+    write_generated,
 )
 from armloop.host.model.arm import ArmModel, Joint, PinRef
 from armloop.host.model.errors import ArmloopError
@@ -444,13 +445,10 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
     flags = [f"-mmcu={board.mcu}", f"-DF_CPU={board.f_cpu}UL", *FIRMWARE_FLAGS, *extra_flags]
     headers = _static_headers(link) + (sorted(FIRMWARE_TEST.glob("*.h")) if extra_sources else [])
     key = cache_key(["firmware", board.name, tool_identity(gcc), *flags], srcs + headers,
-               [f"{k}\0{v}" for k, v in sorted(files.items())])
+                    [f"{k}\0{v}" for k, v in sorted(files.items())])
 
     def build(tmp: Path) -> None:
-        gen = tmp / "gen"
-        gen.mkdir()
-        for fname, text in files.items():
-            (gen / fname).write_text(text, encoding="utf-8")
+        gen = write_generated(tmp, files)
         elf = tmp / f"{name}.elf"
         run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
               f"-I{LINK_DIR}", f"-I{AVR_DIR}", f"-I{FIRMWARE_TEST}", *map(str, srcs),

@@ -149,10 +149,17 @@ def run(cmd: Sequence[str]) -> str:
     return proc.stdout
 
 
-def _write_generated(folder: Path) -> None:
+def write_generated(folder: Path, files: dict[str, str]) -> Path:
+    """Write generated sources (file name -> text) into ``folder/gen``; that folder."""
     gen = folder / "gen"
     gen.mkdir(exist_ok=True)
-    (gen / "trig_table.inc").write_text(render_table_c())
+    for name, text in files.items():
+        (gen / name).write_text(text, encoding="utf-8")
+    return gen
+
+
+def _write_generated(folder: Path) -> None:
+    write_generated(folder, {"trig_table.inc": render_table_c()})
 
 
 def _sources(test_sources: Sequence[str]) -> list[Path]:

@@ -41,7 +41,7 @@ def simavr_check(shapes, randoms: int = 2000, seed: int = 0x2545F491) -> dict:
         seed=seed, functions=c_functions(shapes), routines=rows)
     gcc = tc.require("avr-gcc", "install gcc-avr and avr-libc")
     key = tc.cache_key(["avr-mul-check", tc.tool_identity(gcc), *tc.AVR_FLAGS],
-                  [tc.FIRMWARE_SRC / "fixed.h"], [src])
+                       [tc.FIRMWARE_SRC / "fixed.h"], [src])
 
     def build(tmp):
         (tmp / "mul_check.c").write_text(src)

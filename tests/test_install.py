@@ -32,7 +32,7 @@ def installed(tmp_path_factory) -> Path:
         ".git", ".venv", "build", "out", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis"))
     wheels = base / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels),
-                    str(source)], check=True, cwd=base)
+                   str(source)], check=True, cwd=base)
     (wheel,) = wheels.glob("armloop-*.whl")
     env_dir = base / "venv"
     venv.create(env_dir, with_pip=True)

@@ -90,4 +90,4 @@ def test_header_compiles(tmp_path):
                    f"{checks}\n"
                    "int main(void) { return hash[0] == 0 && LINK_MAX_PAYLOAD == 58u; }\n")
     subprocess.run(["gcc", "-std=c11", "-Wall", "-Wextra", "-Werror", f"-I{tmp_path}",
-                    str(src), "-o", str(tmp_path / "probe")], check=True)
+                   str(src), "-o", str(tmp_path / "probe")], check=True)

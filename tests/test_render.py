@@ -108,7 +108,7 @@ def test_generate_command(tmp_path, capsys):
 
 def _compile(cc: str, flags: list[str], gen: Path, src: str, out: Path) -> None:
     proc = subprocess.run([cc, *flags, *WARN, f"-I{gen}", f"-I{FIRMWARE_SRC}", "-c",
-                           str(gen / src), "-o", str(out)], capture_output=True, text=True)
+                          str(gen / src), "-o", str(out)], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
 
 

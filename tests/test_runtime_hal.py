@@ -46,7 +46,7 @@ def test_hal_drive_bounds_every_duty(tmp_path, top):
     (tmp_path / "t.c").write_text(PROGRAM)
     exe = tmp_path / "t"
     subprocess.run([gcc, "-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{tmp_path}",
-                    f"-I{AVR_PORT}", str(tmp_path / "t.c"), "-o", str(exe)],
+                   f"-I{AVR_PORT}", str(tmp_path / "t.c"), "-o", str(exe)],
                    check=True, capture_output=True)
     r = subprocess.run([str(exe)], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout

@@ -47,6 +47,7 @@ from armloop.codegen.toolchain import (
     require,
     run,
     tool_identity,
+    write_generated,
 )
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
@@ -107,13 +108,10 @@ def build_board_native(model: ArmModel, sanitize: bool = False, board: str = "un
             *NATIVE_SOURCES]
     name = "board-native-asan" if sanitize else "board-native"
     key = cache_key([name, board, tool_identity(gcc), *flags], srcs + _board_headers(),
-               [f"{k}\0{v}" for k, v in sorted(files.items())])
+                    [f"{k}\0{v}" for k, v in sorted(files.items())])
 
     def build(tmp: Path) -> None:
-        gen = tmp / "gen"
-        gen.mkdir()
-        for fname, text in files.items():
-            (gen / fname).write_text(text, encoding="utf-8")
+        gen = write_generated(tmp, files)
         run([gcc, *flags, f"-I{gen}", f"-I{FIRMWARE_SRC}", f"-I{RUNTIME_DIR}",
               f"-I{LINK_DIR}", f"-I{NATIVE_DIR}", *map(str, srcs),
               str(gen / "armloop_control.c"), "-o", str(tmp / "board_native")])

@@ -51,13 +51,10 @@ def _build(model: ArmModel, sanitize: bool) -> Path:
     name = "control-asan" if sanitize else "control-lib"
     statics = [tc.FIRMWARE_SRC / s for s in STATIC_SOURCES]
     key = tc.cache_key([name, tc.tool_identity(gcc), *flags], statics,
-                  [files[k] for k in sorted(files)] + [batch])
+                       [files[k] for k in sorted(files)] + [batch])
 
     def build(tmp: Path) -> None:
-        gen = tmp / "gen"
-        gen.mkdir()
-        for fname, text in files.items():
-            (gen / fname).write_text(text)
+        gen = tc.write_generated(tmp, files)
         (gen / "native_batch.c").write_text(batch)
         srcs = [gen / "armloop_control.c", gen / "native_batch.c", tc.FIRMWARE_SRC / "trig.c"]
         out = tmp / ("control_asan" if sanitize else "libarmloop_control.so")

@@ -85,13 +85,10 @@ def _avr_build(name: str, files: dict[str, str]) -> tuple[Path, dict[str, int]]:
     statics = [tc.FIRMWARE_SRC / s for s in ("fixed.h", "trig.h", "trig.c", "board_rom.h",
                                              "avr/rom.h")]
     key = tc.cache_key(["avr-control-bench", tc.tool_identity(gcc), *tc.AVR_FLAGS], statics,
-                  [files[k] for k in sorted(files)])
+                       [files[k] for k in sorted(files)])
 
     def build(tmp: Path) -> None:
-        gen = tmp / "gen"
-        gen.mkdir()
-        for fname, text in files.items():
-            (gen / fname).write_text(text)
+        gen = tc.write_generated(tmp, files)
         inc = [f"-I{gen}", f"-I{tc.FIRMWARE_SRC}"]
         objs = {}
         for src in ("armloop_control.c", "armloop_control_float.c", "avr_control_bench.c"):

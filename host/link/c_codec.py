@@ -21,7 +21,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
-from armloop.codegen.toolchain import cache_key, cached_build, require, run, tool_identity
+from armloop.codegen.toolchain import (
+    cache_key,
+    cached_build,
+    require,
+    run,
+    tool_identity,
+    write_generated,
+)
 from armloop.host.link.framing import Outcome
 from armloop.host.model.resources import firmware_dir
 
@@ -55,10 +62,7 @@ def _key(cc: str, flags: Sequence[str], files: Sequence[Path]) -> str:
 
 def _generated(tmp: Path) -> str:
     """Write the generated protocol header into ``tmp/gen``; the ``-I`` flag for it."""
-    gen = tmp / "gen"
-    gen.mkdir(exist_ok=True)
-    (gen / PROTOCOL_HEADER).write_text(render_protocol_header(), encoding="utf-8")
-    return f"-I{gen}"
+    return f"-I{write_generated(tmp, {PROTOCOL_HEADER: render_protocol_header()})}"
 
 
 def _cached(kind: str, key: str, build) -> Path:
