@@ -101,19 +101,19 @@ class Message:
 
     def offsets(self) -> dict[str, int]:
         """Byte offset of each fixed field in the payload."""
-        out, at = {}, 0
-        for f in self.fields:
-            out[f.name] = at
-            at += f.size
-        return out
+        return _offsets(self.fields)
 
     def item_offsets(self) -> dict[str, int]:
         """Byte offset of each item field within one item."""
-        out, at = {}, 0
-        for f in self.items:
-            out[f.name] = at
-            at += f.size
-        return out
+        return _offsets(self.items)
+
+
+def _offsets(fields: tuple[Field, ...]) -> dict[str, int]:
+    out, at = {}, 0
+    for f in fields:
+        out[f.name] = at
+        at += f.size
+    return out
 
 
 @dataclass(frozen=True)
