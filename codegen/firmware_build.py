@@ -29,6 +29,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from armloop.codegen.envelope import Envelope, velocity_limits
+from armloop.codegen.monitor import monitor
 from armloop.codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
 from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
 from armloop.codegen.quantize import quantize
@@ -367,9 +369,32 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
           " * RT_FD_BYTES_k bytes, the AVR's piece pass never touches the bytes above; D0 "
           "has all 8 */",
           *(f"#define RT_FD_BYTES_{k} {w}" for k, w in enumerate(widths, 1)),
+          *_envelope_lines(model),
           f"#define RT_TICK_CYCLES {f.cycles_per_tick}UL",
           "", "#endif", ""]
     return "\n".join(L)
+
+
+def _envelope_lines(model: ArmModel) -> list[str]:
+    """``RT_ENV_JOINTS``: the envelope check's constants per joint (rt_env_joint_t,
+    firmware/src/runtime/envelope.h), from :class:`armloop.codegen.envelope.Envelope`."""
+    env = Envelope.of(model)
+    rows = [f"{{ {e.v_lim}L, {e.a_lim}L, {e.lo8}L, {e.hi8}L, "
+            f"{e.half_decel}L, {e.brake_zone}L, {e.slack8}L, {e.cont_q8}L, {e.cont_v}L, "
+            f"{e.brake_mul}UL, {e.v_shift}, {e.brake_shift} }}" for e in env.joints]
+    f = quantize(model)
+    vel = []
+    for i, bound in enumerate(velocity_limits(model, f)):
+        vel.append(f"if ((uint32_t)((uint32_t)(v)[{i}] + {bound}UL) > {2 * bound}UL) "
+                   f"(v)[{i}] = (v)[{i}] < 0 ? -{bound}L : {bound}L;")
+    mon = [f"{{ {m.error_q8}L, {m.torque_limit}L, {m.push}L, {m.track_ticks}u, "
+           f"{m.stuck_ticks}u, {int(m.limp)} }}" for m in monitor(model, f)]
+    return ["/* the envelope check of loaded pieces (armloop.codegen.envelope) */",
+            f"#define RT_ENV_JOINTS {{ {', '.join(rows)} }}",
+            "/* desired velocities (the feedforward's) clamped into the envelope's bound */",
+            "#define RT_CLAMP_VELOCITIES(v) do { " + " ".join(vel) + " } while (0)",
+            "/* the drive watch (armloop.codegen.monitor): rt_monitor_joint_t per joint */",
+            f"#define RT_MONITOR_JOINTS {{ {', '.join(mon)} }}"]
 
 
 # ----------------------------------------------------------------------------- build

@@ -68,6 +68,8 @@ __all__ = [
     "fd_run_batch",
     "fd_step",
     "fd_widths",
+    "motion_bounds",
+    "ENVELOPE_TOLERANCE",
     "horner_error_bound",
     "horner_eval",
     "position_counts",
@@ -162,24 +164,48 @@ def fd_bytes(bound: int) -> int:
     return min(8, max(1, (int(bound).bit_length() + 8) // 8))
 
 
+#: Relative tolerance on v_max and a_max of the board's envelope check
+#: (armloop.codegen.envelope); the planner's own rounding stays far below it.
+ENVELOPE_TOLERANCE = 1.0 / 16.0
+
+
+def motion_bounds(joint, rate_hz: float) -> tuple[float, float]:
+    """The largest |D1| and |D2| (counts per tick and per tick², Q40) the board accepts for
+    ``joint`` (a model Joint) at ``rate_hz``.
+
+    A forward difference looks ahead: ``D1(k) = p(k+1) - p(k)`` is the velocity half a
+    tick on, and the last state of a piece extrapolates its polynomial one tick past its
+    end (up to 1.5 ticks of ``a_max`` more at an acceleration step); ``D2`` spans two ticks,
+    so up to 2 ticks of ``j_max`` more. Hence ``v_max·(1 + tol) + 1.5·a_max/rate`` and
+    ``a_max·(1 + tol) + 2·j_max/rate``.
+    """
+    cpr = joint.encoder.counts / (2 * math.pi) * 2**FD_FRAC_BITS
+    lim = joint.limits
+    v = (lim.v_max * (1 + ENVELOPE_TOLERANCE) + 1.5 * lim.a_max / rate_hz) * cpr / rate_hz
+    a = (lim.a_max * (1 + ENVELOPE_TOLERANCE) + 2 * lim.j_max / rate_hz) * cpr / rate_hz**2
+    return v, a
+
+
 def fd_widths(model) -> tuple[int, ...]:
     """Bytes ``(W_1, ..., W_5)`` the firmware keeps of D1..D5 for ``model`` (an ArmModel).
 
     D1 is the velocity in counts per tick, Q40: ``W_1`` holds ``FD_WIDTH_MARGIN`` times
-    the largest ``v_max`` of any joint; ``W_2`` holds as much of ``a_max`` (counts per
-    tick², so also the STOP deceleration). No model limit bounds the higher differences:
-    ``W_3 = W_4 = W_5 = W_2``, which holds ``|Dk| < 2**(8 W_2 - 41)`` counts per tick^k,
-    far beyond any real piece. The widths never grow with the order (``W_1 >= W_2``), the
-    firmware's pass relies on it. Generated into ``armloop_runtime.h`` as
-    ``RT_FD_BYTES_1..5`` (codegen/firmware_build.py).
+    the largest ``v_max`` of any joint, and the envelope's velocity bound
+    (:func:`motion_bounds`); ``W_2`` holds as much of ``a_max`` (counts per tick², so also
+    the STOP deceleration) and of the acceleration bound. No model limit bounds the higher
+    differences: ``W_3 = W_4 = W_5 = W_2``, which holds ``|Dk| < 2**(8 W_2 - 41)`` counts
+    per tick^k, far beyond any real piece. The widths never grow with the order
+    (``W_1 >= W_2``), the firmware's pass relies on it. Generated into
+    ``armloop_runtime.h`` as ``RT_FD_BYTES_1..5`` (codegen/firmware_build.py).
     """
     rate = model.control.rate_hz
     cpr = [j.encoder.counts / (2 * math.pi) for j in model.joints]
     v = max(j.limits.v_max * c / rate for j, c in zip(model.joints, cpr, strict=True))
     a = max(j.limits.a_max * c / rate**2 for j, c in zip(model.joints, cpr, strict=True))
     scale = FD_WIDTH_MARGIN * 2**FD_FRAC_BITS
-    w2 = fd_bytes(math.ceil(a * scale))
-    w1 = max(fd_bytes(math.ceil(v * scale)), w2)
+    bounds = [motion_bounds(j, rate) for j in model.joints]
+    w2 = fd_bytes(math.ceil(max(a * scale, max(b[1] for b in bounds))))
+    w1 = max(fd_bytes(math.ceil(max(v * scale, max(b[0] for b in bounds)))), w2)
     return (w1,) + (w2,) * (MAX_DEGREE - 1)
 
 

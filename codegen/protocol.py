@@ -178,12 +178,13 @@ CODES: tuple[Codes, ...] = (
           (("LIMP", 0), ("HOLD", 1), ("RUN", 2), ("STOPPING", 3), ("FAULT", 4))),
     Codes("AckStatus", "LINK_ACK_",
           (("OK", 0), ("BAD_MESSAGE", 1), ("BAD_STATE", 2), ("BAD_PIECE", 3),
-           ("DISCONTINUOUS", 4), ("NOT_AT_START", 5), ("BAD_CONFIRM", 6))),
+           ("DISCONTINUOUS", 4), ("NOT_AT_START", 5), ("BAD_CONFIRM", 6), ("LIMIT", 7),
+           ("SPEED", 8), ("ACCEL", 9))),
     Codes("NakReason", "LINK_NAK_", (("GAP", 1), ("QUEUE_FULL", 2), ("NO_SESSION", 3))),
     Codes("FaultCode", "RT_FAULT_",
           (("NONE", 0), ("UNDERRUN", 1), ("LINK_LOSS", 2), ("OVERRUN", 3),
            ("POSITION_LIMIT", 4), ("TRACKING", 5), ("ESTOP", 6), ("ENCODER", 7),
-           ("WATCHDOG_RESET", 8))),
+           ("WATCHDOG_RESET", 8), ("STUCK", 9), ("RUNAWAY", 10))),
     Codes("BoardKind", "LINK_BOARD_", (("UNO", 1), ("NATIVE", 2), ("SIMAVR", 3))),
     Codes("Outcome", "LINK_OUTCOME_",
           (("OK", 0), ("EMPTY", 1), ("TOO_LONG", 2), ("BAD_COBS", 3), ("TOO_SHORT", 4),
@@ -250,6 +251,14 @@ def message(name: str) -> Message:
 def codes(name: str) -> dict[str, int]:
     """Members of code enum ``name`` (``"FaultCode"``): member name -> value."""
     return dict(CODES_BY_NAME[name].members)
+
+
+def code_name(name: str, value: int) -> str:
+    """The member of code enum ``name`` with ``value`` (``"code 42"`` for none)."""
+    for member, v in CODES_BY_NAME[name].members:
+        if v == value:
+            return member
+    return f"code {value}"
 
 
 def struct_size(fmt: str) -> int:

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from armloop.codegen import protocol as P
+from armloop.codegen.envelope import velocity_limits
 from armloop.codegen.fixed import wrap
 from armloop.codegen.intref import (
     FF_DYNAMICS,
@@ -28,6 +29,7 @@ from armloop.codegen.intref import (
     control_reset,
     control_step,
 )
+from armloop.codegen.monitor import monitor
 from armloop.codegen.pieces_fixed import FixedPiece, fd_step, setpoint_q8
 from armloop.codegen.quantize import Formats, quantize
 from armloop.host.model.arm import ArmModel
@@ -40,6 +42,7 @@ if {LIMP, HOLD, RUN, STOPPING, FAULT} != set(_STATE):
 FAULT_NONE, UNDERRUN, LINK_LOSS = _FAULT["NONE"], _FAULT["UNDERRUN"], _FAULT["LINK_LOSS"]
 OVERRUN, POSITION_LIMIT, TRACKING = _FAULT["OVERRUN"], _FAULT["POSITION_LIMIT"], _FAULT["TRACKING"]
 ESTOP, ENCODER, WATCHDOG_RESET = _FAULT["ESTOP"], _FAULT["ENCODER"], _FAULT["WATCHDOG_RESET"]
+STUCK, RUNAWAY = _FAULT["STUCK"], _FAULT["RUNAWAY"]
 OK, BAD_STATE, NOT_AT_START = _ACK["OK"], _ACK["BAD_STATE"], _ACK["NOT_AT_START"]
 LIMIT_MARGIN_DEG = 2.0  # armloop.codegen.firmware_build.LIMIT_MARGIN_DEG
 
@@ -91,6 +94,14 @@ class Runtime:
         self.stop_moving = 0
         self.stop_negative = 0
         self.fault_after_stop = FAULT_NONE
+        self.fault_after_stop_joint = 0xFF
+        self.cut = 0
+        self.monitor = monitor(self.model, f)
+        self.qd_limit = velocity_limits(self.model, f)
+        self.mon_track = [0] * n
+        self.mon_sat = [0] * n
+        self.mon_anchor = [0] * n
+        self.mon_prev = [0] * n
         self.requests: set[str] = set()
         self.last_torque = [0] * n
         rate = self.model.control.rate_hz
@@ -146,10 +157,18 @@ class Runtime:
             self.state = FAULT
         self.queue.clear()
 
+    def _clamp(self, q8: Sequence[int]) -> list[int]:
+        """``RT_CLAMP_SETPOINTS``: into the position limits, counts Q8."""
+        return [lo if q < lo else hi if q > hi else q
+                for q, (lo, hi) in zip(q8, self.clamp, strict=True)]
+
     def _hold_measured(self, q_meas: Sequence[int]) -> None:
         self.ctl = control_reset(self.formats, q_meas)
-        self.hold_q8 = [wrap(int(q) << 8, 32) for q in q_meas]
+        self.hold_q8 = self._clamp([wrap(int(q) << 8, 32) for q in q_meas])
         self.setpoint_q8 = list(self.hold_q8)
+        self.mon_track = [0] * self.formats.n
+        self.mon_sat = [0] * self.formats.n
+        self.mon_prev = [int(q) for q in q_meas]
 
     def _begin_stop(self, src: list[list[int]] | None, fault: int) -> None:
         self.stop_moving = self.stop_negative = 0
@@ -167,7 +186,10 @@ class Runtime:
                 self.stop_moving |= 1 << j
             else:
                 self.hold_q8[j] = setpoint_q8(d0)
+        if self.stop_moving != (1 << self.formats.n) - 1:
+            self.hold_q8 = self._clamp(self.hold_q8)
         self.fault_after_stop = fault
+        self.fault_after_stop_joint = 0xFF
         self.state = STOPPING
         self.queue.clear()
 
@@ -177,6 +199,7 @@ class Runtime:
         elif self.state == STOPPING:
             if fault != FAULT_NONE and self.fault_after_stop == FAULT_NONE:
                 self.fault_after_stop = fault
+                self.fault_after_stop_joint = 0xFF
         elif fault != FAULT_NONE:
             if self.fault == FAULT_NONE:
                 self.fault, self.fault_joint = fault, 0xFF
@@ -206,8 +229,12 @@ class Runtime:
         if "clear" in req:
             if self.state == LIMP:
                 self._hold_measured(q_meas)
+                self.cut = 0
                 self.state = HOLD
             elif self.state == FAULT:
+                if self.cut or self.fault in (TRACKING, STUCK, RUNAWAY):
+                    self._hold_measured(q_meas)
+                self.cut = 0
                 self.state = HOLD
             if self.state == HOLD:
                 self.fault, self.fault_joint = FAULT_NONE, 0xFF
@@ -227,6 +254,7 @@ class Runtime:
 
     def _piece_done(self, s: Slot, q_out: list[int]) -> None:
         if s.last:
+            q_out[:] = self._clamp(q_out)
             self.hold_q8 = list(q_out)
             self.queue.pop(0)
             self.state = HOLD
@@ -259,8 +287,8 @@ class Runtime:
         elif self.state == STOPPING:
             self._stop_step(q_des, qd_des, qdd_des)
         if self.state in (RUN, STOPPING):
-            for j, (lo, hi) in enumerate(self.clamp):
-                q_des[j] = lo if q_des[j] < lo else hi if q_des[j] > hi else q_des[j]
+            q_des = self._clamp(q_des)
+            qd_des = [max(-b, min(b, v)) for v, b in zip(qd_des, self.qd_limit, strict=True)]
             mode, ff = MODE_TRACK, FF_GRAVITY | FF_DYNAMICS
         else:
             q_des, qd_des, qdd_des = list(self.hold_q8), [0] * n, [0] * n
@@ -270,15 +298,68 @@ class Runtime:
         duty = list(out.duty)
         self.last_torque = list(out.torque)
         for j in range(n):
-            if self.state == LIMP:
+            if self.state == LIMP or self.cut >> j & 1:
                 duty[j] = 0
                 self.last_torque[j] = 0
             else:
                 duty[j] = max(-f.pwm_top, min(f.pwm_top, duty[j]))
+        self._monitor(q_meas, self.last_torque)
         return duty
+
+    def _monitor(self, q_meas: list[int], torque: list[int]) -> None:
+        """``safety_monitor``: TRACKING, STUCK and RUNAWAY (armloop.codegen.monitor)."""
+        if self.state == LIMP:
+            return
+        for j, c in enumerate(self.monitor):
+            q = q_meas[j]
+            e = wrap(self.setpoint_q8[j] - wrap(q << 8, 32), 32)
+            t = torque[j]
+            dq = wrap(q - self.mon_prev[j], 32)
+            self.mon_prev[j] = q
+            if abs(e) > c.error_q8:
+                if (e > 0 and t >= c.push and dq < 0) or (e < 0 and t <= -c.push and dq > 0):
+                    self.mon_track[j] = self.mon_sat[j] = 0
+                    self._drive_fault(RUNAWAY, j)
+                    continue
+                self.mon_track[j] = min(0xFFFF, self.mon_track[j] + 1)
+                if self.mon_track[j] >= c.track_ticks:
+                    self.mon_track[j] = 0
+                    self._tracking_fault(j)
+            else:
+                self.mon_track[j] = 0
+            if t >= c.torque_limit or t <= -c.torque_limit:
+                moved = wrap(q - self.mon_anchor[j], 32)
+                if self.mon_sat[j] == 0 or abs(moved) > 1:
+                    self.mon_anchor[j] = q
+                    self.mon_sat[j] = 1
+                else:
+                    self.mon_sat[j] += 1
+                    if self.mon_sat[j] >= c.stuck_ticks:
+                        self.mon_sat[j] = 0
+                        self._drive_fault(STUCK, j)
+            else:
+                self.mon_sat[j] = 0
+
+    def _tracking_fault(self, j: int) -> None:
+        if self.state == RUN:
+            self._begin_stop(self.queue[0].joints if self.queue else None, TRACKING)
+            self.fault_after_stop_joint = j
+        elif self.state == STOPPING:
+            if self.fault_after_stop == FAULT_NONE:
+                self.fault_after_stop, self.fault_after_stop_joint = TRACKING, j
+        else:
+            self._fault(TRACKING, j)
+
+    def _drive_fault(self, code: int, j: int) -> None:
+        if self.monitor[j].limp:
+            self.cut |= 1 << j
+        if self.state == STOPPING:
+            self.state = HOLD
+        self._fault(code, j)
 
     def _stop_step(self, q_des: list[int], qd_des: list[int], qdd_des: list[int]) -> None:
         f = self.formats
+        rest = 0
         for j in range(f.n):
             bit = 1 << j
             p = self.stop[j]
@@ -288,14 +369,19 @@ class Runtime:
                 q_des[j] = fd_step(p)
                 neg = p[1] < 0
                 if p[1] == 0 or neg != bool(self.stop_negative & bit):
-                    self.stop_moving &= ~bit
-                    self.hold_q8[j] = q_des[j]
+                    rest |= bit
             else:
                 q_des[j], qd_des[j], qdd_des[j] = self.hold_q8[j], 0, 0
+        if rest or self.stop_moving == 0:  # stop_joints_rest: the holds are clamped poses
+            q_des[:] = self._clamp(q_des)
+            self.stop_moving &= ~rest
+            for j in range(f.n):
+                if rest >> j & 1:
+                    self.hold_q8[j] = q_des[j]
         if self.stop_moving == 0:
             self.state = HOLD
             if self.fault_after_stop != FAULT_NONE:
-                self._fault(self.fault_after_stop)
+                self._fault(self.fault_after_stop, self.fault_after_stop_joint)
                 self.fault_after_stop = FAULT_NONE
                 self.hold_q8 = list(q_des)
 
@@ -316,7 +402,9 @@ __all__ = [
     "POSITION_LIMIT",
     "RUN",
     "Runtime",
+    "RUNAWAY",
     "STOPPING",
+    "STUCK",
     "Slot",
     "TRACKING",
     "UNDERRUN",

@@ -15,7 +15,7 @@ import math
 import struct
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from armloop.codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_f
 from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
 from armloop.hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span, rig_spans
 from armloop.hil.simavr_rig import run_elf
-from armloop.host.model.arm import ArmModel, model_from_dict
+from armloop.host.model.arm import ArmModel, Safety, model_from_dict
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
 SPAN_TICK = 1  # firmware/src/avr/isr_vector.c: RT_SPAN_TICK
@@ -151,6 +151,14 @@ def render_move(pieces: Sequence[FixedPiece], n: int) -> str:
             + "\n};\n")
 
 
+def without_arm(model: ArmModel) -> ArmModel:
+    """``model`` for a board with no arm at its pins (the probe's runs): the drive watch
+    would rightly see every joint blocked, so its thresholds are set beyond any run's
+    (a following error of 100 turns, 1000 s at full torque). Its per-tick cost is the same."""
+    safety = Safety(tracking_error=200 * math.pi, tracking_time=1000.0, stuck_time=1000.0)
+    return replace(model, joints=tuple(replace(j, safety=safety) for j in model.joints))
+
+
 def build_probe(model: ArmModel, ticks: int, move: Sequence[FixedPiece] | None = None,
                 trace: bool = False, board: str = "uno", defines: dict[str, int] | None = None,
                 ) -> FirmwareBuild:
@@ -267,6 +275,7 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
     move = poly_move(model, delta, duration, degree)
     total = sum(p.ticks for p in move)
     ticks = total + 40
+    model = without_arm(model)  # the rig runs it with no arm at the pins
     fw = build_probe(model, ticks, move)
     spans, tick_report, rec = run_probe_on_rig(fw, model.n, ticks / rate_hz + 1.0)
     span = spans.get(SPAN_TICK)
@@ -319,4 +328,4 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
 if __name__ == "__main__":  # python -m armloop.hil.runtime_sim
     import json
 
-    print(json.dumps([measure_isr(n) for n in (1, 2, 4, 6)], indent=2))
+    print(json.dumps([measure_isr(n) for n in (1, 2, 4, 5)], indent=2))

@@ -121,9 +121,11 @@ def test_runtime_underrun_decelerates_then_faults():
     from armloop.hil.moves import seed_move
     from armloop.hil.scenarios import _pieces
 
+    from armloop.hil.runtime_sim import without_arm
+
     half = _pieces(SEED, seed_move(SEED), 0.5)
     assert len(half) >= 2  # the acceleration and (part of) the cruise
-    rt = Runtime(SEED)
+    rt = Runtime(without_arm(SEED))  # the counts stay 0: no arm behind them
     drv = ProbeDriver(half, 8, last=False)
     states, sp = [], []
     rt.tick([0, 0])

@@ -73,10 +73,12 @@ def seed_move(delta_deg: float = 90.0) -> list[FixedPiece]:
 
 
 def quintic_move() -> list[FixedPiece]:
-    """Both joints, degree-5 pieces: two PIECE frames per piece (one joint each)."""
+    """Both joints, degree-5 pieces: two PIECE frames per piece (one joint each). 1.2 s:
+    within the seed's v_max and a_max (a quintic's peaks are 1.875 and 5.77 times the
+    mean), which the board's envelope enforces."""
     from armloop.hil.runtime_sim import poly_move
 
-    return poly_move(SEED, [0.3, -0.2], 0.5, degree=5)
+    return poly_move(SEED, [0.3, -0.2], 1.2, degree=5)
 
 
 class Link:
@@ -351,26 +353,27 @@ def test_a_piece_beyond_the_difference_widths_is_refused(board):
     ack = send(((0, 0, -top2 - 1),), 2)  # D2 past W_2 (but within W_1)
     assert (ack.status, ack.credits) == (AckStatus.BAD_PIECE, depth)
     assert link.status().queue_used == 0
-    # D0 is any int64; each Dk up to the edges of its width
+    # each Dk up to the edges of its width passes the width test, and the envelope then
+    # refuses what no arm could do (docs/safety.md): nothing stored either way
     ack = send(((-(1 << 63), top1 - 1, -top2, top2 - 1, -top2, top2 - 1),), 5, ticks=1)
-    assert (ack.status, ack.credits) == (AckStatus.OK, depth - 1)  # the slot is open
-    ack = send(((1 << 62, -top1, top2 - 1, -top2, top2 - 1, -top2),), 5, first=1, ticks=1)
-    assert (ack.status, ack.credits) == (AckStatus.OK, depth - 1)
-    assert link.status().queue_used == 1
+    assert (ack.status, ack.credits) == (AckStatus.LIMIT, depth)  # D0 far past a limit
+    ack = send(((0, top1 - 1, 0),), 2, ticks=1)
+    assert (ack.status, ack.credits) == (AckStatus.SPEED, depth)
+    ack = send(((0, 0, top2 - 1),), 2, ticks=1)
+    assert (ack.status, ack.credits) == (AckStatus.ACCEL, depth)
+    assert link.status().queue_used == 0
 
 
 @pytest.mark.native
 def test_a_full_queue_naks_and_does_not_consume(board):
     _, link, _ = board
     depth = link.hello().queue_depth
-    piece = move_messages(seed_move())[1]   # the cruise: a linear piece, not LAST
+    piece = move_messages(seed_move())[0]   # only its type: holds at 0 continue each other
     for k in range(depth):
-        p = type(piece)(piece.start_tick + k * piece.ticks, piece.ticks, piece.degree, 0,
-                        piece.diffs, False)
+        p = type(piece)(10 * k, 10, 0, 0, ((0,), (0,)), False)
         link.send(p)
         assert link.expect(Ack).credits == depth - 1 - k
-    extra = type(piece)(piece.start_tick + depth * piece.ticks, piece.ticks, piece.degree, 0,
-                        piece.diffs, False)
+    extra = type(piece)(10 * depth, 10, 0, 0, ((0,), (0,)), False)
     seq = link.send(extra)
     nak = link.expect(Nak)
     assert (nak.expected, nak.reason, nak.credits) == (seq, NakReason.QUEUE_FULL, 0)

@@ -21,6 +21,7 @@ from armloop.hil.runtime_sim import (
     measure_isr,
     poly_move,
     run_probe,
+    without_arm,
 )
 from armloop.host.model.arm import Pins, load_model, model_from_dict
 from tests.support import SEED_ARM
@@ -31,7 +32,7 @@ OCR0A, OCR0B, PORTB, PORTD = 0x47, 0x48, 0x25, 0x2B
 
 @pytest.fixture(scope="module")
 def seed():
-    return load_model(SEED_ARM)
+    return without_arm(load_model(SEED_ARM))  # the probe runs with no arm at the pins
 
 
 def _gravity_nm(model, q):
@@ -57,7 +58,7 @@ def test_boot_ticks_at_the_model_rate(seed):
 
 @pytest.mark.simavr
 def test_tick_rate_at_1khz():
-    model = bench_model(1, 1000.0)
+    model = without_arm(bench_model(1, 1000.0))
     fw = build_probe(model, 200)
     r, rec = run_probe(fw, 1, 1.0)
     assert 200 * 16000 <= r.cycles < 201 * 16000
@@ -156,7 +157,7 @@ def test_move_setpoints_equal_the_integer_reference(seed):
 def test_move_setpoints_are_clamped_into_the_position_limits():
     """A move past both limits (joint 0 up, joint 1 down): the setpoints follow the
     reference and stop at the limits in Q8 counts (RT_CLAMP_SETPOINTS), both ways."""
-    model = bench_model(2, 200.0)
+    model = without_arm(bench_model(2, 200.0))
     move = poly_move(model, [3.2, -3.2], 1.0, degree=5)  # the limits are +-150 deg
     total = sum(p.ticks for p in move)
     fw = build_probe(model, total + 20, move, trace=True)
@@ -191,7 +192,10 @@ def _fd_model(bits: int, rate_hz: float, v_max: float, a_max: float, joints: int
                             "joint": [dict(joint, name=f"j{i}") for i in range(joints)]})
 
 
-FD_SHAPES = [(12, 1000.0, 2.0, 4.0, 6), (8, 1000.0, 0.01, 0.01, 6), (12, 100.0, 0.2, 4.0, 3),
+# Five joints, the most whose queue and per-joint state fit the Uno's 2 KiB with the drive
+# watch (six need the Mega, which the rig does not emulate); the pass loops over joints the same
+# way for any count.
+FD_SHAPES = [(12, 1000.0, 2.0, 4.0, 5), (8, 1000.0, 0.01, 0.01, 5), (12, 100.0, 0.2, 4.0, 3),
              (20, 100.0, 0.2, 4.0, 1)]
 
 
@@ -394,11 +398,12 @@ def test_isr_check_reads_targets_by_address_and_drops_clone_suffixes():
 
 @pytest.fixture(scope="module")
 def cycles():
-    return {n: measure_isr(n, stages=(n == 6), stop=(n == 6)) for n in (1, 2, 4, 6)}
+    # five joints: the most the Uno's RAM holds with the drive watch (six need the Mega)
+    return {n: measure_isr(n, stages=(n == 5), stop=(n == 5)) for n in (1, 2, 4, 5)}
 
 
 @pytest.mark.simavr
-def test_isr_cycles_for_1_2_4_6_joints(cycles):
+def test_isr_cycles_for_1_2_4_5_joints(cycles):
     for m in cycles.values():
         assert m["start_result"] == 0 and m["final_state"] == "HOLD"
         assert m["piece_degree"] == 5 and m["ticks"] > 1000
@@ -407,7 +412,7 @@ def test_isr_cycles_for_1_2_4_6_joints(cycles):
         # the chip's own stamp starts at the compare match and stops before the epilogue
         assert 0 < m["worst_cycles"] - m["chip_worst_cycles"] < 300
         assert m["ram_bytes"] <= m["ram_budget"] and m["flash_bytes"] <= m["flash_budget"]
-    worst = [cycles[n]["worst_cycles"] for n in (1, 2, 4, 6)]
+    worst = [cycles[n]["worst_cycles"] for n in (1, 2, 4, 5)]
     assert worst == sorted(worst)
 
 
@@ -415,7 +420,7 @@ def test_isr_cycles_for_1_2_4_6_joints(cycles):
 def test_isr_cycles_of_a_stopped_move(cycles):
     """The move stopped halfway decelerates to HOLD without an overrun; the stop's ticks
     are measured like the move's."""
-    m = cycles[6]
+    m = cycles[5]
     assert m["stop_final_state"] == "HOLD" and m["stop_overruns"] == 0
     assert m["worst_cycles"] // 2 < m["stop_worst_cycles"] < m["tick_cycles"]
     assert m["stop_cpu_share"] == round(m["stop_worst_cycles"] / m["tick_cycles"], 4)
@@ -424,6 +429,6 @@ def test_isr_cycles_of_a_stopped_move(cycles):
 @pytest.mark.simavr
 def test_runtime_share_of_the_tick_per_joint(cycles):
     """Everything but the generated control step stays within 1,000 cycles per joint."""
-    m = cycles[6]
+    m = cycles[5]
     runtime = m["worst_cycles"] - m["stages"]["control_step"]["worst"]
-    assert runtime <= 1000 * 6
+    assert runtime <= 1000 * 5

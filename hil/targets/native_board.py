@@ -3,7 +3,7 @@
 :func:`build_board_native` compiles ``board_native`` (``firmware/src/native/``) for a
 model: the generated sources (``armloop.codegen.render`` and the runtime header of a board,
 ``uno`` by default, so queue depth, limits and deceleration equal that board's firmware), the
-generic runtime (``isr.c``, ``safety.c``, ``queue.c``), the piece evaluator, the link
+generic runtime (every ``runtime/*.c``), the piece evaluator, the link
 codec and link layer (``firmware/src/link/``), on the native port of the board interface
 (``firmware/src/board.h``), with host gcc ``-Wall -Wextra -Werror`` — and with
 ``sanitize=True`` an ASan/UBSan variant. Builds are cached under the build folder by a
@@ -55,7 +55,7 @@ from armloop.host.model.errors import ArmloopError
 NATIVE_DIR = FIRMWARE_SRC / "native"
 #: The generic runtime sources (the AVR port's main.c, timer.c and HAL are the chip's;
 #: the native port has its own main loop and HAL).
-RUNTIME_SOURCES = tuple(RUNTIME_DIR / f"{s}.c" for s in ("isr", "safety", "queue"))
+RUNTIME_SOURCES = tuple(sorted(RUNTIME_DIR.glob("*.c")))
 NATIVE_SOURCES = (NATIVE_DIR / "hal_native.c", NATIVE_DIR / "board_native.c")
 NATIVE_FLAGS = ("-std=c11", "-O2", "-Wall", "-Wextra", "-Werror")
 STARTUP_TIMEOUT_S = 10.0
@@ -103,7 +103,9 @@ def build_board_native(model: ArmModel, sanitize: bool = False, board: str = "un
     """Compile ``board_native`` for ``model`` (cached); the path of the executable."""
     gcc = require("gcc", "install the host C compiler")
     files = native_files(model, board)
-    flags = list(SANITIZE_FLAGS if sanitize else NATIVE_FLAGS)
+    # the envelope check a whole piece per poll: the host's CPU checks one in microseconds,
+    # and the loop sleeps between polls when no byte came (the AVR checks 16 states a poll)
+    flags = [*(SANITIZE_FLAGS if sanitize else NATIVE_FLAGS), "-DRT_ENV_STATES_PER_RUN=65535u"]
     srcs = [*RUNTIME_SOURCES, *(FIRMWARE_SRC / s for s in CORE_SOURCES), *LINK_SOURCES,
             *NATIVE_SOURCES]
     name = "board-native-asan" if sanitize else "board-native"

@@ -26,15 +26,18 @@ from armloop.codegen.mulstage import _xorshift32
 from armloop.codegen.quantize import F_CPU, quantize
 from armloop.codegen.render import _env, context, render
 from armloop.hil.cycles import SimavrError, run_elf
+from armloop.hil.envelope_check import avr_check_cycles
 from armloop.hil.mul_check import simavr_check
 from armloop.hil.runtime_sim import measure_isr
 from armloop.hil.targets.native_control import control_vectors, reference_control
 from armloop.host.app.bench import section
-from armloop.host.model.arm import ArmModel, model_from_dict
+from armloop.host.model.arm import ArmModel, load_model, model_from_dict
 from armloop.host.model.resources import example
 
 SIX_JOINT_ARM = example("six_joint_arm")
-JOINT_COUNTS = (1, 2, 4, 6)
+#: Joints of the ISR bench on the emulated Uno: five is the most its RAM holds with the drive
+#: watch and a two-slot queue (six need the Mega).
+JOINT_COUNTS = (1, 2, 4, 5)
 SEQUENCES = 12
 STEPS = 4
 GRAVITY_POSES = 1000
@@ -222,10 +225,15 @@ def bench_avr(quick: bool) -> dict[str, Any]:
         (out[f"joints_{last}"]["isr_worst_cycles"] - out[f"joints_{first}"]["isr_worst_cycles"])
         / (last - first), 1)
     out["multiplies"] = measure_multiplies()
+    out["envelope_check"] = {name: avr_check_cycles(load_model(example(name)))
+                             for name in ("seed_arm", "six_joint_arm")}
+    out["envelope"] = ("envelope_check: the board's load-time check of pieces (main loop, "
+                       "not the tick) over planned moves, cycles per joint and state of a "
+                       "piece; the per-tick part (clamps, the drive watch) is in isr_*")
     out["isr"] = ("isr_*: the runtime's whole tick (sensors, pieces, control step, safety, "
                   "outputs, entry and exit) on n seed-like joints at 1 kHz, degree-5 pieces, "
                   "worst over a move (isr_stop_*: over the same move stopped halfway); "
-                  "isr_cycles_per_added_joint: the slope from 1 to 6 joints; "
+                  "isr_cycles_per_added_joint: the slope from 1 to 5 joints; "
                   f"target {1000} cycles per joint and 40 % of a 1 kHz tick")
     return out
 

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import serial
 
+from armloop.codegen.envelope import WHAT as ENVELOPE_WHAT
 from armloop.host.link.errors import (
     BoardFaultError,
     BoardResetError,
@@ -394,6 +395,9 @@ class BoardLink:
                      f"the board holds")
         elif ev.status == AckStatus.BAD_STATE:
             text += f" in state {code_name(State, ev.state)}"
+        elif ev.status in ENVELOPE_WHAT:
+            text += (f": the piece {ENVELOPE_WHAT[ev.status]} (the board's motion envelope, "
+                     "docs/safety.md)")
         return text
 
     def held_pose_text(self) -> str:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from armloop.codegen.envelope import require_within
 from armloop.codegen.pieces_fixed import fd_widths, quantize_trajectory, setpoint_q8
 from armloop.host.link.errors import (
     BoardFaultError,
@@ -125,6 +126,8 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
             acked["pieces"] += 1
             acked["ticks"] += pieces[i].ticks
 
+    if link.model is not None:  # what the board would refuse, named before anything moves
+        require_within(link.model, pieces)
     link.check_fault()
     if check_pose:
         check_start(link, pieces)

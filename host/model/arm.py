@@ -143,6 +143,16 @@ class Pins:
 
 
 @dataclass(frozen=True)
+class Safety:
+    """The board's fault thresholds for one joint (``[joint.safety]``, docs/safety.md)."""
+
+    tracking_error: float | None = None  # rad; None: torque_limit / (2 kp), 8 counts .. 10°
+    tracking_time: float = 0.1  # s the error must last
+    stuck_time: float = 0.25  # s at full torque without one count of motion
+    on_drive_fault: str = "limp"  # "limp" or "hold": the joint's reaction to STUCK / RUNAWAY
+
+
+@dataclass(frozen=True)
 class Joint:
     name: str
     link: Link
@@ -152,6 +162,7 @@ class Joint:
     gains: Gains
     plant: JointPlant
     motor: Motor | None = None  # None: full duty is the drive's torque_limit
+    safety: Safety = field(default_factory=Safety)
     pins: Pins | None = None  # None: no wiring given (the firmware builds without pins)
 
 
@@ -287,6 +298,11 @@ def _bits(v: int) -> str | None:
 
 def _kind(v: str) -> str | None:
     ok = ("quadrature", "potentiometer")
+    return None if v in ok else f"must be one of {', '.join(ok)}, got {v!r}"
+
+
+def _reaction(v: str) -> str | None:
+    ok = ("limp", "hold")
     return None if v in ok else f"must be one of {', '.join(ok)}, got {v!r}"
 
 
@@ -467,9 +483,19 @@ def _read_joint(source: str, table: Any, index: int) -> Joint:
             gear_ratio=mo.get("gear_ratio", float, 1.0, check=_positive),
         )
         mo.done()
+    sa = r.sub("safety")
+    ds = Safety()
+    err_deg = sa.get("tracking_error_deg", float, None, check=_positive)
+    safety = Safety(
+        tracking_error=None if err_deg is None else math.radians(err_deg),
+        tracking_time=sa.get("tracking_time", float, ds.tracking_time, check=_positive),
+        stuck_time=sa.get("stuck_time", float, ds.stuck_time, check=_positive),
+        on_drive_fault=sa.get("on_drive_fault", str, ds.on_drive_fault, check=_reaction),
+    )
+    sa.done()
     pins = _read_pins(r, encoder.kind) if "pins" in r.table else None
     r.done()
-    return Joint(name, link, limits, drive, encoder, gains, plant, motor, pins)
+    return Joint(name, link, limits, drive, encoder, gains, plant, motor, safety=safety, pins=pins)
 
 
 def _pin(v: Any) -> str | None:

@@ -7,6 +7,7 @@
 #define BOARD_ROM PROGMEM
 #define board_rom_read_u8(p) pgm_read_byte(p)
 #define board_rom_read_u16(p) pgm_read_word(p)
+#define board_rom_read_u32(p) pgm_read_dword(p)
 #define board_rom_copy(dst, src, n) memcpy_P((dst), (src), (n))
 
 #endif

@@ -3,6 +3,7 @@
 
 #include <string.h>
 
+#include "envelope.h"
 #include "frame.h"
 #include "pieces.h"
 #include "queue.h"
@@ -29,8 +30,10 @@
 #define ACK_WIRE WIRE_OF(LINK_ACK_SIZE) /* an ACK frame on the wire */
 /* Room the answers to one received frame may need: PIL_RESULT + ACK. */
 #define ANSWER_ROOM (LINK_MAX_WIRE + ACK_WIRE)
-/* Poll result of the piece handler: the frame is not consumed (NAK QUEUE_FULL). */
+/* Poll results of the piece handler: the frame is not consumed (NAK QUEUE_FULL); the
+ * frame's joints are being checked (its ACK follows when the check ends). */
 #define PIECE_NO_SLOT 0xFFu
+#define PIECE_CHECKING 0xFEu
 
 /* Control rate in mHz from Timer1's exact setting (the model's rate, rounded). */
 #define LINK_RATE_MHZ                                                                     \
@@ -62,7 +65,13 @@ static uint32_t last_rx, last_tx; /* link clock of the last good frame in / fram
 static rt_slot_t *asm_slot;
 static uint8_t asm_next;       /* next joint expected; 0: no slot open */
 static uint8_t asm_degree;
+static uint8_t asm_continues;  /* the slot continues the previous piece (envelope) */
 static uint8_t have_prev;      /* a committed piece that was not LAST */
+/* the envelope check of a PIECE frame in progress: its ACK waits for the result */
+static uint8_t checking;
+static uint16_t chk_seq;
+static uint8_t chk_first, chk_count;
+static uint8_t chk_dropped;    /* a later frame was dropped during the check */
 static uint32_t prev_end;      /* its start_tick + ticks */
 
 /* reports */
@@ -275,6 +284,11 @@ static void discard_assembly(void)
 {
     asm_next = 0;
     asm_slot = 0;
+    if (checking) {
+        rt_env_cancel();
+        checking = 0;
+        chk_dropped = 0;
+    }
 }
 
 /* Bytes of Dk the runtime's piece pass keeps (RT_FD_BYTES_k; D0: all 8). */
@@ -352,6 +366,7 @@ static uint8_t on_piece(const link_frame_t *f)
         s->flags = flags;
         asm_slot = s;
         asm_degree = degree;
+        asm_continues = (uint8_t)(have_prev && rt_queue_used() != 0);
     } else {
         s = asm_slot;
         if (first != asm_next || start != s->start_tick || ticks != s->ticks ||
@@ -370,11 +385,28 @@ static uint8_t on_piece(const link_frame_t *f)
         }
         pieces_fd_load(&s->joint[first + j], d, degree);
     }
-    asm_next = (uint8_t)(first + count);
+    /* the envelope check of these joints, in the polls that follow (piece_checked) */
+    rt_env_begin(s, first, count, asm_continues);
+    chk_first = first;
+    chk_count = count;
+    return PIECE_CHECKING;
+}
+
+/* The envelope check of the frame's joints ended with status: commit the slot once its
+ * last joint passed, or drop the assembly. */
+static uint8_t piece_checked(uint8_t status)
+{
+    rt_slot_t *s = asm_slot;
+    if (status != LINK_ACK_OK || s == 0) {
+        discard_assembly();
+        return status;
+    }
+    asm_next = (uint8_t)(chk_first + chk_count);
     if (asm_next == ARMLOOP_N_JOINTS) {
         rt_queue_commit();
-        have_prev = (flags & RT_PIECE_LAST) == 0;
-        prev_end = start + ticks;
+        rt_env_accept();
+        have_prev = (s->flags & RT_PIECE_LAST) == 0;
+        prev_end = s->start_tick + s->ticks;
         discard_assembly();
     }
     return LINK_ACK_OK;
@@ -494,6 +526,36 @@ static uint8_t run_sequenced(const link_frame_t *f)
     }
 }
 
+/* Frame seq (the expected one) done with status: the next is expected; ACK it. */
+static void answer(uint16_t seq, uint8_t status)
+{
+    expected++;
+    gap_naked = 0;
+    last_status = status;
+    send_ack(seq, status);
+}
+
+/* A piece check in progress: run a bounded part of it; answer its frame when it ends. */
+static void check_poll(void)
+{
+    uint8_t status;
+    if (!checking || uart_tx_free() < ANSWER_ROOM) {
+        return;
+    }
+    status = rt_env_run();
+    if (status == RT_ENV_BUSY) {
+        return;
+    }
+    checking = 0;
+    answer(chk_seq, piece_checked(status));
+    if (chk_dropped) {
+        chk_dropped = 0;
+        gap_naked = 1;
+        n_gaps++;
+        send_nak(expected, LINK_NAK_GAP);
+    }
+}
+
 static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
 {
     uint16_t d;
@@ -504,6 +566,9 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
     d = (uint16_t)(f->seq - expected);
     if (d == 0) {
         uint8_t status;
+        if (checking) {
+            return; /* the frame being checked, sent again: its ACK follows the check */
+        }
         if (!flags_ok) {
             n_bad_message++;
             status = LINK_ACK_BAD_MESSAGE;
@@ -513,16 +578,22 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
                 send_nak(expected, LINK_NAK_QUEUE_FULL);
                 return; /* not consumed: the same sequence number is expected again */
             }
+            if (status == PIECE_CHECKING) {
+                checking = 1; /* consumed; answered when the check ends (check_poll) */
+                chk_seq = f->seq;
+                return;
+            }
             if (status == LINK_ACK_BAD_MESSAGE) {
                 n_bad_message++;
             }
         }
-        expected++;
-        gap_naked = 0;
-        last_status = status;
-        send_ack(f->seq, status);
+        answer(f->seq, status);
     } else if (d < 0x8000u) {
-        if (!gap_naked) {
+        if (checking) {
+            /* a later frame while the one before is checked: dropped; one NAK(GAP) when
+             * the check ends sends the host back to it at once */
+            chk_dropped = 1;
+        } else if (!gap_naked) {
             gap_naked = 1;
             n_gaps++;
             send_nak(expected, LINK_NAK_GAP);
@@ -639,11 +710,13 @@ void rt_link_poll(void)
 {
     uint8_t b;
     uint32_t now;
+    check_poll();
     while (!hello_pending && uart_tx_free() >= ANSWER_ROOM && uart_getc(&b)) {
         if (link_decoder_feed(&dec, b) == LINK_OK) {
             link_frame_t f;
             link_decoder_frame(&dec, &f);
             on_frame(&f);
+            check_poll(); /* a piece just loaded: its first part now, before more bytes */
         }
     }
     if (hello_pending) {

@@ -90,6 +90,7 @@ void rt_tick(void)
     /* rt_in.q_des is the commanded position of this tick (the status' setpoint_q8) */
     if (rt_s.state == RT_STATE_RUN || rt_s.state == RT_STATE_STOPPING) {
         RT_CLAMP_SETPOINTS(rt_in.q_des);
+        RT_CLAMP_VELOCITIES(rt_in.qd_des); /* the feedforward's: within the envelope */
         rt_in.mode = ARMLOOP_MODE_TRACK;
         rt_in.ff = ARMLOOP_FF_GRAVITY | ARMLOOP_FF_DYNAMICS;
     } else {
@@ -113,6 +114,11 @@ void rt_tick(void)
 
     board_irq_off();
     HAL_WRITE_ACTUATORS(out.duty);
+    /* the drive watch after the write (no delay to the actuators), before the exit stamp
+     * (its cycles are the tick's), with interrupts on */
+    board_irq_on();
+    safety_monitor(out.torque);
+    board_irq_off();
 
     /* Exit stamp; a compare match between the reads would pair a pre-wrap count
      * with a set flag, so read the count again when the flag changed. */

@@ -201,6 +201,7 @@ static __attribute__((noinline)) void stop_joints_at_rest(pieces_fd_t *p, uint8_
             put_low(&p->d[2], 0u, 0u, STOP_D2_BYTES);
         }
     }
+    RT_CLAMP_SETPOINTS(rt_s.hold_q8);
 }
 
 /* Begin decelerating every joint from the running slot's position D0 and velocity D1
@@ -230,6 +231,7 @@ static void begin_stop(uint8_t fault)
     rt_s.stop_moving = (uint8_t)(ALL_JOINTS & ~rest);
     rt_s.stop_negative = negative;
     rt_s.fault_after_stop = fault;
+    rt_s.fault_after_stop_joint = 0xFFu;
     rt_s.state = RT_STATE_STOPPING;
 }
 
@@ -240,6 +242,7 @@ static void stop_now_or_latch(uint8_t fault)
     } else if (rt_s.state == RT_STATE_STOPPING) {
         if (fault != RT_FAULT_NONE && rt_s.fault_after_stop == RT_FAULT_NONE) {
             rt_s.fault_after_stop = fault;
+            rt_s.fault_after_stop_joint = 0xFFu;
         }
     } else if (fault != RT_FAULT_NONE) {
         if (rt_s.fault == RT_FAULT_NONE) {
@@ -255,6 +258,8 @@ static void stop_now_or_latch(uint8_t fault)
     }
 }
 
+static void monitor_reset(void);
+
 static void hold_measured(void)
 {
     const int32_t *q_meas = rt_in.q_meas;
@@ -263,7 +268,9 @@ static void hold_measured(void)
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
         rt_s.hold_q8[j] = fx_shl_wrap32(q_meas[j], 8);
     }
+    RT_CLAMP_SETPOINTS(rt_s.hold_q8); /* an arm found beyond a limit is held at the limit */
     memcpy(rt_in.q_des, rt_s.hold_q8, sizeof rt_s.hold_q8);
+    monitor_reset();
 }
 
 static uint8_t at_start(const rt_slot_t *s)
@@ -317,8 +324,16 @@ static void take_requests(void)
         req_clear = 0;
         if (rt_s.state == RT_STATE_LIMP) {
             hold_measured();
+            rt_s.cut = 0;
             rt_s.state = RT_STATE_HOLD;
         } else if (rt_s.state == RT_STATE_FAULT) {
+            /* after a drive fault the commanded pose is where the joint could not go:
+             * hold where the arm is */
+            if (rt_s.cut || rt_s.fault == RT_FAULT_TRACKING || rt_s.fault == RT_FAULT_STUCK ||
+                rt_s.fault == RT_FAULT_RUNAWAY) {
+                hold_measured();
+            }
+            rt_s.cut = 0;
             rt_s.state = RT_STATE_HOLD;
         }
         if (rt_s.state == RT_STATE_HOLD) {
@@ -405,6 +420,7 @@ void safety_piece_done(void)
     rt_slot_t *next;
     uint8_t j;
     if (rt_s.run_slot->flags & RT_PIECE_LAST) {
+        RT_CLAMP_SETPOINTS(rt_in.q_des); /* the tick clamps it too: the hold is that pose */
         for (j = 0; j < ARMLOOP_N_JOINTS; j++) { /* words: cheaper than memcpy's bytes */
             rt_s.hold_q8[j] = rt_in.q_des[j];
         }
@@ -432,6 +448,7 @@ static __attribute__((noinline)) void stop_joints_rest(armloop_inputs_t *in, uin
     uint8_t j, bit = 1u, moving = (uint8_t)(rt_s.stop_moving & ~rest);
     pieces_fd_t *p = rt_s.stop;
     rt_s.stop_moving = moving;
+    RT_CLAMP_SETPOINTS(in->q_des); /* the tick clamps it too: the holds are those poses */
     for (j = 0; j < ARMLOOP_N_JOINTS; j++, p++, bit = (uint8_t)(bit << 1)) {
         if (rest & bit) {
             rt_s.hold_q8[j] = in->q_des[j];
@@ -443,7 +460,7 @@ static __attribute__((noinline)) void stop_joints_rest(armloop_inputs_t *in, uin
     if (moving == 0) {
         rt_s.state = RT_STATE_HOLD;
         if (rt_s.fault_after_stop != RT_FAULT_NONE) {
-            safety_fault(rt_s.fault_after_stop, 0xFFu);
+            safety_fault(rt_s.fault_after_stop, rt_s.fault_after_stop_joint);
             rt_s.fault_after_stop = RT_FAULT_NONE;
             memcpy(rt_s.hold_q8, in->q_des, sizeof rt_s.hold_q8);
         }
@@ -485,6 +502,108 @@ void safety_cut_outputs(armloop_outputs_t *out)
     }
 }
 
+void safety_cut_joints(armloop_outputs_t *out)
+{
+    uint8_t j, bit = 1u;
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++, bit = (uint8_t)(bit << 1)) {
+        if (rt_s.cut & bit) {
+            out->duty[j] = 0;
+            out->torque[j] = 0;
+        }
+    }
+}
+
+/* ---- the drive watch (codegen/monitor.py) ---- */
+
+static const rt_monitor_joint_t monitor_c[ARMLOOP_N_JOINTS] BOARD_ROM = RT_MONITOR_JOINTS;
+#define MON_U16(j, field) ((uint16_t)board_rom_read_u16(&monitor_c[j].field))
+#define MON_I32(j, field) ((int32_t)board_rom_read_u32(&monitor_c[j].field))
+static uint16_t mon_track[ARMLOOP_N_JOINTS]; /* ticks in a row beyond the error bound */
+static uint16_t mon_sat[ARMLOOP_N_JOINTS];   /* ticks at the torque limit without motion */
+static int32_t mon_anchor[ARMLOOP_N_JOINTS]; /* position where that run began, counts */
+static int32_t mon_prev[ARMLOOP_N_JOINTS];   /* last tick's measured position, counts */
+
+static void monitor_reset(void)
+{
+    memset(mon_track, 0, sizeof mon_track);
+    memset(mon_sat, 0, sizeof mon_sat);
+    memcpy(mon_prev, rt_in.q_meas, sizeof mon_prev);
+}
+
+/* TRACKING on joint j: a controlled stop in RUN, else latched at once (holding). */
+static __attribute__((noinline)) void tracking_fault(uint8_t j)
+{
+    if (rt_s.state == RT_STATE_RUN) {
+        begin_stop(RT_FAULT_TRACKING);
+        rt_s.fault_after_stop_joint = j;
+    } else if (rt_s.state == RT_STATE_STOPPING) {
+        if (rt_s.fault_after_stop == RT_FAULT_NONE) {
+            rt_s.fault_after_stop = RT_FAULT_TRACKING;
+            rt_s.fault_after_stop_joint = j;
+        }
+    } else {
+        safety_fault(RT_FAULT_TRACKING, j);
+    }
+}
+
+/* STUCK or RUNAWAY on joint j: its on_drive_fault reaction, every joint holding. */
+static __attribute__((noinline)) void drive_fault(uint8_t code, uint8_t j)
+{
+    if (board_rom_read_u8(&monitor_c[j].limp)) {
+        rt_s.cut = (uint8_t)(rt_s.cut | (1u << j));
+    }
+    if (rt_s.state == RT_STATE_STOPPING) {
+        rt_s.state = RT_STATE_HOLD; /* the pose commanded this instant is held */
+    }
+    safety_fault(code, j);
+}
+
+void safety_monitor(const int32_t *torque)
+{
+    uint8_t j;
+    if (rt_s.state == RT_STATE_LIMP) {
+        return;
+    }
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        int32_t q = rt_in.q_meas[j];
+        int32_t lim = MON_I32(j, torque_limit);
+        int32_t e = fx_sub_wrap32(rt_in.q_des[j], fx_shl_wrap32(q, 8));
+        int32_t t = torque[j];
+        int32_t dq = fx_sub_wrap32(q, mon_prev[j]);
+        uint32_t ae = e < 0 ? 0u - (uint32_t)e : (uint32_t)e;
+        mon_prev[j] = q;
+        if (ae > (uint32_t)MON_I32(j, error_q8)) {
+            /* a quarter of the torque pushes to close the error, the joint moves the other
+             * way */
+            int32_t push = MON_I32(j, push);
+            if ((e > 0 && t >= push && dq < 0) || (e < 0 && t <= -push && dq > 0)) {
+                mon_track[j] = 0;
+                mon_sat[j] = 0;
+                drive_fault(RT_FAULT_RUNAWAY, j);
+                continue;
+            }
+            if (++mon_track[j] >= MON_U16(j, track_ticks)) {
+                mon_track[j] = 0;
+                tracking_fault(j);
+            }
+        } else {
+            mon_track[j] = 0;
+        }
+        if (t >= lim || t <= -lim) {
+            int32_t moved = fx_sub_wrap32(q, mon_anchor[j]);
+            if (mon_sat[j] == 0 || moved > 1 || moved < -1) {
+                mon_anchor[j] = q;
+                mon_sat[j] = 1;
+            } else if (++mon_sat[j] >= MON_U16(j, stuck_ticks)) {
+                mon_sat[j] = 0;
+                drive_fault(RT_FAULT_STUCK, j);
+            }
+        } else {
+            mon_sat[j] = 0;
+        }
+    }
+}
+
 void safety_overran(void)
 {
     if (rt_s.overruns != 0xFFFFu) {
@@ -504,6 +623,7 @@ void rt_safety_init(uint8_t reset_cause)
     memset(&rt_in, 0, sizeof rt_in);
     rt_s.state = RT_STATE_LIMP;
     rt_s.fault_joint = 0xFFu;
+    rt_s.fault_after_stop_joint = 0xFFu;
     rt_s.reset_cause = reset_cause;
 }
 

@@ -6,8 +6,9 @@
  *   - a fault holds the last commanded pose the same way, and latches;
  *   - STOP, an underrun and a lost link decelerate at a_max to rest first;
  *   - LIMP (no torque) only on an explicit, confirmed command;
- *   - trajectory setpoints are clamped into the position limits; a measured position
- *     beyond a limit by more than the margin latches POSITION_LIMIT. */
+ *   - trajectory setpoints and every hold pose are clamped into the position limits; a
+ *     measured position beyond a limit by more than the margin latches POSITION_LIMIT;
+ *   - the drive watch (safety_monitor) latches TRACKING, STUCK and RUNAWAY. */
 #ifndef ARMLOOP_RUNTIME_SAFETY_H
 #define ARMLOOP_RUNTIME_SAFETY_H
 
@@ -18,6 +19,16 @@
 #include "queue.h"
 #include "runtime.h"
 
+/* One joint's drive-watch constants (armloop_runtime.h RT_MONITOR_JOINTS). */
+typedef struct {
+    int32_t error_q8;     /* following-error bound, counts Q8 */
+    int32_t torque_limit; /* the control step's torque clamp */
+    int32_t push;         /* a quarter of it */
+    uint16_t track_ticks; /* ticks beyond error_q8 that latch TRACKING */
+    uint16_t stuck_ticks; /* ticks at the limit without motion that latch STUCK */
+    uint8_t limp;         /* on_drive_fault = "limp" */
+} rt_monitor_joint_t;
+
 typedef struct {
     armloop_state_t ctl;                   /* the generated controller's state */
     int32_t hold_q8[ARMLOOP_N_JOINTS];     /* the pose held in HOLD / FAULT / after stops */
@@ -26,6 +37,10 @@ typedef struct {
     rt_slot_t *run_slot;                   /* RUN: the queue's front slot, being run */
     uint16_t piece_left;                   /* ticks left in the front piece (RUN) */
     uint16_t overruns;
+    /* (bytes before the last nine: armloop.hil.prediction reads state and fault from the
+     * end of the struct) */
+    uint8_t fault_after_stop_joint;        /* the joint of fault_after_stop (0xFF none) */
+    uint8_t cut;                           /* bit j: joint j's drive cut (on_drive_fault) */
     uint8_t overrun_run;                   /* consecutive overrunning ticks */
     uint8_t state;
     uint8_t fault;
@@ -57,6 +72,11 @@ void safety_cut_outputs(armloop_outputs_t *out);
 void safety_fault(uint8_t code, uint8_t joint);
 /* This tick overran: count it; RT_OVERRUN_FAULT_TICKS in a row latch OVERRUN. */
 void safety_overran(void);
+/* After the control step: the drive watch (TRACKING, STUCK, RUNAWAY: codegen/monitor.py)
+ * on this tick's setpoints, measured positions and commanded torques. */
+void safety_monitor(const int32_t *torque);
+/* The joints of rt_s.cut: duty and torque 0. */
+void safety_cut_joints(armloop_outputs_t *out);
 
 /* After the control step: LIMP cuts torque. The generated step outputs 0 in mode LIMP
  * (which the tick sets exactly in state LIMP) and bounds the duty to +-ARMLOOP_PWM_TOP in
@@ -66,6 +86,8 @@ static inline void safety_limit_outputs(armloop_outputs_t *out)
 {
     if (rt_s.state == RT_STATE_LIMP) {
         safety_cut_outputs(out);
+    } else if (rt_s.cut) {
+        safety_cut_joints(out);
     }
 }
 

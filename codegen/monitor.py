@@ -1,0 +1,72 @@
+"""The board's watch on every joint's drive, each tick: the constants and their derivation.
+
+After the control step of every tick but in LIMP (``firmware/src/runtime/safety.c``,
+``safety_monitor``; the reference is :meth:`armloop.codegen.runtime_ref.Runtime.tick`):
+
+* **TRACKING** -- the following error ``|q_des - q_meas|`` above ``error_q8`` for
+  ``track_ticks`` ticks in a row. The bound is the error at which the P term alone asks
+  for half the torque limit, ``torque_limit / (2 kp)``, at least 8 counts and at most 10°
+  (``[joint.safety] tracking_error_deg`` overrides it); the time ``tracking_time``
+  (0.1 s). Reaction: a controlled stop (in RUN), then hold, fault latched with the joint.
+* **STUCK** -- the torque at its limit for ``stuck_ticks`` ticks (``stuck_time``, 0.25 s)
+  while the joint moves by no more than one count: a blocked joint, a dead or unplugged
+  encoder.
+* **RUNAWAY** -- the error beyond ``error_q8`` while at least a quarter of the torque
+  limit pushes to reduce it, and the joint moving against that torque: a motor (or an
+  encoder) wired reversed, caught within one tick of the error passing the bound.
+
+STUCK and RUNAWAY take the joint's ``on_drive_fault`` reaction: ``limp`` (that joint's
+drive cut, the others holding) or ``hold``; both latch the fault with the joint.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from armloop.codegen.quantize import Formats
+from armloop.host.model.arm import ArmModel
+
+MIN_ERROR_COUNTS = 8
+MAX_ERROR_DEG = 10.0
+
+
+@dataclass(frozen=True)
+class JointMonitor:
+    """One joint's constants (``RT_MONITOR_JOINTS``, rt_monitor_joint_t)."""
+
+    error_q8: int  # following error bound, counts Q8
+    track_ticks: int
+    stuck_ticks: int
+    torque_limit: int  # torque Q (the control step's clamp)
+    push: int  # a quarter of it
+    limp: bool  # on_drive_fault = "limp"
+
+
+def tracking_error(joint) -> float:
+    """The following-error bound of ``joint``, rad (the TOML's, else derived)."""
+    if joint.safety.tracking_error is not None:
+        return joint.safety.tracking_error
+    cpr = joint.encoder.counts / (2 * math.pi)
+    derived = (joint.drive.torque_limit / (2 * joint.gains.kp) if joint.gains.kp > 0
+               else math.inf)
+    return min(max(derived, MIN_ERROR_COUNTS / cpr), math.radians(MAX_ERROR_DEG))
+
+
+def monitor(model: ArmModel, formats: Formats) -> tuple[JointMonitor, ...]:
+    """Every joint's :class:`JointMonitor` for ``model`` in ``formats``."""
+    rate = model.control.rate_hz
+    out = []
+    for j, jf in zip(model.joints, formats.joints, strict=True):
+        cpr = j.encoder.counts / (2 * math.pi)
+        out.append(JointMonitor(
+            error_q8=min((1 << 31) - 1, max(256, round(tracking_error(j) * cpr * 256))),
+            track_ticks=min(0xFFFF, max(1, math.ceil(j.safety.tracking_time * rate))),
+            stuck_ticks=min(0xFFFF, max(2, math.ceil(j.safety.stuck_time * rate))),
+            torque_limit=jf.torque_limit,
+            push=max(1, jf.torque_limit // 4),
+            limp=j.safety.on_drive_fault == "limp"))
+    return tuple(out)
+
+
+__all__ = ["JointMonitor", "monitor", "tracking_error"]
