@@ -205,4 +205,5 @@ def _run_avr_batch(model: ArmModel, cases: Sequence[Case], with_run: bool = Fals
     return (answers, run) if with_run else answers
 
 
-__all__ = ["Case", "avr_check_cycles", "envelope_cases", "reference_answers", "run_avr", "run_native"]
+__all__ = ["Case", "avr_check_cycles", "envelope_cases", "reference_answers", "run_avr",
+           "run_native"]

@@ -119,9 +119,8 @@ def test_runtime_start_needs_the_front_piece_at_the_held_pose():
 
 def test_runtime_underrun_decelerates_then_faults():
     from armloop.hil.moves import seed_move
-    from armloop.hil.scenarios import _pieces
-
     from armloop.hil.runtime_sim import without_arm
+    from armloop.hil.scenarios import _pieces
 
     half = _pieces(SEED, seed_move(SEED), 0.5)
     assert len(half) >= 2  # the acceleration and (part of) the cruise
