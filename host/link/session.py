@@ -1,7 +1,8 @@
 """The board session on a port: open, handshake, heartbeats, commands.
 
 :class:`BoardLink` owns one session over a serial port (pyserial, 250000 baud by
-default, or any object with ``read``/``write``/``in_waiting``): it waits out the Uno's
+default, opened for this process alone by :func:`armloop.host.link.port.open_port`, or
+any object with ``read``/``write``/``in_waiting``): it waits out the Uno's
 auto-reset, says ``HELLO`` until the board answers with a ``BANNER`` and refuses a
 board whose firmware does not match the model (``check_banner``). Sequenced frames go
 through a :class:`~armloop.host.link.transport.Transport` (window, retransmission,
@@ -21,8 +22,6 @@ import random
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
-
-import serial
 
 from armloop.host.link.errors import (
     BoardFaultError,
@@ -64,6 +63,7 @@ from armloop.host.link.messages import (
     check_banner,
     decode_message,
 )
+from armloop.host.link.port import open_port
 from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.link.transport import (
     Acked,
@@ -94,14 +94,6 @@ class SerialLike(Protocol):
     def write(self, data: bytes) -> int | None: ...
 
     def close(self) -> None: ...
-
-
-def open_port(port: str, baud: int = BAUD, timeout: float = POLL_S) -> Any:
-    """Open ``port`` with pyserial (8N1); a clear :class:`LinkError` if it cannot be opened."""
-    try:
-        return serial.Serial(port, baudrate=baud, timeout=timeout, write_timeout=2.0)
-    except (serial.SerialException, OSError, ValueError) as exc:
-        raise LinkError(f"cannot open serial port {port}: {exc}") from None
 
 
 class BoardLink:
@@ -161,9 +153,13 @@ class BoardLink:
     @classmethod
     def open(cls, port: str, model: ArmModel | None = None, model_name: str = "the model",
              baud: int = BAUD, handshake_timeout: float = HANDSHAKE_TIMEOUT_S,
-             **kw: Any) -> BoardLink:
-        """Open ``port``, handshake, check the banner; the ready session."""
-        ser = open_port(port, baud)
+             no_reset: bool = False, exclusive: bool = True, **kw: Any) -> BoardLink:
+        """Open ``port``, handshake, check the banner; the ready session.
+
+        The port is this process's alone (``exclusive``; another holder is a
+        :class:`~armloop.host.link.port.PortInUseError`); ``no_reset`` opens it without
+        the DTR drop that resets an Uno (:func:`~armloop.host.link.port.open_port`)."""
+        ser = open_port(port, baud, POLL_S, no_reset=no_reset, exclusive=exclusive)
         link = cls(ser, model, model_name, port_name=port, **kw)
         try:
             link.handshake(handshake_timeout)
