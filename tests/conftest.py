@@ -18,6 +18,7 @@ from hypothesis import settings
 
 from armloop.codegen.toolchain import SIMAVR_INCLUDE
 from armloop.hil.rig_build import OPTIBOOT_DIR
+from armloop.host.link.resets import STATE_ENV
 from armloop.host.model.arm import ArmModel, load_model
 from tests.support import SEED_ARM
 
@@ -92,3 +93,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture(scope="session")
 def seed_model() -> ArmModel:
     return load_model(SEED_ARM)
+
+
+@pytest.fixture(autouse=True)
+def board_state(tmp_path_factory, monkeypatch) -> Path:
+    """The file in which the host remembers each port's board: one per test (and for the
+    commands a test runs in a subprocess), never the user's."""
+    path = tmp_path_factory.mktemp("boards") / "boards.json"
+    monkeypatch.setenv(STATE_ENV, str(path))
+    return path

@@ -522,6 +522,30 @@ def test_board_reset_mid_stream_is_reported(seed_model):
         run_stream(seed_model, seed_pieces(seed_model), Knobs(reset_after=2))
 
 
+@pytest.mark.parametrize("cause, words", [
+    (0x02, ["reset cause external reset: its RESET pin was pulled low", "DTR"]),
+    (0x08, ["reset cause watchdog: its watchdog reset it: the firmware's main loop hung"]),
+    (0x04, ["reset cause brown-out", "check the power supply"]),
+])
+def test_a_reset_names_the_cause_the_new_banner_gives(seed_model, cause, words):
+    board = BoardDouble(seed_model, knobs=Knobs(reset_after=2),
+                        banner_overrides={"reset_cause": cause})
+    with board:
+        link = connect(board, seed_model)
+        try:
+            with pytest.raises(BoardResetError) as exc:
+                stream_move(link, seed_pieces(seed_model), timeout=20.0)
+        finally:
+            link.close()
+    text = str(exc.value)
+    assert exc.value.cause == cause
+    assert "restarted during the session" in text and "quadrature joints lost their pose" in text
+    for w in words:
+        assert w in text
+    if cause != 0x08:
+        assert "watchdog" not in text
+
+
 def test_no_session_means_a_reset(seed_model):
     with pytest.raises(BoardResetError, match="NO_SESSION"):
         run_stream(seed_model, seed_pieces(seed_model), Knobs(no_session_after=1))

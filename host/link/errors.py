@@ -18,7 +18,12 @@ class LinkLostError(LinkError):
 
 
 class BoardResetError(LinkError):
-    """The board was reset during the session (its boot id changed)."""
+    """The board was reset during the session (its boot id changed); ``cause``: the new
+    boot's ``reset_cause`` flags, None when its banner was not seen."""
+
+    def __init__(self, message: str, cause: int | None = None) -> None:
+        self.cause = cause
+        super().__init__(message)
 
 
 class BoardFaultError(LinkError):

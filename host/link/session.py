@@ -9,7 +9,8 @@ through a :class:`~armloop.host.link.transport.Transport` (window, retransmissio
 credits); the session writes what it returns and turns its events into errors.
 Heartbeats go out when the host has been quiet for 100 ms; 500 ms without a good
 frame from the board is a lost link. A ``BANNER``, a ``HEARTBEAT`` with another boot
-id or ``NAK(NO_SESSION)`` after the handshake mean the board was reset.
+id or ``NAK(NO_SESSION)`` after the handshake mean the board was reset; the error names
+the reset cause the new boot's banner gives.
 
 Every failure is a :class:`~armloop.host.link.errors.LinkError` with a clear message:
 the CLI exits non-zero. ``docs/protocol.md`` is the contract.
@@ -64,6 +65,7 @@ from armloop.host.link.messages import (
     decode_message,
 )
 from armloop.host.link.port import open_port
+from armloop.host.link.resets import reset_advice, reset_cause_text
 from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.link.transport import (
     Acked,
@@ -136,6 +138,7 @@ class BoardLink:
         self.last_joints: dict[int, tuple[int, int, int]] = {}
         self.last_joints_tick: int | None = None
         self.faults: list[Fault] = []
+        self.boot_banners: list[Banner] = []  # boot banners (session 0) read on this port
         self._last_tx = -math.inf
         self._last_rx = -math.inf
         self._t0 = clock()
@@ -311,6 +314,8 @@ class BoardLink:
         if self.on_message is not None:
             self.on_message(msg)
         if isinstance(msg, Banner):
+            if msg.session == 0:
+                self.boot_banners.append(msg)
             self._on_banner(msg)
         elif isinstance(msg, Ack):
             self.state = msg.state
@@ -319,7 +324,8 @@ class BoardLink:
             self._on_events(self.transport.receive(msg, self.clock()))
         elif isinstance(msg, BoardHeartbeat):
             if self._in_session() and self.banner and msg.boot_id != self.banner.boot_id:
-                self._reset_detected(f"a HEARTBEAT with boot id {msg.boot_id}")
+                self._reset_detected(f"a HEARTBEAT with boot id {msg.boot_id}",
+                                     self._boot_cause_since_open())
             self.state, self.tick = msg.state, msg.tick
             self.reports += 1
         elif isinstance(msg, Status):
@@ -343,6 +349,14 @@ class BoardLink:
                 if row is not None and self.on_row is not None:
                     self.on_row(row)
 
+    def _boot_cause_since_open(self) -> int | None:
+        """The reset cause of a boot banner read since the session opened, if one was."""
+        if self.banner is not None:
+            for b in reversed(self.boot_banners):
+                if b.boot_id != self.banner.boot_id:
+                    return b.reset_cause
+        return None
+
     def _in_session(self) -> bool:
         return self.banner is not None and self.banner.session == self.session
 
@@ -350,7 +364,8 @@ class BoardLink:
         if self._in_session():
             assert self.banner is not None
             if msg.boot_id != self.banner.boot_id:
-                self._reset_detected(f"a new BANNER with boot id {msg.boot_id}")
+                self._reset_detected(f"a new BANNER with boot id {msg.boot_id}",
+                                     msg.reset_cause)
             if msg.session in self._sessions:
                 return  # a late answer to an earlier HELLO of this host
             raise LinkError(f"another host opened a session with the board on "
@@ -358,12 +373,19 @@ class BoardLink:
         self.banner = msg
         self.state = msg.state
 
-    def _reset_detected(self, what: str) -> None:
+    def _reset_detected(self, what: str, cause: int | None) -> None:
+        """Raise :class:`BoardResetError`, with the cause the new boot's banner gives
+        (``cause``: its ``reset_cause`` flags; None: the banner was not seen)."""
         old = self.banner.boot_id if self.banner else "?"
+        if cause is None:
+            why = ("reset cause unknown: its boot banner did not arrive; check its power, "
+                   "and whether another program opened the port")
+        else:
+            why = f"reset cause {reset_cause_text(cause)}: {reset_advice(cause)}"
         raise BoardResetError(
-            f"the board on {self.port_name} was reset during the session (boot id {old}, "
-            f"then {what}): the move is aborted and nothing is resent to the new boot; "
-            f"check its power and watchdog, then stream again")
+            f"the board on {self.port_name} restarted during the session (boot id {old}, "
+            f"then {what}; {why}): the move is aborted and nothing is resent to the new "
+            f"boot; quadrature joints lost their pose", cause)
 
     def _on_events(self, events: list[Event]) -> None:
         for ev in events:
@@ -373,7 +395,8 @@ class BoardLink:
             elif isinstance(ev, Refused):
                 raise MoveRefusedError(self._refusal(ev), ev.status)
             elif isinstance(ev, NoSession):
-                self._reset_detected("NAK(NO_SESSION): it no longer knows this session")
+                self._reset_detected("NAK(NO_SESSION): it no longer knows this session",
+                                     self._boot_cause_since_open())
             elif isinstance(ev, GaveUp):
                 e = ev.entry
                 raise LinkLostError(

@@ -1,4 +1,5 @@
-"""Helpers shared by the subcommands: argument parsing at the edges (degrees, lists)."""
+"""Helpers shared by the subcommands: argument parsing at the edges (degrees, lists), and
+the board-facing commands' port options and restart warning."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from armloop.host.link.resets import BoardMemory, Restart
+from armloop.host.link.session import BoardLink
 from armloop.host.model.arm import ArmModel, load_model
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.resources import resolve_arm
@@ -65,3 +68,28 @@ def _jsonable(value: Any) -> Any:
 
 def deg(x: float) -> float:
     return math.degrees(x)
+
+
+def add_no_reset_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-reset", action="store_true",
+                        help="do not reset the board through DTR: keep DTR low from the open "
+                             "(Windows), or leave it raised when the port closes so the next "
+                             "open does not reset (Linux, macOS: the first open still "
+                             "does); docs/serial-port.md")
+
+
+def check_restart(port: str, link: BoardLink) -> Restart | None:
+    """Whether the board on ``port`` restarted since this host last talked to it (its boot
+    id differs from the one remembered) or as the port opened (its boot banner came)."""
+    assert link.banner is not None
+    return BoardMemory().check(port, link.banner, bool(link.boot_banners))
+
+
+def remember_board(port: str, link: BoardLink) -> None:
+    """Keep the board's boot id and last tick for the next session on ``port``."""
+    if link.banner is not None:
+        BoardMemory().remember(port, link.banner.boot_id, link.tick, link.banner.reset_cause)
+
+
+def warn(text: str) -> None:
+    print(f"armloop: warning: {text}", file=sys.stderr, flush=True)

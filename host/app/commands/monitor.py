@@ -4,7 +4,9 @@ With ``--port`` it opens a session (HELLO; heartbeats keep it alive, nothing is
 moved), prints the banner, state changes, faults and telemetry lines, and records
 every ``JOINTS`` report; ``--replay FILE.csv`` plots a file written by ``--csv`` or
 by ``armloop stream --telemetry`` instead. ``--plot`` draws measured against desired
-position and the effort, per joint.
+position and the effort, per joint. The banner line names the board's last reset
+cause; a board that restarted since the host last talked to it is warned about (its
+quadrature joints lost their pose).
 """
 
 from __future__ import annotations
@@ -20,9 +22,16 @@ from typing import Any
 import numpy as np
 
 from armloop.hil.ports import board_port, link_options
-from armloop.host.app.commands._common import add_subcommand
+from armloop.host.app.commands._common import (
+    add_no_reset_argument,
+    add_subcommand,
+    check_restart,
+    remember_board,
+    warn,
+)
 from armloop.host.link.errors import code_name
 from armloop.host.link.messages import Fault, FaultCode, State, Status
+from armloop.host.link.resets import reset_cause_text
 from armloop.host.link.session import BoardLink
 from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.arm import load_model
@@ -47,6 +56,7 @@ def register(sub) -> None:
     )
     p.add_argument("--port", metavar="PORT", help="serial port, or 'emulated'")
     p.add_argument("--baud", type=int, default=250000, help="baud rate (default 250000)")
+    add_no_reset_argument(p)
     p.add_argument("--model", metavar="ARM.toml", type=resolve_arm,
                    help="the arm (checks the banner; SI units); a path or a shipped example")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -146,24 +156,30 @@ def _line(row: dict[str, Any], names: list[str], si: bool) -> str:
 
 
 def monitor(port: str, model: Any = None, model_name: str = "the model", baud: int = 250000,
-            duration: float | None = None, out: Any = None) -> Any:
+            duration: float | None = None, out: Any = None, no_reset: bool = False) -> Any:
     """Watch the board on ``port``; the :class:`TelemetryLog` recorded (until ``duration``
-    s have passed, or Ctrl-C). Live lines go to ``out`` (None: quiet)."""
+    s have passed, or Ctrl-C). Live lines go to ``out`` (None: quiet); a restart of the
+    board since the last session on ``port`` is a warning on stderr either way."""
 
     log = TelemetryLog.for_model(model) if model is not None else None
     link = BoardLink.open(port, model, model_name, baud=baud, telemetry=log,
-                          **link_options(port))
+                          no_reset=no_reset, **link_options(port))
     try:
         b = link.banner
+        restart = check_restart(port, link)
+        remember_board(port, link)
         if log is None:
             log = TelemetryLog.for_joints(b.n_joints)
             log.rate_hz = b.rate_mhz / 1000.0
             link.telemetry = log
         si = model is not None
         if out is not None:
-            print(f"board on {port}: boot id {b.boot_id}, protocol v{b.version}, "
+            print(f"board on {port}: boot id {b.boot_id} (reset cause "
+                  f"{reset_cause_text(b.reset_cause)}), protocol v{b.version}, "
                   f"{b.n_joints} joints at {b.rate_mhz / 1000:g} Hz, queue of {b.queue_depth}, "
                   f"model {b.model_hash.hex()}", file=out, flush=True)
+        if restart is not None:
+            warn(restart.message(model, model_name if model is not None else "ARM.toml"))
         last_print = -math.inf
         last_state = None
 
@@ -196,6 +212,7 @@ def monitor(port: str, model: Any = None, model_name: str = "the model", baud: i
         except KeyboardInterrupt:
             pass
     finally:
+        remember_board(port, link)
         link.close()
     return log
 
@@ -219,7 +236,8 @@ def run(args: argparse.Namespace) -> int:
         model = load_model(args.model)
     with board_port(args.port) as port:
         log = monitor(port, model, Path(args.model).name if args.model else "the model",
-                      args.baud, args.duration, None if args.quiet else sys.stdout)
+                      args.baud, args.duration, None if args.quiet else sys.stdout,
+                      no_reset=args.no_reset)
     if args.csv:
         log.to_csv(args.csv)
         print(f"wrote {args.csv} ({len(log.rows)} rows)")

@@ -5,7 +5,9 @@ FILE`` (TOML or CSV poses, stop at each), ``--planned FILE.csv`` (the CSV ``arml
 plan --csv`` writes, refitted to polynomial pieces). The move becomes the firmware's
 fixed-point pieces, is streamed by :mod:`armloop.host.link.streamer` and the command returns
 when the board holds the end pose; any fault, refusal, reset or lost link exits
-non-zero with a clear message.
+non-zero with a clear message. A board that
+restarted since the host last talked to it (its quadrature joints lost their pose) is
+warned about, and named in ``--json`` as ``restart``.
 """
 
 from __future__ import annotations
@@ -22,10 +24,14 @@ import numpy as np
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
     add_model_argument,
+    add_no_reset_argument,
     add_subcommand,
+    check_restart,
     model_from_args,
     parse_joint_values,
     print_json,
+    remember_board,
+    warn,
 )
 from armloop.host.app.progress import Progress
 from armloop.host.link.session import BoardLink
@@ -58,7 +64,8 @@ def register(sub) -> None:
         "else the command says how to fix it. Pieces go out with sequence numbers, are "
         "retransmitted on loss, and are kept flowing by the board's queue credits. "
         "Without --port: the one Arduino/CH340/FTDI board connected, else the emulated Uno "
-        "(`--port emulated`, flashed with `armloop flash`).",
+        "(`--port emulated`, flashed with `armloop flash`). The port is this command's "
+        "alone while it runs.",
         example="armloop stream examples/seed_arm.toml --port /dev/ttyACM0 --from 0,0 --to 90,0 "
         "--deg --telemetry run.csv",
     )
@@ -66,6 +73,7 @@ def register(sub) -> None:
     p.add_argument("--port", metavar="PORT",
                    help="serial port, or 'emulated' for the simavr Uno (default: find one)")
     p.add_argument("--baud", type=int, default=250000, help="baud rate (default 250000)")
+    add_no_reset_argument(p)
     src = p.add_argument_group("the move (one of)")
     src.add_argument("--from", dest="q_from", metavar="Q1,Q2,...",
                      help="start pose, joint order (rad unless --deg); with --to")
@@ -325,13 +333,17 @@ def run(args: argparse.Namespace) -> int:
     name = Path(args.model).name
     with board_port(args.port) as port:
         link = BoardLink.open(port, model, name, baud=args.baud, telemetry=log,
-                              **link_options(port))
+                              no_reset=args.no_reset, **link_options(port))
         try:
             b = link.banner
+            restart = check_restart(port, link)
+            remember_board(port, link)
             if not args.json:
                 print(f"{model.name}: board on {port} (boot id {b.boot_id}, queue of "
                       f"{b.queue_depth} pieces, {b.rate_mhz / 1000:g} Hz); {what}: "
                       f"{len(pieces)} pieces, {pp.duration:.3f} s", file=sys.stderr)
+            if restart is not None:
+                warn(restart.message(model, name))
             link.prepare(clear_fault=args.clear_fault)
             bar = Progress(sys.stderr)
             try:
@@ -339,12 +351,14 @@ def run(args: argparse.Namespace) -> int:
             finally:
                 bar.close()
         finally:
+            remember_board(port, link)
             link.close()
             if args.telemetry:
                 log.to_csv(args.telemetry)
     info = result.as_dict()
     info.update(model=model.name, port=port, move=what, duration=pp.duration,
-                telemetry=args.telemetry, boot_id=b.boot_id)
+                telemetry=args.telemetry, boot_id=b.boot_id,
+                restart=None if restart is None else restart.as_dict(model, name))
     if args.json:
         print_json(info)
         return 0
