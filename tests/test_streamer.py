@@ -288,6 +288,7 @@ from armloop.host.link.errors import (  # noqa: E402
     BoardResetError,
     LinkError,
     LinkLostError,
+    MoveInterruptedError,
     MoveRefusedError,
 )
 from armloop.host.link.messages import RTO_MIN_S, HandshakeError, MsgType  # noqa: E402
@@ -544,6 +545,25 @@ def test_a_reset_names_the_cause_the_new_banner_gives(seed_model, cause, words):
         assert w in text
     if cause != 0x08:
         assert "watchdog" not in text
+
+
+def test_an_interrupt_stops_the_move_and_waits_for_rest(seed_model):
+    board = BoardDouble(seed_model, speed=1.0)
+    notices: list[str] = []
+    with board:
+        link = connect(board, seed_model)
+        try:
+            with pytest.raises(MoveInterruptedError) as exc:
+                # one Ctrl-C, once the board runs the move
+                stream_move(link, seed_pieces(seed_model), timeout=20.0,
+                            interrupts=lambda: 1 if notices or link.state == State.RUN else 0,
+                            on_notice=notices.append)
+        finally:
+            link.close()
+    assert exc.value.exit_code == 130 and not exc.value.estop
+    assert "the move was stopped (STOP): the board is at rest in state HOLD" in str(exc.value)
+    assert [t for _, t in board.accepted][-1] == MsgType.STOP
+    assert len(notices) == 1 and "Ctrl-C again sends ESTOP" in notices[0]
 
 
 def test_no_session_means_a_reset(seed_model):

@@ -3,7 +3,7 @@
 Each subcommand lives in its own module under :mod:`armloop.host.app.commands` and exposes
 ``register(subparsers)``, which adds its parser and sets ``func`` to a callable
 ``func(args) -> int``. User errors (:class:`armloop.host.model.errors.ArmloopError`) print one
-clear line and exit non-zero; nothing else is caught.
+clear line and exit non-zero; Ctrl-C exits 130 without a traceback; nothing else is caught.
 """
 
 from __future__ import annotations
@@ -66,15 +66,16 @@ def _join_negative_values(argv: list[str]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None else argv)))
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
     try:
+        parser = build_parser()
+        args = parser.parse_args(
+            _join_negative_values(list(sys.argv[1:] if argv is None else argv)))
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
         return int(args.func(args) or 0)
     except ArmloopError as exc:
-        print(f"armloop: error: {exc}", file=sys.stderr)
+        print(f"armloop: {exc.label}: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("armloop: interrupted", file=sys.stderr)

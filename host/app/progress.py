@@ -33,6 +33,14 @@ class Progress:
             self.stream.flush()
             self._last = line
 
+    def interject(self, text: str) -> None:
+        """Print a line of ``text`` below the bar (ending the bar's line first); the bar
+        goes on beneath it."""
+        self.close()
+        self._last = ""
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
     def close(self) -> None:
         """End the bar's line (nothing if nothing was shown)."""
         if self.enabled and self._last:

@@ -42,6 +42,19 @@ class MoveRefusedError(LinkError):
         super().__init__(message)
 
 
+class MoveInterruptedError(LinkError):
+    """The user interrupted a move (Ctrl-C): the board was stopped with ``STOP`` and came
+    to rest, or (a second Ctrl-C, ``estop``) was sent ``ESTOP``. Exit status 130, as for
+    SIGINT."""
+
+    exit_code = 130
+    label = "interrupted"
+
+    def __init__(self, message: str, estop: bool = False) -> None:
+        self.estop = estop
+        super().__init__(message)
+
+
 def code_name(enum: type, value: int) -> str:
     """``value``'s name in the protocol's ``enum`` (``State``, ``FaultCode``, ...), or
     ``code N`` for a value the enum does not know."""

@@ -10,7 +10,8 @@ credits); the session writes what it returns and turns its events into errors.
 Heartbeats go out when the host has been quiet for 100 ms; 500 ms without a good
 frame from the board is a lost link. A ``BANNER``, a ``HEARTBEAT`` with another boot
 id or ``NAK(NO_SESSION)`` after the handshake mean the board was reset; the error names
-the reset cause the new boot's banner gives.
+the reset cause the new boot's banner gives. :meth:`BoardLink.estop` sends ``ESTOP``
+three times.
 
 Every failure is a :class:`~armloop.host.link.errors.LinkError` with a clear message:
 the CLI exits non-zero. ``docs/protocol.md`` is the contract.
@@ -35,6 +36,7 @@ from armloop.host.link.errors import (
 from armloop.host.link.framing import FrameDecoder, ProtocolError
 from armloop.host.link.messages import (
     BAUD,
+    ESTOP_REPEAT,
     HANDSHAKE_TIMEOUT_S,
     HEARTBEAT_PERIOD_S,
     HELLO_PERIOD_S,
@@ -50,6 +52,7 @@ from armloop.host.link.messages import (
     Banner,
     BoardHeartbeat,
     ClearFault,
+    EStop,
     Fault,
     FaultCode,
     Hello,
@@ -201,6 +204,14 @@ class BoardLink:
         """Send an unsequenced message now (HELLO, HEARTBEAT, ESTOP)."""
         counter = self._counters[msg.TYPE] = (self._counters.get(msg.TYPE, -1) + 1) % SEQ_MOD
         self._write(msg.encode(seq=counter))
+
+    def estop(self, repeat: int = ESTOP_REPEAT) -> None:
+        """Send ``ESTOP`` ``repeat`` times (the protocol's three), at once: unsequenced, it
+        needs no session and overtakes anything in the window; one lost copy is covered
+        by the others. A delimiter first ends any frame half-written before."""
+        self._write(b"\x00")
+        for _ in range(repeat):
+            self.send_unsequenced(EStop())
 
     def _read_available(self, timeout: float) -> bytes:
         try:

@@ -3,7 +3,10 @@
 :func:`stream_move` keeps the board's queue filled by its credits (``PIECE`` frames
 through the session's window), sends ``START`` once enough of the move is queued, and
 waits until the board holds the end, reporting progress through a callback.
-:func:`fixed_pieces` turns a planned trajectory into the pieces it streams.
+Interrupted (``interrupts``, counted by the caller's Ctrl-C handler) it stops the
+move with ``STOP`` and waits for the board to come to rest; a second interrupt sends
+``ESTOP`` (:func:`stop_on_interrupt`). :func:`fixed_pieces` turns a planned trajectory
+into the pieces it streams.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
@@ -21,14 +24,19 @@ from armloop.host.link.errors import (
     BoardResetError,
     LinkError,
     LinkLostError,
+    MoveInterruptedError,
     MoveRefusedError,
+    code_name,
 )
 from armloop.host.link.messages import (
+    ESTOP_REPEAT,
     START_LEAD_S,
     AckStatus,
+    FaultCode,
     PieceMessage,
     Start,
     State,
+    Stop,
     piece_messages,
 )
 from armloop.host.link.session import POLL_S, BoardLink
@@ -46,6 +54,14 @@ START_TOLERANCE_Q8 = 256
 #: ``on_progress(pieces_queued, pieces, ticks_done, ticks, board_state)``: pieces the
 #: board has ACKed of the move's total, board ticks run of the move's, state by name.
 ProgressCallback = Callable[[int, int, int, int, str], None]
+
+#: After an interrupted move's STOP: how long the board may take to report rest (s) before
+#: the host sends ESTOP itself. The deceleration from v_max at a_max takes well under it.
+REST_TIMEOUT_S = 5.0
+#: After an ESTOP: how long to wait for the board's report of it (s).
+ESTOP_CONFIRM_S = 1.0
+#: States in which the board does not move.
+AT_REST = (State.HOLD, State.FAULT, State.LIMP)
 
 
 @dataclass
@@ -88,9 +104,70 @@ def check_start(link: BoardLink, pieces: Sequence[FixedPiece], wait: float = 0.5
             AckStatus.NOT_AT_START)
 
 
+def estop_and_confirm(link: BoardLink, why: str, timeout: float = ESTOP_CONFIRM_S) -> str:
+    """Send ``ESTOP`` three times and wait up to ``timeout`` s for the board to report the
+    fault; what happened, as a sentence (never raises a link error: the ESTOP is sent
+    before anything can fail, and a failure to confirm is said)."""
+    link.estop()
+    sent = f"ESTOP sent {ESTOP_REPEAT} times ({why})"
+    seen = link.status_count
+    try:
+        link.wait_for(lambda: link.fault == FaultCode.ESTOP or link.status_count > seen + 2,
+                      timeout)
+    except LinkError as exc:
+        return f"{sent}, but the board did not confirm it: {exc}"
+    if link.fault == FaultCode.ESTOP:
+        return (f"{sent}: the board reports fault ESTOP in state {link.state_name()} and holds "
+                f"the pose with gravity feed-forward; `--clear-fault` on the next stream "
+                f"releases it")
+    if link.fault:
+        return (f"{sent}: the board is in state {link.state_name()} with fault "
+                f"{code_name(FaultCode, link.fault)} latched before the ESTOP")
+    return (f"{sent}, but no report of it came within {timeout:g} s (last state "
+            f"{link.state_name()}): check the board")
+
+
+def stop_on_interrupt(link: BoardLink, interrupts: Callable[[], int],
+                      on_notice: Callable[[str], None] | None = None,
+                      rest_timeout: float = REST_TIMEOUT_S) -> NoReturn:
+    """The user interrupted the move: ``STOP`` (a controlled stop at each joint's
+    ``a_max``), then wait until the board reports rest. A second interrupt meanwhile
+    (``interrupts() >= 2``), or no rest within ``rest_timeout`` s, sends ``ESTOP``.
+    Always raises :class:`MoveInterruptedError` saying how the board ended up."""
+    if on_notice is not None:
+        on_notice("interrupted: stopping the move (STOP) and waiting for the board to come to "
+                  "rest; Ctrl-C again sends ESTOP")
+    stop_n: int | None = None
+    acked_status: int | None = None
+    deadline = link.clock() + rest_timeout
+    link.on_acked = None
+    while True:
+        if interrupts() >= 2:
+            raise MoveInterruptedError(estop_and_confirm(link, "a second Ctrl-C"), estop=True)
+        if stop_n is None and link.can_send(False):
+            stop_n = link.send_sequenced(Stop(), "STOP")
+        link.poll(POLL_S)
+        if stop_n is not None and link.acked(stop_n):
+            # The tick after the ACK takes the STOP: judge from a STATUS sent after the ACK.
+            if acked_status is None:
+                acked_status = link.status_count
+            elif link.status_count > acked_status and link.state in AT_REST:
+                break
+        if link.clock() > deadline:
+            raise MoveInterruptedError(estop_and_confirm(
+                link, f"the board did not report rest within {rest_timeout:g} s of the STOP"),
+                estop=True)
+    fault = (f" with fault {code_name(FaultCode, link.fault)} latched" if link.fault else "")
+    raise MoveInterruptedError(
+        f"the move was stopped (STOP): the board is at rest in state {link.state_name()}"
+        f"{fault} and holds {link.held_pose_text()}")
+
+
 def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                 on_progress: ProgressCallback | None = None,
-                timeout: float | None = None, check_pose: bool = True) -> StreamResult:
+                timeout: float | None = None, check_pose: bool = True,
+                interrupts: Callable[[], int] | None = None,
+                on_notice: Callable[[str], None] | None = None) -> StreamResult:
     """Stream a move's fixed-point pieces and wait until the board holds its end.
 
     Piece frames are sent while the window and the board's credits allow; ``START`` goes
@@ -99,7 +176,9 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
     or a lost link (after a best-effort STOP where the link still works).
     ``on_progress`` (:data:`ProgressCallback`) is called after every poll of the link.
     ``timeout`` (s): give up (with STOP) if the move has not ended by then; default the
-    move's duration plus 10 s.
+    move's duration plus 10 s. ``interrupts()``: how many times the user asked to stop
+    (a Ctrl-C counter); once it is non-zero the move ends by :func:`stop_on_interrupt`,
+    which tells ``on_notice`` what it does.
     """
     if not pieces:
         raise ArmloopError("the move has no pieces to stream")
@@ -141,6 +220,8 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
     several = len(frames) > len(pieces)
     try:
         while True:
+            if interrupts is not None and interrupts():
+                stop_on_interrupt(link, interrupts, on_notice)
             while next_frame < len(frames):
                 i, m = frames[next_frame]
                 opens = m.joint_first == 0
@@ -189,7 +270,8 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                                 f"{link.state_name()}, {acked['pieces']}/{len(pieces)} "
                                 f"pieces queued)")
     except LinkError as exc:
-        if not isinstance(exc, (LinkLostError, BoardResetError, BoardFaultError)):
+        if not isinstance(exc, (LinkLostError, BoardResetError, BoardFaultError,
+                                MoveInterruptedError)):
             link.stop()
         raise
     except KeyboardInterrupt:

@@ -4,10 +4,11 @@
 class ArmloopError(Exception):
     """An error caused by the user's input (file, flag or request).
 
-    The CLI prints ``armloop: error: <message>`` and exits with ``exit_code``.
+    The CLI prints ``armloop: <label>: <message>`` and exits with ``exit_code``.
     """
 
     exit_code = 2
+    label = "error"
 
 
 class ModelError(ArmloopError):

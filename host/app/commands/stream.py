@@ -5,7 +5,8 @@ FILE`` (TOML or CSV poses, stop at each), ``--planned FILE.csv`` (the CSV ``arml
 plan --csv`` writes, refitted to polynomial pieces). The move becomes the firmware's
 fixed-point pieces, is streamed by :mod:`armloop.host.link.streamer` and the command returns
 when the board holds the end pose; any fault, refusal, reset or lost link exits
-non-zero with a clear message. A board that
+non-zero with a clear message. Ctrl-C stops the move with ``STOP`` and waits for the
+board to come to rest; a second Ctrl-C sends ``ESTOP``; either exits 130. A board that
 restarted since the host last talked to it (its quadrature joints lost their pose) is
 warned about, and named in ``--json`` as ``restart``.
 """
@@ -33,6 +34,7 @@ from armloop.host.app.commands._common import (
     remember_board,
     warn,
 )
+from armloop.host.app.interrupts import InterruptCounter
 from armloop.host.app.progress import Progress
 from armloop.host.link.session import BoardLink
 from armloop.host.link.streamer import fixed_pieces, stream_move
@@ -65,7 +67,8 @@ def register(sub) -> None:
         "retransmitted on loss, and are kept flowing by the board's queue credits. "
         "Without --port: the one Arduino/CH340/FTDI board connected, else the emulated Uno "
         "(`--port emulated`, flashed with `armloop flash`). The port is this command's "
-        "alone while it runs.",
+        "alone while it runs. Ctrl-C stops the move (STOP) and waits until the board is at "
+        "rest; a second Ctrl-C sends ESTOP.",
         example="armloop stream examples/seed_arm.toml --port /dev/ttyACM0 --from 0,0 --to 90,0 "
         "--deg --telemetry run.csv",
     )
@@ -347,7 +350,9 @@ def run(args: argparse.Namespace) -> int:
             link.prepare(clear_fault=args.clear_fault)
             bar = Progress(sys.stderr)
             try:
-                result = stream_move(link, pieces, bar.update)
+                with InterruptCounter() as interrupts:
+                    result = stream_move(link, pieces, bar.update, interrupts=interrupts,
+                                         on_notice=bar.interject)
             finally:
                 bar.close()
         finally:

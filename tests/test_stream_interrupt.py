@@ -1,0 +1,146 @@
+"""Ctrl-C during `armloop stream`: the first stops the move with STOP and waits for the
+board to come to rest, the second sends ESTOP; exit 130 with a clear line, never a
+traceback. `armloop stream` runs in a subprocess against the native board (real time),
+and gets SIGINT while the board runs the move; the board's record of every tick and a
+status query afterwards say how it ended."""
+
+from __future__ import annotations
+
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from armloop.hil.targets import native_board
+from armloop.host.link.messages import FaultCode, State
+from armloop.host.link.session import BoardLink
+from tests.support import SEED_ARM
+
+pytestmark = pytest.mark.native
+
+ARMLOOP = Path(sys.executable).with_name("armloop")
+END_Q8 = round(120 / 360 * 4096) * 256  # the move's end: shoulder at 120°
+
+
+@pytest.fixture(scope="module")
+def board_exe(seed_model):
+    return native_board.build_board_native(seed_model)
+
+
+class Stream:
+    """`armloop stream` 0 -> 120° on ``port`` in a subprocess; stderr read line by line."""
+
+    def __init__(self, port: str) -> None:
+        self.proc = subprocess.Popen(
+            [str(ARMLOOP), "stream", str(SEED_ARM), "--port", port, "--from", "0,0",
+             "--to", "120,0", "--deg"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.err: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.err.append(line)
+            self.lines.put(line)
+
+    def wait_line(self, text: str, timeout: float = 10.0) -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                line = self.lines.get(timeout=max(deadline - time.monotonic(), 0.01))
+            except queue.Empty:
+                raise AssertionError(f"no line with {text!r}; stderr: {''.join(self.err)}"
+                                     ) from None
+            if text in line:
+                return line
+
+    def finish(self, timeout: float = 30.0) -> tuple[int, str, str]:
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+        out = self.proc.stdout.read()  # stderr is the reader thread's
+        self._reader.join(5)
+        return self.proc.returncode, out, "".join(self.err)
+
+
+def wait_running(rec: Path, timeout: float = 60.0, after_s: float = 0.4) -> None:
+    """Until the board has been in RUN for ``after_s`` (at 200 Hz)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        r = native_board.read_record(rec, 2)
+        if np.count_nonzero(r["state"] == State.RUN) >= after_s * 200:
+            return
+        time.sleep(0.02)
+    raise AssertionError("the board never ran the move")
+
+
+def board_fault(port: str, model) -> tuple[int, int]:
+    """(state, fault) from a STATUS of a fresh session on ``port``."""
+    link = BoardLink.open(port, model, "seed_arm.toml")
+    try:
+        seen = link.status_count
+        assert link.wait_for(lambda: link.status_count > seen, 2.0)
+        return link.state, link.fault
+    finally:
+        link.close()
+
+
+def test_first_ctrl_c_stops_the_move_and_waits_for_rest(board_exe, seed_model, tmp_path):
+    rec = tmp_path / "run.bin"
+    with native_board.NativeBoard(seed_model, record=rec) as board:
+        s = Stream(board.port)
+        wait_running(rec)
+        s.proc.send_signal(signal.SIGINT)
+        rc, out, err = s.finish()
+        r = native_board.read_record(rec, 2)
+        state, fault = board_fault(board.port, seed_model)
+    assert rc == 130, err
+    assert ("interrupted: stopping the move (STOP) and waiting for the board to come to rest; "
+            "Ctrl-C again sends ESTOP") in err
+    assert ("armloop: interrupted: the move was stopped (STOP): the board is at rest in state "
+            "HOLD and holds shoulder ") in err
+    assert "Traceback" not in err and "done:" not in out
+    # the board: RUN, then a controlled stop (STOPPING at a_max), then HOLD short of the end
+    run = np.flatnonzero(r["state"] == State.RUN)
+    after = r[run[-1] + 1:]
+    assert after["state"][0] == State.STOPPING
+    stopping = np.flatnonzero(after["state"] == State.STOPPING)
+    assert np.all(np.diff(stopping) == 1) and stopping.size > 10  # decelerating, not a jump
+    hold = after[stopping[-1] + 1]
+    assert hold["state"] == State.HOLD and hold["fault"] == FaultCode.NONE
+    assert 0 < hold["q_des"][0] < END_Q8 - 256 * 100
+    assert not np.any(r["fault"] == FaultCode.ESTOP)
+    # afterwards no ESTOP latched: at most the LINK_LOSS the host's leaving latches
+    assert fault in (FaultCode.NONE, FaultCode.LINK_LOSS), (state, fault)
+
+
+def test_second_ctrl_c_sends_estop(board_exe, seed_model, tmp_path):
+    rec = tmp_path / "run.bin"
+    with native_board.NativeBoard(seed_model, record=rec) as board:
+        s = Stream(board.port)
+        wait_running(rec)
+        s.proc.send_signal(signal.SIGINT)
+        s.wait_line("Ctrl-C again sends ESTOP")
+        s.proc.send_signal(signal.SIGINT)
+        rc, out, err = s.finish()
+        r = native_board.read_record(rec, 2)
+        state, fault = board_fault(board.port, seed_model)
+    assert rc == 130, err
+    assert ("armloop: interrupted: ESTOP sent 3 times (a second Ctrl-C): the board reports "
+            "fault ESTOP in state FAULT") in err
+    assert "Traceback" not in err
+    estop = np.flatnonzero(r["fault"] == FaultCode.ESTOP)
+    assert estop.size and r["state"][estop[0]] == State.FAULT
+    assert r["q_des"][-1][0] < END_Q8 - 256 * 100  # held short of the end
+    # the latched fault survives the host's leaving (LINK_LOSS does not replace it)
+    assert (state, fault) == (State.FAULT, FaultCode.ESTOP)
