@@ -1,19 +1,31 @@
 """Plain helpers several test files share: the example arms, a model builder and its
-mutations, and a raw pty pair."""
+mutations, a raw pty pair, and `armloop stream` in a subprocess against a native board."""
 
 from __future__ import annotations
 
 import copy
 import os
+import queue
+import subprocess
+import sys
+import threading
+import time
 import tomllib
 import tty
+from pathlib import Path
 
+import numpy as np
+
+from armloop.hil.targets import native_board
+from armloop.host.link.messages import State
 from armloop.host.model.arm import ArmModel, model_from_dict
 from armloop.host.model.resources import example, examples_dir
 
 EXAMPLES = examples_dir()
 SEED_ARM = example("seed_arm")
 SIX_ARM = example("six_joint_arm")
+#: The installed command beside this interpreter.
+ARMLOOP = Path(sys.executable).with_name("armloop")
 
 
 def seed_arm_dict() -> dict:
@@ -45,3 +57,54 @@ def raw_pty() -> tuple[int, int, str]:
     tty.setraw(s)
     tty.setraw(m)
     return m, s, os.ttyname(s)
+
+
+class StreamProcess:
+    """`armloop stream` 0 -> 120° on ``port`` in a subprocess; stderr read line by line."""
+
+    def __init__(self, port: str) -> None:
+        self.proc = subprocess.Popen(
+            [str(ARMLOOP), "stream", str(SEED_ARM), "--port", port, "--from", "0,0",
+             "--to", "120,0", "--deg"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.err: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.err.append(line)
+            self.lines.put(line)
+
+    def wait_line(self, text: str, timeout: float = 10.0) -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                line = self.lines.get(timeout=max(deadline - time.monotonic(), 0.01))
+            except queue.Empty:
+                raise AssertionError(f"no line with {text!r}; stderr: {''.join(self.err)}"
+                                     ) from None
+            if text in line:
+                return line
+
+    def finish(self, timeout: float = 30.0) -> tuple[int, str, str]:
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+        out = self.proc.stdout.read()  # stderr is the reader thread's
+        self._reader.join(5)
+        return self.proc.returncode, out, "".join(self.err)
+
+
+def wait_running(rec: Path, timeout: float = 60.0, after_s: float = 0.4) -> None:
+    """Until the board has been in RUN for ``after_s`` (at 200 Hz)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        r = native_board.read_record(rec, 2)
+        if np.count_nonzero(r["state"] == State.RUN) >= after_s * 200:
+            return
+        time.sleep(0.02)
+    raise AssertionError("the board never ran the move")

@@ -6,13 +6,7 @@ status query afterwards say how it ended."""
 
 from __future__ import annotations
 
-import queue
 import signal
-import subprocess
-import sys
-import threading
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,68 +14,16 @@ import pytest
 from armloop.hil.targets import native_board
 from armloop.host.link.messages import FaultCode, State
 from armloop.host.link.session import BoardLink
-from tests.support import SEED_ARM
+from tests.support import StreamProcess, wait_running
 
 pytestmark = pytest.mark.native
 
-ARMLOOP = Path(sys.executable).with_name("armloop")
 END_Q8 = round(120 / 360 * 4096) * 256  # the move's end: shoulder at 120°
 
 
 @pytest.fixture(scope="module")
 def board_exe(seed_model):
     return native_board.build_board_native(seed_model)
-
-
-class Stream:
-    """`armloop stream` 0 -> 120° on ``port`` in a subprocess; stderr read line by line."""
-
-    def __init__(self, port: str) -> None:
-        self.proc = subprocess.Popen(
-            [str(ARMLOOP), "stream", str(SEED_ARM), "--port", port, "--from", "0,0",
-             "--to", "120,0", "--deg"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.err: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            self.err.append(line)
-            self.lines.put(line)
-
-    def wait_line(self, text: str, timeout: float = 10.0) -> str:
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                line = self.lines.get(timeout=max(deadline - time.monotonic(), 0.01))
-            except queue.Empty:
-                raise AssertionError(f"no line with {text!r}; stderr: {''.join(self.err)}"
-                                     ) from None
-            if text in line:
-                return line
-
-    def finish(self, timeout: float = 30.0) -> tuple[int, str, str]:
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
-        out = self.proc.stdout.read()  # stderr is the reader thread's
-        self._reader.join(5)
-        return self.proc.returncode, out, "".join(self.err)
-
-
-def wait_running(rec: Path, timeout: float = 60.0, after_s: float = 0.4) -> None:
-    """Until the board has been in RUN for ``after_s`` (at 200 Hz)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        r = native_board.read_record(rec, 2)
-        if np.count_nonzero(r["state"] == State.RUN) >= after_s * 200:
-            return
-        time.sleep(0.02)
-    raise AssertionError("the board never ran the move")
 
 
 def board_fault(port: str, model) -> tuple[int, int]:
@@ -98,7 +40,7 @@ def board_fault(port: str, model) -> tuple[int, int]:
 def test_first_ctrl_c_stops_the_move_and_waits_for_rest(board_exe, seed_model, tmp_path):
     rec = tmp_path / "run.bin"
     with native_board.NativeBoard(seed_model, record=rec) as board:
-        s = Stream(board.port)
+        s = StreamProcess(board.port)
         wait_running(rec)
         s.proc.send_signal(signal.SIGINT)
         rc, out, err = s.finish()
@@ -127,7 +69,7 @@ def test_first_ctrl_c_stops_the_move_and_waits_for_rest(board_exe, seed_model, t
 def test_second_ctrl_c_sends_estop(board_exe, seed_model, tmp_path):
     rec = tmp_path / "run.bin"
     with native_board.NativeBoard(seed_model, record=rec) as board:
-        s = Stream(board.port)
+        s = StreamProcess(board.port)
         wait_running(rec)
         s.proc.send_signal(signal.SIGINT)
         s.wait_line("Ctrl-C again sends ESTOP")

@@ -23,6 +23,7 @@ import errno
 import os
 import stat
 import termios
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,11 +41,13 @@ DTR_BEFORE_OPEN = os.name == "nt"
 
 
 class PortInUseError(LinkError):
-    """Another process holds the port (``holders``: what :func:`port_holders` found)."""
+    """Another process holds the port: ``who`` says "PORT is in use by PID N (COMMAND)",
+    ``holders`` is what :func:`port_holders` found."""
 
-    def __init__(self, message: str, holders: list[Holder]) -> None:
+    def __init__(self, who: str, holders: list[Holder]) -> None:
+        self.who = who
         self.holders = holders
-        super().__init__(message)
+        super().__init__(f"{who}: stop it, or wait for it to finish")
 
 
 @dataclass(frozen=True)
@@ -145,7 +148,7 @@ def _lock_pids(port: str) -> list[int]:
     return pids
 
 
-def in_use_message(port: str, holders: list[Holder], lock_pids: list[int] = ()) -> str:
+def in_use_message(port: str, holders: list[Holder], lock_pids: Sequence[int] = ()) -> str:
     """``PORT is in use by PID N (COMMAND)``: the lock holders if known, else every holder."""
     locked = [h for h in holders if h.locked]
     if not locked and lock_pids:
@@ -153,10 +156,8 @@ def in_use_message(port: str, holders: list[Holder], lock_pids: list[int] = ()) 
             Holder(pid, _command(pid), True) for pid in lock_pids]
     shown = locked or holders
     if not shown:
-        return (f"{port} is in use by another process (it holds the port's lock): stop it, or "
-                f"wait for it to finish")
-    return (f"{port} is in use by {' and '.join(h.describe() for h in shown)}: stop it, or "
-            f"wait for it to finish")
+        return f"{port} is in use by another process (it holds the port's lock)"
+    return f"{port} is in use by {' and '.join(h.describe() for h in shown)}"
 
 
 def check_free(port: str) -> None:
