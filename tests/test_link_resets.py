@@ -31,8 +31,8 @@ def banner(model, boot_id: int, reset_cause: int = 1, session: int = 7) -> Banne
 
 @pytest.mark.parametrize("bits, text", [
     (0x01, "power-on"), (0x02, "external reset"), (0x04, "brown-out"), (0x08, "watchdog"),
-    (0x05, "power-on and brown-out"), (0x00, "unknown (no reset flag: the bootloader clears "
-                                             "them)"),
+    (0x05, "power-on and brown-out"), (0x00, "unknown: no reset flag, the bootloader clears "
+                                             "them"),
     (0x22, "external reset and flags 0x20"),
 ])
 def test_reset_cause_by_name(bits, text):
@@ -101,6 +101,7 @@ def test_the_warning_names_the_cause_the_joints_and_what_to_do(seed_model):
                            "arm (`armloop home ARM.toml`) before moving")
     assert "--no-reset" in text
     assert "--no-reset" not in Restart("p", 6, 0x01, just_now=True).message(None)
+    assert "--no-reset" in Restart("p", 6, 0x00, just_now=True).message(None)  # Optiboot's
     pots = build_model(pot_joints)
     assert "potentiometers, which keep their pose" in r.message(pots)
     d = r.as_dict(seed_model, "seed_arm.toml")

@@ -56,7 +56,7 @@ def reset_cause_text(bits: int) -> str:
     """``"external reset"``, ``"power-on and brown-out"``, or ``"unknown"`` (no flag set:
     Optiboot clears the flags before it starts the firmware)."""
     names = reset_cause_names(bits)
-    return " and ".join(names) if names else "unknown (no reset flag: the bootloader clears them)"
+    return " and ".join(names) if names else "unknown: no reset flag, the bootloader clears them"
 
 
 def reset_advice(bits: int) -> str:
@@ -114,7 +114,7 @@ class Restart:
         joints = "quadrature joints" if not quad else f"quadrature joints ({', '.join(quad)})"
         text = (f"{head}: {joints} lost their pose; home the arm (`armloop home "
                 f"{model_name}`) before moving")
-        if self.just_now and self.reset_cause & 0x02:
+        if self.just_now and (self.reset_cause & 0x02 or not self.reset_cause):
             text += ("; to keep the board running between commands, open the port with "
                      "--no-reset (docs/serial-port.md)")
         return text
