@@ -184,3 +184,15 @@ def test_the_emulated_uno_is_not_reset_by_an_open_that_is_refused():
             first.close()
         report = rig.quit()
     assert report.ok and report.resets["external"] == 1
+
+
+def test_cli_flash_refuses_a_port_in_use(pty, tmp_path, capsys):
+    # avrdude takes no lock of its own: armloop looks before it starts it
+    name, _ = pty
+    first = open_port(name, BAUD, POLL_S)
+    try:
+        rc = main(["flash", "seed_arm", "--hex", str(tmp_path / "none.hex"), "--port", name])
+    finally:
+        first.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{name} is in use by PID {os.getpid()}" in err

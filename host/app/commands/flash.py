@@ -15,6 +15,7 @@ from armloop.host.app.commands._common import (
     model_from_args,
     print_json,
 )
+from armloop.host.link.port import check_free
 from armloop.host.model.errors import ArmloopError
 
 
@@ -68,6 +69,9 @@ def run(args: argparse.Namespace) -> int:
         model_from_args(args)  # a bad model file fails before anything runs
     hex_path, info = _hex_for(args)
     if args.port:
+        # avrdude takes no lock: a stream or monitor on the port would lose its board to
+        # the bootloader in the middle of a session
+        check_free(args.port)
         mega = args.board == "mega"  # the Mega 2560's bootloader speaks STK500v2
         res = flash_port(hex_path, args.port, baud=args.baud, mcu="m2560" if mega else "m328p",
                          programmer="wiring" if mega else "arduino")
