@@ -193,8 +193,11 @@ class SimavrRig:
 
     def start(self) -> SimavrRig:
         cmd = self.argv()
+        # A process group of its own: a Ctrl-C at the terminal goes to armloop alone, which
+        # still needs the emulated board to stop the move (the end of stdin ends the rig).
         self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                      stderr=self._stderr, text=True, bufsize=1)
+                                      stderr=self._stderr, text=True, bufsize=1,
+                                      process_group=0)
         self._reader = threading.Thread(target=self._read, name="simavr-rig", daemon=True)
         self._reader.start()
         ready = self.wait_event("ready", START_TIMEOUT, fail_on_exit=False)

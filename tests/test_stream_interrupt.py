@@ -6,15 +6,20 @@ status query afterwards say how it ended."""
 
 from __future__ import annotations
 
+import os
 import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 
 from armloop.hil.targets import native_board
+from armloop.host.app.cli import main
 from armloop.host.link.messages import FaultCode, State
 from armloop.host.link.session import BoardLink
-from tests.support import StreamProcess, wait_running
+from tests.support import ARMLOOP, SEED_ARM, StreamProcess, wait_running
 
 pytestmark = pytest.mark.native
 
@@ -86,3 +91,33 @@ def test_second_ctrl_c_sends_estop(board_exe, seed_model, tmp_path):
     assert r["q_des"][-1][0] < END_Q8 - 256 * 100  # held short of the end
     # the latched fault survives the host's leaving (LINK_LOSS does not replace it)
     assert (state, fault) == (State.FAULT, FaultCode.ESTOP)
+
+
+@pytest.mark.simavr
+def test_ctrl_c_at_a_terminal_reaches_armloop_and_not_the_emulated_board(tmp_path, capsys):
+    # A terminal's Ctrl-C goes to the whole foreground process group: the emulated Uno
+    # must not die with it, or the STOP could not be taken.
+    flash = tmp_path / "uno.bin"
+    assert main(["flash", str(SEED_ARM), "--flash-file", str(flash)]) == 0
+    capsys.readouterr()
+    env = dict(os.environ, ARMLOOP_EMULATED_FLASH=str(flash))
+    # SIGINT as a terminal leaves it (not ignored, as in a background job), then armloop
+    keep_sigint = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                   "os.execv(sys.argv[1], sys.argv[1:])")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", keep_sigint, str(ARMLOOP), "stream", str(SEED_ARM), "--port",
+         "emulated", "--from", "0,0", "--to", "120,0", "--deg"],
+        stderr=subprocess.PIPE, text=True, env=env, process_group=0)
+    try:
+        head = proc.stderr.readline()
+        assert "board on" in head, head + proc.stderr.read()
+        time.sleep(1.5)  # START goes out within 0.5 s; the move lasts 2.6 s
+        os.killpg(proc.pid, signal.SIGINT)
+        err = head + proc.stderr.read()
+        rc = proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 130, err
+    assert "the move was stopped (STOP): the board is at rest in state HOLD" in err
+    assert "Traceback" not in err

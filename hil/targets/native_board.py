@@ -155,8 +155,10 @@ class NativeBoard:
         env = dict(os.environ)
         if sanitize:
             env.setdefault("ASAN_OPTIONS", "detect_leaks=0")
+        # A process group of its own: a Ctrl-C at the terminal goes to armloop alone, which
+        # stops the board's move before it ends the board (the end of stdin ends it too).
         self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, env=env)
+                                     stderr=subprocess.PIPE, env=env, process_group=0)
         line = self._first_line()
         try:
             self.info = json.loads(line)
