@@ -18,7 +18,12 @@ class LinkLostError(LinkError):
 
 
 class BoardResetError(LinkError):
-    """The board was reset during the session (its boot id changed)."""
+    """The board was reset during the session (its boot id changed); ``cause``: the new
+    boot's ``reset_cause`` flags, None when its banner was not seen."""
+
+    def __init__(self, message: str, cause: int | None = None) -> None:
+        self.cause = cause
+        super().__init__(message)
 
 
 class BoardFaultError(LinkError):
@@ -34,6 +39,19 @@ class MoveRefusedError(LinkError):
 
     def __init__(self, message: str, status: int = 0) -> None:
         self.status = status
+        super().__init__(message)
+
+
+class MoveInterruptedError(LinkError):
+    """The user interrupted a move (Ctrl-C): the board was stopped with ``STOP`` and came
+    to rest, or (a second Ctrl-C, ``estop``) was sent ``ESTOP``. Exit status 130, as for
+    SIGINT."""
+
+    exit_code = 130
+    label = "interrupted"
+
+    def __init__(self, message: str, estop: bool = False) -> None:
+        self.estop = estop
         super().__init__(message)
 
 

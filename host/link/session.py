@@ -1,14 +1,17 @@
 """The board session on a port: open, handshake, heartbeats, commands.
 
 :class:`BoardLink` owns one session over a serial port (pyserial, 250000 baud by
-default, or any object with ``read``/``write``/``in_waiting``): it waits out the Uno's
+default, opened for this process alone by :func:`armloop.host.link.port.open_port`, or
+any object with ``read``/``write``/``in_waiting``): it waits out the Uno's
 auto-reset, says ``HELLO`` until the board answers with a ``BANNER`` and refuses a
 board whose firmware does not match the model (``check_banner``). Sequenced frames go
 through a :class:`~armloop.host.link.transport.Transport` (window, retransmission,
 credits); the session writes what it returns and turns its events into errors.
 Heartbeats go out when the host has been quiet for 100 ms; 500 ms without a good
 frame from the board is a lost link. A ``BANNER``, a ``HEARTBEAT`` with another boot
-id or ``NAK(NO_SESSION)`` after the handshake mean the board was reset.
+id or ``NAK(NO_SESSION)`` after the handshake mean the board was reset; the error names
+the reset cause the new boot's banner gives. :meth:`BoardLink.estop` sends ``ESTOP``
+three times.
 
 Every failure is a :class:`~armloop.host.link.errors.LinkError` with a clear message:
 the CLI exits non-zero. ``docs/protocol.md`` is the contract.
@@ -22,8 +25,6 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
-import serial
-
 from armloop.codegen.envelope import WHAT as ENVELOPE_WHAT
 from armloop.host.link.errors import (
     BoardFaultError,
@@ -36,6 +37,7 @@ from armloop.host.link.errors import (
 from armloop.host.link.framing import FrameDecoder, ProtocolError
 from armloop.host.link.messages import (
     BAUD,
+    ESTOP_REPEAT,
     HANDSHAKE_TIMEOUT_S,
     HEARTBEAT_PERIOD_S,
     HELLO_PERIOD_S,
@@ -51,6 +53,7 @@ from armloop.host.link.messages import (
     Banner,
     BoardHeartbeat,
     ClearFault,
+    EStop,
     Fault,
     FaultCode,
     Hello,
@@ -65,6 +68,8 @@ from armloop.host.link.messages import (
     check_banner,
     decode_message,
 )
+from armloop.host.link.port import open_port
+from armloop.host.link.resets import reset_advice, reset_cause_text
 from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.link.transport import (
     Acked,
@@ -95,14 +100,6 @@ class SerialLike(Protocol):
     def write(self, data: bytes) -> int | None: ...
 
     def close(self) -> None: ...
-
-
-def open_port(port: str, baud: int = BAUD, timeout: float = POLL_S) -> Any:
-    """Open ``port`` with pyserial (8N1); a clear :class:`LinkError` if it cannot be opened."""
-    try:
-        return serial.Serial(port, baudrate=baud, timeout=timeout, write_timeout=2.0)
-    except (serial.SerialException, OSError, ValueError) as exc:
-        raise LinkError(f"cannot open serial port {port}: {exc}") from None
 
 
 class BoardLink:
@@ -145,6 +142,7 @@ class BoardLink:
         self.last_joints: dict[int, tuple[int, int, int]] = {}
         self.last_joints_tick: int | None = None
         self.faults: list[Fault] = []
+        self.boot_banners: list[Banner] = []  # boot banners (session 0) read on this port
         self._last_tx = -math.inf
         self._last_rx = -math.inf
         self._t0 = clock()
@@ -162,9 +160,13 @@ class BoardLink:
     @classmethod
     def open(cls, port: str, model: ArmModel | None = None, model_name: str = "the model",
              baud: int = BAUD, handshake_timeout: float = HANDSHAKE_TIMEOUT_S,
-             **kw: Any) -> BoardLink:
-        """Open ``port``, handshake, check the banner; the ready session."""
-        ser = open_port(port, baud)
+             no_reset: bool = False, exclusive: bool = True, **kw: Any) -> BoardLink:
+        """Open ``port``, handshake, check the banner; the ready session.
+
+        The port is this process's alone (``exclusive``; another holder is a
+        :class:`~armloop.host.link.port.PortInUseError`); ``no_reset`` opens it without
+        the DTR drop that resets an Uno (:func:`~armloop.host.link.port.open_port`)."""
+        ser = open_port(port, baud, POLL_S, no_reset=no_reset, exclusive=exclusive)
         link = cls(ser, model, model_name, port_name=port, **kw)
         try:
             link.handshake(handshake_timeout)
@@ -203,6 +205,14 @@ class BoardLink:
         """Send an unsequenced message now (HELLO, HEARTBEAT, ESTOP)."""
         counter = self._counters[msg.TYPE] = (self._counters.get(msg.TYPE, -1) + 1) % SEQ_MOD
         self._write(msg.encode(seq=counter))
+
+    def estop(self, repeat: int = ESTOP_REPEAT) -> None:
+        """Send ``ESTOP`` ``repeat`` times (the protocol's three), at once: unsequenced, it
+        needs no session and overtakes anything in the window; one lost copy is covered
+        by the others. A delimiter first ends any frame half-written before."""
+        self._write(b"\x00")
+        for _ in range(repeat):
+            self.send_unsequenced(EStop())
 
     def _read_available(self, timeout: float) -> bytes:
         try:
@@ -316,6 +326,8 @@ class BoardLink:
         if self.on_message is not None:
             self.on_message(msg)
         if isinstance(msg, Banner):
+            if msg.session == 0:
+                self.boot_banners.append(msg)
             self._on_banner(msg)
         elif isinstance(msg, Ack):
             self.state = msg.state
@@ -324,7 +336,8 @@ class BoardLink:
             self._on_events(self.transport.receive(msg, self.clock()))
         elif isinstance(msg, BoardHeartbeat):
             if self._in_session() and self.banner and msg.boot_id != self.banner.boot_id:
-                self._reset_detected(f"a HEARTBEAT with boot id {msg.boot_id}")
+                self._reset_detected(f"a HEARTBEAT with boot id {msg.boot_id}",
+                                     self._boot_cause_since_open())
             self.state, self.tick = msg.state, msg.tick
             self.reports += 1
         elif isinstance(msg, Status):
@@ -348,6 +361,14 @@ class BoardLink:
                 if row is not None and self.on_row is not None:
                     self.on_row(row)
 
+    def _boot_cause_since_open(self) -> int | None:
+        """The reset cause of a boot banner read since the session opened, if one was."""
+        if self.banner is not None:
+            for b in reversed(self.boot_banners):
+                if b.boot_id != self.banner.boot_id:
+                    return b.reset_cause
+        return None
+
     def _in_session(self) -> bool:
         return self.banner is not None and self.banner.session == self.session
 
@@ -355,7 +376,8 @@ class BoardLink:
         if self._in_session():
             assert self.banner is not None
             if msg.boot_id != self.banner.boot_id:
-                self._reset_detected(f"a new BANNER with boot id {msg.boot_id}")
+                self._reset_detected(f"a new BANNER with boot id {msg.boot_id}",
+                                     msg.reset_cause)
             if msg.session in self._sessions:
                 return  # a late answer to an earlier HELLO of this host
             raise LinkError(f"another host opened a session with the board on "
@@ -363,12 +385,19 @@ class BoardLink:
         self.banner = msg
         self.state = msg.state
 
-    def _reset_detected(self, what: str) -> None:
+    def _reset_detected(self, what: str, cause: int | None) -> None:
+        """Raise :class:`BoardResetError`, with the cause the new boot's banner gives
+        (``cause``: its ``reset_cause`` flags; None: the banner was not seen)."""
         old = self.banner.boot_id if self.banner else "?"
+        if cause is None:
+            why = ("reset cause unknown: its boot banner did not arrive; check its power, "
+                   "and whether another program opened the port")
+        else:
+            why = f"reset cause {reset_cause_text(cause)}: {reset_advice(cause)}"
         raise BoardResetError(
-            f"the board on {self.port_name} was reset during the session (boot id {old}, "
-            f"then {what}): the move is aborted and nothing is resent to the new boot; "
-            f"check its power and watchdog, then stream again")
+            f"the board on {self.port_name} restarted during the session (boot id {old}, "
+            f"then {what}; {why}): the move is aborted and nothing is resent to the new "
+            f"boot; quadrature joints lost their pose", cause)
 
     def _on_events(self, events: list[Event]) -> None:
         for ev in events:
@@ -378,7 +407,8 @@ class BoardLink:
             elif isinstance(ev, Refused):
                 raise MoveRefusedError(self._refusal(ev), ev.status)
             elif isinstance(ev, NoSession):
-                self._reset_detected("NAK(NO_SESSION): it no longer knows this session")
+                self._reset_detected("NAK(NO_SESSION): it no longer knows this session",
+                                     self._boot_cause_since_open())
             elif isinstance(ev, GaveUp):
                 e = ev.entry
                 raise LinkLostError(
