@@ -50,6 +50,7 @@ from armloop.hil.session import StreamMove, predict_session, run_session
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import write_text_atomic
 from armloop.host.model.plotting import pyplot, save_atomic
 from armloop.host.model.trajectory.pieces import PiecewisePolynomial
 
@@ -469,8 +470,4 @@ def write_report(results: list[ScenarioResult], out_dir: str | Path) -> Path:
         lines += ["", "| figure | value |", "|---|---|"]
         lines += [f"| {k.replace('_', ' ')} | {v} |" for k, v in s["figures"].items()]
         lines += ["", f"![{r.scenario.name}]({png.name})"]
-    md = out / "report.md"
-    tmp = out / ".report.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    tmp.replace(md)
-    return md
+    return write_text_atomic(out / "report.md", "\n".join(lines) + "\n")

@@ -38,6 +38,7 @@ from armloop.host.model.closed_loop import (
     trapezoid_reference,
 )
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import write_text_atomic
 from armloop.host.model.kinematics import forward, joint_positions
 from armloop.host.model.plotting import plot_trajectory
 from armloop.host.model.trajectory.planner import dense_times, plan_move
@@ -64,10 +65,7 @@ class Report:
             self.lines.append("| " + " | ".join(r) + " |")
 
     def write(self, path: Path) -> Path:
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(f"# {self.title}\n" + "\n".join(self.lines) + "\n")
-        tmp.replace(path)
-        return path
+        return write_text_atomic(path, f"# {self.title}\n" + "\n".join(self.lines) + "\n")
 
 
 Step = Callable[[ArmModel, Path, Report], str]

@@ -10,14 +10,13 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from armloop.host.link.errors import code_name
 from armloop.host.link.messages import Joints, State
-from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import write_text_atomic
 
 if TYPE_CHECKING:
     from armloop.host.model.arm import ArmModel
@@ -89,14 +88,9 @@ class TelemetryLog:
     def to_csv(self, path: str | Path) -> Path:
         """Write the rows as CSV, atomically (a temporary file, then a rename)."""
         path = Path(path)
-        if not path.parent.exists():
-            raise ArmloopError(f"{path}: folder {path.parent} does not exist")
         buf = io.StringIO()
         w = csv.DictWriter(buf, self.columns(), lineterminator="\n", extrasaction="ignore")
         w.writeheader()
         for row in self.rows:
             w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(buf.getvalue())
-        os.replace(tmp, path)
-        return path
+        return write_text_atomic(path, buf.getvalue())

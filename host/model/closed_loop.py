@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
@@ -26,6 +25,7 @@ from armloop.host.model import dynamics
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.control import PID
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import atomic_path
 from armloop.host.model.plant import NONIDEALITIES, ArmPlant, parse_nonideal
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 from armloop.host.model.trajectory.sync import plan_for_model
@@ -196,17 +196,10 @@ class SimResult:
         for i in range(self.model.n):
             cols += [self.q[:, i], self.q_meas[:, i], self.q_des[:, i], self.tau[:, i]]
         data = np.column_stack(cols)
-        tmp = f"{path}.tmp{os.getpid()}"
-        try:
-            with open(tmp, "w", newline="", encoding="utf-8") as fh:
-                w = csv.writer(fh)
-                w.writerow(header)
-                w.writerows([f"{x:.9g}" for x in row] for row in data)
-            os.replace(tmp, path)  # atomic: a reader never sees half a file
-        except OSError as exc:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise ArmloopError(f"cannot write {path}: {exc.strerror}") from None
+        with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh)
+            w.writerow(header)
+            w.writerows([f"{x:.9g}" for x in row] for row in data)
 
 
 # ----------------------------------------------------------------------------- the loop

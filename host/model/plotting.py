@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from armloop.host.model.files import atomic_path
 from armloop.host.model.trajectory.pieces import Samples
 
 
@@ -25,14 +26,9 @@ def save_atomic(fig, path: str | Path, dpi: int = 110) -> Path:
     """Write a figure to ``path`` as PNG via a temporary file (no half-written PNG
     remains) and close it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
     try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
     finally:
         pyplot().close(fig)
     return path

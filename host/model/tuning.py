@@ -16,9 +16,7 @@ Units: SI inside (rad, N·m, s); gains as in the model file.
 from __future__ import annotations
 
 import math
-import os
 import re
-import tempfile
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -30,6 +28,7 @@ from armloop.host.model import analysis
 from armloop.host.model.arm import ArmModel, model_from_dict
 from armloop.host.model.closed_loop import make_controller, simulate, trapezoid_reference
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import write_text_atomic
 
 STEP_DEG = 5.0
 KP_FACTOR = 1.25
@@ -408,18 +407,7 @@ def write_tuned(model_path: str | Path, joint: int, result: TuneResult,
     expect = original.with_gains(joint, kp=result.kp, ki=result.ki, kd=result.kd)
     if expect.canonical() != model.canonical():
         raise ArmloopError(f"{out}: the rewritten file changed more than the gains")
-    folder = out.parent if str(out.parent) else Path(".")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=folder)
-    except OSError as exc:
-        raise ArmloopError(f"cannot write {out}: {exc.strerror}") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(new)
-        os.replace(tmp, out)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise ArmloopError(f"cannot write {out}: {exc.strerror}") from None
+    write_text_atomic(out, new)
     return model
 
 

@@ -6,8 +6,6 @@ import argparse
 import csv
 import io
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 
@@ -20,6 +18,7 @@ from armloop.host.app.commands._common import (
 )
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import write_text_atomic
 from armloop.host.model.kinematics import forward
 from armloop.host.model.trajectory.pieces import Samples
 from armloop.host.model.trajectory.planner import SPACES, PlannedMove, dense_times, plan_move
@@ -116,15 +115,6 @@ def write_csv(model: ArmModel, move: PlannedMove, rate: float, path: str) -> Non
                     f"{s.qddd[i, j]:.12g}"]
         w.writerow(row + [f"{tip[i, 0]:.12g}", f"{tip[i, 1]:.12g}"])
     write_text_atomic(path, buf.getvalue())
-
-
-def write_text_atomic(path: str | Path, text: str) -> None:
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        raise ArmloopError(f"{path}: folder {path.parent} does not exist")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def run(args: argparse.Namespace) -> int:
