@@ -241,6 +241,38 @@ def _reference(reference: Any, n: int) -> tuple[PiecewisePolynomial, float]:
     return PiecewisePolynomial([FloatPiece(0.0, target[:, None])]), 0.0
 
 
+#: The closed loop keeps every plant step (positions, velocities, torques, measurements and
+#: the reference, for the metrics and the CSV): about this many bytes per step, plus this
+#: many per joint and step (measured: 600 bytes a step for two joints, 1,600 for six).
+LOG_BYTES_PER_STEP = 200
+LOG_BYTES_PER_JOINT_STEP = 250
+#: A simulation that would keep more than this is refused before it starts.
+LOG_MEMORY_BUDGET = 2 * 1024 ** 3
+
+
+def plant_steps(duration: float, dt: float, step: float) -> int:
+    """Plant steps of a ``duration`` s simulation: whole steps of about ``step`` per control
+    period ``dt``, as :func:`simulate` takes them."""
+    return max(1, math.ceil(duration / dt - 1e-9)) * max(1, round(dt / step)) + 1
+
+
+def log_bytes(n: int, steps: int) -> int:
+    """Memory a simulation of ``n`` joints and ``steps`` plant steps keeps (bytes, about)."""
+    return steps * (LOG_BYTES_PER_STEP + n * LOG_BYTES_PER_JOINT_STEP)
+
+
+def max_duration(n: int, dt: float, step: float) -> float:
+    """The longest simulation (s) of ``n`` joints that stays within :data:`LOG_MEMORY_BUDGET`."""
+    per_s = log_bytes(n, max(1, round(dt / step))) / dt
+    return LOG_MEMORY_BUDGET / per_s
+
+
+def memory_text(nbytes: float) -> str:
+    """``nbytes`` in GB or MB, for messages."""
+    gb = nbytes / 1024 ** 3
+    return f"{gb:.3g} GB" if gb >= 0.1 else f"{nbytes / 1024 ** 2:.3g} MB"
+
+
 def simulate(model: ArmModel, reference: Any, duration: float,
              controller: str | Any = "pid+computed-torque",
              nonideal: str | Sequence[str] | None = None,
@@ -275,6 +307,14 @@ def simulate(model: ArmModel, reference: Any, duration: float,
     if not 0 <= delay <= dt:
         raise ArmloopError(f"delay must be between 0 and one control period ({dt} s), got {delay}")
     h = model.plant.step if step is None else float(step)
+    if not (math.isfinite(h) and h > 0):
+        raise ArmloopError(f"plant step must be a positive time in s, got {h}")
+    need = log_bytes(n, plant_steps(duration, dt, h))
+    if need > LOG_MEMORY_BUDGET:
+        raise ArmloopError(
+            f"a {duration:g} s simulation at {h * 1e3:g} ms plant steps of {n} joints would "
+            f"keep {memory_text(need)} (at most {memory_text(LOG_MEMORY_BUDGET)}: "
+            f"{max_duration(n, dt, h):.4g} s at this step)")
     per_tick = max(1, round(dt / h))
     h = dt / per_tick  # a whole number of internal steps per control period
     delay_steps = min(per_tick, round(delay / h))
@@ -382,6 +422,19 @@ def headline_model(model: ArmModel) -> ArmModel:
     return replace(model, joints=tuple(joints), plant=plant)
 
 
+def _headline_poses(m: ArmModel) -> tuple[np.ndarray, np.ndarray]:
+    q0 = np.zeros(m.n)
+    q1 = np.zeros(m.n)
+    q1[0] = math.radians(HEADLINE_MOVE_DEG[1][0])
+    return q0, q1
+
+
+def headline_duration(model: ArmModel) -> float:
+    """The headline's default simulated time (s): its move plus 1 s."""
+    m = headline_model(model)
+    return trapezoid_reference(m, *_headline_poses(m)).duration + 1.0
+
+
 def headline_table(model: ArmModel, duration: float | None = None,
                    step: float | None = None) -> list[HeadlineRow]:
     """The seed's 90° shoulder move (0, 0) → (90°, 0), PID + computed-torque feedforward,
@@ -390,9 +443,7 @@ def headline_table(model: ArmModel, duration: float | None = None,
     non-ideality switched on in turn. The first joint moves, the others hold 0;
     ``duration`` defaults to the move plus 1 s."""
     m = headline_model(model)
-    q0 = np.zeros(m.n)
-    q1 = np.zeros(m.n)
-    q1[0] = math.radians(HEADLINE_MOVE_DEG[1][0])
+    q0, q1 = _headline_poses(m)
     traj = trapezoid_reference(m, q0, q1)
     dur = traj.duration + 1.0 if duration is None else duration
     base = ("viscous", "coulomb", "quantization")
