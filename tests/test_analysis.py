@@ -321,4 +321,5 @@ def test_cli_analyze_text_and_strict(capsys, tmp_path):
 ])
 def test_cli_analyze_user_errors(argv, capsys):
     assert main(["analyze", str(SEED_ARM), *argv]) == 2
-    assert "armloop: error:" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "error:" in err and argv[0] in err and "Traceback" not in err

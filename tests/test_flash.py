@@ -119,8 +119,9 @@ def test_cli_flash_errors_are_clean(tmp_path: Path, capsys):
     code = main(["flash", str(SEED_ARM), "--hex", str(tmp_path / "none.hex"),
                  "--flash-file", str(tmp_path / "f.bin")])
     assert code == 2
-    assert "no such hex file" in capsys.readouterr().err
-    code = main(["flash", str(SEED_ARM), "--board", "mega", "--hex", "x.hex"])
+    assert "--hex" in (err := capsys.readouterr().err) and "no such file" in err
+    (tmp_path / "x.hex").write_text(":00000001FF\n")
+    code = main(["flash", str(SEED_ARM), "--board", "mega", "--hex", str(tmp_path / "x.hex")])
     assert code == 2
     assert "give its --port" in capsys.readouterr().err
 

@@ -2,8 +2,10 @@
 
 Each subcommand lives in its own module under :mod:`armloop.host.app.commands` and exposes
 ``register(subparsers)``, which adds its parser and sets ``func`` to a callable
-``func(args) -> int``. User errors (:class:`armloop.host.model.errors.ArmloopError`) print one
-clear line and exit non-zero; nothing else is caught.
+``func(args) -> int``. Bad options (a number out of range, an output that cannot be
+written) are refused while parsing, before any work starts; user errors
+(:class:`armloop.host.model.errors.ArmloopError`) print one clear line and exit non-zero;
+nothing else is caught.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from collections.abc import Sequence
 
 from armloop.host import __version__
 from armloop.host.app import commands
+from armloop.host.app.commands._common import check_paths
 from armloop.host.model.errors import ArmloopError
 
 DESCRIPTION = """\
@@ -66,12 +69,18 @@ def _join_negative_values(argv: list[str]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``argv`` (default ``sys.argv[1:]``); the exit status."""
     parser = build_parser()
-    args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None else argv)))
+    try:
+        args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None
+                                                            else argv)))
+    except SystemExit as exc:  # --help, --version, or a usage error already printed
+        return exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 2
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     try:
+        check_paths(args)
         return int(args.func(args) or 0)
     except ArmloopError as exc:
         print(f"armloop: error: {exc}", file=sys.stderr)

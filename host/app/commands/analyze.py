@@ -7,7 +7,10 @@ import math
 from typing import Any
 
 from armloop.host.app.commands._common import (
+    RATE_HZ,
+    Ranged,
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     parse_joint_values,
@@ -16,6 +19,9 @@ from armloop.host.app.commands._common import (
 from armloop.host.model.analysis import DEFAULT_RATES, JointAnalysis, analyze, bode_plot
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
+
+DELAY_FRACTION = Ranged(0, 1, "control period", "the computation delay is part of one "
+                        "control tick")
 
 
 def register(sub) -> None:
@@ -45,10 +51,10 @@ def register(sub) -> None:
     p.add_argument("--no-gravity-stiffness", dest="gravity_stiffness", action="store_false",
                    help="leave out ∂g/∂q (kept by default: the gravity feedforward uses the "
                    "desired pose, so it does not cancel it)")
-    p.add_argument("--delay-fraction", type=float, default=None, metavar="D",
+    p.add_argument("--delay-fraction", type=DELAY_FRACTION, default=None, metavar="D",
                    help="computation delay in control periods, 0..1 (default: the model's "
                    "computation_delay / dt)")
-    p.add_argument("--bode", metavar="FILE.png", help="write a Bode plot of the loop gains")
+    add_output(p, "--bode", metavar="FILE.png", help="write a Bode plot of the loop gains")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--strict", action="store_true", help="exit 1 if there is any warning")
     p.set_defaults(func=run)
@@ -67,9 +73,7 @@ def parse_rates(text: str | None, model: ArmModel) -> list[float]:
             r = float(part)
         except ValueError:
             raise ArmloopError(f"--rates: not a number: {part!r}") from None
-        if not (math.isfinite(r) and r > 0):
-            raise ArmloopError(f"--rates: a control rate must be > 0 Hz, got {part}")
-        out.append(r)
+        out.append(RATE_HZ.check(r, "--rates"))
     if not out:
         raise ArmloopError("--rates: give at least one rate in Hz")
     return out
@@ -91,9 +95,6 @@ def run(args: argparse.Namespace) -> int:
     model = model_from_args(args)
     q = parse_joint_values(args.pose, model.n, args.deg, "--pose") if args.pose else None
     rates = parse_rates(args.rates, model)
-    if args.delay_fraction is not None and not 0.0 <= args.delay_fraction <= 1.0:
-        raise ArmloopError(f"--delay-fraction: must be between 0 and 1 control period, got "
-                           f"{args.delay_fraction}")
     results = analyze(model, q, rates, args.form, args.gravity_stiffness, args.delay_fraction,
                       joint_indices(model, args.joint))
     warnings = [w for ja in results for w in ja.warnings]

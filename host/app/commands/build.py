@@ -12,6 +12,7 @@ from armloop.codegen.toolchain import ToolMissing, build_dir
 from armloop.hil.runtime_sim import measure_model
 from armloop.host.app.commands._common import (
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     print_json,
@@ -37,8 +38,10 @@ def register(sub) -> None:
     add_model_argument(p)
     p.add_argument("--board", default="uno", metavar="BOARD",
                    help="target board: uno, nano or mega (default: uno)")
-    p.add_argument("--out", metavar="DIR", help="folder for the generated sources, ELF and "
-                   "hex (default: firmware-<model>-<board> in the build cache, ~/.cache/armloop)")
+    add_output(p, "--out", folder=True, metavar="DIR",
+               help="folder for the generated sources, ELF and hex, left as it was when the "
+               "build fails (default: firmware-<model>-<board> in the build cache, "
+               "~/.cache/armloop)")
     p.add_argument("--no-measure", dest="measure", action="store_false",
                    help="skip the simavr measurement of the control tick")
     p.add_argument("--json", action="store_true", help="machine-readable output")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from armloop.host.app.commands._common import add_subcommand
+from armloop.host.app.commands._common import add_output, add_subcommand, model_path
 from armloop.host.app.demo import run_demo
 from armloop.host.model.arm import load_model
-from armloop.host.model.resources import example, resolve_arm
+from armloop.host.model.resources import example
 
 DEFAULT_MODEL = example("seed_arm")
 
@@ -27,9 +27,10 @@ def register(sub) -> None:
         example="armloop demo --out out/demo && xdg-open out/demo/report.md",
     )
     p.add_argument("model", nargs="?", default=str(DEFAULT_MODEL), metavar="ARM.toml",
-                   type=resolve_arm,
+                   type=model_path(),
                    help="arm description (default: examples/seed_arm.toml)")
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    add_output(p, "--out", folder=True, default="out/demo",
+               help="output folder (default out/demo)")
     p.add_argument("--port", help="run the last step on a real board at PORT (flashed with "
                    "avrdude) instead of the emulated Uno")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

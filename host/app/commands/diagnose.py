@@ -6,13 +6,20 @@ import argparse
 import math
 
 from armloop.host.app.commands._common import (
+    PAYLOAD_ERROR_KG,
+    Ranged,
     add_model_argument,
     add_subcommand,
     model_from_args,
     parse_joint_values,
+    payload_plant,
     print_json,
 )
-from armloop.host.model.tuning import IMPROVEMENT, SYMPTOMS, diagnose, with_payload
+from armloop.host.model.tuning import IMPROVEMENT, SYMPTOMS, diagnose
+
+MOVE = Ranged(-360, 360, "°", "one turn at most; the joint's limits are checked next")
+HOLD = Ranged(0, 60, "s", "the hold is simulated twice, keeping every plant step; a minute "
+              "shows any vibration or drift", lo_open=True)
 
 
 def register(sub) -> None:
@@ -30,15 +37,17 @@ def register(sub) -> None:
     )
     add_model_argument(p)
     p.add_argument("--joint", metavar="NAME", help="the joint that moves (default: the first)")
-    p.add_argument("--move-deg", type=float, default=20.0, help="size of the move (default 20)")
-    p.add_argument("--hold", type=float, default=1.5, help="seconds at rest after the move")
+    p.add_argument("--move-deg", type=MOVE, default=20.0,
+                   help="size of the move in degrees (default 20)")
+    p.add_argument("--hold", type=HOLD, default=1.5,
+                   help="seconds at rest after the move (default 1.5)")
     p.add_argument("--pose", metavar="Q1,Q2,..", help="start pose (default: all 0)")
     p.add_argument("--deg", action="store_true", help="--pose is in degrees")
     p.add_argument("--controller", default="pid+computed-torque",
                    help="controller (see armloop simulate; default pid+computed-torque)")
     p.add_argument("--nonideal", metavar="LIST", default=None,
                    help="plant non-idealities (default: what the model switches on)")
-    p.add_argument("--payload-error", type=float, default=0.0, metavar="KG",
+    p.add_argument("--payload-error", type=PAYLOAD_ERROR_KG, default=0.0, metavar="KG",
                    help="simulate this much more payload than the model knows about")
     p.add_argument("--json", action="store_true", help="machine-readable result")
     p.set_defaults(func=run)
@@ -47,7 +56,7 @@ def register(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     model = model_from_args(args)
     pose = parse_joint_values(args.pose, model.n, args.deg, "--pose") if args.pose else None
-    plant = with_payload(model, args.payload_error) if args.payload_error else None
+    plant = payload_plant(model, args.payload_error)
     d = diagnose(model, args.joint, move_deg=args.move_deg, hold=args.hold, pose=pose,
                  controller=args.controller, nonideal=args.nonideal, plant_model=plant)
     if args.json:

@@ -10,7 +10,10 @@ from pathlib import Path
 from armloop.codegen.firmware_build import build_firmware
 from armloop.hil.flash import flash_emulated, flash_port
 from armloop.host.app.commands._common import (
+    BAUD,
+    add_input,
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     print_json,
@@ -39,10 +42,10 @@ def register(sub) -> None:
                    help="serial port of a real board (default: the emulated Uno)")
     p.add_argument("--board", default="uno", metavar="BOARD",
                    help="target board (default: uno); the emulated board is a Uno")
-    p.add_argument("--hex", metavar="FILE", help="flash this Intel hex file, do not build")
-    p.add_argument("--baud", type=int, default=115200,
+    add_input(p, "--hex", metavar="FILE", help="flash this Intel hex file, do not build")
+    p.add_argument("--baud", type=BAUD, default=115200,
                    help="bootloader baud rate for a real port (default: 115200, Optiboot)")
-    p.add_argument("--flash-file", metavar="FILE",
+    add_output(p, "--flash-file", metavar="FILE",
                    help="the emulated Uno's flash image (default: emulated-uno/flash.bin in the "
                         "build cache, ~/.cache/armloop)")
     p.add_argument("--json", action="store_true", help="machine-readable output")

@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 
 from armloop.codegen.render import generate
-from armloop.host.app.commands._common import add_model_argument, add_subcommand, model_from_args
+from armloop.host.app.commands._common import (
+    add_model_argument,
+    add_output,
+    add_subcommand,
+    model_from_args,
+)
 
 
 def register(sub) -> None:
@@ -20,7 +25,8 @@ def register(sub) -> None:
         example="armloop generate examples/seed_arm.toml --out build/gen",
     )
     add_model_argument(p)
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    add_output(p, "--out", folder=True, required=True, metavar="DIR",
+               help="output folder (created if missing)")
     p.set_defaults(func=run)
 
 

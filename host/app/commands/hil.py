@@ -16,11 +16,14 @@ from armloop.hil.targets.pil import (
     require_supported,
 )
 from armloop.host.app.commands._common import (
+    Ranged,
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     print_json,
 )
+from armloop.host.link.messages import WINDOW
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
 
@@ -53,6 +56,12 @@ TARGETS: dict[str, Callable[[ArmModel], object]] = {
 }
 #: Control-step vectors through the link by default, per PIL target.
 PIL_VECTORS = {"native-board": 20_000, "simavr": 4_000, "serial": 4_000}
+VECTORS = Ranged(1, 10_000_000, "", "every vector and its result are held in memory",
+                 integer=True)
+WINDOW_STEPS = Ranged(1, WINDOW, "", "the link's window: the board holds at most "
+                      f"{WINDOW} PIL steps in flight", integer=True)
+SEED = Ranged(0, 2 ** 32 - 1, "", "the random generator takes a non-negative 32-bit seed",
+              integer=True)
 
 
 def register(sub) -> None:
@@ -76,7 +85,7 @@ def register(sub) -> None:
     add_model_argument(p)
     p.add_argument("--target", default="native", choices=sorted(TARGETS),
                    help="where to run (default native: host shared library)")
-    p.add_argument("--vectors", type=int, default=None,
+    p.add_argument("--vectors", type=VECTORS, default=None,
                    help="vectors per function (default 100000; PIL: 20000 on native-board, "
                    "4000 on simavr and serial)")
     p.add_argument("--port", default=None,
@@ -84,14 +93,14 @@ def register(sub) -> None:
     p.add_argument("--limp-ok", action="store_true",
                    help="serial: confirm that the real arm may go limp (torque cut) during the "
                    "PIL run — support it or rest it at a mechanical stop first")
-    p.add_argument("--window", type=int, default=None,
+    p.add_argument("--window", type=WINDOW_STEPS, default=None,
                    help="PIL steps in flight, 1..8 (default 8 on native-board, 2 behind a "
                    "UART: its 64-byte receive ring)")
-    p.add_argument("--seed", type=int, default=1, help="random seed of the vectors")
+    p.add_argument("--seed", type=SEED, default=1, help="random seed of the vectors")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--scenario", action="append", default=None, metavar="NAME",
                    help="simavr: run only this closed-loop scenario (repeatable; default all)")
-    p.add_argument("--report", metavar="DIR", default=None,
+    add_output(p, "--report", folder=True, metavar="DIR", default=None,
                    help="simavr: write report.md and a plot per scenario into DIR")
     p.set_defaults(func=run)
 
@@ -136,8 +145,6 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
 
 def run(args: argparse.Namespace) -> int:
 
-    if args.vectors is not None and args.vectors < 1:
-        raise ArmloopError(f"--vectors must be >= 1, got {args.vectors}")
     if args.port and args.target != "serial":
         raise ArmloopError("--port is for --target serial")
     if args.target == "serial" and not args.port:

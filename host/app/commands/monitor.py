@@ -20,7 +20,14 @@ from typing import Any
 import numpy as np
 
 from armloop.hil.ports import board_port, link_options
-from armloop.host.app.commands._common import add_subcommand
+from armloop.host.app.commands._common import (
+    BAUD,
+    Ranged,
+    add_input,
+    add_output,
+    add_subcommand,
+    model_path,
+)
 from armloop.host.link.errors import code_name
 from armloop.host.link.messages import Fault, FaultCode, State, Status
 from armloop.host.link.session import BoardLink
@@ -28,9 +35,10 @@ from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plotting import pyplot, save_atomic
-from armloop.host.model.resources import resolve_arm
 
 PRINT_PERIOD_S = 0.2  # live lines on the terminal: 5 a second
+DURATION_S = Ranged(0, 43_200, "s", "12 h: telemetry is kept in memory until the end, 50 rows "
+                    "a second, about 200 MB an hour", lo_open=True)
 
 
 def register(sub) -> None:
@@ -46,13 +54,15 @@ def register(sub) -> None:
         example="armloop monitor --port /dev/ttyACM0 --duration 5 --csv run.csv --plot run.png",
     )
     p.add_argument("--port", metavar="PORT", help="serial port, or 'emulated'")
-    p.add_argument("--baud", type=int, default=250000, help="baud rate (default 250000)")
-    p.add_argument("--model", metavar="ARM.toml", type=resolve_arm,
+    p.add_argument("--baud", type=BAUD, default=250000,
+                   help="baud rate (default 250000, the firmware's)")
+    p.add_argument("--model", metavar="ARM.toml", type=model_path("--model"),
                    help="the arm (checks the banner; SI units); a path or a shipped example")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    p.add_argument("--csv", metavar="FILE", help="write the telemetry to FILE")
-    p.add_argument("--plot", metavar="FILE.png", help="plot measured vs desired per joint")
-    p.add_argument("--replay", metavar="FILE.csv",
+    p.add_argument("--duration", type=DURATION_S, metavar="S",
+                   help="stop after S seconds (at most 12 h)")
+    add_output(p, "--csv", metavar="FILE", help="write the telemetry to FILE")
+    add_output(p, "--plot", metavar="FILE.png", help="plot measured vs desired per joint")
+    add_input(p, "--replay", metavar="FILE.csv",
                    help="plot a recorded telemetry CSV instead of reading a port")
     p.add_argument("--quiet", action="store_true", help="no live lines")
     p.set_defaults(func=run)
@@ -210,8 +220,6 @@ def run(args: argparse.Namespace) -> int:
         plot_telemetry(names, cols, args.plot, title=Path(args.replay).name)
         print(f"wrote {args.plot}")
         return 0
-    if args.duration is not None and not args.duration > 0:
-        raise ArmloopError(f"--duration: must be positive, got {args.duration}")
 
     model = None
     if args.model:

@@ -10,7 +10,9 @@ import math
 import numpy as np
 
 from armloop.host.app.commands._common import (
+    RATE_HZ,
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     parse_joint_values,
@@ -63,9 +65,10 @@ def register(sub) -> None:
         "--profile trapezoid --csv move.csv",
     )
     add_move_arguments(p)
-    p.add_argument("--rate", type=float, metavar="HZ",
-                   help="CSV sample rate (default: the arm's control rate)")
-    p.add_argument("--csv", metavar="FILE", help="write the sampled move to FILE")
+    p.add_argument("--rate", type=RATE_HZ, metavar="HZ",
+                   help=f"CSV sample rate, {RATE_HZ.describe()} (default: the arm's control "
+                   "rate)")
+    add_output(p, "--csv", metavar="FILE", help="write the sampled move to FILE")
     p.add_argument("--json", action="store_true", help="machine-readable summary")
     p.set_defaults(func=run)
 
@@ -121,7 +124,8 @@ def run(args: argparse.Namespace) -> int:
     model, move = plan_from_args(args)
     info = summary(model, move)
     if args.csv:
-        write_csv(model, move, args.rate or model.control.rate_hz, args.csv)
+        rate = model.control.rate_hz if args.rate is None else args.rate
+        write_csv(model, move, rate, args.csv)
     if args.json:
         print_json(info)
         return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from armloop.host.app.commands._common import add_subcommand
+from armloop.host.app.commands._common import add_output, add_subcommand
 from armloop.host.app.commands.plan import add_move_arguments, plan_from_args
 from armloop.host.model.errors import PlanningError
 from armloop.host.model.kinematics import forward, joint_positions
@@ -24,7 +24,7 @@ def register(sub) -> None:
         "--profile quintic -o move.png",
     )
     add_move_arguments(p)
-    p.add_argument("-o", "--output", default="move.png", help="PNG file (default move.png)")
+    add_output(p, "-o", "--output", default="move.png", help="PNG file (default move.png)")
     p.set_defaults(func=run)
 
 

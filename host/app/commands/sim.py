@@ -8,13 +8,27 @@ import math
 import numpy as np
 
 from armloop.host.app.commands._common import (
+    RATE_HZ,
+    Ranged,
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     parse_joint_values,
     print_json,
 )
-from armloop.host.model.closed_loop import CONTROLLERS, SimResult, headline_table, simulate
+from armloop.host.model.closed_loop import (
+    CONTROLLERS,
+    LOG_MEMORY_BUDGET,
+    SimResult,
+    headline_duration,
+    headline_table,
+    log_bytes,
+    max_duration,
+    memory_text,
+    plant_steps,
+    simulate,
+)
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plant import NONIDEALITIES, ArmPlant, parse_nonideal
 from armloop.host.model.plotting import pyplot, save_atomic
@@ -22,6 +36,11 @@ from armloop.host.model.trajectory.profile import PROFILE_NAMES
 from armloop.host.model.trajectory.sync import plan_for_model
 
 PROFILES = (*PROFILE_NAMES, "step")
+DURATION_S = Ranged(0, None, "s", lo_open=True)
+DELAY_S = Ranged(0, 1, "s", "the computation delay: at most one control period, checked "
+                 "against the rate")
+STEP_S = Ranged(1e-6, 1, "s", "the plant's integration step: finer than 1 µs only costs time "
+                "and memory; at most one control period, checked against the rate")
 
 
 def register(sub) -> None:
@@ -50,20 +69,24 @@ def register(sub) -> None:
     p.add_argument("--nonideal", metavar="LIST",
                    help="comma-separated non-idealities, 'all' or 'none' (default: those the "
                    "arm file switches on)")
-    p.add_argument("--duration", type=float, metavar="S",
-                   help="simulated time (default: the move plus 1 s)")
-    p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default the arm's)")
-    p.add_argument("--delay", type=float, metavar="S",
-                   help="computation delay (default the arm's)")
-    p.add_argument("--step", type=float, metavar="S",
-                   help="plant internal step (default the arm's plant.step)")
+    p.add_argument("--duration", type=DURATION_S, metavar="S",
+                   help="simulated time (default: the move plus 1 s); every plant step is "
+                   f"kept, so at most {memory_text(LOG_MEMORY_BUDGET)} of them (about 300 s "
+                   "of the seed arm at its 0.1 ms step)")
+    p.add_argument("--rate", type=RATE_HZ, metavar="HZ",
+                   help=f"control rate, {RATE_HZ.describe()} (default the arm's)")
+    p.add_argument("--delay", type=DELAY_S, metavar="S",
+                   help="computation delay, at most one control period (default the arm's)")
+    p.add_argument("--step", type=STEP_S, metavar="S",
+                   help="plant internal step, at most one control period (default the arm's "
+                   "plant.step)")
     p.add_argument("--form", choices=("full", "simplified"), default="full",
                    help="plant dynamics: the coupled chain or the seed's per-joint "
                    "J·q̈ = τ − b·q̇ − g(q) (default full)")
     p.add_argument("--feedforward-form", choices=("full", "simplified"), default="full",
                    help="model the computed-torque feedforward uses (default full)")
-    p.add_argument("--csv", metavar="FILE", help="write the fine-step log to FILE")
-    p.add_argument("--plot", metavar="FILE.png", help="plot position, error and torque")
+    add_output(p, "--csv", metavar="FILE", help="write the fine-step log to FILE")
+    add_output(p, "--plot", metavar="FILE.png", help="plot position, error and torque")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--headline", action="store_true",
                    help="the seed's headline comparison instead of --move")
@@ -88,17 +111,40 @@ def _reference(model, q0, q1, profile):
     return traj, traj.duration
 
 
-def _positive(value, what):
-    if value is not None and not (math.isfinite(value) and value > 0):
-        raise ArmloopError(f"{what}: must be a positive number, got {value}")
+def check_sizes(model, args: argparse.Namespace, duration: float, rate: float | None) -> None:
+    """Refuse a --delay or --step longer than the control period, and a run that would keep
+    more plant steps than memory allows, naming the option to change."""
+    rate = model.control.rate_hz if rate is None else rate
+    dt = 1.0 / rate
+    period = f"one control period ({dt * 1e3:g} ms at {rate:g} Hz)"
+    if args.delay is not None and args.delay > dt:
+        raise ArmloopError(f"--delay {args.delay:g}: at most {period}: the computation delay "
+                           "is part of one control tick")
+    if args.step is not None and args.step > dt:
+        raise ArmloopError(f"--step {args.step:g}: at most {period}: the plant takes whole "
+                           "steps per control tick")
+    h = model.plant.step if args.step is None else args.step
+    need = log_bytes(model.n, plant_steps(duration, dt, h))
+    if need <= LOG_MEMORY_BUDGET:
+        return
+    why = (f"the simulation keeps every {h * 1e3:g} ms plant step of {model.n} joints in "
+           f"memory: {duration:g} s would need {memory_text(need)}, over the "
+           f"{memory_text(LOG_MEMORY_BUDGET)} it allows")
+    longest = f"{max_duration(model.n, dt, h):.4g} s"
+    if args.duration is not None:
+        raise ArmloopError(f"--duration {args.duration:g}: at most {longest} here ({why})")
+    if args.step is not None:
+        raise ArmloopError(f"--step {args.step:g}: too fine for a {duration:g} s run ({why}); "
+                           "give a coarser --step or a shorter --duration")
+    raise ArmloopError(f"the move plus 1 s is {duration:g} s, too long to simulate ({why}); "
+                       f"give a --duration of at most {longest}")
 
 
 def run(args: argparse.Namespace) -> int:
     model = model_from_args(args)
-    for value, what in ((args.duration, "--duration"), (args.rate, "--rate"),
-                        (args.step, "--step")):
-        _positive(value, what)
     if args.headline:
+        check_sizes(model, args, headline_duration(model) if args.duration is None
+                    else args.duration, None)
         return _headline(model, args)
     if not args.move:
         raise ArmloopError("--move START:TARGET is required (or use --headline)")
@@ -106,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     enabled = parse_nonideal(args.nonideal, model)
     ref, ref_end = _reference(model, q0, q1, args.profile)
     duration = args.duration if args.duration is not None else ref_end + 1.0
+    check_sizes(model, args, duration, args.rate)
     result = simulate(model, ref, duration, args.controller, enabled, rate_hz=args.rate,
                       delay=args.delay, q0=q0, form=args.form,
                       controller_form=args.feedforward_form, step=args.step)

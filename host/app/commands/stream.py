@@ -21,7 +21,11 @@ import numpy as np
 
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
+    BAUD,
+    Ranged,
+    add_input,
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     parse_joint_values,
@@ -45,6 +49,8 @@ PROFILES = PROFILE_NAMES
 #: finds the planner's pieces (plus one short Hermite piece where a break falls between
 #: two samples).
 REFIT_TOLERANCE_RAD = 1e-7
+DWELL_S = Ranged(0, 3600, "s", "a hold is streamed as pieces of at most 65,535 control ticks: "
+                 "an hour at 1 kHz is 55 of them")
 
 
 def register(sub) -> None:
@@ -65,25 +71,26 @@ def register(sub) -> None:
     add_model_argument(p)
     p.add_argument("--port", metavar="PORT",
                    help="serial port, or 'emulated' for the simavr Uno (default: find one)")
-    p.add_argument("--baud", type=int, default=250000, help="baud rate (default 250000)")
+    p.add_argument("--baud", type=BAUD, default=250000,
+                   help="baud rate (default 250000, the firmware's)")
     src = p.add_argument_group("the move (one of)")
     src.add_argument("--from", dest="q_from", metavar="Q1,Q2,...",
                      help="start pose, joint order (rad unless --deg); with --to")
     src.add_argument("--to", dest="q_to", metavar="Q1,Q2,...", help="target pose")
-    src.add_argument("--waypoints", metavar="FILE",
+    add_input(src, "--waypoints", metavar="FILE",
                      help="poses to visit, stopping at each: TOML (poses = [[...], ...], "
                      "optional deg, dwell, profile) or CSV (one pose per row, optional header "
                      "of joint names)")
-    src.add_argument("--planned", metavar="FILE.csv",
+    add_input(src, "--planned", metavar="FILE.csv",
                      help="a move written by `armloop plan --csv`, refitted to pieces")
     p.add_argument("--deg", action="store_true", help="poses are in degrees")
     p.add_argument("--profile", choices=PROFILES, default="trapezoid",
                    help="velocity profile in joint space (default trapezoid)")
     p.add_argument("--space", choices=SPACES, default="joint",
                    help="joint or task (straight tip line) for --from/--to (default joint)")
-    p.add_argument("--dwell", type=float, default=None, metavar="S",
+    p.add_argument("--dwell", type=DWELL_S, default=None, metavar="S",
                    help="--waypoints: hold each intermediate pose this long (s)")
-    p.add_argument("--telemetry", metavar="FILE.csv",
+    add_output(p, "--telemetry", metavar="FILE.csv",
                    help="record the board's JOINTS telemetry (measured, desired, effort)")
     p.add_argument("--clear-fault", action="store_true",
                    help="clear a latched fault (or leave LIMP) before streaming")
@@ -319,8 +326,6 @@ def run(args: argparse.Namespace) -> int:
     model = model_from_args(args)
     pp, what = trajectory_from_args(args, model)
     pieces = fixed_pieces(model, pp)
-    if args.telemetry and not Path(args.telemetry).resolve().parent.is_dir():
-        raise ArmloopError(f"--telemetry: folder {Path(args.telemetry).parent} does not exist")
     log = TelemetryLog.for_model(model)
     name = Path(args.model).name
     with board_port(args.port) as port:
@@ -338,10 +343,17 @@ def run(args: argparse.Namespace) -> int:
                 result = stream_move(link, pieces, bar.update)
             finally:
                 bar.close()
-        finally:
+        except BaseException:
             link.close()
-            if args.telemetry:
-                log.to_csv(args.telemetry)
+            if args.telemetry:  # what was recorded up to the failure, without hiding it
+                try:
+                    log.to_csv(args.telemetry)
+                except ArmloopError as exc:
+                    print(f"armloop: note: telemetry not saved: {exc}", file=sys.stderr)
+            raise
+        link.close()
+    if args.telemetry:
+        log.to_csv(args.telemetry)
     info = result.as_dict()
     info.update(model=model.name, port=port, move=what, duration=pp.duration,
                 telemetry=args.telemetry, boot_id=b.boot_id)

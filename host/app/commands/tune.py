@@ -6,10 +6,14 @@ import argparse
 import math
 
 from armloop.host.app.commands._common import (
+    PAYLOAD_ERROR_KG,
+    Ranged,
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     parse_joint_values,
+    payload_plant,
     print_json,
 )
 from armloop.host.model.tuning import (
@@ -17,9 +21,12 @@ from armloop.host.model.tuning import (
     STEP_DEG,
     TuneStep,
     tune_joint,
-    with_payload,
     write_tuned,
 )
+
+STEP = Ranged(0, 45, "°", "a small step keeps the loop linear", lo_open=True, hi_open=True)
+OVERSHOOT_PCT = Ranged(0, 100, "%", "a share of the step: Kd is raised until the overshoot is "
+                       "below it, and no Kd reaches 0 %", lo_open=True, hi_open=True)
 
 
 def register(sub) -> None:
@@ -36,15 +43,19 @@ def register(sub) -> None:
     )
     add_model_argument(p)
     p.add_argument("--joint", metavar="NAME", required=True, help="the joint to tune")
-    p.add_argument("--write", metavar="FILE", help="write the model with the new gains here "
-                   "(the original text with only this joint's kp/ki/kd replaced)")
+    add_output(p, "--write", metavar="FILE", help="write the model with the new gains here "
+               "(the original text with only this joint's kp/ki/kd replaced); not the input "
+               "ARM.toml itself unless --force")
+    p.add_argument("--force", action="store_true",
+                   help="let --write replace the input ARM.toml")
     p.add_argument("--pose", metavar="Q1,Q2,..", help="pose to tune at (default: all 0)")
     p.add_argument("--deg", action="store_true", help="--pose is in degrees")
-    p.add_argument("--step-deg", type=float, default=STEP_DEG,
+    p.add_argument("--step-deg", type=STEP, default=STEP_DEG,
                    help=f"size of the test step in degrees (default {STEP_DEG:g})")
-    p.add_argument("--overshoot", type=float, default=100 * OVERSHOOT_TARGET, metavar="PCT",
+    p.add_argument("--overshoot", type=OVERSHOOT_PCT, default=100 * OVERSHOOT_TARGET,
+                   metavar="PCT",
                    help=f"overshoot target for Kd, percent (default {100 * OVERSHOOT_TARGET:g})")
-    p.add_argument("--payload-error", type=float, default=0.0, metavar="KG",
+    p.add_argument("--payload-error", type=PAYLOAD_ERROR_KG, default=0.0, metavar="KG",
                    help="simulate this much more payload than the model (and so the gravity "
                    "feedforward) knows about")
     p.add_argument("--nonideal", metavar="LIST", default=None,
@@ -60,7 +71,7 @@ def _show(s: TuneStep) -> None:
 def run(args: argparse.Namespace) -> int:
     model = model_from_args(args)
     pose = parse_joint_values(args.pose, model.n, args.deg, "--pose") if args.pose else None
-    plant = with_payload(model, args.payload_error) if args.payload_error else None
+    plant = payload_plant(model, args.payload_error)
     if not args.json:
         print(f"tuning joint '{args.joint}' of {model.name} at {model.control.rate_hz:g} Hz "
               f"(other joints locked, gravity feedforward on, {args.step_deg:g}° steps)")
