@@ -19,6 +19,7 @@ worst tick, ``armloop.hil.runtime_sim.measure_isr``) is the HIL layer's work.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 import os
 import re
@@ -48,6 +49,7 @@ from armloop.codegen.toolchain import (
 )
 from armloop.host.model.arm import ArmModel, Joint, PinRef
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import default_mode
 
 BOARDS_DIR = FIRMWARE_DIR / "boards"
 RUNTIME_DIR = FIRMWARE_SRC / "runtime"
@@ -430,8 +432,9 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
     """Generate and compile the firmware; :class:`BudgetError` if it does not fit.
 
     Without ``out_dir`` the build lives in the build cache (reused when nothing
-    changed); with it, the generated sources, ELF, hex and size report are written
-    there (each file atomically). ``extra_sources``, ``extra_flags`` and
+    changed); with it, the generated sources, ELF, hex and size report are copied
+    there once the build has succeeded and fits (:func:`publish_firmware`), so a
+    failed build leaves ``out_dir`` as it was. ``extra_sources``, ``extra_flags`` and
     ``extra_files`` (more generated files) serve test variants; ``link=False`` leaves the
     serial link layer out (for test programs that provide their own ``rt_link_*`` hooks).
     """
@@ -457,13 +460,9 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
         (tmp / "size.txt").write_text(run([size, "-A", str(elf)]))
 
     folder, cached = cached_build(f"fw-{name}-{board.name}", key, build)
-    if out_dir is not None:
-        folder = _publish(folder, Path(out_dir))
     sections = parse_size((folder / "size.txt").read_text())
     flash = sections.get(".text", 0) + sections.get(".data", 0)
     ram = sections.get(".data", 0) + sections.get(".bss", 0) + sections.get(".noinit", 0)
-    fw = FirmwareBuild(board.name, folder / f"{name}.elf", folder / f"{name}.hex", flash, ram,
-                       board.flash, board.ram_budget, queue_depth(model, board), folder, cached)
     problems = []
     if flash > board.flash:
         problems.append(f"flash {flash} bytes > {board.flash} available")
@@ -474,23 +473,41 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
         raise BudgetError(f"the firmware for '{model.name}' does not fit the {board.name}: "
                           + "; ".join(problems) + " (fewer joints, or a bigger board: "
                           + ", ".join(board_names()) + ")")
-    return fw
+    fw = FirmwareBuild(board.name, folder / f"{name}.elf", folder / f"{name}.hex", flash, ram,
+                       board.flash, board.ram_budget, queue_depth(model, board), folder, cached)
+    return fw if out_dir is None else publish_firmware(fw, Path(out_dir))
 
 
-def _publish(folder: Path, out: Path) -> Path:
-    """Copy a cached build into ``out`` (generated sources flat beside the ELF), atomically."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ArmloopError(f"cannot create output folder {out}: {exc.strerror}") from None
+def publish_firmware(fw: FirmwareBuild, out: str | Path) -> FirmwareBuild:
+    """Copy a build into ``out`` (generated sources flat beside the ELF); the build there.
+
+    Everything is first copied into a temporary folder beside ``out``, which then becomes
+    ``out`` (or whose files replace those of the same name in it): a failed copy leaves
+    ``out`` as it was, and a missing ``out`` is not created.
+    """
+    out = Path(out)
+    folder = fw.out_dir
     items = [p for p in (folder / "gen").iterdir()] + [
         p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")]
-    for src in items:
-        fd, tmp = tempfile.mkstemp(prefix=f".{src.name}.", dir=out)
-        os.close(fd)
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, out / src.name)
-    return out
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    except OSError as exc:
+        raise ArmloopError(f"cannot create output folder {out}: {exc.strerror}") from None
+    try:
+        for src in items:
+            shutil.copyfile(src, stage / src.name)
+        if out.is_dir():
+            for src in items:
+                os.replace(stage / src.name, out / src.name)
+        else:
+            os.chmod(stage, default_mode(folder=True))
+            os.replace(stage, out)
+    except OSError as exc:
+        raise ArmloopError(f"cannot write the build into {out}: {exc.strerror}") from None
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return dataclasses.replace(fw, elf=out / fw.elf.name, hex=out / fw.hex.name, out_dir=out)
 
 
 # ----------------------------------------------------------------------------- ISR checks

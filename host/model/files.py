@@ -18,10 +18,11 @@ from pathlib import Path
 from armloop.host.model.errors import ArmloopError
 
 
-def _umask() -> int:
+def default_mode(folder: bool = False) -> int:
+    """The permissions a plain ``open()`` (or ``mkdir()``) gives a new file (folder)."""
     mask = os.umask(0)
     os.umask(mask)
-    return mask
+    return (0o777 if folder else 0o666) & ~mask
 
 
 @contextmanager
@@ -33,7 +34,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     if not path.parent.is_dir():
         raise ArmloopError(f"cannot write {path}: folder {path.parent} does not exist")
     try:
-        mode = stat.S_IMODE(path.stat().st_mode) if path.is_file() else 0o666 & ~_umask()
+        mode = stat.S_IMODE(path.stat().st_mode) if path.is_file() else default_mode()
         fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp",
                                     dir=path.parent)
         os.close(fd)

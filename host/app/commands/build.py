@@ -7,7 +7,12 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from armloop.codegen.firmware_build import build_firmware, check_isr_code, load_board
+from armloop.codegen.firmware_build import (
+    build_firmware,
+    check_isr_code,
+    load_board,
+    publish_firmware,
+)
 from armloop.codegen.toolchain import ToolMissing, build_dir
 from armloop.hil.runtime_sim import measure_model
 from armloop.host.app.commands._common import (
@@ -53,7 +58,9 @@ def run(args: argparse.Namespace) -> int:
     model = model_from_args(args)
     board = load_board(args.board)
     out = Path(args.out) if args.out else build_dir() / f"firmware-{model.name}-{board.name}"
-    fw = build_firmware(model, board, out)
+    # Built in the build cache and copied into --out only once every check has passed: a
+    # build that fails (over budget, a forbidden routine in the tick) leaves --out as it was.
+    fw = build_firmware(model, board)
     isr = check_isr_code(fw.elf)
     report: dict[str, Any] = {"model": model.name, "model_hash": model.model_hash(),
                               "out": str(out), **fw.as_dict(),
@@ -76,13 +83,17 @@ def run(args: argparse.Namespace) -> int:
     elif args.measure:
         report["isr"] = {"skipped": f"the simavr rig emulates the ATmega328P, not the "
                                     f"{board.mcu}"}
+    if not problems:
+        fw = publish_firmware(fw, out)
+        report.update(elf=str(fw.elf), hex=str(fw.hex))
+    else:
+        report["out"] = None
     if args.json:
         print_json(report)
     else:
         _print(report)
     if problems:
-
-        raise ArmloopError("; ".join(problems))
+        raise ArmloopError("; ".join(problems) + f" (nothing written to {out})")
     return 0
 
 
