@@ -242,12 +242,16 @@ FOLDER = "{tmp}/folder"
 BAD_TOML = "{tmp}/bad.toml"
 TEXT = "{tmp}/text.csv"
 WAYPOINTS = "{tmp}/waypoints.csv"
+BINARY = "{tmp}/binary.csv"
+BINARY_TOML = "{tmp}/binary.toml"
+EMPTY = "{tmp}/empty.csv"
 
 #: (argv, what the message must name): every subcommand with obviously bad inputs.
 BAD_INPUTS = [
     (["plan", MISSING, *MOVE], ["missing.toml", "no such file"]),
     (["plan", FOLDER, *MOVE], ["folder", "directory"]),
     (["plan", BAD_TOML, *MOVE], ["bad.toml", "not valid TOML"]),
+    (["plan", BINARY_TOML, *MOVE], ["binary.toml", "not a text file"]),
     (["plan", SEED, *MOVE, "--csv", FOLDER], ["--csv", "is a folder"]),
     (["plan", SEED, *MOVE, "--csv", "/proc/x.csv"], ["--csv", "/proc"]),
     (["plan", SEED, *MOVE, "--csv", "{tmp}/nope/x.csv"], ["--csv", "does not exist"]),
@@ -303,6 +307,10 @@ BAD_INPUTS = [
     (["stream", SEED, "--waypoints", BAD_TOML], ["bad.toml", "not valid TOML"]),
     (["stream", SEED, "--planned", FOLDER], ["--planned", "is a folder"]),
     (["stream", SEED, "--planned", TEXT], ["text.csv", "missing column"]),
+    (["stream", SEED, "--planned", BINARY], ["binary.csv", "not a CSV file"]),
+    (["stream", SEED, "--planned", EMPTY], ["empty.csv", "empty file"]),
+    (["stream", SEED, "--waypoints", BINARY], ["binary.csv", "not a CSV file"]),
+    (["stream", SEED, "--waypoints", EMPTY], ["empty.csv", "at least two poses"]),
     (["stream", SEED, "--from", "0,0"], ["--from and --to"]),
     (["stream", BAD_TOML, *MOVE], ["bad.toml", "not valid TOML"]),
     (["monitor", "--port", "emulated", "--csv", "/proc/m.csv"], ["--csv", "/proc"]),
@@ -314,6 +322,7 @@ BAD_INPUTS = [
      ["--replay", "no such file"]),
     (["monitor", "--replay", TEXT, "--plot", "{tmp}/r.png"], ["text.csv", "not a telemetry"]),
     (["monitor", "--replay", TEXT], ["--replay needs --plot"]),
+    (["monitor", "--replay", BINARY, "--plot", "{tmp}/r.png"], ["binary.csv", "not a CSV"]),
     (["hil", SEED, "--vectors", "0"], ["--vectors", "0", "10,000,000"]),
     (["hil", SEED, "--vectors", "-5"], ["--vectors", "-5"]),
     (["hil", SEED, "--seed", "-1"], ["--seed", "-1", "non-negative"]),
@@ -323,6 +332,7 @@ BAD_INPUTS = [
     (["demo", SEED, "--out", "/proc/demo"], ["--out", "/proc"]),
     (["demo", SEED, "--out", SEED], ["--out", "is a file"]),
     (["demo", BAD_TOML, "--out", "{tmp}/demo"], ["bad.toml", "not valid TOML"]),
+    (["demo", BINARY_TOML, "--out", "{tmp}/demo"], ["binary.toml", "not a text file"]),
     (["bench", "--only", "nope"], ["--only", "nope"]),
 ]
 
@@ -333,6 +343,10 @@ def inputs(tmp_path):
     (tmp_path / "bad.toml").write_text('name = "x"\n[control\nrate_hz = 1\n')
     (tmp_path / "text.csv").write_text("a,b\n1,2\n")
     (tmp_path / "waypoints.csv").write_text("0,0\n0.2,0\n0.4,0\n")
+    noise = bytes(range(128, 256)) * 3  # not UTF-8
+    (tmp_path / "binary.csv").write_bytes(noise)
+    (tmp_path / "binary.toml").write_bytes(noise)
+    (tmp_path / "empty.csv").write_bytes(b"")
     return tmp_path
 
 

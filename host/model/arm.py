@@ -594,6 +594,9 @@ def load_model(path: str | Path) -> ArmModel:
         raise ModelError(source, "<file>", "no such file") from None
     except OSError as exc:
         raise ModelError(source, "<file>", f"cannot be read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ModelError(source, "<file>", f"not a text file (not UTF-8: byte {exc.start})"
+                         ) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

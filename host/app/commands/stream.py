@@ -145,8 +145,11 @@ def load_waypoints(path: str | Path, model: ArmModel, deg: bool = False
         except (TypeError, ValueError):
             raise ArmloopError(f"{path}: poses: every value must be a number") from None
     else:
-        with path.open(newline="") as f:
-            table = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+        try:
+            with path.open(newline="", encoding="utf-8") as f:
+                table = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise ArmloopError(f"{path}: not a CSV file: {exc}") from None
         if table and _number_row(table[0]) is None:
             header = [c.strip() for c in table[0]]
             if header != model.joint_names:
@@ -175,13 +178,16 @@ def _read_planned(path: Path, model: ArmModel
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     if not path.is_file():
         raise ArmloopError(f"{path}: no such file")
-    with path.open(newline="") as f:
-        reader = csv.reader(f)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise ArmloopError(f"{path}: empty file") from None
-        rows = [r for r in reader if r]
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
+            try:
+                header = next(reader)
+            except StopIteration:
+                raise ArmloopError(f"{path}: empty file") from None
+            rows = [r for r in reader if r]
+    except (csv.Error, UnicodeDecodeError) as exc:
+        raise ArmloopError(f"{path}: not a CSV file: {exc}") from None
     col = {name.strip(): i for i, name in enumerate(header)}
     need = ["t"] + [f"{n}.{c}" for n in model.joint_names for c in ("q", "qd", "qdd")]
     missing = [c for c in need if c not in col]
