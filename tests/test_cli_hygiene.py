@@ -305,6 +305,9 @@ BAD_INPUTS = [
     (["stream", SEED, "--waypoints", WAYPOINTS, "--dwell", "-1"], ["--dwell", "-1"]),
     (["stream", SEED, "--waypoints", "{tmp}/none.csv"], ["--waypoints", "no such file"]),
     (["stream", SEED, "--waypoints", BAD_TOML], ["bad.toml", "not valid TOML"]),
+    (["stream", SEED, "--waypoints", "{tmp}/dwell-text.toml"], ["dwell", "'x'"]),
+    (["stream", SEED, "--waypoints", "{tmp}/dwell-long.toml"], ["dwell 1e+09", "3,600 s"]),
+    (["stream", SEED, "--waypoints", "{tmp}/deg-text.toml"], ["deg", "'yes'"]),
     (["stream", SEED, "--planned", FOLDER], ["--planned", "is a folder"]),
     (["stream", SEED, "--planned", TEXT], ["text.csv", "missing column"]),
     (["stream", SEED, "--planned", BINARY], ["binary.csv", "not a CSV file"]),
@@ -347,6 +350,10 @@ def inputs(tmp_path):
     (tmp_path / "binary.csv").write_bytes(noise)
     (tmp_path / "binary.toml").write_bytes(noise)
     (tmp_path / "empty.csv").write_bytes(b"")
+    poses = "poses = [[0, 0], [0.2, 0], [0.3, 0]]\n"
+    (tmp_path / "dwell-text.toml").write_text(poses + 'dwell = "x"\n')
+    (tmp_path / "dwell-long.toml").write_text(poses + "dwell = 1e9\n")
+    (tmp_path / "deg-text.toml").write_text(poses + 'deg = "yes"\n')
     return tmp_path
 
 

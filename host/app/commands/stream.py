@@ -134,8 +134,17 @@ def load_waypoints(path: str | Path, model: ArmModel, deg: bool = False
         if not isinstance(rows, list) or not all(isinstance(r, list) for r in rows):
             raise ArmloopError(f"{path}: poses: a list of poses, each a list of "
                                f"{model.n} numbers")
-        deg = bool(data.get("deg", deg))
+        deg = data.get("deg", deg)
+        if not isinstance(deg, bool):
+            raise ArmloopError(f"{path}: deg: true or false, got {deg!r}")
         dwell = data.get("dwell", 0.0)
+        for d in dwell if isinstance(dwell, list) else [dwell]:
+            if isinstance(d, bool) or not isinstance(d, int | float):
+                raise ArmloopError(f"{path}: dwell: a number of seconds (or one per pose), "
+                                   f"got {d!r}")
+            problem = DWELL_S.problem(d)
+            if problem:
+                raise ArmloopError(f"{path}: dwell {d:g}: {problem}")
         profile = data.get("profile")
         if profile is not None and profile not in PROFILES:
             raise ArmloopError(f"{path}: profile: {profile!r} is not one of "
