@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 from contextlib import contextmanager
+from types import SimpleNamespace
 
 import pytest
 
@@ -131,19 +132,22 @@ def test_an_unwritable_output_is_refused_before_any_work(argv, module, work, tmp
 class _FakeLink:
     banner = dataclasses.make_dataclass("B", ["boot_id", "queue_depth", "rate_mhz"])(1, 8,
                                                                                    200_000)
+    refuse = True
 
     @classmethod
     def open(cls, *_a, **_k):
         return cls()
 
     def prepare(self, clear_fault=False):
-        raise ArmloopError("the board refused the move: FAULT following_error")
+        if self.refuse:
+            raise ArmloopError("the board refused the move: FAULT following_error")
 
     def close(self):
         pass
 
 
-def test_stream_telemetry_failure_does_not_hide_the_moves_error(tmp_path, monkeypatch, capsys):
+@pytest.fixture
+def fake_board(monkeypatch):
     @contextmanager
     def port(_name):
         yield "fake"
@@ -154,10 +158,24 @@ def test_stream_telemetry_failure_does_not_hide_the_moves_error(tmp_path, monkey
     monkeypatch.setattr(stream_cmd, "board_port", port)
     monkeypatch.setattr(stream_cmd, "BoardLink", _FakeLink)
     monkeypatch.setattr(stream_cmd.TelemetryLog, "to_csv", unwritable)
+    return monkeypatch
+
+
+def test_stream_telemetry_failure_does_not_hide_the_moves_error(tmp_path, fake_board, capsys):
     code, _, err = run(capsys, "stream", SEED, *MOVE, "--telemetry", tmp_path / "run.csv")
     assert code == 2 and "Traceback" not in err
     assert "board refused the move" in err.splitlines()[-1]  # the real error is the last word
     assert "telemetry not saved" in err and "No space left" in err
+
+
+def test_stream_telemetry_failure_after_a_good_move_says_the_move_completed(tmp_path, fake_board,
+                                                                          capsys):
+    fake_board.setattr(_FakeLink, "refuse", False)
+    fake_board.setattr(stream_cmd, "stream_move", lambda link, pieces, progress: SimpleNamespace(
+        pieces=len(pieces), final_state="HOLD"))
+    code, out, err = run(capsys, "stream", SEED, *MOVE, "--telemetry", tmp_path / "run.csv")
+    assert code == 2 and out == "" and "Traceback" not in err
+    assert "the move completed" in err and "board HOLD" in err and "No space left" in err
 
 
 # ----------------------------------------------------------------------------- tune --write

@@ -368,7 +368,12 @@ def run(args: argparse.Namespace) -> int:
             raise
         link.close()
     if args.telemetry:
-        log.to_csv(args.telemetry)
+        try:
+            log.to_csv(args.telemetry)
+        except ArmloopError as exc:
+            raise ArmloopError(f"the move completed ({result.pieces} pieces, board "
+                               f"{result.final_state}) but its telemetry was not saved: "
+                               f"{exc}") from None
     info = result.as_dict()
     info.update(model=model.name, port=port, move=what, duration=pp.duration,
                 telemetry=args.telemetry, boot_id=b.boot_id)
