@@ -16,6 +16,8 @@ from pathlib import Path
 
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
+    BAUD,
+    Ranged,
     add_model_argument,
     add_no_reset_argument,
     add_subcommand,
@@ -39,9 +41,10 @@ def register(sub) -> None:
         help="emergency stop: ESTOP to the board, and wait until it reports fault ESTOP",
         description="Send ESTOP to the board three times the moment the port is open, "
         "open a session and send it three times again (an Uno that the open reset was in "
-        "its bootloader), then wait for the board to report fault ESTOP: it decelerates "
-        "every joint at its a_max to rest and holds the pose with gravity feed-forward "
-        "(torque stays on) until `armloop stream ... --clear-fault`. A fault latched "
+        "its bootloader), then wait for the board to report fault ESTOP: it holds the pose "
+        "it commanded at that instant with gravity feed-forward (torque stays on; for a "
+        "controlled stop press Ctrl-C once in `armloop stream`) until `armloop stream ... "
+        "--clear-fault`. A fault latched "
         "before (LINK_LOSS, left by the last host) is replaced by ESTOP, so that only an "
         "explicit --clear-fault releases the arm. Exit 0 when confirmed, 1 when the board "
         "did not confirm it. A port another program holds is used anyway. Use --no-reset "
@@ -51,9 +54,12 @@ def register(sub) -> None:
     add_model_argument(p)
     p.add_argument("--port", metavar="PORT",
                    help="serial port, or 'emulated' for the simavr Uno (default: find one)")
-    p.add_argument("--baud", type=int, default=250000, help="baud rate (default 250000)")
+    p.add_argument("--baud", type=BAUD, default=250000,
+                   help="baud rate (default 250000, the firmware's)")
     add_no_reset_argument(p)
-    p.add_argument("--timeout", type=float, default=CONFIRM_TIMEOUT_S, metavar="S",
+    p.add_argument("--timeout", type=Ranged(0.1, 60.0, "s", "a stop is confirmed within "
+                                            "a few ticks"),
+                   default=CONFIRM_TIMEOUT_S, metavar="S",
                    help=f"wait this long for the board's report (default {CONFIRM_TIMEOUT_S:g})")
     p.add_argument("--json", action="store_true", help="machine-readable report")
     p.set_defaults(func=run)

@@ -6,13 +6,13 @@ import argparse
 import csv
 import io
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 
 from armloop.host.app.commands._common import (
+    RATE_HZ,
     add_model_argument,
+    add_output,
     add_subcommand,
     model_from_args,
     parse_joint_values,
@@ -20,6 +20,7 @@ from armloop.host.app.commands._common import (
 )
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import write_text_atomic
 from armloop.host.model.kinematics import forward
 from armloop.host.model.trajectory.pieces import Samples
 from armloop.host.model.trajectory.planner import SPACES, PlannedMove, dense_times, plan_move
@@ -64,9 +65,10 @@ def register(sub) -> None:
         "--profile trapezoid --csv move.csv",
     )
     add_move_arguments(p)
-    p.add_argument("--rate", type=float, metavar="HZ",
-                   help="CSV sample rate (default: the arm's control rate)")
-    p.add_argument("--csv", metavar="FILE", help="write the sampled move to FILE")
+    p.add_argument("--rate", type=RATE_HZ, metavar="HZ",
+                   help=f"CSV sample rate, {RATE_HZ.describe()} (default: the arm's control "
+                   "rate)")
+    add_output(p, "--csv", metavar="FILE", help="write the sampled move to FILE")
     p.add_argument("--json", action="store_true", help="machine-readable summary")
     p.set_defaults(func=run)
 
@@ -118,20 +120,12 @@ def write_csv(model: ArmModel, move: PlannedMove, rate: float, path: str) -> Non
     write_text_atomic(path, buf.getvalue())
 
 
-def write_text_atomic(path: str | Path, text: str) -> None:
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        raise ArmloopError(f"{path}: folder {path.parent} does not exist")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def run(args: argparse.Namespace) -> int:
     model, move = plan_from_args(args)
     info = summary(model, move)
     if args.csv:
-        write_csv(model, move, args.rate or model.control.rate_hz, args.csv)
+        rate = model.control.rate_hz if args.rate is None else args.rate
+        write_csv(model, move, rate, args.csv)
     if args.json:
         print_json(info)
         return 0

@@ -24,8 +24,12 @@ import numpy as np
 
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
+    BAUD,
+    Ranged,
+    add_input,
     add_model_argument,
     add_no_reset_argument,
+    add_output,
     add_subcommand,
     check_restart,
     model_from_args,
@@ -53,6 +57,8 @@ PROFILES = PROFILE_NAMES
 #: finds the planner's pieces (plus one short Hermite piece where a break falls between
 #: two samples).
 REFIT_TOLERANCE_RAD = 1e-7
+DWELL_S = Ranged(0, 3600, "s", "a hold is streamed as pieces of at most 65,535 control ticks: "
+                 "an hour at 1 kHz is 55 of them")
 
 
 def register(sub) -> None:
@@ -75,26 +81,27 @@ def register(sub) -> None:
     add_model_argument(p)
     p.add_argument("--port", metavar="PORT",
                    help="serial port, or 'emulated' for the simavr Uno (default: find one)")
-    p.add_argument("--baud", type=int, default=250000, help="baud rate (default 250000)")
+    p.add_argument("--baud", type=BAUD, default=250000,
+                   help="baud rate (default 250000, the firmware's)")
     add_no_reset_argument(p)
     src = p.add_argument_group("the move (one of)")
     src.add_argument("--from", dest="q_from", metavar="Q1,Q2,...",
                      help="start pose, joint order (rad unless --deg); with --to")
     src.add_argument("--to", dest="q_to", metavar="Q1,Q2,...", help="target pose")
-    src.add_argument("--waypoints", metavar="FILE",
+    add_input(src, "--waypoints", metavar="FILE",
                      help="poses to visit, stopping at each: TOML (poses = [[...], ...], "
                      "optional deg, dwell, profile) or CSV (one pose per row, optional header "
                      "of joint names)")
-    src.add_argument("--planned", metavar="FILE.csv",
+    add_input(src, "--planned", metavar="FILE.csv",
                      help="a move written by `armloop plan --csv`, refitted to pieces")
     p.add_argument("--deg", action="store_true", help="poses are in degrees")
     p.add_argument("--profile", choices=PROFILES, default="trapezoid",
                    help="velocity profile in joint space (default trapezoid)")
     p.add_argument("--space", choices=SPACES, default="joint",
                    help="joint or task (straight tip line) for --from/--to (default joint)")
-    p.add_argument("--dwell", type=float, default=None, metavar="S",
+    p.add_argument("--dwell", type=DWELL_S, default=None, metavar="S",
                    help="--waypoints: hold each intermediate pose this long (s)")
-    p.add_argument("--telemetry", metavar="FILE.csv",
+    add_output(p, "--telemetry", metavar="FILE.csv",
                    help="record the board's JOINTS telemetry (measured, desired, effort)")
     p.add_argument("--clear-fault", action="store_true",
                    help="clear a latched fault (or leave LIMP) before streaming")
@@ -138,8 +145,17 @@ def load_waypoints(path: str | Path, model: ArmModel, deg: bool = False
         if not isinstance(rows, list) or not all(isinstance(r, list) for r in rows):
             raise ArmloopError(f"{path}: poses: a list of poses, each a list of "
                                f"{model.n} numbers")
-        deg = bool(data.get("deg", deg))
+        deg = data.get("deg", deg)
+        if not isinstance(deg, bool):
+            raise ArmloopError(f"{path}: deg: true or false, got {deg!r}")
         dwell = data.get("dwell", 0.0)
+        for d in dwell if isinstance(dwell, list) else [dwell]:
+            if isinstance(d, bool) or not isinstance(d, int | float):
+                raise ArmloopError(f"{path}: dwell: a number of seconds (or one per pose), "
+                                   f"got {d!r}")
+            problem = DWELL_S.problem(d)
+            if problem:
+                raise ArmloopError(f"{path}: dwell {d:g}: {problem}")
         profile = data.get("profile")
         if profile is not None and profile not in PROFILES:
             raise ArmloopError(f"{path}: profile: {profile!r} is not one of "
@@ -149,8 +165,11 @@ def load_waypoints(path: str | Path, model: ArmModel, deg: bool = False
         except (TypeError, ValueError):
             raise ArmloopError(f"{path}: poses: every value must be a number") from None
     else:
-        with path.open(newline="") as f:
-            table = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+        try:
+            with path.open(newline="", encoding="utf-8") as f:
+                table = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise ArmloopError(f"{path}: not a CSV file: {exc}") from None
         if table and _number_row(table[0]) is None:
             header = [c.strip() for c in table[0]]
             if header != model.joint_names:
@@ -179,13 +198,16 @@ def _read_planned(path: Path, model: ArmModel
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     if not path.is_file():
         raise ArmloopError(f"{path}: no such file")
-    with path.open(newline="") as f:
-        reader = csv.reader(f)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise ArmloopError(f"{path}: empty file") from None
-        rows = [r for r in reader if r]
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
+            try:
+                header = next(reader)
+            except StopIteration:
+                raise ArmloopError(f"{path}: empty file") from None
+            rows = [r for r in reader if r]
+    except (csv.Error, UnicodeDecodeError) as exc:
+        raise ArmloopError(f"{path}: not a CSV file: {exc}") from None
     col = {name.strip(): i for i, name in enumerate(header)}
     need = ["t"] + [f"{n}.{c}" for n in model.joint_names for c in ("q", "qd", "qdd")]
     missing = [c for c in need if c not in col]
@@ -330,8 +352,6 @@ def run(args: argparse.Namespace) -> int:
     model = model_from_args(args)
     pp, what = trajectory_from_args(args, model)
     pieces = fixed_pieces(model, pp)
-    if args.telemetry and not Path(args.telemetry).resolve().parent.is_dir():
-        raise ArmloopError(f"--telemetry: folder {Path(args.telemetry).parent} does not exist")
     log = TelemetryLog.for_model(model)
     name = Path(args.model).name
     with board_port(args.port) as port:
@@ -355,11 +375,24 @@ def run(args: argparse.Namespace) -> int:
                                          on_notice=bar.interject)
             finally:
                 bar.close()
-        finally:
+        except BaseException:
             remember_board(port, link)
             link.close()
-            if args.telemetry:
-                log.to_csv(args.telemetry)
+            if args.telemetry:  # what was recorded up to the failure, without hiding it
+                try:
+                    log.to_csv(args.telemetry)
+                except ArmloopError as exc:
+                    print(f"armloop: note: telemetry not saved: {exc}", file=sys.stderr)
+            raise
+        remember_board(port, link)
+        link.close()
+    if args.telemetry:
+        try:
+            log.to_csv(args.telemetry)
+        except ArmloopError as exc:
+            raise ArmloopError(f"the move completed ({result.pieces} pieces, board "
+                               f"{result.final_state}) but its telemetry was not saved: "
+                               f"{exc}") from None
     info = result.as_dict()
     info.update(model=model.name, port=port, move=what, duration=pp.duration,
                 telemetry=args.telemetry, boot_id=b.boot_id,
