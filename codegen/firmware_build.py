@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from armloop.codegen.envelope import Envelope, velocity_limits
-from armloop.codegen.monitor import monitor
+from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
 from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
 from armloop.codegen.quantize import quantize
@@ -396,6 +396,7 @@ def _envelope_lines(model: ArmModel) -> list[str]:
             "/* desired velocities (the feedforward's) clamped into the envelope's bound */",
             "#define RT_CLAMP_VELOCITIES(v) do { " + " ".join(vel) + " } while (0)",
             "/* the drive watch (armloop.codegen.monitor): rt_monitor_joint_t per joint */",
+            f"#define RT_RUNAWAY_TICKS {RUNAWAY_TICKS}u",
             f"#define RT_MONITOR_JOINTS {{ {', '.join(mon)} }}"]
 
 

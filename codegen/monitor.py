@@ -12,8 +12,10 @@ After the control step of every tick but in LIMP (``firmware/src/runtime/safety.
   while the joint moves by no more than one count: a blocked joint, a dead or unplugged
   encoder.
 * **RUNAWAY** -- the error beyond ``error_q8`` while at least a quarter of the torque
-  limit pushes to reduce it, and the joint moving against that torque: a motor (or an
-  encoder) wired reversed, caught within one tick of the error passing the bound.
+  limit pushes to reduce it, and the joint moving against that torque, for
+  :data:`RUNAWAY_TICKS` ticks in a row: a motor (or an encoder) wired reversed, caught a
+  few ticks after the error passes the bound (a knock that moves the joint for one tick
+  is not one).
 
 STUCK and RUNAWAY take the joint's ``on_drive_fault`` reaction: ``limp`` (that joint's
 drive cut, the others holding) or ``hold``; both latch the fault with the joint.
@@ -28,6 +30,8 @@ from armloop.codegen.quantize import Formats
 from armloop.host.model.arm import ArmModel
 
 MIN_ERROR_COUNTS = 8
+#: Ticks in a row a joint must move against the torque that should close its error.
+RUNAWAY_TICKS = 3
 MAX_ERROR_DEG = 10.0
 
 
@@ -69,4 +73,4 @@ def monitor(model: ArmModel, formats: Formats) -> tuple[JointMonitor, ...]:
     return tuple(out)
 
 
-__all__ = ["JointMonitor", "monitor", "tracking_error"]
+__all__ = ["RUNAWAY_TICKS", "JointMonitor", "monitor", "tracking_error"]

@@ -29,7 +29,7 @@ from armloop.codegen.intref import (
     control_reset,
     control_step,
 )
-from armloop.codegen.monitor import monitor
+from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.pieces_fixed import FixedPiece, fd_step, setpoint_q8
 from armloop.codegen.quantize import Formats, quantize
 from armloop.host.model.arm import ArmModel
@@ -102,6 +102,7 @@ class Runtime:
         self.mon_sat = [0] * n
         self.mon_anchor = [0] * n
         self.mon_prev = [0] * n
+        self.mon_run = [0] * n
         self.requests: set[str] = set()
         self.last_torque = [0] * n
         rate = self.model.control.rate_hz
@@ -168,6 +169,7 @@ class Runtime:
         self.setpoint_q8 = list(self.hold_q8)
         self.mon_track = [0] * self.formats.n
         self.mon_sat = [0] * self.formats.n
+        self.mon_run = [0] * self.formats.n
         self.mon_prev = [int(q) for q in q_meas]
 
     def _begin_stop(self, src: list[list[int]] | None, fault: int) -> None:
@@ -318,15 +320,19 @@ class Runtime:
             self.mon_prev[j] = q
             if abs(e) > c.error_q8:
                 if (e > 0 and t >= c.push and dq < 0) or (e < 0 and t <= -c.push and dq > 0):
-                    self.mon_track[j] = self.mon_sat[j] = 0
-                    self._drive_fault(RUNAWAY, j)
-                    continue
+                    self.mon_run[j] += 1
+                    if self.mon_run[j] >= RUNAWAY_TICKS:
+                        self.mon_run[j] = self.mon_track[j] = self.mon_sat[j] = 0
+                        self._drive_fault(RUNAWAY, j)
+                        continue
+                else:
+                    self.mon_run[j] = 0
                 self.mon_track[j] = min(0xFFFF, self.mon_track[j] + 1)
                 if self.mon_track[j] >= c.track_ticks:
                     self.mon_track[j] = 0
                     self._tracking_fault(j)
             else:
-                self.mon_track[j] = 0
+                self.mon_track[j] = self.mon_run[j] = 0
             if t >= c.torque_limit or t <= -c.torque_limit:
                 moved = wrap(q - self.mon_anchor[j], 32)
                 if self.mon_sat[j] == 0 or abs(moved) > 1:

@@ -130,8 +130,10 @@ def test_an_unwritable_output_is_refused_before_any_work(argv, module, work, tmp
 
 
 class _FakeLink:
-    banner = dataclasses.make_dataclass("B", ["boot_id", "queue_depth", "rate_mhz"])(1, 8,
-                                                                                   200_000)
+    banner = dataclasses.make_dataclass(
+        "B", ["boot_id", "queue_depth", "rate_mhz", "reset_cause", "tick"])(1, 8, 200_000, 1, 0)
+    boot_banners: list = []
+    tick = 0
     refuse = True
 
     @classmethod
@@ -171,7 +173,7 @@ def test_stream_telemetry_failure_does_not_hide_the_moves_error(tmp_path, fake_b
 def test_stream_telemetry_failure_after_a_good_move_says_the_move_completed(tmp_path, fake_board,
                                                                           capsys):
     fake_board.setattr(_FakeLink, "refuse", False)
-    fake_board.setattr(stream_cmd, "stream_move", lambda link, pieces, progress: SimpleNamespace(
+    fake_board.setattr(stream_cmd, "stream_move", lambda link, pieces, progress, **_kw: SimpleNamespace(
         pieces=len(pieces), final_state="HOLD"))
     code, out, err = run(capsys, "stream", SEED, *MOVE, "--telemetry", tmp_path / "run.csv")
     assert code == 2 and out == "" and "Traceback" not in err

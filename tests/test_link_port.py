@@ -189,9 +189,11 @@ def test_the_emulated_uno_is_not_reset_by_an_open_that_is_refused():
 def test_cli_flash_refuses_a_port_in_use(pty, tmp_path, capsys):
     # avrdude takes no lock of its own: armloop looks before it starts it
     name, _ = pty
+    hex_file = tmp_path / "app.hex"
+    hex_file.write_text(":00000001FF\n")  # an empty image: the port is refused before it
     first = open_port(name, BAUD, POLL_S)
     try:
-        rc = main(["flash", "seed_arm", "--hex", str(tmp_path / "none.hex"), "--port", name])
+        rc = main(["flash", "seed_arm", "--hex", str(hex_file), "--port", name])
     finally:
         first.close()
     err = capsys.readouterr().err

@@ -97,15 +97,22 @@ def test_second_ctrl_c_sends_estop(board_exe, seed_model, tmp_path):
 def test_ctrl_c_at_a_terminal_reaches_armloop_and_not_the_emulated_board(tmp_path, capsys):
     # A terminal's Ctrl-C goes to the whole foreground process group: the emulated Uno
     # must not die with it, or the STOP could not be taken.
+    # the emulated port has no arm behind it: the drive watch would rightly fault STUCK
+    # within 0.25 s at full torque, so this arm's thresholds are set beyond the run
+    arm = tmp_path / "seed_no_arm.toml"
+    parts = SEED_ARM.read_text().split("\n[[joint]]")
+    safety = ("\n[joint.safety]\ntracking_error_deg = 36000.0\ntracking_time = 1000.0\n"
+              "stuck_time = 1000.0\n")
+    arm.write_text(parts[0] + "".join(f"\n[[joint]]{p}{safety}" for p in parts[1:]))
     flash = tmp_path / "uno.bin"
-    assert main(["flash", str(SEED_ARM), "--flash-file", str(flash)]) == 0
+    assert main(["flash", str(arm), "--flash-file", str(flash)]) == 0
     capsys.readouterr()
     env = dict(os.environ, ARMLOOP_EMULATED_FLASH=str(flash))
     # SIGINT as a terminal leaves it (not ignored, as in a background job), then armloop
     keep_sigint = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
                    "os.execv(sys.argv[1], sys.argv[1:])")
     proc = subprocess.Popen(
-        [sys.executable, "-c", keep_sigint, str(ARMLOOP), "stream", str(SEED_ARM), "--port",
+        [sys.executable, "-c", keep_sigint, str(ARMLOOP), "stream", str(arm), "--port",
          "emulated", "--from", "0,0", "--to", "120,0", "--deg"],
         stderr=subprocess.PIPE, text=True, env=env, process_group=0)
     try:

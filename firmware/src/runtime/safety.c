@@ -522,11 +522,13 @@ static uint16_t mon_track[ARMLOOP_N_JOINTS]; /* ticks in a row beyond the error 
 static uint16_t mon_sat[ARMLOOP_N_JOINTS];   /* ticks at the torque limit without motion */
 static int32_t mon_anchor[ARMLOOP_N_JOINTS]; /* position where that run began, counts */
 static int32_t mon_prev[ARMLOOP_N_JOINTS];   /* last tick's measured position, counts */
+static uint8_t mon_run[ARMLOOP_N_JOINTS];    /* ticks in a row moving against the torque */
 
 static void monitor_reset(void)
 {
     memset(mon_track, 0, sizeof mon_track);
     memset(mon_sat, 0, sizeof mon_sat);
+    memset(mon_run, 0, sizeof mon_run);
     memcpy(mon_prev, rt_in.q_meas, sizeof mon_prev);
 }
 
@@ -577,10 +579,15 @@ void safety_monitor(const int32_t *torque)
              * way */
             int32_t push = MON_I32(j, push);
             if ((e > 0 && t >= push && dq < 0) || (e < 0 && t <= -push && dq > 0)) {
-                mon_track[j] = 0;
-                mon_sat[j] = 0;
-                drive_fault(RT_FAULT_RUNAWAY, j);
-                continue;
+                if (++mon_run[j] >= RT_RUNAWAY_TICKS) {
+                    mon_run[j] = 0;
+                    mon_track[j] = 0;
+                    mon_sat[j] = 0;
+                    drive_fault(RT_FAULT_RUNAWAY, j);
+                    continue;
+                }
+            } else {
+                mon_run[j] = 0;
             }
             if (++mon_track[j] >= MON_U16(j, track_ticks)) {
                 mon_track[j] = 0;
@@ -588,6 +595,7 @@ void safety_monitor(const int32_t *torque)
             }
         } else {
             mon_track[j] = 0;
+            mon_run[j] = 0;
         }
         if (t >= lim || t <= -lim) {
             int32_t moved = fx_sub_wrap32(q, mon_anchor[j]);
