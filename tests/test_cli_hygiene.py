@@ -173,8 +173,9 @@ def test_stream_telemetry_failure_does_not_hide_the_moves_error(tmp_path, fake_b
 def test_stream_telemetry_failure_after_a_good_move_says_the_move_completed(tmp_path, fake_board,
                                                                           capsys):
     fake_board.setattr(_FakeLink, "refuse", False)
-    fake_board.setattr(stream_cmd, "stream_move", lambda link, pieces, progress, **_kw: SimpleNamespace(
-        pieces=len(pieces), final_state="HOLD"))
+    fake_board.setattr(stream_cmd, "stream_move",
+                       lambda link, pieces, progress, **_kw: SimpleNamespace(
+                           pieces=len(pieces), final_state="HOLD"))
     code, out, err = run(capsys, "stream", SEED, *MOVE, "--telemetry", tmp_path / "run.csv")
     assert code == 2 and out == "" and "Traceback" not in err
     assert "the move completed" in err and "board HOLD" in err and "No space left" in err
