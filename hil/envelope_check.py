@@ -16,6 +16,7 @@ import struct
 import subprocess
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -143,32 +144,50 @@ def _parse(out: bytes, n: int) -> list[tuple[int, int, int]]:
     return [struct.unpack_from("<BBH", out, 4 * i) for i in range(n)]
 
 
-def run_native(model: ArmModel, cases: Sequence[Case]) -> list[tuple[int, int, int]]:
-    """The check built for the host with ASan/UBSan over ``cases``."""
-    gcc = tc.require("gcc", "install the host C compiler")
+def _build(model: ArmModel, cases: Sequence[Case], avr: bool) -> Path:
+    """``envelope_probe`` over ``cases`` (cached): for the ATmega328P, or for the host
+    with ASan/UBSan; the program's path."""
+    if avr:
+        gcc, flags, name = tc.require("avr-gcc", "install gcc-avr and avr-libc"), tc.AVR_FLAGS, \
+            "envelope-avr"
+    else:
+        gcc, flags, name = tc.require("gcc", "install the host C compiler"), tc.SANITIZE_FLAGS, \
+            "envelope-native"
+    exe = "envelope_probe.elf" if avr else "envelope_probe"
     files = _files(model, cases)
-    key = tc.cache_key(["envelope-native", tc.tool_identity(gcc), *tc.SANITIZE_FLAGS],
+    key = tc.cache_key([name, tc.tool_identity(gcc), *flags],
                        _SOURCES + tc.firmware_headers(), list(files.values()))
 
     def build(tmp):
         gen = tc.write_generated(tmp, files)
-        tc.run([gcc, *tc.SANITIZE_FLAGS, *(f"-I{p}" for p in _INCLUDES), f"-I{gen}",
-                *map(str, _SOURCES), "-o", str(tmp / "envelope_probe")])
+        tc.run([gcc, *flags, *(f"-I{p}" for p in _INCLUDES), f"-I{gen}",
+                *map(str, _SOURCES), "-o", str(tmp / exe)])
 
-    out, _ = tc.cached_build("envelope-native", key, build)
-    proc = subprocess.run([str(out / "envelope_probe")], capture_output=True, timeout=300)
+    out, _ = tc.cached_build(name, key, build)
+    return out / exe
+
+
+def run_native(model: ArmModel, cases: Sequence[Case]) -> list[tuple[int, int, int]]:
+    """The check built for the host with ASan/UBSan over ``cases``."""
+    proc = subprocess.run([str(_build(model, cases, avr=False))], capture_output=True,
+                          timeout=300)
     if proc.returncode != 0:
         raise ArmloopError(f"native envelope probe failed: {proc.stderr.decode()[-2000:]}")
     return _parse(proc.stdout, len(cases))
 
 
+def _avr_batch(n_joints: int) -> int:
+    """Cases per Uno build: as many as its flash holds."""
+    return max(1, _AVR_TABLE_BYTES // (4 + 48 * n_joints))
+
+
 def run_avr(model: ArmModel, cases: Sequence[Case]) -> list[tuple[int, int, int]]:
     """The check built with avr-gcc for the ATmega328P, run on simavr, over ``cases`` (in
     batches that fit the flash)."""
-    per = max(1, _AVR_TABLE_BYTES // (4 + 48 * model.n))
+    per = _avr_batch(model.n)
     answers: list[tuple[int, int, int]] = []
     for k in range(0, len(cases), per):
-        answers += _run_avr_batch(model, cases[k:k + per])
+        answers += _run_avr_batch(model, cases[k:k + per])[0]
     return answers
 
 
@@ -177,32 +196,19 @@ def avr_check_cycles(model: ArmModel) -> dict:
     :func:`envelope_cases` (every piece accepted, every state stepped) in one run; the
     whole run over the joint-states checked (the probe's own copying and output included,
     so an upper bound per state)."""
-    cases = envelope_cases(model, randoms=0)
-    per = max(1, _AVR_TABLE_BYTES // (4 + 48 * model.n))
-    cases = cases[:per]
-    _, run = _run_avr_batch(model, cases, with_run=True)
+    cases = envelope_cases(model, randoms=0)[:_avr_batch(model.n)]
+    _, run = _run_avr_batch(model, cases)
     states = sum((c.ticks + 1) * model.n for c in cases)
     return {"joint_states": states, "cycles": run.cycles,
             "cycles_per_joint_state": round(run.cycles / states, 1)}
 
 
-def _run_avr_batch(model: ArmModel, cases: Sequence[Case], with_run: bool = False):
-    gcc = tc.require("avr-gcc", "install gcc-avr and avr-libc")
-    files = _files(model, cases)
-    key = tc.cache_key(["envelope-avr", tc.tool_identity(gcc), *tc.AVR_FLAGS],
-                       _SOURCES + tc.firmware_headers(), list(files.values()))
-
-    def build(tmp):
-        gen = tc.write_generated(tmp, files)
-        tc.run([gcc, *tc.AVR_FLAGS, *(f"-I{p}" for p in _INCLUDES), f"-I{gen}",
-                *map(str, _SOURCES), "-o", str(tmp / "envelope_probe.elf")])
-
-    out, _ = tc.cached_build("envelope-avr", key, build)
-    run = run_elf(out / "envelope_probe.elf")
+def _run_avr_batch(model: ArmModel, cases: Sequence[Case]):
+    """(answers, the simavr run) of one Uno build over ``cases``."""
+    run = run_elf(_build(model, cases, avr=True))
     if run.status != "done" or run.exit_code != 0:
         raise SimavrError(f"envelope probe did not finish on simavr: {run.status}")
-    answers = _parse(run.uart, len(cases))
-    return (answers, run) if with_run else answers
+    return _parse(run.uart, len(cases)), run
 
 
 __all__ = ["Case", "avr_check_cycles", "envelope_cases", "reference_answers", "run_avr",

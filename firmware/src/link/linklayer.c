@@ -67,12 +67,12 @@ static uint8_t asm_next;       /* next joint expected; 0: no slot open */
 static uint8_t asm_degree;
 static uint8_t asm_continues;  /* the slot continues the previous piece (envelope) */
 static uint8_t have_prev;      /* a committed piece that was not LAST */
-/* the envelope check of a PIECE frame in progress: its ACK waits for the result */
+static uint32_t prev_end;      /* its start_tick + ticks */
+/* the envelope check of a PIECE frame in progress (frame `expected`, its joints
+ * chk_first .. + chk_count): its ACK waits for the result */
 static uint8_t checking;
-static uint16_t chk_seq;
 static uint8_t chk_first, chk_count;
 static uint8_t chk_dropped;    /* a later frame was dropped during the check */
-static uint32_t prev_end;      /* its start_tick + ticks */
 
 /* reports */
 static uint16_t joints_period = (uint16_t)LINK_JOINTS_PERIOD_DEFAULT;
@@ -547,7 +547,7 @@ static void check_poll(void)
         return;
     }
     checking = 0;
-    answer(chk_seq, piece_checked(status));
+    answer(expected, piece_checked(status)); /* expected stays put during the check */
     if (chk_dropped) {
         chk_dropped = 0;
         gap_naked = 1;
@@ -580,7 +580,6 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
             }
             if (status == PIECE_CHECKING) {
                 checking = 1; /* consumed; answered when the check ends (check_poll) */
-                chk_seq = f->seq;
                 return;
             }
             if (status == LINK_ACK_BAD_MESSAGE) {
