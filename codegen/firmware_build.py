@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from armloop.codegen.envelope import Envelope, velocity_limits
+from armloop.codegen.homing import boot_homed, homing
 from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
 from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
@@ -193,7 +194,46 @@ def resolve_pins(model: ArmModel, board: Board) -> list[JointWiring]:
     out = []
     for i, j in enumerate(model.joints):
         out.append(_resolve_joint(i, j, board, used))
+    resolve_inputs(model, board, used)
     return out
+
+
+@dataclass(frozen=True)
+class InputWiring:
+    """The digital inputs: each joint's homing switch or index pin (None: none), and the
+    e-stop input's pin (None: none)."""
+
+    homing: tuple[BoardPin | None, ...]
+    estop: BoardPin | None
+
+
+def resolve_inputs(model: ArmModel, board: Board,
+                   used: dict[int, str] | None = None) -> InputWiring:
+    """The homing and e-stop input pins on ``board``; :class:`PinConflict` for a pin that
+    is not a digital input or is already used (``used``: the joints' pins, else resolved
+    here)."""
+    if used is None:
+        used = {}
+        for i, j in enumerate(model.joints):
+            _resolve_joint(i, j, board, used)
+
+    def one(ref, what: str) -> BoardPin:
+        p = board.pin(ref, what)
+        if p.use:
+            raise PinConflict(f"{what}: {p.label} is the {board.name}'s {p.use}; "
+                              "choose another pin")
+        if p.port is None:
+            raise PinConflict(f"{what}: {p.label} is an analog input only")
+        if p.number in used:
+            raise PinConflict(f"{what}: {p.label} is already {used[p.number]}")
+        used[p.number] = what
+        return p
+
+    homing = tuple(None if j.homing.pin is None else one(j.homing.pin,
+                                                          f"joint '{j.name}' homing.pin")
+                   for j in model.joints)
+    estop = None if model.estop is None else one(model.estop.pin, "estop.pin")
+    return InputWiring(homing, estop)
 
 
 def _resolve_joint(i: int, j: Joint, board: Board, used: dict[int, str]) -> JointWiring:
@@ -372,6 +412,7 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
           "has all 8 */",
           *(f"#define RT_FD_BYTES_{k} {w}" for k, w in enumerate(widths, 1)),
           *_envelope_lines(model),
+          *_homing_lines(model, board, quad),
           f"#define RT_TICK_CYCLES {f.cycles_per_tick}UL",
           "", "#endif", ""]
     return "\n".join(L)
@@ -398,6 +439,46 @@ def _envelope_lines(model: ArmModel) -> list[str]:
             "/* the drive watch (armloop.codegen.monitor): rt_monitor_joint_t per joint */",
             f"#define RT_RUNAWAY_TICKS {RUNAWAY_TICKS}u",
             f"#define RT_MONITOR_JOINTS {{ {', '.join(mon)} }}"]
+
+
+def _homing_lines(model: ArmModel, board: Board, quad: list[tuple[int, JointWiring]]
+                  ) -> list[str]:
+    """Homing (armloop.codegen.homing) and the digital inputs: ``RT_HOMING_JOINTS``
+    (rt_home_joint_t), the joints homed at boot, the count shift and the input reads."""
+    f = quantize(model)
+    inputs = resolve_inputs(model, board)
+    quad_joints = {i for i, _ in quad}
+    absolute = sum(1 << i for i in range(model.n) if i not in quad_joints)
+    rows = [f"{{ {h.position}L, {h.boot_counts}L, {h.step_q8}L, {h.lead_q8}L, {h.torque}L, "
+            f"{h.travel_ticks}UL, {h.duty}, {h.stall_ticks}u, {h.method}u }}"
+            for h in homing(model, f)]
+    shifts = [f"case {i}: hal_quad_count[{q}] += (d); break;" for q, (i, _) in enumerate(quad)]
+    reads, pins = [], []
+    for i, (j, p) in enumerate(zip(model.joints, inputs.homing, strict=True)):
+        if p is not None:
+            reads.append(f"case {i}: (v) = BOARD_PIN_READ({p.port}, {p.bit}) == "
+                         f"{j.homing.active}u; break;")
+            pins.append(f"X({p.port}, {p.bit}, {j.homing.active})")
+    e = inputs.estop
+    if e is not None:
+        pins.append(f"X({e.port}, {e.bit}, {model.estop.active})")
+    estop = ("0" if e is None else f"(BOARD_PIN_READ({e.port}, {e.bit}) == "
+             f"{model.estop.active}u)")
+    return ["/* homing (armloop.codegen.homing): rt_home_joint_t per joint */",
+            f"#define RT_HOMING_JOINTS {{ {', '.join(rows)} }}",
+            f"#define RT_BOOT_HOMED 0x{boot_homed(model):02x}u",
+            f"#define RT_ABSOLUTE_JOINTS 0x{absolute:02x}u",
+            "/* the count of quadrature joint j moved by d (interrupts off) */",
+            "#define RT_SHIFT_COUNT(j, d) do { switch (j) { " + " ".join(shifts)
+            + " default: break; } } while (0)",
+            "/* v = joint j's homing input reads active (0 without one) */",
+            "#define RT_HOME_INPUT(j, v) do { switch (j) { " + " ".join(reads)
+            + " default: (v) = 0; break; } } while (0)",
+            "/* the digital inputs: X(port, bit, active level) */",
+            f"#define RT_INPUT_PINS(X) {' '.join(pins)}".rstrip(),
+            "/* the e-stop input reads active; its reaction limp (1) or hold (0) */",
+            f"#define RT_ESTOP_ACTIVE() {estop}",
+            f"#define RT_ESTOP_LIMP {int(e is not None and model.estop.reaction == 'limp')}"]
 
 
 # ----------------------------------------------------------------------------- build

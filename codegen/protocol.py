@@ -175,16 +175,18 @@ CONSTANTS: tuple[Constant, ...] = (
 
 CODES: tuple[Codes, ...] = (
     Codes("State", "RT_STATE_",
-          (("LIMP", 0), ("HOLD", 1), ("RUN", 2), ("STOPPING", 3), ("FAULT", 4))),
+          (("LIMP", 0), ("HOLD", 1), ("RUN", 2), ("STOPPING", 3), ("FAULT", 4),
+           ("HOMING", 5))),
     Codes("AckStatus", "LINK_ACK_",
           (("OK", 0), ("BAD_MESSAGE", 1), ("BAD_STATE", 2), ("BAD_PIECE", 3),
            ("DISCONTINUOUS", 4), ("NOT_AT_START", 5), ("BAD_CONFIRM", 6), ("LIMIT", 7),
-           ("SPEED", 8), ("ACCEL", 9))),
+           ("SPEED", 8), ("ACCEL", 9), ("UNHOMED", 10), ("NO_HOMING", 11))),
     Codes("NakReason", "LINK_NAK_", (("GAP", 1), ("QUEUE_FULL", 2), ("NO_SESSION", 3))),
     Codes("FaultCode", "RT_FAULT_",
           (("NONE", 0), ("UNDERRUN", 1), ("LINK_LOSS", 2), ("OVERRUN", 3),
            ("POSITION_LIMIT", 4), ("TRACKING", 5), ("ESTOP", 6), ("ENCODER", 7),
-           ("WATCHDOG_RESET", 8), ("STUCK", 9), ("RUNAWAY", 10))),
+           ("WATCHDOG_RESET", 8), ("STUCK", 9), ("RUNAWAY", 10), ("HOMING", 11),
+           ("ESTOP_INPUT", 12))),
     Codes("BoardKind", "LINK_BOARD_", (("UNO", 1), ("NATIVE", 2), ("SIMAVR", 3))),
     Codes("Outcome", "LINK_OUTCOME_",
           (("OK", 0), ("EMPTY", 1), ("TOO_LONG", 2), ("BAD_COBS", 3), ("TOO_SHORT", 4),
@@ -219,6 +221,8 @@ MESSAGES: tuple[Message, ...] = (
     Message("CLEAR_FAULT", 0x14, True, _f("code:u8")),
     Message("TELEMETRY_RATE", 0x15, True, _f("joints_period:u16 status_period:u16")),
     Message("PIL_STEP", 0x16, True, _f("count:u8"), _f("input:i32")),
+    # joints: bit j = joint j; action: 0 search (the joint's method), 1 at rest now
+    Message("HOME", 0x17, True, _f("joints:u8 action:u8")),
     # board -> host
     Message("BANNER", 0x81, False,
             _f("version:u16 session:u16 boot_id:u32 model_hash:bytes*16 board:u16 "
@@ -231,7 +235,7 @@ MESSAGES: tuple[Message, ...] = (
             _f("tick:u32 state:u8 fault:u8 queue_used:u8 credits:u8 overruns:u16 "
                "isr_worst_cycles:u16 underruns:u16 rx_ok:u16 rx_bad_cobs:u16 rx_bad_crc:u16 "
                "rx_too_long:u16 rx_too_short:u16 rx_gaps:u16 rx_dups:u16 "
-               "rx_bad_message:u16")),
+               "rx_bad_message:u16 homed:u8")),
     Message("JOINTS", 0x86, False, _f("tick:u32 joint_first:u8 count:u8"),
             _f("q:i32 q_des:i32 effort:i16")),
     Message("FAULT", 0x87, False, _f("code:u8 joint:u8 state:u8 tick:u32 detail:i32")),

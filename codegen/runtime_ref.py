@@ -8,7 +8,8 @@ pieces, underrun, link loss, ESTOP, LIMP, the position-limit fault, and
 encoder counts (measured) and counts Q8 (setpoints), duties ±PWM_TOP. What calls it between
 ticks (the main loop) and the plant it drives are the HIL's (``armloop.hil.prediction``).
 
-Not modelled: encoder faults and overruns.
+Homing (``homing.c``, :mod:`armloop.codegen.homing`) and the digital inputs are modelled;
+not modelled: encoder faults and overruns.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 from armloop.codegen import protocol as P
 from armloop.codegen.envelope import velocity_limits
 from armloop.codegen.fixed import wrap
+from armloop.codegen.homing import METHODS, boot_homed, homing
 from armloop.codegen.intref import (
     FF_DYNAMICS,
     FF_GRAVITY,
@@ -36,14 +38,17 @@ from armloop.host.model.arm import ArmModel
 
 # board states by name; fault codes and command results (ACK status): the protocol table's
 _STATE, _FAULT, _ACK = P.codes("State"), P.codes("FaultCode"), P.codes("AckStatus")
-LIMP, HOLD, RUN, STOPPING, FAULT = "LIMP", "HOLD", "RUN", "STOPPING", "FAULT"
-if {LIMP, HOLD, RUN, STOPPING, FAULT} != set(_STATE):
+LIMP, HOLD, RUN, STOPPING, FAULT, HOMING = "LIMP", "HOLD", "RUN", "STOPPING", "FAULT", "HOMING"
+if {LIMP, HOLD, RUN, STOPPING, FAULT, HOMING} != set(_STATE):
     raise ImportError(f"the runtime's states {sorted(_STATE)} are not the reference's")
 FAULT_NONE, UNDERRUN, LINK_LOSS = _FAULT["NONE"], _FAULT["UNDERRUN"], _FAULT["LINK_LOSS"]
 OVERRUN, POSITION_LIMIT, TRACKING = _FAULT["OVERRUN"], _FAULT["POSITION_LIMIT"], _FAULT["TRACKING"]
 ESTOP, ENCODER, WATCHDOG_RESET = _FAULT["ESTOP"], _FAULT["ENCODER"], _FAULT["WATCHDOG_RESET"]
 STUCK, RUNAWAY = _FAULT["STUCK"], _FAULT["RUNAWAY"]
+HOMING_FAULT, ESTOP_INPUT = _FAULT["HOMING"], _FAULT["ESTOP_INPUT"]
 OK, BAD_STATE, NOT_AT_START = _ACK["OK"], _ACK["BAD_STATE"], _ACK["NOT_AT_START"]
+UNHOMED, NO_HOMING = _ACK["UNHOMED"], _ACK["NO_HOMING"]
+_SEARCHES = (METHODS["switch"], METHODS["index"], METHODS["hard_stop"])
 LIMIT_MARGIN_DEG = 2.0  # armloop.codegen.firmware_build.LIMIT_MARGIN_DEG
 
 
@@ -70,8 +75,11 @@ class Slot:
 class Runtime:
     """The firmware's control tick in Python integers (``rt_tick``, ``safety_*``).
 
-    :meth:`tick` takes the counts read at the tick start and returns the duty written;
-    the ``cmd_*`` methods are the main loop's ``rt_cmd_*`` (taken at the next tick).
+    :meth:`tick` takes the encoder counts since power-up at the tick start (what the
+    chip's decoder counted; the firmware's own shifts of them, homing, are the reference's
+    :attr:`offset`) and returns the duty written; the ``cmd_*`` methods are the main
+    loop's ``rt_cmd_*`` (taken at the next tick). :attr:`inputs` (per joint: its homing
+    input reads active) and :attr:`estop_input` are the digital inputs at the tick start.
     """
 
     model: ArmModel
@@ -105,6 +113,16 @@ class Runtime:
         self.mon_run = [0] * n
         self.requests: set[str] = set()
         self.last_torque = [0] * n
+        self.home = homing(self.model, f)
+        self.quadrature = [j.encoder.kind != "potentiometer" for j in self.model.joints]
+        self.homed = 0
+        self.offset = [0] * n  # counts the firmware added to each decoder's count
+        self.home_joint = self.home_pending = 0
+        self.home_leaving = False
+        self.home_left = self.home_stall = self.home_anchor = 0
+        self.req_home = (0, 0)
+        self.inputs = [False] * n
+        self.estop_input = False
         rate = self.model.control.rate_hz
         self.decel = []
         self.clamp = []
@@ -127,6 +145,8 @@ class Runtime:
     def cmd_start(self) -> int:
         if self.state != HOLD:
             return BAD_STATE
+        if self.homed != (1 << self.formats.n) - 1:
+            return UNHOMED
         if not self.queue or not self._at_start(self.queue[0]):
             return NOT_AT_START
         self.requests.add("start")
@@ -145,8 +165,28 @@ class Runtime:
     def cmd_link_lost(self) -> None:
         self.requests.add("link_lost")
 
-    def cmd_clear_fault(self) -> None:
+    def cmd_clear_fault(self) -> int:
+        if self.estop_input:
+            return BAD_STATE
         self.requests.add("clear")
+        return OK
+
+    def cmd_home(self, joints: int, action: int) -> int:
+        """``rt_cmd_home``: action 0 searches ``joints`` (bits), 1 states the rest joints
+        among them are at rest now."""
+        n = self.formats.n
+        if joints == 0 or joints >> n or action > 1:
+            return NO_HOMING
+        for j in range(n):
+            if joints >> j & 1:
+                m = self.home[j].method
+                if not (m in _SEARCHES if action == 0 else m == METHODS["rest"]):
+                    return NO_HOMING
+        if self.state != HOLD:
+            return BAD_STATE
+        self.req_home = (joints, action)
+        self.requests.add("home")
+        return OK
 
     # -- safety ----------------------------------------------------------------------------
 
@@ -165,7 +205,9 @@ class Runtime:
 
     def _hold_measured(self, q_meas: Sequence[int]) -> None:
         self.ctl = control_reset(self.formats, q_meas)
-        self.hold_q8 = self._clamp([wrap(int(q) << 8, 32) for q in q_meas])
+        raw = [wrap(int(q) << 8, 32) for q in q_meas]
+        self.hold_q8 = [c if self.homed >> j & 1 else r
+                        for j, (c, r) in enumerate(zip(self._clamp(raw), raw, strict=True))]
         self.setpoint_q8 = list(self.hold_q8)
         self.mon_track = [0] * self.formats.n
         self.mon_sat = [0] * self.formats.n
@@ -196,6 +238,7 @@ class Runtime:
         self.queue.clear()
 
     def _stop_now_or_latch(self, fault: int) -> None:
+        self._homing_abort(None)
         if self.state == RUN:
             self._begin_stop(self.queue[0].joints if self.queue else None, fault)
         elif self.state == STOPPING:
@@ -214,6 +257,7 @@ class Runtime:
     def _begin_tick(self, q_meas: Sequence[int]) -> None:
         if not self.booted:
             self.booted = True
+            self._homing_boot(q_meas)
             self._hold_measured(q_meas)
             self.state = HOLD
         req = self.requests
@@ -234,25 +278,158 @@ class Runtime:
                 self.cut = 0
                 self.state = HOLD
             elif self.state == FAULT:
-                if self.cut or self.fault in (TRACKING, STUCK, RUNAWAY):
+                if self.cut or self.fault in (TRACKING, STUCK, RUNAWAY, HOMING_FAULT):
                     self._hold_measured(q_meas)
                 self.cut = 0
                 self.state = HOLD
             if self.state == HOLD:
                 self.fault, self.fault_joint = FAULT_NONE, 0xFF
+        if "home" in req and self.state == HOLD:
+            self._homing_take(*self.req_home, q_meas)
         if "start" in req and self.state == HOLD and self.queue and self._at_start(self.queue[0]):
             self.piece_left = self.queue[0].ticks
             self.state = RUN
         req.clear()
         if self.state == LIMP:
             return
+        if self.estop_input:
+            self._estop_input()
+        bad = self._limit_check(q_meas)
+        if bad and (self.homed != (1 << self.formats.n) - 1 or self.state == HOMING):
+            m = [h.boot_counts if not self.homed >> j & 1 or (
+                self.state == HOMING and j == self.home_joint) else q
+                for j, (q, h) in enumerate(zip(q_meas, self.home, strict=True))]
+            bad = self._limit_check(m)
+        if bad and self.fault != POSITION_LIMIT:
+            self._fault(POSITION_LIMIT, bad - 1)
+
+    def _limit_check(self, q_meas: Sequence[int]) -> int:
+        """``RT_LIMIT_CHECK``: the lowest joint beyond its limit by the margin, + 1."""
         bad = 0
         for i in reversed(range(self.formats.n)):
             lo, hi = self.limits[i]
             if q_meas[i] < lo or q_meas[i] > hi:
                 bad = i + 1
-        if bad and self.fault != POSITION_LIMIT:
-            self._fault(POSITION_LIMIT, bad - 1)
+        return bad
+
+    def _estop_input(self) -> None:
+        if self.model.estop is not None and self.model.estop.reaction == "limp":
+            self.cut = (1 << self.formats.n) - 1
+        if self.fault != ESTOP_INPUT:
+            self._homing_abort(None)
+            if self.state == STOPPING:
+                self.state = HOLD
+            self.fault = FAULT_NONE
+            self._fault(ESTOP_INPUT)
+
+    # -- homing (homing.c) -----------------------------------------------------------------
+
+    def _set_count(self, j: int, want: int, q_meas: list[int]) -> None:
+        d = wrap(want - q_meas[j], 32)
+        self.offset[j] = wrap(self.offset[j] + d, 32)
+        q_meas[j] = want
+        d8 = wrap(d << 8, 32)
+        self.ctl.prev[j] = wrap(self.ctl.prev[j] + d, 32)
+        self.hold_q8[j] = wrap(self.hold_q8[j] + d8, 32)
+        self.setpoint_q8[j] = wrap(self.setpoint_q8[j] + d8, 32)
+        self.mon_prev[j] = wrap(self.mon_prev[j] + d, 32)
+        self.mon_anchor[j] = wrap(self.mon_anchor[j] + d, 32)
+
+    def _homing_boot(self, q_meas: list[int]) -> None:
+        for j, h in enumerate(self.home):
+            if self.quadrature[j]:  # the power-up pose is the boot count
+                self._set_count(j, wrap(q_meas[j] + h.boot_counts, 32), q_meas)
+        self.homed = boot_homed(self.model)
+        self.home_pending = 0
+
+    def _home_start_joint(self) -> None:
+        j = (self.home_pending & -self.home_pending).bit_length() - 1
+        self.home_joint = j
+        self.home_leaving = (self.home[j].method != METHODS["hard_stop"]
+                             and bool(self.inputs[j]))
+        self.home_left = self.home[j].travel_ticks
+        self.home_stall = 0
+
+    def _homing_take(self, joints: int, action: int, q_meas: list[int]) -> None:
+        if action:
+            for j, h in enumerate(self.home):
+                if joints >> j & 1 and h.method == METHODS["rest"]:
+                    self._set_count(j, h.position, q_meas)
+                    self.homed |= 1 << j
+            return
+        self.home_pending = sum(1 << j for j, h in enumerate(self.home)
+                                if joints >> j & 1 and h.method in _SEARCHES)
+        if self.home_pending:
+            self._home_start_joint()
+            self.state = HOMING
+
+    def _hold_searched(self, q_meas: Sequence[int]) -> None:
+        j = self.home_joint
+        self.hold_q8[j] = wrap(int(q_meas[j]) << 8, 32)
+        self.setpoint_q8[j] = self.hold_q8[j]
+
+    def _home_found(self, q_meas: list[int]) -> None:
+        j = self.home_joint
+        self._set_count(j, self.home[j].position, q_meas)
+        self._hold_searched(q_meas)
+        self.hold_q8 = self._clamp(self.hold_q8)
+        self.ctl.integral[j] = 0
+        self.homed |= 1 << j
+        self.home_pending &= ~(1 << j)
+        if self.home_pending:
+            self._home_start_joint()
+        else:
+            self.state = HOLD
+
+    def _home_failed(self, q_meas: Sequence[int]) -> None:
+        self._hold_searched(q_meas)
+        self.home_pending = 0
+        self.state = HOLD
+        self._fault(HOMING_FAULT, self.home_joint)
+
+    def _homing_abort(self, q_meas: Sequence[int] | None) -> None:
+        if self.state == HOMING:
+            self._hold_searched(self._q_meas if q_meas is None else q_meas)
+            self.home_pending = 0
+            self.state = HOLD
+
+    def _homing_step(self, q_meas: list[int]) -> None:
+        j = self.home_joint
+        h = self.home[j]
+        if self.home_left == 0:
+            self._home_failed(q_meas)
+            return
+        self.home_left -= 1
+        if h.method != METHODS["hard_stop"]:
+            on = bool(self.inputs[j])
+            if self.home_leaving:
+                self.home_leaving = on
+            elif on:
+                self._home_found(q_meas)
+                return
+        step = -h.step_q8 if self.home_leaving else h.step_q8
+        x = wrap(self.hold_q8[j] + step, 32)
+        meas8 = wrap(q_meas[j] << 8, 32)
+        if wrap(x - meas8, 32) > h.lead_q8:
+            x = wrap(meas8 + h.lead_q8, 32)
+        elif wrap(x - meas8, 32) < -h.lead_q8:
+            x = wrap(meas8 - h.lead_q8, 32)
+        self.hold_q8[j] = x
+
+    def _homing_watch(self, q_meas: list[int]) -> None:
+        j = self.home_joint
+        moved = wrap(q_meas[j] - self.home_anchor, 32)
+        if self.home_stall == 0 or abs(moved) > 1:
+            self.home_anchor = q_meas[j]
+            self.home_stall = 1
+        else:
+            self.home_stall += 1
+            if self.home_stall >= self.home[j].stall_ticks:
+                self.home_stall = 0
+                if self.home[j].method == METHODS["hard_stop"]:
+                    self._home_found(q_meas)
+                else:
+                    self._home_failed(q_meas)
 
     def _piece_done(self, s: Slot, q_out: list[int]) -> None:
         if s.last:
@@ -273,7 +450,8 @@ class Runtime:
         """One control tick on the counts read at its start; the duty written (±PWM_TOP)."""
         f = self.formats
         n = f.n
-        q_meas = [int(q) for q in q_meas]
+        q_meas = [wrap(int(q) + o, 32) for q, o in zip(q_meas, self.offset, strict=True)]
+        self._q_meas = q_meas
         self.tick_count += 1
         self._begin_tick(q_meas)
         q_des, qd_des, qdd_des = [0] * n, [0] * n, [0] * n
@@ -288,6 +466,8 @@ class Runtime:
                 self._piece_done(s, q_des)
         elif self.state == STOPPING:
             self._stop_step(q_des, qd_des, qdd_des)
+        elif self.state == HOMING:
+            self._homing_step(q_meas)
         if self.state in (RUN, STOPPING):
             q_des = self._clamp(q_des)
             qd_des = [max(-b, min(b, v)) for v, b in zip(qd_des, self.qd_limit, strict=True)]
@@ -305,6 +485,11 @@ class Runtime:
                 self.last_torque[j] = 0
             else:
                 duty[j] = max(-f.pwm_top, min(f.pwm_top, duty[j]))
+        if self.state == HOMING:  # homing_limit
+            h = self.home[self.home_joint]
+            t = self.last_torque
+            t[self.home_joint] = max(-h.torque, min(h.torque, t[self.home_joint]))
+            duty[self.home_joint] = max(-h.duty, min(h.duty, duty[self.home_joint]))
         self._monitor(q_meas, self.last_torque)
         return duty
 
@@ -314,6 +499,9 @@ class Runtime:
             return
         for j, c in enumerate(self.monitor):
             q = q_meas[j]
+            if self.state == HOMING and j == self.home_joint:
+                self.mon_prev[j] = q
+                continue
             e = wrap(self.setpoint_q8[j] - wrap(q << 8, 32), 32)
             t = torque[j]
             dq = wrap(q - self.mon_prev[j], 32)
@@ -345,6 +533,8 @@ class Runtime:
                         self._drive_fault(STUCK, j)
             else:
                 self.mon_sat[j] = 0
+        if self.state == HOMING:
+            self._homing_watch(q_meas)
 
     def _tracking_fault(self, j: int) -> None:
         if self.state == RUN:
@@ -397,11 +587,15 @@ __all__ = [
     "ENCODER",
     "ESTOP",
     "FAULT",
+    "ESTOP_INPUT",
     "FAULT_NONE",
     "HOLD",
+    "HOMING",
+    "HOMING_FAULT",
     "LIMIT_MARGIN_DEG",
     "LIMP",
     "LINK_LOSS",
+    "NO_HOMING",
     "NOT_AT_START",
     "OK",
     "OVERRUN",
@@ -414,5 +608,6 @@ __all__ = [
     "Slot",
     "TRACKING",
     "UNDERRUN",
+    "UNHOMED",
     "WATCHDOG_RESET",
 ]

@@ -127,7 +127,8 @@ class ProbeDriver(Driver):
     """``firmware/test/runtime_probe.c``: after each tick, fill free queue slots with the
     move's pieces (``last``: the final piece carries LAST, else PROBE_NO_LAST), request
     START once in HOLD with the queue full or every piece in, and STOP/ESTOP/LIMP at the
-    given tick counts."""
+    given tick counts; HOME at ``home_at``'s tick (a move then waits for every joint
+    homed)."""
 
     pieces: Sequence[FixedPiece] = ()
     depth: int = 8
@@ -135,20 +136,26 @@ class ProbeDriver(Driver):
     stop_at: int | None = None
     estop_at: int | None = None
     limp_at: int | None = None
+    home_at: tuple[int, int, int] | None = None  # (tick, joints, action): PROBE_HOME_AT
     start_result: int | None = None
+    home_result: int | None = None
     next_piece: int = 0
 
     def after_tick(self, rt: Runtime) -> None:
+        t = rt.tick_count
+        if self.home_at is not None and t == self.home_at[0]:
+            self.home_result = rt.cmd_home(self.home_at[1], self.home_at[2])
+        homed = self.home_at is None or (t > self.home_at[0] + 1
+                                         and rt.homed == (1 << rt.formats.n) - 1)
         if self.pieces:
             while self.next_piece < len(self.pieces) and len(rt.queue) < self.depth:
                 k = self.next_piece
                 rt.queue.append(Slot.from_piece(self.pieces[k],
                                                 self.last and k == len(self.pieces) - 1))
                 self.next_piece += 1
-            if self.start_result is None and rt.state == HOLD and (
+            if self.start_result is None and rt.state == HOLD and homed and (
                     self.next_piece == len(self.pieces) or len(rt.queue) == self.depth):
                 self.start_result = rt.cmd_start()
-        t = rt.tick_count
         if t == self.stop_at:
             rt.cmd_stop()
         if t == self.estop_at:

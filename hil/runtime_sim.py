@@ -95,11 +95,12 @@ class ProbeRecords:
     trace: list[tuple[int, str, int, tuple[int, ...]]]  # tick, state, traj_next, setpoints
     status: ProbeStatus
     start_result: int | None
+    home_result: int | None = None
 
 
 def parse_probe(uart: bytes, n: int) -> ProbeRecords:
     """Decode the probe's UART records for an ``n``-joint firmware."""
-    trace, status, start = [], None, None
+    trace, status, start, home = [], None, None, None
     pos = 0
     try:
         while True:
@@ -112,6 +113,9 @@ def parse_probe(uart: bytes, n: int) -> ProbeRecords:
                 trace.append((tick, STATES.get(state, str(state)), traj, sp))
             elif tag == b"R":
                 start = uart[pos]
+                pos += 1
+            elif tag == b"H":
+                home = uart[pos]
                 pos += 1
             elif tag == b"S":
                 head = struct.unpack_from("<IIIHBBBBBB", uart, pos)
@@ -131,7 +135,7 @@ def parse_probe(uart: bytes, n: int) -> ProbeRecords:
         raise SimavrError(f"truncated probe output ({len(uart)} bytes): {e}") from None
     if status is None:
         raise SimavrError("probe output has no status record")
-    return ProbeRecords(trace, status, start)
+    return ProbeRecords(trace, status, start, home)
 
 
 def render_move(pieces: Sequence[FixedPiece], n: int) -> str:
@@ -204,7 +208,8 @@ def run_probe_on_rig(fw: FirmwareBuild, n: int, seconds: float
 
 
 def bench_model(joints: int, rate_hz: float = 1000.0) -> ArmModel:
-    """An N-joint arm like the seed's (same links, drives and gains), no pins."""
+    """An N-joint arm like the seed's (same links, drives and gains), no pins, powering up
+    at rest at 0°."""
     joint = {
         "link": {"length": 0.15, "mass": 0.1},
         "limits": {"position_min_deg": -150.0, "position_max_deg": 150.0, "v_max": 2.0,
@@ -213,6 +218,7 @@ def bench_model(joints: int, rate_hz: float = 1000.0) -> ArmModel:
         "encoder": {"kind": "quadrature", "bits": 12},
         "gains": {"kp": 20.0, "ki": 40.0, "kd": 1.0, "i_limit": 3.0,
                   "derivative_cutoff_hz": 50.0},
+        "homing": {"method": "rest"},
     }
     return model_from_dict({
         "name": f"bench-{joints}",

@@ -62,8 +62,8 @@ def raw_pty() -> tuple[int, int, str]:
 
 def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
     """A seeded arm unlike the examples: 1-4 joints (or ``joints``), mixed encoders
-    (quadrature of 10-16 bits, 10-bit potentiometers), asymmetric limits, rates from 100 Hz
-    to 1 kHz, limits, masses and gains spread over decades."""
+    (quadrature of 10-16 bits homed at rest at 0°, 10-bit potentiometers), asymmetric
+    limits, rates from 100 Hz to 1 kHz, limits, masses and gains spread over decades."""
     rng = random.Random(seed)
     n = joints or rng.randint(1, 4)
     out = []
@@ -85,6 +85,8 @@ def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
             "gains": {"kp": rng.uniform(2.0, 200.0), "ki": rng.uniform(0.0, 20.0),
                       "kd": rng.uniform(0.0, 5.0), "i_limit": torque / 2},
         })
+        if quad:  # the user's statement that the joint powers up at rest at 0°
+            out[-1]["homing"] = {"method": "rest"}
     data = {"name": f"generated-{seed}", "tip": {"gripper_mass": rng.uniform(0.0, 0.3)},
             "control": {"rate_hz": rng.choice([100.0, 200.0, 500.0, 1000.0])}, "joint": out}
     return model_from_dict(data, f"generated_arm({seed})")

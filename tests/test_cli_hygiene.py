@@ -135,6 +135,8 @@ class _FakeLink:
     boot_banners: list = []
     tick = 0
     refuse = True
+    last_joints: dict = {}
+    last_status = None
 
     @classmethod
     def open(cls, *_a, **_k):

@@ -74,6 +74,7 @@ def test_sensor_convention_power_up_pose_mid_count():
 def test_potentiometer_reading_through_the_adc():
     def pot(d):
         d["joint"][1]["encoder"] = {"kind": "potentiometer", "bits": 12}
+        d["joint"][1].pop("homing")  # absolute: no homing
         d["joint"][1]["pins"] = {"analog": "A2", "pwm": 6, "dir": 8}
 
     m = build_model(pot)

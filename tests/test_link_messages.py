@@ -114,7 +114,7 @@ def test_every_type_is_registered_once():
     (Limp(), 4), (ClearFault(), 1), (TelemetryRate(), 4),
     (Banner(1, 0, 0, bytes(16), 1, 200000, 2, 8, 58, 1, 1), 43),
     (Ack(1, 2), 5), (Nak(1, 1, 0), 4), (BoardHeartbeat(0, 0, 0), 9),
-    (Status(0, 0, 0, 0, 0), 30), (Fault(1, 0, 4, 0), 11),
+    (Status(0, 0, 0, 0, 0), 31), (Fault(1, 0, 4, 0), 11),
     (Joints(0, 0, ((0, 0, 0),) * 5), 56), (PilStep((0,) * 14), 57),
     (PilResult(0, 0, (0,) * 13), 57),
 ])
@@ -298,9 +298,9 @@ def test_link_budget():
     assert seed["duration_s"] == pytest.approx(2.0708, abs=1e-4)
     assert seed["host_to_board_bytes_per_s"] == pytest.approx(182 / 2.0708 + 12 / 0.05, rel=1e-4)
     # board to host: a 13-byte ACK per frame, JOINTS (2 joints: 6 + 2*10 payload + 8)
-    # every 20 ms, STATUS (30 + 8) every 100 ms
+    # every 20 ms, STATUS (31 + 8, the homed bits included) every 100 ms
     assert seed["board_to_host_bytes_per_s"] == pytest.approx(
-        3 * 13 / 2.0708 + 34 / 0.02 + 38 / 0.1, rel=1e-4)
+        3 * 13 / 2.0708 + 34 / 0.02 + 39 / 0.1, rel=1e-4)
     six = [c for c in b["cases"] if c["joints"] == 6]
     assert len(six) == 3 and b["joint_space_within_limit"]
     for c in six:

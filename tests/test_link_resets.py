@@ -86,14 +86,22 @@ def pot_joints(d):
     for j in d["joint"]:
         j["encoder"]["kind"] = "potentiometer"
         j.pop("pins", None)
+        j.pop("homing", None)  # absolute: no homing
 
 
 def test_the_warning_names_the_cause_the_joints_and_what_to_do(seed_model):
     r = Restart("/dev/ttyACM0", 6, 0x02, just_now=False, previous_boot_id=5)
     assert r.message(seed_model, "seed_arm.toml") == (
         "the board restarted (reset cause external reset; boot id 5, now 6) since this host "
-        "last talked to it on /dev/ttyACM0: quadrature joints (shoulder, elbow) lost their "
-        "pose; home the arm (`armloop home seed_arm.toml`) before moving")
+        "last talked to it on /dev/ttyACM0: quadrature joints (shoulder, elbow) count from "
+        "their rest pose again, right only if the arm is at rest: else put it there and run "
+        "`armloop home seed_arm.toml --at-rest`")
+    # joints homed by a search lose their pose outright
+    switch = build_model(lambda d: d["joint"][1].__setitem__(
+        "homing", {"method": "hard_stop", "direction": "negative", "position_deg": -150.0}))
+    assert ("quadrature joints (elbow) lost their pose; home them (`armloop home x.toml`) "
+            "before moving; quadrature joints (shoulder) count from their rest pose"
+            in r.message(switch, "x.toml"))
     now = Restart("/dev/ttyACM0", 6, 0x02, just_now=True)
     text = now.message(None)
     assert text.startswith("the board restarted (reset cause external reset) when this host "
@@ -145,8 +153,9 @@ def test_monitor_warns_of_a_board_that_restarted_since_last_time(board_exe, seed
         err = capsys.readouterr().err
         assert (f"armloop: warning: the board restarted (reset cause power-on; boot id "
                 f"{boot ^ 1}, now {boot}) since this host last talked to it on {board.port}: "
-                f"quadrature joints (shoulder, elbow) lost their pose; home the arm "
-                f"(`armloop home seed_arm.toml`) before moving") in err
+                f"quadrature joints (shoulder, elbow) count from their rest pose again, right "
+                f"only if the arm is at rest: else put it there and run `armloop home "
+                f"seed_arm.toml --at-rest`") in err
 
 
 @pytest.mark.native
@@ -160,7 +169,8 @@ def test_stream_json_names_the_restart(board_exe, seed_model, capsys):
         info = json.loads(out)
         assert info["restart"]["boot_id"] == board.info["boot_id"]
         assert info["restart"]["reset_causes"] == ["power-on"]
-        assert "quadrature joints (shoulder, elbow) lost their pose" in info["restart"]["message"]
+        assert ("quadrature joints (shoulder, elbow) count from their rest pose again"
+                in info["restart"]["message"])
         assert "the board restarted" in err  # said on stderr too
         rc = main(["stream", str(SEED_ARM), "--port", board.port, "--from", "10,0", "--to",
                    "0,0", "--deg", "--json"])

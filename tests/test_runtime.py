@@ -186,6 +186,7 @@ def _fd_model(bits: int, rate_hz: float, v_max: float, a_max: float, joints: int
         "drive": {"inertia": 0.02, "viscous": 0.05, "torque_limit": 8.0},
         "encoder": {"kind": "quadrature", "bits": bits},
         "gains": {"kp": 20.0, "ki": 40.0, "kd": 1.0, "i_limit": 3.0},
+        "homing": {"method": "rest"},
     }
     return model_from_dict({"name": "fd-shapes", "tip": {"gripper_mass": 0.05},
                             "control": {"rate_hz": rate_hz},

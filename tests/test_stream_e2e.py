@@ -105,7 +105,8 @@ def test_cli_stream_real_time_with_telemetry(board_exe, seed_model, tmp_path, ca
     assert float(last["shoulder.q_des"]) == pytest.approx(np.pi / 2, abs=2 * np.pi / 4096)
 
 
-def test_cli_stream_planned_csv_and_waypoints(board_exe, seed_model, tmp_path, capsys):
+def test_cli_stream_planned_csv_and_waypoints(board_exe, seed_model, tmp_path, capsys,
+                                              board_state):
     plan_csv = tmp_path / "move.csv"
     assert main(["plan", str(SEED_ARM), "--from", "0,0", "--to", "60,-30", "--deg",
                  "--profile", "scurve", "--csv", str(plan_csv)]) == 0
@@ -121,12 +122,15 @@ def test_cli_stream_planned_csv_and_waypoints(board_exe, seed_model, tmp_path, c
                                   dwell=0.1).trajectory),
     ):
         rec = tmp_path / "run.bin"
+        # each board is a new one, powered up with the arm at rest, though its pty may have
+        # the last one's path: the host's memory of that port is not about this arm
+        board_state.unlink(missing_ok=True)
         # Real time: these moves have more pieces than the queue holds, and a free-running
         # board would run out of them (an underrun) before the host could send more.
         with native_board.NativeBoard(seed_model, record=rec) as board:
             rc = main(["stream", str(SEED_ARM), "--port", board.port, *args])
-        capsys.readouterr()
-        assert rc == 0
+        err = capsys.readouterr().err
+        assert rc == 0, err
         assert np.array_equal(executed(rec, 2), reference_q8(fixed_pieces(seed_model, pp)))
 
 

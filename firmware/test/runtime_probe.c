@@ -11,10 +11,12 @@
  *   PROBE_ESTOP_AT t   call rt_cmd_estop() at tick t
  *   PROBE_LIMP_AT t    call rt_cmd_limp(RT_LIMP_CONFIRM) at tick t
  *   PROBE_NO_LAST      queue the move without its LAST flag (underrun at its end)
+ *   PROBE_HOME_AT t    call rt_cmd_home(PROBE_HOME_JOINTS, PROBE_HOME_ACTION) at tick t
+ *                      (a move then starts only once the board is back in HOLD, homed)
  *
  * Records: 'T' u32 tick, u8 state, u32 traj_next, i32 setpoint_q8[n];
  * 'S' status (see write_status);
- * 'R' u8 start result; 'E' end. Little-endian. */
+ * 'R' u8 start result; 'H' u8 home result; 'E' end. Little-endian. */
 #include <stdint.h>
 #include <string.h>
 
@@ -28,6 +30,11 @@
 
 #ifndef PROBE_TICKS
 #define PROBE_TICKS 50
+#endif
+#ifdef PROBE_HOME_AT
+#define HOME_DONE(st) ((st).tick > PROBE_HOME_AT + 1u && (st).homed == (1u << ARMLOOP_N_JOINTS) - 1u)
+#else
+#define HOME_DONE(st) 1
 #endif
 
 static void write_status(const rt_status_t *st)
@@ -99,9 +106,15 @@ void rt_link_poll(void)
         return;
     }
     seen = st.tick;
+#ifdef PROBE_HOME_AT
+    if (st.tick == PROBE_HOME_AT) {
+        tx('H');
+        tx(rt_cmd_home(PROBE_HOME_JOINTS, PROBE_HOME_ACTION));
+    }
+#endif
 #ifdef PROBE_MOVE
     feed();
-    if (!started && st.state == RT_STATE_HOLD &&
+    if (!started && st.state == RT_STATE_HOLD && HOME_DONE(st) &&
         (next_piece == PROBE_N_PIECES || rt_queue_free() == 0)) {
         tx('R');
         tx(rt_cmd_start());

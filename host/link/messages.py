@@ -190,6 +190,16 @@ class ClearFault(_Fixed):
 
 
 @dataclass(frozen=True)
+class Home(_Fixed):
+    """Homing: ``joints`` bit j = joint j; ``action`` 0 search (each joint's method), 1 the
+    rest joints are at rest now (armloop.codegen.homing)."""
+
+    TYPE = MsgType.HOME
+    joints: int = 0
+    action: int = 0
+
+
+@dataclass(frozen=True)
 class TelemetryRate(_Fixed):
     """Control ticks between reports; 0 switches a report off."""
 
@@ -281,6 +291,7 @@ class Status(_Fixed):
     rx_gaps: int = 0
     rx_dups: int = 0
     rx_bad_message: int = 0
+    homed: int = 0  # bit j: joint j's pose is known
 
 
 @dataclass(frozen=True)
@@ -450,7 +461,7 @@ class PilResult(_Variable):
 
 MESSAGES: dict[int, type[Message]] = {
     int(cls.TYPE): cls
-    for cls in (Hello, HostHeartbeat, EStop, PieceMessage, Start, Stop, Limp, ClearFault,
+    for cls in (Hello, HostHeartbeat, EStop, PieceMessage, Start, Stop, Limp, ClearFault, Home,
                 TelemetryRate, PilStep, Banner, Ack, Nak, BoardHeartbeat, Status, Joints,
                 Fault, PilResult)
 }

@@ -91,6 +91,7 @@ class Restart:
     previous_boot_id: int | None = None
     previous_tick: int | None = None
     previous_time: float | None = None
+    previous_pose_deg: list[float] | None = None  # the measured pose the host last saw
 
     @property
     def cause(self) -> str:
@@ -106,14 +107,25 @@ class Restart:
             head += " when this host opened " + self.port
         elif self.previous_boot_id is not None:
             head += f" since this host last talked to it on {self.port}"
-        quad = None if model is None else [
-            j.name for j in model.joints if j.encoder.kind == "quadrature"]
-        if quad == []:
-            return (f"{head}: its joints are read by potentiometers, which keep their pose "
-                    f"through a reset")
-        joints = "quadrature joints" if not quad else f"quadrature joints ({', '.join(quad)})"
-        text = (f"{head}: {joints} lost their pose; home the arm (`armloop home "
-                f"{model_name}`) before moving")
+        if model is None:
+            text = (f"{head}: quadrature joints lost their pose; home the arm (`armloop home "
+                    f"{model_name}`) before moving")
+        else:
+            quad = [j for j in model.joints if j.encoder.kind == "quadrature"]
+            if not quad:
+                return (f"{head}: its joints are read by potentiometers, which keep their "
+                        f"pose through a reset")
+            rest = [j.name for j in quad if j.homing.method == "rest"]
+            other = [j.name for j in quad if j.homing.method != "rest"]
+            parts = []
+            if other:
+                parts.append(f"quadrature joints ({', '.join(other)}) lost their pose; home "
+                             f"them (`armloop home {model_name}`) before moving")
+            if rest:
+                parts.append(f"quadrature joints ({', '.join(rest)}) count from their rest "
+                             f"pose again, right only if the arm is at rest: else put it "
+                             f"there and run `armloop home {model_name} --at-rest`")
+            text = f"{head}: " + "; ".join(parts)
         if self.just_now and (self.reset_cause & 0x02 or not self.reset_cause):
             text += ("; to keep the board running between commands, open the port with "
                      "--no-reset (docs/serial-port.md)")
@@ -145,12 +157,19 @@ class BoardMemory:
         return rec if isinstance(rec, dict) else None
 
     def remember(self, port: str, boot_id: int, tick: int | None,
-                 reset_cause: int | None = None) -> None:
+                 reset_cause: int | None = None, pose_deg: list[float] | None = None,
+                 pose_lost: bool | None = None) -> None:
         """Record what the host last saw of the board on ``port`` (atomically; a state file
-        that cannot be written only loses the memory, never the session)."""
+        that cannot be written only loses the memory, never the session). ``pose_deg``:
+        the arm's measured pose (None: keep the one remembered for the same boot);
+        ``pose_lost``: the board's pose is not the arm's until it is homed (None: keep)."""
         data = self.load()
-        data[port_key(port)] = {"boot_id": boot_id, "tick": tick, "reset_cause": reset_cause,
-                                "time": time.time()}
+        old = data.get(port_key(port))
+        old = old if isinstance(old, dict) and old.get("boot_id") == boot_id else {}
+        data[port_key(port)] = {
+            "boot_id": boot_id, "tick": tick, "reset_cause": reset_cause, "time": time.time(),
+            "pose_deg": pose_deg if pose_deg is not None else old.get("pose_deg"),
+            "pose_lost": bool(pose_lost if pose_lost is not None else old.get("pose_lost"))}
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".boards-", suffix=".json")
@@ -169,6 +188,13 @@ class BoardMemory:
         changed = isinstance(prev_boot, int) and prev_boot != banner.boot_id
         if not (changed or boot_banner_seen):
             return None
+        pose = rec.get("pose_deg") if rec else None
         return Restart(port, banner.boot_id, banner.reset_cause, boot_banner_seen,
                        prev_boot if isinstance(prev_boot, int) else None,
-                       rec.get("tick") if rec else None, rec.get("time") if rec else None)
+                       rec.get("tick") if rec else None, rec.get("time") if rec else None,
+                       pose if isinstance(pose, list) else None)
+
+    def pose_lost(self, port: str, boot_id: int) -> bool:
+        """Whether the host marked the pose of the board on ``port`` (this boot) lost."""
+        rec = self.get(port)
+        return bool(rec and rec.get("boot_id") == boot_id and rec.get("pose_lost"))

@@ -152,6 +152,43 @@ class Safety:
     on_drive_fault: str = "limp"  # "limp" or "hold": the joint's reaction to STUCK / RUNAWAY
 
 
+HOMING_METHODS = ("none", "rest", "switch", "index", "hard_stop")
+
+
+@dataclass(frozen=True)
+class Homing:
+    """How the board learns a quadrature joint's pose after a boot (``[joint.homing]``,
+    docs/safety.md "Homing").
+
+    ``method``: ``"none"`` (the joint stays unhomed: the board refuses motion), ``"rest"``
+    (the user states the joint powers up at rest at ``position``; ``armloop home --at-rest``
+    restates it after a reset), ``"switch"``/``"index"`` (search toward ``direction`` until
+    the input ``pin`` reads ``active``; that is ``position``), ``"hard_stop"`` (push toward
+    ``direction`` with at most ``torque`` until the joint stops: that is ``position``).
+    ``speed`` (rad/s) and ``torque`` (N·m) of the search; None: from the model
+    (armloop.codegen.homing). Potentiometer joints are absolute and ignore it.
+    """
+
+    method: str = "none"
+    position: float = 0.0  # rad
+    direction: int = -1  # -1 toward negative angles, +1 toward positive
+    pin: PinRef | None = None
+    active: int = 0  # the input level that means "on the switch" (0 low, 1 high)
+    speed: float | None = None  # rad/s
+    torque: float | None = None  # N·m
+
+
+@dataclass(frozen=True)
+class EstopInput:
+    """An emergency-stop input wired to the board (``[estop]``): latched while ``pin``
+    reads ``active``; ``reaction`` ``"hold"`` (hold the commanded pose) or ``"limp"``
+    (torque off)."""
+
+    pin: PinRef
+    active: int = 0
+    reaction: str = "hold"
+
+
 @dataclass(frozen=True)
 class Joint:
     name: str
@@ -164,6 +201,7 @@ class Joint:
     motor: Motor | None = None  # None: full duty is the drive's torque_limit
     safety: Safety = field(default_factory=Safety)
     pins: Pins | None = None  # None: no wiring given (the firmware builds without pins)
+    homing: Homing = field(default_factory=Homing)
 
 
 @dataclass(frozen=True)
@@ -208,6 +246,7 @@ class ArmModel:
     control: Control
     plant: Plant
     source: str = field(default="<memory>", compare=False)
+    estop: EstopInput | None = None
 
     @property
     def n(self) -> int:
@@ -298,6 +337,21 @@ def _bits(v: int) -> str | None:
 
 def _kind(v: str) -> str | None:
     ok = ("quadrature", "potentiometer")
+    return None if v in ok else f"must be one of {', '.join(ok)}, got {v!r}"
+
+
+def _method(v: str) -> str | None:
+    return None if v in HOMING_METHODS else (
+        f"must be one of {', '.join(HOMING_METHODS)}, got {v!r}")
+
+
+def _direction(v: str) -> str | None:
+    ok = ("negative", "positive")
+    return None if v in ok else f"must be one of {', '.join(ok)}, got {v!r}"
+
+
+def _level(v: str) -> str | None:
+    ok = ("low", "high")
     return None if v in ok else f"must be one of {', '.join(ok)}, got {v!r}"
 
 
@@ -494,8 +548,58 @@ def _read_joint(source: str, table: Any, index: int) -> Joint:
     )
     sa.done()
     pins = _read_pins(r, encoder.kind) if "pins" in r.table else None
+    homing = _read_homing(r, limits, drive, encoder.kind)
     r.done()
-    return Joint(name, link, limits, drive, encoder, gains, plant, motor, safety=safety, pins=pins)
+    return Joint(name, link, limits, drive, encoder, gains, plant, motor, safety=safety, pins=pins,
+                 homing=homing)
+
+
+def _read_homing(r: _Reader, limits: Limits, drive: Drive, kind: str) -> Homing:
+    ho = r.sub("homing")
+    method = ho.get("method", str, "none", check=_method)
+    searches = method in ("switch", "index", "hard_stop")
+    pos_deg = ho.get("position_deg", float, 0.0 if method in ("none", "rest") else None)
+    if pos_deg is None:
+        raise ModelError(ho.source, ho.key("position_deg"),
+                         f"missing: homing by {method} needs the joint angle it finds")
+    direction = ho.get("direction", str, "negative" if not searches else None,
+                       check=_direction)
+    if direction is None:
+        raise ModelError(ho.source, ho.key("direction"),
+                         f"missing: homing by {method} searches toward \"negative\" or "
+                         "\"positive\" angles")
+    pin = None
+    if method in ("switch", "index"):
+        ho.used.add("pin")
+        if "pin" not in ho.table:
+            raise ModelError(ho.source, ho.key("pin"), f"missing: homing by {method} reads an "
+                             "input pin")
+        pin = ho.table["pin"]
+        if (problem := _pin(pin)) is not None:
+            raise ModelError(ho.source, ho.key("pin"), problem)
+        pin = pin.upper() if isinstance(pin, str) else pin
+    active = ho.get("active", str, "low", check=_level)
+    speed_deg = ho.get("speed_deg_s", float, None, check=_positive)
+    torque = ho.get("torque", float, None, check=_positive)
+    ho.done()
+    position = math.radians(pos_deg)
+    if method != "none" and not limits.q_min <= position <= limits.q_max:
+        raise ModelError(ho.source, ho.key("position_deg"),
+                         f"{pos_deg}° is outside the joint's limits "
+                         f"[{math.degrees(limits.q_min):g}°, {math.degrees(limits.q_max):g}°]: "
+                         "the board holds the homed pose, which must be inside them")
+    if torque is not None and torque > drive.torque_limit:
+        raise ModelError(ho.source, ho.key("torque"), f"{torque} N·m exceeds the drive's "
+                         f"torque_limit {drive.torque_limit} N·m")
+    if speed_deg is not None and math.radians(speed_deg) > limits.v_max:
+        raise ModelError(ho.source, ho.key("speed_deg_s"), f"{speed_deg}°/s exceeds the "
+                         f"joint's v_max {math.degrees(limits.v_max):.4g}°/s")
+    if kind == "potentiometer" and method != "none":
+        raise ModelError(ho.source, ho.key("method"), "a potentiometer joint is absolute and "
+                         "needs no homing: remove [joint.homing]")
+    return Homing(method, position, -1 if direction == "negative" else 1, pin,
+                  1 if active == "high" else 0,
+                  None if speed_deg is None else math.radians(speed_deg), torque)
 
 
 def _pin(v: Any) -> str | None:
@@ -606,8 +710,21 @@ def model_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> ArmMod
             "plant.step",
             f"{plant.step} s is coarser than the control period {control.dt} s",
         )
+    estop = None
+    if "estop" in r.table:
+        es = r.sub("estop")
+        es.used.add("pin")
+        if "pin" not in es.table:
+            raise ModelError(source, es.key("pin"), "missing: the e-stop input's pin")
+        epin = es.table["pin"]
+        if (problem := _pin(epin)) is not None:
+            raise ModelError(source, es.key("pin"), problem)
+        estop = EstopInput(epin.upper() if isinstance(epin, str) else epin,
+                           1 if es.get("active", str, "low", check=_level) == "high" else 0,
+                           es.get("reaction", str, "hold", check=_reaction))
+        es.done()
     r.done()
-    return ArmModel(name, gravity, joints, tip, control, plant, source)
+    return ArmModel(name, gravity, joints, tip, control, plant, source, estop)
 
 
 def load_model(path: str | Path) -> ArmModel:

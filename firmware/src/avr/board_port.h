@@ -30,6 +30,9 @@ typedef uint8_t board_irq_t;
 
 #define board_watchdog_kick() wdt_reset()
 
+/* The level (0/1) of digital input pin `bit` of port `port` (a letter: B, C, D, ...). */
+#define BOARD_PIN_READ(port, bit) ((uint8_t)((PIN##port >> (bit)) & 1u))
+
 /* Timer1 (timer.h): counts since the compare match, prescaler counts per cycle. */
 #define BOARD_STAMP_SHIFT RT_TIMER1_SHIFT
 #define board_stamp() timer_count()

@@ -257,6 +257,7 @@ static uint8_t send_status(void)
     put16(msg + LINK_STATUS_AT_RX_GAPS, n_gaps);
     put16(msg + LINK_STATUS_AT_RX_DUPS, n_dups);
     put16(msg + LINK_STATUS_AT_RX_BAD_MESSAGE, n_bad_message);
+    msg[LINK_STATUS_AT_HOMED] = st.homed;
     return send(LINK_MSG_STATUS, msg, LINK_STATUS_SIZE);
 }
 
@@ -508,6 +509,9 @@ static uint8_t run_sequenced(const link_frame_t *f)
     case LINK_MSG_CLEAR_FAULT:
         return len == LINK_CLEAR_FAULT_SIZE ? rt_cmd_clear_fault(p[LINK_CLEAR_FAULT_AT_CODE])
                                             : LINK_ACK_BAD_MESSAGE;
+    case LINK_MSG_HOME:
+        return len == LINK_HOME_SIZE ? rt_cmd_home(p[LINK_HOME_AT_JOINTS], p[LINK_HOME_AT_ACTION])
+                                     : LINK_ACK_BAD_MESSAGE;
     case LINK_MSG_TELEMETRY_RATE:
         if (len != LINK_TELEMETRY_RATE_SIZE) {
             return LINK_ACK_BAD_MESSAGE;

@@ -114,7 +114,16 @@ static void write_sensors(const int32_t *counts)
 #endif
         } else {
 #if RT_N_QUAD > 0
-            hal_quad_count[sensor_index[j]] = counts[j];
+            /* "hold": the edges since the last tick, as the AVR's pin-change decoder adds
+             * them (the firmware may have set the count meanwhile: homing); "ideal"
+             * follows the firmware's own setpoint, in its own counts */
+            static int32_t last[N];
+            if (plant_hold) {
+                hal_quad_count[sensor_index[j]] += counts[j] - last[j];
+            } else {
+                hal_quad_count[sensor_index[j]] = counts[j];
+            }
+            last[j] = counts[j];
 #endif
         }
     }

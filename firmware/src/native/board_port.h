@@ -19,6 +19,10 @@ typedef uint8_t board_irq_t;
 
 #define board_watchdog_kick() ((void)0)
 
+/* Digital inputs: the board program's levels, one byte per port letter A..L (hal_native.c). */
+extern volatile uint8_t hal_native_pins[12];
+#define BOARD_PIN_READ(port, bit) ((uint8_t)((hal_native_pins[(#port)[0] - 'A'] >> (bit)) & 1u))
+
 #define BOARD_STAMP_SHIFT 0
 #define board_stamp() ((uint16_t)0)
 #define board_tick_pending() ((uint8_t)0)

@@ -11,8 +11,17 @@ volatile int32_t hal_quad_count[RT_N_QUAD];
 volatile uint16_t hal_pot_raw[RT_N_POT];
 #endif
 
+volatile uint8_t hal_native_pins[12];
+
+/* Every input at its inactive level. */
+#define INPUT_IDLE(port, bit, active)                                                        \
+    hal_native_pins[(#port)[0] - 'A'] = (uint8_t)((active)                                  \
+        ? hal_native_pins[(#port)[0] - 'A'] & ~(1u << (bit))                                 \
+        : hal_native_pins[(#port)[0] - 'A'] | (1u << (bit)));
+
 void hal_init(void)
 {
+    RT_INPUT_PINS(INPUT_IDLE)
 }
 
 uint8_t hal_sensors_ready(void)

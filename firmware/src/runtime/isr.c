@@ -84,6 +84,9 @@ void rt_tick(void)
     case RT_STATE_STOPPING:
         safety_stop_step(&rt_in);
         break;
+    case RT_STATE_HOMING:
+        homing_step(rt_in.q_meas);
+        break;
     default:
         break;
     }
@@ -94,7 +97,7 @@ void rt_tick(void)
         rt_in.mode = ARMLOOP_MODE_TRACK;
         rt_in.ff = ARMLOOP_FF_GRAVITY | ARMLOOP_FF_DYNAMICS;
     } else {
-        /* HOLD, FAULT, LIMP (and a RUN/STOPPING that just ended): the held pose; word
+        /* HOLD, FAULT, LIMP, HOMING (and a RUN/STOPPING that just ended): the held pose; word
          * copies, cheaper than memcpy's and memset's byte loops */
         for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
             rt_in.q_des[j] = rt_s.hold_q8[j];
@@ -170,6 +173,7 @@ void rt_get_status(rt_status_t *st)
     st->queue_used = rt_queue_used();
     st->reset_cause = rt_s.reset_cause;
     st->encoder_errors = hal_encoder_errors;
+    st->homed = rt_homed;
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
         st->setpoint_q8[j] = rt_in.q_des[j];
         st->q_meas[j] = rt_in.q_meas[j];

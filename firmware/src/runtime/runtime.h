@@ -24,6 +24,8 @@
 #define RT_BAD_STATE LINK_ACK_BAD_STATE
 #define RT_NOT_AT_START LINK_ACK_NOT_AT_START
 #define RT_BAD_CONFIRM LINK_ACK_BAD_CONFIRM
+#define RT_UNHOMED LINK_ACK_UNHOMED
+#define RT_NO_HOMING LINK_ACK_NO_HOMING
 
 /* Consecutive overrunning ticks that latch RT_FAULT_OVERRUN. */
 #define RT_OVERRUN_FAULT_TICKS 8u
@@ -41,6 +43,7 @@ typedef struct {
     uint8_t queue_used;                  /* committed piece slots */
     uint8_t reset_cause;                 /* MCUSR at boot */
     uint8_t encoder_errors;              /* invalid quadrature transitions (saturating) */
+    uint8_t homed;                       /* bit j: joint j's pose is known */
     int32_t setpoint_q8[ARMLOOP_N_JOINTS]; /* last commanded position */
     int32_t q_meas[ARMLOOP_N_JOINTS];    /* last measured position, counts */
     int16_t duty[ARMLOOP_N_JOINTS];      /* last duty written */
@@ -48,7 +51,8 @@ typedef struct {
 } rt_status_t;
 
 /* ---- commands (main loop) ---- */
-/* Begin the queued move: state HOLD and the first piece within 1 count of the hold. */
+/* Begin the queued move: state HOLD, every joint homed and the first piece within 1 count
+ * of the hold. */
 uint8_t rt_cmd_start(void);
 /* Controlled stop: decelerate at a_max, flush, hold (no fault). */
 uint8_t rt_cmd_stop(void);
@@ -58,6 +62,9 @@ void rt_cmd_estop(void);
 uint8_t rt_cmd_limp(uint32_t confirm);
 /* Leave FAULT (or LIMP) for HOLD at the current pose; code must match the latched fault. */
 uint8_t rt_cmd_clear_fault(uint8_t code);
+/* Homing (homing.h): action 0 searches `joints` (bit j = joint j; each must have a search
+ * method), 1 states the rest joints of `joints` are at rest now; state HOLD. */
+uint8_t rt_cmd_home(uint8_t joints, uint8_t action);
 /* The link is lost: RUN stops as rt_cmd_stop, then FAULT; otherwise latch and hold. */
 void rt_cmd_link_lost(void);
 /* Copy the runtime state. */

@@ -7,6 +7,7 @@
 #include "fd_bits.h"
 #include "fd_step.h"
 #include "hal.h"
+#include "homing.h"
 #include "runtime.h"
 
 rt_safety_t rt_s;
@@ -19,12 +20,15 @@ rt_safety_t rt_s;
  * what the HIL rig watches at each tick's start (hil/prediction.py, RAM_WATCH). */
 static volatile uint8_t req_start, req_stop, req_estop, req_limp, req_clear, req_link_lost;
 static volatile uint8_t req_any;
+/* HOME (REQ_HOME): its joints and action, valid with the bit */
+static volatile uint8_t req_home_joints, req_home_action;
 #define REQ_START 0x01u
 #define REQ_STOP 0x02u
 #define REQ_ESTOP 0x04u
 #define REQ_LIMP 0x08u
 #define REQ_CLEAR 0x10u
 #define REQ_LINK_LOST 0x20u
+#define REQ_HOME 0x40u
 /* The front slot rt_cmd_start checked (valid with REQ_START). */
 static rt_slot_t *start_slot;
 
@@ -237,6 +241,7 @@ static void begin_stop(uint8_t fault)
 
 static void stop_now_or_latch(uint8_t fault)
 {
+    homing_abort(); /* a search ends holding where the joint is */
     if (rt_s.state == RT_STATE_RUN) {
         begin_stop(fault);
     } else if (rt_s.state == RT_STATE_STOPPING) {
@@ -269,6 +274,13 @@ static void hold_measured(void)
         rt_s.hold_q8[j] = fx_shl_wrap32(q_meas[j], 8);
     }
     RT_CLAMP_SETPOINTS(rt_s.hold_q8); /* an arm found beyond a limit is held at the limit */
+    if (rt_homed != ALL_JOINTS) { /* an unhomed joint's count is no pose: held where it is */
+        for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+            if (!(rt_homed & (1u << j))) {
+                rt_s.hold_q8[j] = fx_shl_wrap32(q_meas[j], 8);
+            }
+        }
+    }
     memcpy(rt_in.q_des, rt_s.hold_q8, sizeof rt_s.hold_q8);
     monitor_reset();
 }
@@ -330,7 +342,7 @@ static void take_requests(void)
             /* after a drive fault the commanded pose is where the joint could not go:
              * hold where the arm is */
             if (rt_s.cut || rt_s.fault == RT_FAULT_TRACKING || rt_s.fault == RT_FAULT_STUCK ||
-                rt_s.fault == RT_FAULT_RUNAWAY) {
+                rt_s.fault == RT_FAULT_RUNAWAY || rt_s.fault == RT_FAULT_HOMING) {
                 hold_measured();
             }
             rt_s.cut = 0;
@@ -340,6 +352,9 @@ static void take_requests(void)
             rt_s.fault = RT_FAULT_NONE;
             rt_s.fault_joint = 0xFFu;
         }
+    }
+    if ((r & REQ_HOME) && rt_s.state == RT_STATE_HOLD) {
+        homing_take(req_home_joints, req_home_action, rt_in.q_meas);
     }
     if (r & REQ_START) {
         req_start = 0;
@@ -372,6 +387,7 @@ static __attribute__((noinline)) uint8_t boot_and_requests(void)
             return 0; /* LIMP until every sensor has a reading */
         }
         rt_s.booted = 1;
+        homing_boot(rt_in.q_meas);
         hold_measured();
         rt_s.state = RT_STATE_HOLD;
         if (rt_s.reset_cause & BOARD_RESET_WATCHDOG) {
@@ -382,6 +398,39 @@ static __attribute__((noinline)) uint8_t boot_and_requests(void)
         take_requests();
     }
     return 1;
+}
+
+/* The e-stop input is active: latch ESTOP_INPUT holding the pose commanded this instant
+ * (RT_ESTOP_LIMP: every drive cut). */
+static __attribute__((noinline)) void estop_input(void)
+{
+    if (RT_ESTOP_LIMP) {
+        rt_s.cut = ALL_JOINTS;
+    }
+    if (rt_s.fault != RT_FAULT_ESTOP_INPUT) {
+        homing_abort();
+        if (rt_s.state == RT_STATE_STOPPING) {
+            rt_s.state = RT_STATE_HOLD;
+        }
+        rt_s.fault = RT_FAULT_NONE; /* the input overrides what was latched */
+        safety_fault(RT_FAULT_ESTOP_INPUT, 0xFFu);
+    }
+}
+
+/* The limit check of the joints whose count is a pose: not the unhomed ones, nor the one
+ * a search moves (each replaced by a count inside its limits). */
+static __attribute__((noinline)) uint8_t limit_check_known(void)
+{
+    int32_t m[ARMLOOP_N_JOINTS];
+    uint8_t j, bad = 0;
+    memcpy(m, rt_in.q_meas, sizeof m);
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        if (!(rt_homed & (1u << j)) || (rt_s.state == RT_STATE_HOMING && j == rt_home_joint)) {
+            m[j] = homing_inside(j);
+        }
+    }
+    RT_LIMIT_CHECK(m, bad);
+    return bad;
 }
 
 void safety_begin_tick(void)
@@ -404,8 +453,14 @@ void safety_begin_tick(void)
     if (rt_s.state == RT_STATE_LIMP) {
         return;
     }
+    if (RT_ESTOP_ACTIVE()) {
+        estop_input();
+    }
     bad = 0;
     RT_LIMIT_CHECK(rt_in.q_meas, bad);
+    if (bad && (rt_homed != ALL_JOINTS || rt_s.state == RT_STATE_HOMING)) {
+        bad = limit_check_known();
+    }
     if (bad && rt_s.fault != RT_FAULT_POSITION_LIMIT) {
         safety_fault(RT_FAULT_POSITION_LIMIT, (uint8_t)(bad - 1u));
     }
@@ -560,6 +615,16 @@ static __attribute__((noinline)) void drive_fault(uint8_t code, uint8_t j)
     safety_fault(code, j);
 }
 
+void safety_shift_joint(uint8_t j, int32_t d)
+{
+    int32_t d8 = fx_shl_wrap32(d, 8);
+    rt_s.ctl.prev[j] = fx_add_wrap32(rt_s.ctl.prev[j], d);
+    rt_s.hold_q8[j] = fx_add_wrap32(rt_s.hold_q8[j], d8);
+    rt_in.q_des[j] = fx_add_wrap32(rt_in.q_des[j], d8);
+    mon_prev[j] = fx_add_wrap32(mon_prev[j], d);
+    mon_anchor[j] = fx_add_wrap32(mon_anchor[j], d);
+}
+
 void safety_monitor(const int32_t *torque)
 {
     uint8_t j;
@@ -568,6 +633,10 @@ void safety_monitor(const int32_t *torque)
     }
     for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
         int32_t q = rt_in.q_meas[j];
+        if (rt_s.state == RT_STATE_HOMING && j == rt_home_joint) {
+            mon_prev[j] = q; /* the search's own watch: homing_watch */
+            continue;
+        }
         int32_t lim = MON_I32(j, torque_limit);
         int32_t e = fx_sub_wrap32(rt_in.q_des[j], fx_shl_wrap32(q, 8));
         int32_t t = torque[j];
@@ -610,6 +679,9 @@ void safety_monitor(const int32_t *torque)
             mon_sat[j] = 0;
         }
     }
+    if (rt_s.state == RT_STATE_HOMING) {
+        homing_watch(rt_in.q_meas);
+    }
 }
 
 void safety_overran(void)
@@ -645,6 +717,8 @@ uint8_t rt_cmd_start(void)
         rt_slot_t *s;
         if (rt_s.state != RT_STATE_HOLD) {
             r = RT_BAD_STATE;
+        } else if (rt_homed != ALL_JOINTS) {
+            r = RT_UNHOMED;
         } else if ((s = rt_queue_front()) == 0 || !at_start(s)) {
             r = RT_NOT_AT_START;
         } else {
@@ -697,8 +771,35 @@ uint8_t rt_cmd_clear_fault(uint8_t code)
     if (st == RT_STATE_LIMP ? code != RT_FAULT_NONE : (st != RT_STATE_FAULT || code != fault)) {
         return RT_BAD_STATE;
     }
+    if (RT_ESTOP_ACTIVE()) {
+        return RT_BAD_STATE; /* the e-stop input is still pressed */
+    }
     post(&req_clear, REQ_CLEAR);
     return RT_OK;
+}
+
+uint8_t rt_cmd_home(uint8_t joints, uint8_t action)
+{
+    uint8_t j, r = RT_OK;
+    if (joints == 0u || (joints & (uint8_t)~ALL_JOINTS) || action > 1u) {
+        return RT_NO_HOMING;
+    }
+    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
+        if ((joints & (1u << j)) && !homing_can(j, action)) {
+            return RT_NO_HOMING;
+        }
+    }
+    BOARD_ATOMIC
+    {
+        if (rt_s.state != RT_STATE_HOLD) {
+            r = RT_BAD_STATE;
+        } else {
+            req_home_joints = joints;
+            req_home_action = action;
+            req_any = (uint8_t)(req_any | REQ_HOME);
+        }
+    }
+    return r;
 }
 
 void rt_cmd_link_lost(void)

@@ -8,7 +8,9 @@
  *   - LIMP (no torque) only on an explicit, confirmed command;
  *   - trajectory setpoints and every hold pose are clamped into the position limits; a
  *     measured position beyond a limit by more than the margin latches POSITION_LIMIT;
- *   - the drive watch (safety_monitor) latches TRACKING, STUCK and RUNAWAY. */
+ *   - the drive watch (safety_monitor) latches TRACKING, STUCK and RUNAWAY;
+ *   - HOMING (homing.h) searches the joints' references; the e-stop input latches
+ *     ESTOP_INPUT. */
 #ifndef ARMLOOP_RUNTIME_SAFETY_H
 #define ARMLOOP_RUNTIME_SAFETY_H
 
@@ -17,6 +19,7 @@
 #include "armloop_model.h"
 #include "pieces.h"
 #include "queue.h"
+#include "homing.h"
 #include "runtime.h"
 
 /* One joint's drive-watch constants (armloop_runtime.h RT_MONITOR_JOINTS). */
@@ -77,6 +80,9 @@ void safety_overran(void);
 void safety_monitor(const int32_t *torque);
 /* The joints of rt_s.cut: duty and torque 0. */
 void safety_cut_joints(armloop_outputs_t *out);
+/* Joint j's count moved by d (homing): its controller, hold pose, setpoint and drive
+ * watch move with it, so nothing moves on the arm. */
+void safety_shift_joint(uint8_t j, int32_t d);
 
 /* After the control step: LIMP cuts torque. The generated step outputs 0 in mode LIMP
  * (which the tick sets exactly in state LIMP) and bounds the duty to +-ARMLOOP_PWM_TOP in
@@ -86,8 +92,13 @@ static inline void safety_limit_outputs(armloop_outputs_t *out)
 {
     if (rt_s.state == RT_STATE_LIMP) {
         safety_cut_outputs(out);
-    } else if (rt_s.cut) {
+        return;
+    }
+    if (rt_s.cut) {
         safety_cut_joints(out);
+    }
+    if (rt_s.state == RT_STATE_HOMING) {
+        homing_limit(out->torque, out->duty);
     }
 }
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from armloop.host.link.homing import pose_deg
 from armloop.host.link.resets import BoardMemory, Restart
 from armloop.host.link.session import BoardLink
 from armloop.host.model.arm import ArmModel, load_model
@@ -340,10 +341,14 @@ def check_restart(port: str, link: BoardLink) -> Restart | None:
     return BoardMemory().check(port, link.banner, bool(link.boot_banners))
 
 
-def remember_board(port: str, link: BoardLink) -> None:
-    """Keep the board's boot id and last tick for the next session on ``port``."""
+def remember_board(port: str, link: BoardLink, model: ArmModel | None = None,
+                   pose_lost: bool | None = None) -> None:
+    """Keep the board's boot id and last tick (with ``model``: the arm's measured pose) for
+    the next session on ``port``."""
     if link.banner is not None:
-        BoardMemory().remember(port, link.banner.boot_id, link.tick, link.banner.reset_cause)
+        pose = None if model is None else pose_deg(link, model)
+        BoardMemory().remember(port, link.banner.boot_id, link.tick, link.banner.reset_cause,
+                               pose, pose_lost)
 
 
 def warn(text: str) -> None:

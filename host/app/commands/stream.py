@@ -7,8 +7,9 @@ fixed-point pieces, is streamed by :mod:`armloop.host.link.streamer` and the com
 when the board holds the end pose; any fault, refusal, reset or lost link exits
 non-zero with a clear message. Ctrl-C stops the move with ``STOP`` and waits for the
 board to come to rest; a second Ctrl-C sends ``ESTOP``; either exits 130. A board that
-restarted since the host last talked to it (its quadrature joints lost their pose) is
-warned about, and named in ``--json`` as ``restart``.
+restarted since the host last talked to it is warned about, and named in ``--json`` as
+``restart``; one whose pose is not the arm's (a joint unhomed, or a restart with the arm
+away from its rest pose) is refused until ``armloop home`` (:mod:`armloop.host.link.homing`).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from armloop.host.app.commands._common import (
 )
 from armloop.host.app.interrupts import InterruptCounter
 from armloop.host.app.progress import Progress
+from armloop.host.link.homing import require_pose_known
 from armloop.host.link.session import BoardLink
 from armloop.host.link.streamer import fixed_pieces, stream_move
 from armloop.host.link.telemetry import TelemetryLog
@@ -368,6 +370,7 @@ def run(args: argparse.Namespace) -> int:
             if restart is not None:
                 warn(restart.message(model, name))
             link.prepare(clear_fault=args.clear_fault)
+            require_pose_known(link, model, name, port, restart)
             bar = Progress(sys.stderr)
             try:
                 with InterruptCounter() as interrupts:
@@ -376,7 +379,7 @@ def run(args: argparse.Namespace) -> int:
             finally:
                 bar.close()
         except BaseException:
-            remember_board(port, link)
+            remember_board(port, link, model)
             link.close()
             if args.telemetry:  # what was recorded up to the failure, without hiding it
                 try:
@@ -384,7 +387,7 @@ def run(args: argparse.Namespace) -> int:
                 except ArmloopError as exc:
                     print(f"armloop: note: telemetry not saved: {exc}", file=sys.stderr)
             raise
-        remember_board(port, link)
+        remember_board(port, link, model)
         link.close()
     if args.telemetry:
         try:
