@@ -288,6 +288,16 @@ def test_static_friction_holds_a_light_load_and_releases_a_heavy_one(seed):
     assert plant.q[0] < -0.05
 
 
+def test_a_block_holds_a_link_with_dry_friction(seed):
+    """A blocked link stays put even when gravity asks more than its breakaway (the
+    horizontal shoulder, 1.79 N·m against 0.5 N·m): the block, not the friction, holds it."""
+    model = replace(seed, joints=tuple(
+        replace(j, plant=replace(j.plant, coulomb=0.3, static=0.5)) for j in seed.joints))
+    plant = ArmPlant(model, ("coulomb", "static"), q0=[0.0, 0.0], step=2.5e-4)
+    plant.advance([0.0, 0.0], 400, blocked=[True, False])
+    assert plant.q[0] == 0.0 and plant.qd[0] == 0.0
+
+
 def test_disturbance_is_an_external_link_torque(seed):
     """PD + gravity holding a pose against a constant +0.5 N·m on the shoulder settles
     where kp·(q_des − q) + g(q_des) + d = g(q) — about d/kp = 0.025 rad past the target,

@@ -506,7 +506,9 @@ class ArmPlant:
                         else:
                             self._dir[i] = 1.0 if vel[i] > 0 else -1.0
                 inv = self._free_inverse(mg)
-                cand = [i for i in range(n) if self._dry[i] and stuck[i]]
+                # a blocked link is held whatever the torque: never a candidate to slip
+                cand = [i for i in range(n) if self._dry[i] and stuck[i]
+                        and not (lo == 0 and blk[i])]
                 if cand:
                     r = self._friction(vel, self._forces(pos, vel, tau, hv, dist))
                     acc = [sum(map(mul, row, r)) for row in inv]
