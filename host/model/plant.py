@@ -13,7 +13,12 @@ default 0.1 ms). Method (details in ``docs/simulation.md``):
   coordinate at rest stays stuck while the torque needed to hold it is below the
   breakaway level, and a slipping coordinate whose velocity changes sign within a step
   is stopped there. Sticking is exact (zero velocity, no creep), which a regularised
-  friction law would only approach at a much finer step.
+  friction law would only approach at a much finer step;
+* hard stops (:class:`HardStop`) as a one-sided constraint on a link: a link that
+  reaches its stop within a step ends the step exactly on it after an inelastic impact
+  (the coupled links feel the impulse through M), and stays there, held like a stuck
+  coordinate, while the net torque pushes it into the stop; a torque away frees it at
+  once. No contact stiffness: no penetration at all and nothing stiff to resolve.
 
 M, C and g come from :mod:`armloop.host.model.dynamics`. Calling it that often would cost 0.1–0.5 ms
 per call, so the plant fits the planar chain's exact structure once (M is affine in
@@ -232,17 +237,58 @@ class JointDrivetrain:
     damping: float  # N·m·s/rad
 
 
+@dataclass(frozen=True)
+class HardStop:
+    """A mechanical end stop on joint ``joint``'s link at ``angle`` (rad). ``side`` is the
+    end of travel it sits at: +1 the upper end (the link stays at q <= angle), -1 the
+    lower end (q >= angle)."""
+
+    joint: int
+    angle: float
+    side: int
+
+    def passed(self, q: float) -> bool:
+        """True when the link angle ``q`` is beyond the stop (not on it)."""
+        return (q - self.angle) * self.side > 0.0
+
+
+def _as_stops(stops: Iterable, model: ArmModel, q0: list[float]) -> tuple[HardStop, ...]:
+    out = []
+    for s in stops:
+        try:
+            st = s if isinstance(s, HardStop) else HardStop(*s)
+        except TypeError:
+            raise ArmloopError(f"hard stop {s!r}: expected (joint, angle_rad, side)") from None
+        joint, angle, side = st.joint, st.angle, st.side
+        if not (isinstance(joint, int) and 0 <= joint < model.n):
+            raise ArmloopError(f"hard stop {s!r}: joint must be 0..{model.n - 1}")
+        if not math.isfinite(angle):
+            raise ArmloopError(f"hard stop {s!r}: the angle must be finite (rad)")
+        if side not in (1, -1):
+            raise ArmloopError(f"hard stop {s!r}: side must be +1 (upper end of travel, "
+                               "q <= angle) or -1 (lower end, q >= angle)")
+        st = HardStop(joint, float(angle), int(side))
+        if st.passed(q0[joint]):
+            raise ArmloopError(
+                f"hard stop at {angle:.6g} rad on joint '{model.joints[joint].name}': the "
+                f"starting angle {q0[joint]:.6g} rad is already past it")
+        out.append(st)
+    return tuple(out)
+
+
 class ArmPlant:
     """The simulated arm. State: link angles/velocities and, if split, motor ones.
 
     ``enabled``: the non-idealities switched on (see :func:`parse_nonideal`); ``form``:
     rigid-body dynamics "full" or "simplified"; ``step``: internal step in s (default
     ``model.plant.step``); ``q0``/``qd0``: initial link angles/velocities (rad, rad/s);
-    the motor side starts aligned with the link (centred in the backlash).
+    the motor side starts aligned with the link (centred in the backlash). ``stops``:
+    :class:`HardStop` (or ``(joint, angle, side)`` tuples) the links cannot pass.
     """
 
     def __init__(self, model: ArmModel, enabled: Iterable[str] | str | None = None,
-                 form: str = "full", step: float | None = None, q0=None, qd0=None) -> None:
+                 form: str = "full", step: float | None = None, q0=None, qd0=None,
+                 stops: Iterable[HardStop | tuple] = ()) -> None:
         self.model = model
         self.enabled = parse_nonideal(enabled, model)
         self.form = form
@@ -315,6 +361,9 @@ class ArmPlant:
         self._dir = [0.0] * n  # friction direction of each dry coordinate this step
         self._stuck = [False] * (2 * n if self.split else n)
         self._any_dry = any(self._dry)
+        self.stops = _as_stops(stops, model, q0)
+        # per stop: (the link's coordinate, angle, side)
+        self._stops = [(self.lo + st.joint, st.angle, st.side) for st in self.stops]
         self.rigid_every = max(1, int(RIGID_INTERVAL / self.h + 1e-9))
         self._since_rigid = 0
         self._inv_cache: dict = {}
@@ -471,7 +520,8 @@ class ArmPlant:
         nn = len(self.pos)
         half = 0.5 * hstep
         s6 = hstep / 6.0
-        moded = self._any_dry or any(blk)
+        stops = self._stops
+        moded = self._any_dry or any(blk) or bool(stops)
         if not moded:
             self._stuck = [False] * nn
         for _ in range(steps):
@@ -505,20 +555,37 @@ class ArmPlant:
                             stuck[i] = True
                         else:
                             self._dir[i] = 1.0 if vel[i] > 0 else -1.0
+                # A link on its stop, at rest or moving into it, starts the step held there.
+                at_stop = {}
+                for c, angle, side in stops:
+                    if not blk[c - lo] and (pos[c] - angle) * side >= 0.0 \
+                            and vel[c] * side >= 0.0:
+                        pos[c] = angle
+                        vel[c] = 0.0
+                        stuck[c] = True
+                        at_stop[c] = side
                 inv = self._free_inverse(mg)
                 # a blocked link is held whatever the torque: never a candidate to slip
                 cand = [i for i in range(n) if self._dry[i] and stuck[i]
                         and not (lo == 0 and blk[i])]
+                cand += [c for c in at_stop if c not in cand]
                 if cand:
                     r = self._friction(vel, self._forces(pos, vel, tau, hv, dist))
                     acc = [sum(map(mul, row, r)) for row in inv]
                     released = False
                     for i in cand:
+                        # the torque the holder (friction, stop) must take to keep i still
                         hold = r[i] - sum(map(mul, mg[i], acc))
-                        if abs(hold) > self._fs[i]:
-                            stuck[i] = False
+                        side = at_stop.get(i, 0)
+                        if side and hold * side >= 0.0:
+                            continue  # pushed into its stop: the stop holds it
+                        dry = i < n and self._dry[i] and vel[i] == 0.0
+                        if dry and abs(hold) <= self._fs[i]:
+                            continue  # friction holds it
+                        stuck[i] = False
+                        if dry:
                             self._dir[i] = 1.0 if hold > 0 else -1.0
-                            released = True
+                        released = True
                     if released:
                         inv = self._free_inverse(mg)
 
@@ -543,7 +610,22 @@ class ArmPlant:
             for i in range(n):
                 if self._dry[i] and not stuck[i] and new_vel[i] * self._dir[i] < 0.0:
                     new_vel[i] = 0.0  # crossed zero inside the step: friction holds it there
+            hit = []
+            for c, angle, side in stops:
+                if not stuck[c] and (new_pos[c] - angle) * side > 0.0:
+                    # Reached the stop inside the step: end on it, and an inelastic impact
+                    # there takes the link's velocity into the stop to 0. The impulse p on
+                    # coordinate c changes every free velocity by M⁻¹·e_c·p (the coupled
+                    # links feel it); p = −v_c / (M⁻¹)_cc.
+                    new_pos[c] = angle
+                    if new_vel[c] * side > 0.0:
+                        p = -new_vel[c] / inv[c][c]
+                        new_vel = [v + row[c] * p for v, row in zip(new_vel, inv, strict=True)]
+                        new_vel[c] = 0.0
+                    hit.append(c)
             self.pos, self.vel = new_pos, new_vel
             self._acc_link = a1[lo:lo + n]
+            for c in hit:
+                self._acc_link[c - lo] = 0.0  # held from here: no acceleration to predict
             if log is not None:
                 log.append((new_pos[lo:lo + n], new_vel[lo:lo + n]))

@@ -1,0 +1,101 @@
+"""Homing at the pins: hard stops in the plant, digital inputs driven by the rig, and limit
+switches that follow the plant's angle."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from armloop.host.model import dynamics
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.plant import ArmPlant, HardStop
+from tests.support import build_model, set_key
+
+SEED = build_model()
+STEPS_1S = 10_000  # plant steps of 0.1 ms
+
+
+def sticky_backlash(d):
+    """The seed arm with dry friction and backlash: the split motor/link state."""
+    for j in d["joint"]:
+        j["plant"] = {"coulomb": 0.2, "static": 0.3, "backlash_deg": 0.5}
+
+
+# ----------------------------------------------------------------------------- hard stops
+
+
+RIGID = (None, ("viscous",))
+SPLIT = (sticky_backlash, ("viscous", "coulomb", "static", "backlash"))
+
+
+@pytest.mark.parametrize("mutate, enabled, side", [(*RIGID, 1), (*RIGID, -1), (*SPLIT, -1)])
+def test_pushing_into_a_hard_stop_for_a_second_stays_on_it(mutate, enabled, side):
+    """The shoulder starts 0.1 rad from its stop and is pushed into it with 3 N·m beyond
+    gravity for 1 s while the elbow swings free: it never passes the stop and ends exactly
+    on it, at rest. A rigid drive holds it there from the impact on. Through backlash the
+    link is held by the stiff tooth contact only: the motor's rebound frees it for a few ms
+    after the first impact, and the elbow's swing later lifts it by the contact's
+    compliance (micro-radians, a thousandth of a count)."""
+    model = build_model(mutate)
+    angle = 0.3 * side
+    plant = ArmPlant(model, enabled, q0=[angle - 0.1 * side, 0.0], stops=[(0, angle, side)])
+    log: list = []
+    g0 = dynamics.gravity_torque(model, np.array([angle, 0.0]))[0]
+    plant.advance([g0 + 3.0 * side, 0.0], STEPS_1S, log=log)
+    q = np.array([e[0][0] for e in log])
+    assert abs(plant.q[0] - angle) < 1e-6 and plant.qd[0] == 0.0
+    assert np.all((q - angle) * side <= 0.0)  # not even one step beyond it
+    reached = int(np.argmax(q == angle))
+    assert 0 < reached < STEPS_1S // 10
+    if mutate is None:
+        assert np.all(q[reached:] == angle)
+    else:
+        assert np.abs(q[STEPS_1S // 10:] - angle).max() < 1e-5
+    assert np.ptp(np.array([e[0][1] for e in log[reached:]])) > 0.1  # the elbow moved
+
+
+@pytest.mark.parametrize("mutate, enabled", [RIGID, SPLIT])
+def test_moving_away_from_a_hard_stop_is_free(mutate, enabled):
+    """At rest on its upper stop, pulled down: the same motion as without the stop."""
+    model = build_model(mutate)
+    q0 = [0.3, 0.2]
+    free, stopped = [], []
+    ArmPlant(model, enabled, q0=q0).advance([-1.0, 0.5], 3000, log=free)
+    ArmPlant(model, enabled, q0=q0, stops=[HardStop(0, 0.3, 1)]).advance(
+        [-1.0, 0.5], 3000, log=stopped)
+    assert free[-1][0][0] < 0.0
+    assert np.array_equal(np.array([e[0] for e in free]), np.array([e[0] for e in stopped]))
+
+
+def test_an_impact_on_a_stop_is_inelastic():
+    """No gravity, no friction: the arm coasts into the shoulder's stop. The impact takes
+    kinetic energy (none is made), and the elbow coasts on at constant energy after it."""
+    model = build_model(set_key(["gravity"], 0.0))
+    plant = ArmPlant(model, (), q0=[0.0, 0.0], qd0=[1.0, 0.5], stops=[(0, 0.05, 1)])
+
+    def energy(p):
+        m = dynamics.mass_matrix(model, p.q)
+        return 0.5 * p.qd @ m @ p.qd
+
+    e0 = energy(plant)
+    plant.advance([0.0, 0.0], 400)  # 40 ms of the ~50 ms to the stop
+    assert plant.q[0] < 0.05 and energy(plant) == pytest.approx(e0, rel=1e-6)
+    plant.advance([0.0, 0.0], 200)
+    assert plant.q[0] == 0.05 and plant.qd[0] == 0.0
+    e1 = energy(plant)
+    assert e1 < 0.5 * e0
+    plant.advance([0.0, 0.0], 2000)
+    assert plant.q[0] == 0.05 and energy(plant) == pytest.approx(e1, rel=1e-5)
+
+
+def test_a_start_past_a_hard_stop_is_refused():
+    with pytest.raises(ArmloopError, match="already past it"):
+        ArmPlant(SEED, (), q0=[0.5, 0.0], stops=[(0, 0.3, 1)])
+    with pytest.raises(ArmloopError, match="side must be"):
+        ArmPlant(SEED, (), stops=[(0, 0.3, 0)])
+    with pytest.raises(ArmloopError, match="joint must be"):
+        ArmPlant(SEED, (), stops=[(2, 0.3, 1)])
+    assert ArmPlant(SEED, (), q0=[0.3, 0.0], stops=[(0, 0.3, 1)]).q[0] == 0.3  # on it: fine
+    assert math.isfinite(ArmPlant(SEED, (), stops=[(0, -0.3, -1)]).stops[0].angle)
