@@ -709,6 +709,18 @@ static int run(int ino)
                     exit_requested = 1;
                 }
             }
+            /* a reset or a quit instead of an answer: now, while the chip is stopped (it
+             * would otherwise run on still waiting, with an io event at every instruction) */
+            if (exit_requested) {
+                save_flash(0);
+                return fail(RC_OK, "ok", "\"reason\":\"quit\"");
+            }
+            if (reset_requested) {
+                reset_requested = 0;
+                external_reset("command");
+                pace_restart();
+                continue;
+            }
         }
         if (exit_code_written >= 0) {
             save_flash(0);
