@@ -116,6 +116,9 @@ class RigOptions:
     edge_cycles: int | None = None
     uart_log: Path | None = None
     watch: Sequence[str] = ()  # "ADDR:LEN" data-space ranges reported at each tick start
+    #: digital inputs driven from outside (limit switches): "B0" (port letter + bit) -> the
+    #: level from power-up; changed by ``pins``/``sensors`` (:func:`sensors_command`)
+    inputs: Mapping[str, int] = field(default_factory=dict)
     # scripted stimulus (hil/rig/stimulus.h)
     adc: Mapping[int, int] = field(default_factory=dict)  # channel -> millivolts (AVcc 5000)
     #: (port, bit A, bit B, steps, period cycles, first step's cycle); steps < 0: backwards
@@ -141,6 +144,8 @@ class RigOptions:
             out += ["--joint", j]
         for w in self.watch:
             out += ["--watch", w]
+        for pin, level in self.inputs.items():
+            out += ["--input", f"{pin}={int(level)}"]
         for ch, mv in self.adc.items():
             out += ["--adc", f"{ch}:{mv}"]
         for q in self.quad:
@@ -148,6 +153,21 @@ class RigOptions:
         for a in self.peek:
             out += ["--peek", str(a)]
         return out
+
+
+def pin_levels(levels: Mapping[str, int]) -> str:
+    """``B0=1 C2=0``: the levels of ``--input`` pins as the rig's commands take them."""
+    return " ".join(f"{pin}={int(level)}" for pin, level in levels.items())
+
+
+def sensors_command(values: Sequence[int], levels: Mapping[str, int] | None = None) -> str:
+    """The lockstep answer: ``sensors V0 V1 ... [B0=L ...]`` (sensor values in joint order,
+    then ``--input`` levels). The levels change at once, before the chip resumes; the
+    firmware reads them from the next tick's start on, as it reads the counts."""
+    words = ["sensors", *(str(int(v)) for v in values)]
+    if levels:
+        words.append(pin_levels(levels))
+    return " ".join(words)
 
 
 class SimavrRig:
@@ -292,6 +312,12 @@ class SimavrRig:
     def reset(self) -> None:
         """External reset (EXTRF), as the Uno's DTR line gives when a port opens."""
         self.send("reset")
+
+    def set_inputs(self, levels: Mapping[str, int]) -> None:
+        """Set ``--input`` pins (``{"B0": 1}``) at once (``pins``); in lockstep the chip
+        stays stopped until ``sensors``."""
+        if levels:
+            self.send("pins " + pin_levels(levels))
 
     def stats(self, timeout: float = 30.0) -> dict[str, Any]:
         """The rig's running statistics now (same fields as the exit report)."""

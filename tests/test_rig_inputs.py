@@ -4,10 +4,14 @@ switches that follow the plant's angle."""
 from __future__ import annotations
 
 import math
+import subprocess
 
 import numpy as np
 import pytest
 
+from armloop.hil.rig_build import build_rig, build_test_firmware
+from armloop.hil.session import elf_symbols
+from armloop.hil.simavr_rig import RigOptions, SimavrRig, sensors_command
 from armloop.host.model import dynamics
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plant import ArmPlant, HardStop
@@ -99,3 +103,78 @@ def test_a_start_past_a_hard_stop_is_refused():
         ArmPlant(SEED, (), stops=[(2, 0.3, 1)])
     assert ArmPlant(SEED, (), q0=[0.3, 0.0], stops=[(0, 0.3, 1)]).q[0] == 0.3  # on it: fine
     assert math.isfinite(ArmPlant(SEED, (), stops=[(0, -0.3, -1)]).stops[0].angle)
+
+
+# ----------------------------------------------------------------------------- the rig's inputs
+# testfw.c -DTICK -DINPUT copies PINB, PINC and PIND into in_pins[] at the start of every
+# tick, before its start marker: the rig's --watch there reports what that tick read. Its
+# main loop keeps the pull-ups of ports B and C on and toggles PB5 every tick.
+
+TIMEOUT = 120.0
+POWER_UP = {"B0": 1, "C2": 0, "D4": 1}  # D4 has no pull-up: the rig alone holds it high
+
+
+def _levels(mem: list[int]) -> dict[str, int]:
+    pinb, pinc, pind = mem
+    return {"B0": pinb & 1, "C2": pinc >> 2 & 1, "D4": pind >> 4 & 1}
+
+
+def test_rig_options_and_commands_for_inputs():
+    opts = RigOptions(inputs={"B0": 1, "C2": 0})
+    assert opts.argv() == ["--input", "B0=1", "--input", "C2=0"]
+    assert sensors_command([12, -3]) == "sensors 12 -3"
+    assert sensors_command([12, -3], {"B0": 0, "C2": True}) == "sensors 12 -3 B0=0 C2=1"
+    assert sensors_command([], {"B0": 1}) == "sensors B0=1"
+
+
+@pytest.mark.simavr
+def test_the_level_set_at_an_exchange_is_read_from_the_next_tick_on():
+    """Tick 0 reads the power-up levels; the levels sent at exchange k (with ``sensors`` or
+    with ``pins`` before it) are what tick k + 1 reads, whatever the firmware writes to its
+    ports (pull-ups, an output toggled beside them); across a reset they hold."""
+    fw = build_test_firmware(["TICK", "INPUT"], "input")
+    addr = elf_symbols(fw.elf)[(None, "in_pins")][0]
+    rng = np.random.default_rng(7)
+    sent = [dict(POWER_UP)]
+    with SimavrRig(fw.elf, lockstep=True, inputs=POWER_UP, watch=[f"{addr}:3"],
+                   hang_periods=20) as rig:
+        for k in range(16):
+            ev = rig.wait_event("io", TIMEOUT)
+            assert ev["n"] == k and _levels(ev["mem"]) == sent[k], k
+            levels = {pin: int(rng.integers(2)) for pin in POWER_UP}
+            sent.append(levels)
+            if k == 15:
+                rig.set_inputs(levels)
+                rig.reset()  # released from the exchange by the reset
+            elif k % 2:
+                rig.set_inputs(levels)
+                rig.send("sensors")
+            else:
+                rig.send(sensors_command([], levels))
+        assert rig.wait_event("reset", TIMEOUT)["cause"] == "command"
+        ev = rig.wait_event("io", TIMEOUT)  # the first tick after the reboot
+        assert ev["n"] == 16 and _levels(ev["mem"]) == sent[16]
+        assert any(s["B0"] != s["C2"] for s in sent) and len({str(s) for s in sent}) > 4
+        rig.send("pins B1=1")  # not declared
+        assert rig.wait_event("error", TIMEOUT)["command"] == "pins"
+        rig.send("sensors B0=2")
+        assert rig.wait_event("error", TIMEOUT)["command"] == "sensors"
+        assert rig.quit().ok
+
+
+@pytest.mark.parametrize("args", [
+    ["--input", "D2", "--joint", "pwm=OC0B,dir=D7,enc=D2:D4"],  # an encoder input
+    ["--input", "D7", "--joint", "pwm=OC0B,dir=D7,enc=D2:D4"],  # a direction output
+    ["--input", "D5", "--joint", "pwm=OC0B,dir=D7,enc=D2:D4"],  # OC0B's pin
+    ["--input", "B0", "--quad", "B:0:1:10:100:0"],
+    ["--input", "B0", "--input", "B0=1"], ["--input", "E0"], ["--input", "B8"],
+    ["--input", "B0=2"], ["--input", "B0="],
+])
+@pytest.mark.simavr
+def test_the_rig_refuses_bad_inputs(args):
+    fw = build_test_firmware(["TICK", "INPUT"], "input")
+    proc = subprocess.run([str(build_rig()), "--elf", str(fw.elf), "--max-cycles", "1000", *args],
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=TIMEOUT)
+    assert proc.returncode == 2, proc.stderr
+    assert "rig:" in proc.stderr

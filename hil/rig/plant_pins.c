@@ -15,10 +15,13 @@
 #define VCC_MV 5000u
 #define MAX_WATCH 16
 #define MAX_WATCH_BYTES 64
+#define MAX_INPUTS 16
 
 typedef struct {
     uint8_t ocr, tccra, tccrb, com_shift; /* data addresses of the 8-bit PWM channel */
     int has_pwm;
+    char pwm_port;
+    uint8_t pwm_bit;
     char dir_port;
     uint8_t dir_bit;
     int has_enc;
@@ -55,15 +58,25 @@ static struct {
 static int n_watches;
 static uint8_t watch_bytes[MAX_WATCH_BYTES];
 static int watch_total;
+/* Digital inputs driven from outside (--input), e.g. limit switches: declared externally
+ * driven like the encoder inputs; their level changes only when the host says so. */
+static struct {
+    char port;
+    uint8_t bit, level;
+    avr_irq_t *irq;
+} inputs[MAX_INPUTS];
+static int n_inputs;
 
 static const struct {
     const char *name;
     uint8_t ocr, tccra, tccrb, com_shift;
+    char port; /* the output pin */
+    uint8_t bit;
 } pwm_channels[] = {
-    {"OC0A", 0x47, 0x44, 0x45, 6},
-    {"OC0B", 0x48, 0x44, 0x45, 4},
-    {"OC2A", 0xB3, 0xB0, 0xB1, 6},
-    {"OC2B", 0xB4, 0xB0, 0xB1, 4},
+    {"OC0A", 0x47, 0x44, 0x45, 6, 'D', 6},
+    {"OC0B", 0x48, 0x44, 0x45, 4, 'D', 5},
+    {"OC2A", 0xB3, 0xB0, 0xB1, 6, 'B', 3},
+    {"OC2B", 0xB4, 0xB0, 0xB1, 4, 'D', 3},
 };
 
 static uint8_t port_addr(char port)
@@ -119,6 +132,8 @@ static int parse_joint(const char *spec)
                     j->tccra = pwm_channels[c].tccra;
                     j->tccrb = pwm_channels[c].tccrb;
                     j->com_shift = pwm_channels[c].com_shift;
+                    j->pwm_port = pwm_channels[c].port;
+                    j->pwm_bit = pwm_channels[c].bit;
                     j->has_pwm = 1;
                 }
             }
@@ -160,8 +175,51 @@ bad:
     return -1;
 }
 
+/* PIN or PIN=LEVEL (LEVEL 0 or 1); 0 on success. */
+static int parse_level(const char *s, char *port, uint8_t *bit, uint8_t *level, int need_level)
+{
+    if (parse_pin(s, port, bit)) {
+        return -1;
+    }
+    if (s[2] == 0 && !need_level) {
+        return 0;
+    }
+    if (s[2] != '=' || (s[3] != '0' && s[3] != '1') || s[4] != 0) {
+        return -1;
+    }
+    *level = (uint8_t)(s[3] - '0');
+    return 0;
+}
+
+static int find_input(char port, uint8_t bit)
+{
+    int i;
+    for (i = 0; i < n_inputs; i++) {
+        if (inputs[i].port == port && inputs[i].bit == bit) {
+            return i;
+        }
+    }
+    return -1;
+}
+
 int plant_option(const char *arg, const char *value, int *index)
 {
+    if (!strcmp(arg, "--input") && value) {
+        char port;
+        uint8_t bit, level = 0;
+        if (n_inputs == MAX_INPUTS || parse_level(value, &port, &bit, &level, 0) ||
+            find_input(port, bit) >= 0) {
+            fprintf(stderr, "rig: bad --input %s (PIN or PIN=0|1, pins as port letter + bit, "
+                            "each once, at most %d)\n", value, MAX_INPUTS);
+            exit(2);
+        }
+        inputs[n_inputs].port = port;
+        inputs[n_inputs].bit = bit;
+        inputs[n_inputs].level = level;
+        n_inputs++;
+        (*index)++;
+        return 1;
+    }
     if (!strcmp(arg, "--joint") && value) {
         if (parse_joint(value)) {
             exit(2);
@@ -206,6 +264,11 @@ int plant_option(const char *arg, const char *value, int *index)
 int plant_joints(void)
 {
     return n_joints;
+}
+
+int plant_inputs(void)
+{
+    return n_inputs;
 }
 
 int plant_uses_adc(int channel)
@@ -275,6 +338,22 @@ static void restore_pin_bits(joint_t *j)
     uint8_t *pb = &j->avr->data[port_addr(j->b_port) - 2u];
     *pa = (uint8_t)((*pa & ~(1u << j->a_bit)) | (((ab >> 1) & 1u) << j->a_bit));
     *pb = (uint8_t)((*pb & ~(1u << j->b_bit)) | ((ab & 1u) << j->b_bit));
+}
+
+/* An --input at its level: the external value first, then the pin IRQ (the PIN bit and
+ * the pin-change interrupt). */
+static void drive_input(avr_t *avr, int i)
+{
+    pins_drive_input(avr, inputs[i].port, inputs[i].bit, inputs[i].level);
+    avr_raise_irq(inputs[i].irq, inputs[i].level);
+}
+
+/* After a reset, as restore_pin_bits. */
+static void restore_input_bit(avr_t *avr, int i)
+{
+    uint8_t *pin = &avr->data[port_addr(inputs[i].port) - 2u];
+    uint8_t m = (uint8_t)(1u << inputs[i].bit);
+    *pin = (uint8_t)(inputs[i].level ? (*pin | m) : (*pin & ~m));
 }
 
 /* One edge toward the target; one input changes per edge, as on a real encoder. */
@@ -360,17 +439,38 @@ int plant_init(avr_t *avr)
             return -1;
         }
     }
+    for (i = 0; i < n_inputs; i++) {
+        char port = inputs[i].port;
+        uint8_t bit = inputs[i].bit;
+        int k;
+        for (k = 0; k < n_joints; k++) {
+            joint_t *j = &joints[k];
+            if ((j->has_pwm && j->dir_port == port && j->dir_bit == bit) ||
+                (j->has_pwm && j->pwm_port == port && j->pwm_bit == bit)) {
+                fprintf(stderr, "rig: --input %c%u is an output of joint %d\n", port, bit, k);
+                return -1;
+            }
+        }
+        inputs[i].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(port), bit);
+        if (inputs[i].irq == NULL || pins_claim_input(port, bit)) {
+            fprintf(stderr, "rig: --input %c%u: the pin is already driven\n", port, bit);
+            return -1;
+        }
+    }
     plant_reset(avr);
     return 0;
 }
 
-/* After a reset the encoders keep their count and the potentiometers their value (the
- * arm did not move); the pins are driven again with the current phase. */
+/* After a reset the encoders keep their count, the potentiometers their value and the
+ * inputs their level (the arm did not move); the pins are driven again. */
 void plant_reset(avr_t *avr)
 {
     int i;
-    (void)avr;
     waiting = 0;
+    for (i = 0; i < n_inputs; i++) {
+        drive_input(avr, i);
+        restore_input_bit(avr, i);
+    }
     for (i = 0; i < n_joints; i++) {
         joint_t *j = &joints[i];
         j->timer_on = 0; /* avr_reset dropped every cycle timer */
@@ -403,7 +503,7 @@ void plant_tick_end(avr_t *avr, uint64_t t)
 {
     (void)avr;
     (void)t;
-    if (lockstep && n_joints > 0) {
+    if (lockstep && (n_joints > 0 || n_inputs > 0)) {
         waiting = 1;
     }
 }
@@ -449,11 +549,45 @@ void plant_emit_io(avr_t *avr, uint64_t t, char *buf, int size)
     exchanges++;
 }
 
+/* "PIN=L PIN=L ...": each a declared --input; the levels apply at once. 0, or -1 if a
+ * token is not one (the others still apply). */
+static int set_levels(avr_t *avr, const char *p)
+{
+    int bad = 0;
+    for (;;) {
+        char tok[16], port;
+        uint8_t bit, level;
+        size_t len;
+        int i;
+        p += strspn(p, " \t");
+        len = strcspn(p, " \t");
+        if (len == 0) {
+            return bad ? -1 : 0;
+        }
+        if (len >= sizeof tok) {
+            bad = 1;
+            p += len;
+            continue;
+        }
+        memcpy(tok, p, len);
+        tok[len] = 0;
+        p += len;
+        if (parse_level(tok, &port, &bit, &level, 1) || (i = find_input(port, bit)) < 0) {
+            bad = 1;
+            continue;
+        }
+        if (inputs[i].level != level) {
+            inputs[i].level = level;
+            drive_input(avr, i);
+        }
+    }
+}
+
 int plant_command(avr_t *avr, const char *cmd, const char *arg)
 {
+    const char *p = arg ? arg : "";
     if (!strcmp(cmd, "sensors")) {
         int i;
-        const char *p = arg ? arg : "";
         for (i = 0; i < n_joints; i++) {
             char *end;
             long v = strtol(p, &end, 10);
@@ -468,7 +602,10 @@ int plant_command(avr_t *avr, const char *cmd, const char *arg)
             }
         }
         waiting = 0;
-        return 1;
+        return set_levels(avr, p) ? 2 : 1;
+    }
+    if (!strcmp(cmd, "pins")) {
+        return set_levels(avr, p) ? 2 : 1;
     }
     return 0;
 }

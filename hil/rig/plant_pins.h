@@ -11,19 +11,28 @@
  *   --edge-cycles N                      shortest time between two encoder edges (64)
  *   --watch ADDR[:LEN]                   data-space bytes copied at every tick start and
  *                                        reported in the io event as "mem" (repeatable)
+ *   --input B0[=L]                       a digital input driven from outside (a limit
+ *                                        switch), level L (0 or 1, default 0) from
+ *                                        power-up; pins as port letter + bit (repeatable)
  *
- * Encoder inputs are declared externally driven (AVR_IOCTL_IOPORT_SET_EXTERNAL, value =
- * the phase, updated at every edge), so the firmware's writes to a port with encoder
- * inputs on it (pull-ups, a direction pin) never disturb them, and the firmware reads
- * phase 00 (count 0) from power-up.
+ * Encoder inputs and --input pins are declared externally driven
+ * (AVR_IOCTL_IOPORT_SET_EXTERNAL, value = the phase or the level, updated at every change),
+ * so the firmware's writes to a port with such inputs on it (pull-ups, a direction pin)
+ * never disturb them, and the firmware reads phase 00 (count 0) and each input's power-up
+ * level from power-up. Inputs keep their level across a reset of the chip.
  *
  * Lockstep: when the tick span closes, the rig stops the chip, emits
  *   {"event":"io","n":K,"cycle":C,"ocr":[..],"dir":[..],"on":[..],"duty":[..],"mem":[..]}
  * and waits on stdin for the sensor values at the end of the coming period:
- *   sensors V0 V1 ...     counts for encoder joints, raw ADC 0..1023 for pot joints
+ *   sensors V0 V1 ... [B0=L ...]   counts for encoder joints, raw ADC 0..1023 for pot
+ *                                  joints, then levels of --input pins
+ *   pins B0=L ...                  levels of --input pins only (the chip stays stopped)
  * Encoder edges toward the new counts are spread over the time left before the next
  * tick (at least --edge-cycles apart; what does not fit carries on into the next
- * period). Outside lockstep "outputs" emits the io event and "sensors" sets targets. */
+ * period). Input levels change at once, before the chip resumes: the firmware reads them
+ * from the next tick's start on (and in its main loop before it). Lockstep waits with
+ * --input pins alone too (no joints). Outside lockstep "sensors" sets targets and "pins"
+ * levels at any time. */
 #ifndef ARMLOOP_RIG_PLANT_PINS_H
 #define ARMLOOP_RIG_PLANT_PINS_H
 
@@ -35,6 +44,7 @@ int plant_option(const char *arg, const char *value, int *index);
 int plant_init(avr_t *avr);
 void plant_reset(avr_t *avr);
 int plant_joints(void);
+int plant_inputs(void);
 /* The tick span opened at cycle t (called from inside the core): snapshot the watches. */
 void plant_tick_start(avr_t *avr, uint64_t t);
 /* The tick span closed at cycle t (called from inside the core). */
@@ -42,7 +52,8 @@ void plant_tick_end(avr_t *avr, uint64_t t);
 /* An exchange is due: the rig emits the io event and waits for "sensors". */
 int plant_waiting(void);
 void plant_emit_io(avr_t *avr, uint64_t t, char *buf, int size);
-/* A command for the plant; returns 1 if it was one. */
+/* A command for the plant; returns 1 if it was one, 2 if it was one with a bad argument
+ * (a pin level that is not PIN=0|1 of a declared --input; the rest applied). */
 int plant_command(avr_t *avr, const char *cmd, const char *arg);
 /* Cycle of the next tick start as the rig expects it, for spreading edges. */
 void plant_set_next_tick(uint64_t cycle);

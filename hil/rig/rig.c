@@ -19,7 +19,7 @@
  * End of stdin is "quit". With --reset-on-open, a client opening the pty (seen by
  * inotify on the pty's device node) resets the chip as the Uno's auto-reset does.
  *
- * Inputs: the plant at the pins (plant_pins.h: --joint, --lockstep, --watch) and a
+ * Inputs: the plant at the pins (plant_pins.h: --joint, --input, --lockstep, --watch) and a
  * scripted stimulus (stimulus.h: --adc CH:MV, --quad PORT:A:B:STEPS:PERIOD:AT, and
  * --peek ADDR, data-space bytes reported in the exit event).
  *
@@ -505,6 +505,7 @@ static void pace_restart(void)
 static void command(char *line)
 {
     char *arg;
+    int handled;
     while (*line == ' ') {
         line++;
     }
@@ -525,8 +526,11 @@ static void command(char *line)
         realtime = !strcmp(arg, "realtime");
         pace_restart();
         emit("{\"event\":\"pace\",\"realtime\":%s}", realtime ? "true" : "false");
-    } else if (plant_command(avr, line, arg)) {
-        /* handled */
+    } else if ((handled = plant_command(avr, line, arg)) != 0) {
+        if (handled == 2) {
+            emit("{\"event\":\"error\",\"what\":\"bad pin level (PIN=0|1 of a declared "
+                 "--input)\",\"command\":\"%.64s\"}", line);
+        }
     } else if (*line) {
         emit("{\"event\":\"error\",\"what\":\"unknown command\",\"command\":\"%.64s\"}", line);
     }
@@ -916,13 +920,14 @@ int main(int argc, char **argv)
     avr_reset(avr);
     core_reset_seen = 0;
     avr->data[ADDR_MCUSR] |= MCUSR_PORF;
+    plant_reset(avr); /* the reset cleared the PIN bits of inputs driven high */
     stim_reset(avr);
     reset_hold = hold;
     emit("{\"event\":\"ready\",\"pty\":\"%s\",\"mode\":\"%s\",\"f_cpu\":%u,\"pid\":%d,"
-         "\"reset_on_open\":%s,\"realtime\":%s,\"hold\":%s,\"joints\":%d}",
+         "\"reset_on_open\":%s,\"realtime\":%s,\"hold\":%s,\"joints\":%d,\"inputs\":%d}",
          pty.pty.slavename, board_mode ? "board" : "app", F_CPU, (int)getpid(),
          reset_on_open ? "true" : "false", realtime ? "true" : "false", hold ? "true" : "false",
-         plant_joints());
+         plant_joints(), plant_inputs());
     pace_restart();
     rc = run(ino);
     fflush(ctl);

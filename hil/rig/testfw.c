@@ -17,6 +17,11 @@
  *               counted in stim_errors; every port D edge after the first closes span 3
  *               and opens it again (so span 3 is the time between edges); OCR0A = 0xA5
  *   STIM_EXIT=N with STIM: GPIOR2 = 0 in the interrupt that brings stim_count[0] to N
+ *   INPUT       with TICK: the rig's --input pins read back. The tick ISR copies PINB,
+ *               PINC and PIND into in_pins[0..2] first thing, before its start marker (so
+ *               the rig's --watch at the marker sees what this tick read); the main loop
+ *               enables every pull-up of ports B and C and toggles PB5 (an output) at
+ *               every tick, writes that must not disturb an externally driven input
  *
  * UART0 at 250000 baud (exact at 16 MHz). The banner line is
  * "<banner> mcusr=<MCUSR at reset, hex>\n". MCUSR is cleared and the watchdog
@@ -129,9 +134,17 @@ static uint16_t adc_read(uint8_t channel)
 
 #ifdef TICK
 static volatile uint16_t ticks;
+#ifdef INPUT
+volatile uint8_t in_pins[3];
+#endif
 
 ISR(TIMER1_COMPA_vect)
 {
+#ifdef INPUT
+    in_pins[0] = PINB;
+    in_pins[1] = PINC;
+    in_pins[2] = PIND;
+#endif
     GPIOR0 = 1;
     ticks++;
 #ifdef EXIT_AFTER
@@ -195,6 +208,11 @@ int main(void)
     *(volatile uint8_t *)(RAMEND + 0x100) = 1;
 #endif
 #ifdef TICK
+#ifdef INPUT
+    DDRB = _BV(DDB5);
+    PORTB = (uint8_t)~_BV(PORTB5); /* pull-ups on every input of port B */
+    PORTC = 0xFF;
+#endif
     TCCR1A = 0;
     OCR1A = 1999; /* prescaler 8: 2000 counts = 16000 cycles = 1 ms */
     TIMSK1 = _BV(OCIE1A);
@@ -202,8 +220,18 @@ int main(void)
     sei();
     {
         uint8_t k = 0;
+#ifdef INPUT
+        uint16_t seen = 0;
+#endif
         for (;;) {
             uint8_t n = (uint8_t)(k++ & 31u);
+#ifdef INPUT
+            if (ticks != seen) { /* a port write every tick, between the ticks */
+                seen = ticks;
+                PORTB ^= _BV(PORTB5);
+                PORTC = 0xFF;
+            }
+#endif
 #ifdef HANG
             uint16_t now;
             cli();
