@@ -22,6 +22,10 @@ Conventions at the pins (docs/hil.md, "Closing the loop at the pins"):
   ``floor((q − q_boot)·cpr + 1/2)``. Potentiometer: the raw ADC value
   ``512 + floor(q·1024/2π + 1/2)`` (angle 0 at mid-scale), clamped to 0..1023; the
   firmware reads ``(raw − 512)·2^(bits − 10)`` counts.
+* Limit switches (:class:`LimitSwitch`): a digital input (the rig's ``--input``) at its
+  active level while the true link angle is at or past its trip angle, sampled at each
+  tick start like the counts and sent with them; the first tick reads the power-up level.
+  Hard stops (:class:`armloop.host.model.plant.HardStop`) are the plant's.
 """
 
 from __future__ import annotations
@@ -35,13 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from armloop.codegen.firmware_build import load_board, resolve_pins
+from armloop.codegen.firmware_build import BoardPin, load_board, resolve_pins
 from armloop.codegen.quantize import Formats, quantize
-from armloop.hil.simavr_rig import F_CPU, RigOptions, RigReport, SimavrRig
-from armloop.host.model.arm import ArmModel
+from armloop.hil.simavr_rig import F_CPU, RigOptions, RigReport, SimavrRig, sensors_command
+from armloop.host.model.arm import ArmModel, PinRef
 from armloop.host.model.closed_loop import Block, SimResult
 from armloop.host.model.errors import ArmloopError
-from armloop.host.model.plant import ArmPlant, default_nonideal
+from armloop.host.model.plant import ArmPlant, HardStop, default_nonideal
 
 IO_TIMEOUT = 30.0  # s of wall time to wait for one tick's exchange
 # The rig's count minus the firmware's, for a quadrature joint. The rig declares its encoder
@@ -134,6 +138,72 @@ def firmware_counts(model: ArmModel, values: Sequence[int]) -> list[int]:
     return out
 
 
+@dataclass(frozen=True)
+class LimitSwitch:
+    """A limit switch on joint ``joint``'s link, wired to the board's pin ``pin`` (the
+    Arduino number printed on the board, 8, or its name, "A2"). It is active while the
+    link angle q (rad) is at or past ``angle`` on its ``side``: +1 the upper end of
+    travel (q >= angle), -1 the lower end (q <= angle); the pin then reads ``active``
+    (0 or 1), else the other level (a switch to ground on a pull-up: ``active=0``)."""
+
+    joint: int
+    angle: float
+    side: int
+    pin: PinRef
+    active: int
+
+    def is_active(self, q: float) -> bool:
+        return (q - self.angle) * self.side >= 0.0
+
+    def level(self, q: float) -> int:
+        """The pin's level at link angle ``q``."""
+        return self.active if self.is_active(q) else 1 - self.active
+
+
+def resolve_switches(model: ArmModel, switches: Sequence[LimitSwitch | tuple],
+                     board: str = "uno") -> list[tuple[LimitSwitch, BoardPin]]:
+    """Each switch with its pin on ``board`` (``firmware/boards``); :class:`CosimError` for
+    a malformed switch, a pin the board lacks, one not on a digital port the rig drives
+    (B, C, D), one the UART or a joint uses, or two switches on one pin."""
+    if not switches:
+        return []
+    b = load_board(board)
+    taken: dict[int, str] = {}
+    for j, w in zip(model.joints, resolve_pins(model, b), strict=True):
+        for role in ("encoder_a", "encoder_b", "analog", "pwm", "dir"):
+            p = getattr(w, role)
+            if p is not None:
+                taken[p.number] = f"joint '{j.name}' pins.{role}"
+    out = []
+    for s in switches:
+        try:
+            sw = s if isinstance(s, LimitSwitch) else LimitSwitch(*s)
+        except TypeError:
+            raise CosimError(f"limit switch {s!r}: expected (joint, angle_rad, side, pin, "
+                             "active_level)") from None
+        if not (isinstance(sw.joint, int) and 0 <= sw.joint < model.n):
+            raise CosimError(f"limit switch {s!r}: joint must be 0..{model.n - 1}")
+        if sw.side not in (1, -1) or sw.active not in (0, 1) or not math.isfinite(sw.angle):
+            raise CosimError(f"limit switch {s!r}: side must be +1 (active for q >= angle) "
+                             "or -1 (q <= angle), the active level 0 or 1, the angle finite")
+        what = f"limit switch of joint '{model.joints[sw.joint].name}'"
+        try:
+            p = b.pin(sw.pin, what)
+        except ArmloopError as exc:
+            raise CosimError(str(exc)) from None
+        if p.use:
+            raise CosimError(f"{what}: {p.label} is the {b.name}'s {p.use}; choose another pin")
+        if p.port not in ("B", "C", "D"):
+            raise CosimError(f"{what}: {p.label} is not a digital input the rig can drive "
+                             "(ports B, C and D)")
+        if p.number in taken:
+            raise CosimError(f"{what}: {p.label} is already {taken[p.number]}")
+        taken[p.number] = what
+        out.append((LimitSwitch(sw.joint, float(sw.angle), int(sw.side), sw.pin,
+                                int(sw.active)), p))
+    return out
+
+
 # ----------------------------------------------------------------------------- the plant side
 
 
@@ -150,12 +220,21 @@ class PinPlant:
     window; ``disturbance``: external link torque (N·m), constant or a function of t (s),
     sampled at each tick start. :meth:`tick` integrates from the start of tick k to the
     start of tick k + 1 and returns the sensor values there.
+
+    ``switches``: :class:`LimitSwitch` (or ``(joint, angle, side, pin, active)`` tuples)
+    on pins of ``board``; :meth:`input_levels` gives their levels at the true link angles
+    now (at a tick start after :meth:`tick`, as the sensor values), :attr:`power_up_levels`
+    those at the power-up pose, which the firmware's first tick reads. ``hard_stops``:
+    :class:`armloop.host.model.plant.HardStop` (or ``(joint, angle, side)``) the links
+    cannot pass (the plant's, see :class:`armloop.host.model.plant.ArmPlant`).
     """
 
     def __init__(self, model: ArmModel, q0: Sequence[float] | None = None,
                  nonideal: Any = None, form: str = "full", step: float | None = None,
                  block: Block | None = None,
-                 disturbance: Callable[[float], Any] | Sequence[float] | None = None) -> None:
+                 disturbance: Callable[[float], Any] | Sequence[float] | None = None, *,
+                 switches: Sequence[LimitSwitch | tuple] = (),
+                 hard_stops: Sequence[HardStop | tuple] = (), board: str = "uno") -> None:
         self.model = model
         self.formats = quantize(model)
         n = model.n
@@ -165,7 +244,12 @@ class PinPlant:
         h = model.plant.step if step is None else float(step)
         self.per_tick = max(1, round(dt / h))
         self.h = dt / self.per_tick
-        self.plant = ArmPlant(model, self.enabled, form=form, step=self.h, q0=self.q_boot)
+        self.plant = ArmPlant(model, self.enabled, form=form, step=self.h, q0=self.q_boot,
+                              stops=hard_stops)
+        self.switch_pins = resolve_switches(model, switches, board)
+        self.switches = tuple(sw for sw, _ in self.switch_pins)
+        self.hard_stops = self.plant.stops
+        self.power_up_levels = self.input_levels()
         self.cycles_per_step = self.h * F_CPU
         self.block = block
         self.disturbance = disturbance
@@ -204,6 +288,15 @@ class PinPlant:
     def sensors(self) -> list[int]:
         return sensor_values(self.model, self.formats, self.plant.q.tolist(), self.q_boot)
 
+    def input_levels(self) -> dict[int, int]:
+        """Arduino pin number -> the level of its limit switch at the true link angles now."""
+        q = self.plant.q.tolist()
+        return {p.number: sw.level(q[sw.joint]) for sw, p in self.switch_pins}
+
+    def rig_levels(self, levels: dict[int, int]) -> dict[str, int]:
+        """``levels`` (pin number -> level) as the rig's ``--input`` pins (port + bit)."""
+        return {f"{p.port}{p.bit}": levels[p.number] for _, p in self.switch_pins}
+
     def tick(self, duty: Sequence[int], delay_steps: int) -> tuple[np.ndarray, list[int]]:
         """Tick k wrote ``duty`` ``delay_steps`` plant steps after its start: integrate to the
         next tick's start; return (the applied torque, the sensor values there)."""
@@ -224,13 +317,16 @@ class CosimResult(SimResult):
     """A closed loop at the pins (emulated or predicted). The :class:`SimResult` arrays and
     metrics, plus per tick k: ``tick_counts`` (the counts the firmware read at its start),
     ``tick_duty`` (the duty it wrote), ``tick_applied`` (N·m delivered after the write),
-    ``tick_delay`` (cycles from the tick start to the write), and ``tick_state`` /
-    ``tick_setpoint_q8`` when known (the firmware's report or the runtime reference)."""
+    ``tick_delay`` (cycles from the tick start to the write), ``tick_inputs`` (Arduino pin
+    -> the level of its limit switch the firmware read at each tick start), and
+    ``tick_state`` / ``tick_setpoint_q8`` when known (the firmware's report or the runtime
+    reference)."""
 
     tick_counts: np.ndarray = field(default=None)  # type: ignore[assignment]
     tick_duty: np.ndarray = field(default=None)  # type: ignore[assignment]
     tick_applied: np.ndarray = field(default=None)  # type: ignore[assignment]
     tick_delay: np.ndarray = field(default=None)  # type: ignore[assignment]
+    tick_inputs: dict[int, np.ndarray] = field(default_factory=dict)
     tick_state: list[str] = field(default_factory=list)
     tick_setpoint_q8: np.ndarray | None = None
     first_tick_cycle: int = 0
@@ -268,6 +364,7 @@ def build_result(pp: PinPlant, q_des: Callable[[np.ndarray], np.ndarray] | None,
     tgt = pp.q_boot.copy() if target is None else np.asarray(target, dtype=float)
     duty = np.asarray(ticks["duty"], dtype=np.int64).reshape(-1, n)
     res = np.array([j.encoder.resolution for j in model.joints])
+    inputs = ticks.get("inputs", [])[:len(counts)]
     return CosimResult(
         model=model, t=t, q=q, qd=qd, q_meas=q_meas, q_des=qdes, tau=np.array(pp.tau_log),
         tick_t=tick_t, tick_meas=meas_rad, tick_tau=duty_torque_rows(pp.formats, duty),
@@ -276,6 +373,8 @@ def build_result(pp: PinPlant, q_des: Callable[[np.ndarray], np.ndarray] | None,
         tick_counts=counts, tick_duty=duty,
         tick_applied=np.asarray(ticks["applied"], dtype=float).reshape(-1, n),
         tick_delay=np.asarray(ticks["delay"], dtype=np.int64),
+        tick_inputs={p.number: np.array([row[p.number] for row in inputs], dtype=np.int64)
+                     for _, p in pp.switch_pins},
         tick_state=list(ticks.get("state", [])),
         tick_setpoint_q8=(None if ticks.get("setpoint_q8") is None
                           else np.asarray(ticks["setpoint_q8"], dtype=np.int64).reshape(-1, n)),
@@ -300,7 +399,8 @@ class PinLoop:
     or :meth:`stop` is called; it may run in a thread of its own while another thread
     talks to the board over its UART (:mod:`armloop.hil.session`); :attr:`limit` may be changed
     meanwhile. The per-tick records (``rec``) feed :func:`build_result`; ``rec["mem"]``
-    holds the rig's ``--watch`` bytes of each tick start.
+    holds the rig's ``--watch`` bytes of each tick start, ``rec["inputs"]`` the limit
+    switches' levels (pin -> level) each tick read, sent to the rig with the counts.
     """
 
     def __init__(self, model: ArmModel, rig: SimavrRig, pp: PinPlant, limit: int,
@@ -316,7 +416,7 @@ class PinLoop:
         self.error: BaseException | None = None
         self._stop = False
         self.rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": [],
-                                    "mem": []}
+                                    "mem": [], "inputs": []}
 
     def stop(self) -> None:
         """End :meth:`run` at the next exchange (the chip stays stopped there)."""
@@ -350,7 +450,9 @@ class PinLoop:
                 rec["first_tick_cycle"] = first
                 rec["status"] = {"first_read_plant": pp.power_up(first)}
                 rec["counts"].append(firmware_counts(model, power_up_values(model, pp.q_boot)))
+                rec["inputs"].append(dict(pp.power_up_levels))
             applied, sensors = pp.tick(ev["duty"], pp.steps_of(delay))
+            levels = pp.input_levels()
             rec["duty"].append(list(ev["duty"]))
             rec["applied"].append(applied.tolist())
             rec["delay"].append(delay)
@@ -359,12 +461,14 @@ class PinLoop:
                 self.on_tick(k, ev)
             self.k = k + 1
             rec["counts"].append(firmware_counts(model, sensors))
-            rig.send("sensors " + " ".join(str(v) for v in rig_values(model, sensors)))
+            rec["inputs"].append(levels)
+            rig.send(sensors_command(rig_values(model, sensors), pp.rig_levels(levels)))
 
     def records(self, report: RigReport | None, wall: float) -> dict[str, Any]:
         """The records for :func:`build_result`: one count row per tick done."""
         rec = dict(self.rec)
         rec["counts"] = rec["counts"][:len(rec["duty"])]
+        rec["inputs"] = rec["inputs"][:len(rec["duty"])]
         rec["report"] = report
         rec["wall"] = wall
         return rec
@@ -376,10 +480,13 @@ def start_rig(model: ArmModel, elf: str | Path | None, pp: PinPlant, *, board: s
               rig_options: dict[str, Any] | None = None) -> SimavrRig:
     """A started rig in ``--lockstep`` with the plant's joints: the application ``elf``, or
     (``elf=None``) the emulated Uno booting the program in ``flash_file`` through Optiboot.
-    ``watch``: ``ADDR:LEN`` data-space ranges reported at each tick start."""
+    ``watch``: ``ADDR:LEN`` data-space ranges reported at each tick start. The plant's limit
+    switches are declared as ``--input`` pins at their power-up levels."""
+    extra = dict(rig_options or {})
+    inputs = {**pp.rig_levels(pp.power_up_levels), **extra.pop("inputs", {})}
     opts = RigOptions(joints=joint_specs(model, board, pp.q_boot), lockstep=True,
-                      hang_periods=50, uart_log=uart_log, watch=tuple(watch),
-                      **(rig_options or {}))
+                      hang_periods=50, uart_log=uart_log, watch=tuple(watch), inputs=inputs,
+                      **extra)
     try:
         if elf is None:
             rig = SimavrRig(board=True, flash_file=flash_file, options=opts)
@@ -397,16 +504,19 @@ def cosimulate(model: ArmModel, elf: str | Path, ticks: int, *, board: str = "un
                target: Sequence[float] | None = None, reference_end: float = 0.0,
                uart_log: Path | None = None, on_tick: Callable[[int, dict], None] | None = None,
                rig_options: dict[str, Any] | None = None,
-               watch: Sequence[str] = ()) -> CosimResult:
+               watch: Sequence[str] = (), switches: Sequence[LimitSwitch | tuple] = (),
+               hard_stops: Sequence[HardStop | tuple] = ()) -> CosimResult:
     """Run the firmware ``elf`` on the emulated Uno against the plant for ``ticks`` control
     ticks (or until the firmware ends the run itself, as a probe build does).
 
     ``q0`` is the arm's pose at power-up (rad). ``q_des``/``target``/``reference_end``
     only feed the metrics (the firmware has its own setpoints). ``on_tick(k, io)`` is
-    called after each exchange (the ``io`` event). Raises :class:`CosimError` when the
+    called after each exchange (the ``io`` event). ``switches``/``hard_stops``: as
+    :class:`PinPlant` (switch pins on ``board``). Raises :class:`CosimError` when the
     firmware crashes, hangs or stops answering.
     """
-    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance)
+    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance, switches=switches,
+                  hard_stops=hard_stops, board=board)
     wall0 = time.perf_counter()
     rig = start_rig(model, elf, pp, board=board, uart_log=uart_log, watch=watch,
                     rig_options=rig_options)
@@ -429,6 +539,7 @@ def cosimulate(model: ArmModel, elf: str | Path, ticks: int, *, board: str = "un
 __all__ = [
     "CosimError",
     "CosimResult",
+    "LimitSwitch",
     "PinLoop",
     "PinPlant",
     "build_result",
@@ -438,6 +549,7 @@ __all__ = [
     "firmware_counts",
     "joint_specs",
     "power_up_values",
+    "resolve_switches",
     "rig_values",
     "sensor_values",
     "start_rig",

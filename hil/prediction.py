@@ -25,9 +25,17 @@ import numpy as np
 from armloop.codegen import protocol as P
 from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.runtime_ref import HOLD, Runtime, Slot
-from armloop.hil.cosim import CosimResult, PinPlant, build_result, firmware_counts, power_up_values
+from armloop.hil.cosim import (
+    CosimResult,
+    LimitSwitch,
+    PinPlant,
+    build_result,
+    firmware_counts,
+    power_up_values,
+)
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
+from armloop.host.model.plant import HardStop
 
 # ----------------------------------------------------------------------------- drivers
 
@@ -165,25 +173,32 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
             nonideal: Any = None, form: str = "full", step: float | None = None,
             block: Block | None = None, disturbance: Any = None,
             q_des: Callable[[np.ndarray], np.ndarray] | None = None,
-            target: Sequence[float] | None = None, reference_end: float = 0.0) -> CosimResult:
+            target: Sequence[float] | None = None, reference_end: float = 0.0,
+            switches: Sequence[LimitSwitch | tuple] = (),
+            hard_stops: Sequence[HardStop | tuple] = (), board: str = "uno") -> CosimResult:
     """The predicted closed loop over ``ticks`` ticks.
 
     Timing as the firmware has it: tick 0 starts at CPU cycle ``first_tick_cycle`` after
     reset; tick k writes its PWM ``delays[k]`` cycles (or a constant ``delays``) after its
-    start. The first reading is the power-up one (count 0, ADC mid-scale), as on the rig.
+    start. The first reading is the power-up one (count 0, ADC mid-scale, the limit switches'
+    power-up levels), as on the rig. The switches' levels each tick reads are in
+    ``rec["inputs"]`` (pin -> level) beside its counts, and in the result's ``tick_inputs``.
     Other arguments as :func:`armloop.hil.cosim.cosimulate`.
     """
-    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance)
+    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance, switches=switches,
+                  hard_stops=hard_stops, board=board)
     rt = Runtime(model, pp.formats)
     drv = driver or Driver()
     rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": [], "state": [],
-                           "setpoint_q8": [], "first_tick_cycle": first_tick_cycle}
+                           "setpoint_q8": [], "inputs": [], "first_tick_cycle": first_tick_cycle}
     rec["status"] = {"first_read_plant": pp.power_up(first_tick_cycle)}
     values = power_up_values(model, pp.q_boot)
+    levels = dict(pp.power_up_levels)
     drv.before_first_tick(rt)
     for k in range(ticks):
         d = int(delays if isinstance(delays, (int, np.integer)) else delays[k])
         counts = firmware_counts(model, values)
+        rec["inputs"].append(levels)  # what tick k reads at its start, with its counts
         duty = rt.tick(counts)
         rec["counts"].append(counts)
         rec["duty"].append(duty)
@@ -192,6 +207,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
         rec["delay"].append(d)
         drv.after_tick(rt)
         applied, values = pp.tick(duty, pp.steps_of(d))
+        levels = pp.input_levels()
         rec["applied"].append(applied.tolist())
     rec["status"].update({"state": rt.state, "fault": rt.fault, "fault_joint": rt.fault_joint,
                           "torque": rt.last_torque})

@@ -9,6 +9,8 @@ import subprocess
 import numpy as np
 import pytest
 
+from armloop.hil.cosim import CosimError, LimitSwitch, PinPlant, cosimulate
+from armloop.hil.prediction import predict
 from armloop.hil.rig_build import build_rig, build_test_firmware
 from armloop.hil.session import elf_symbols
 from armloop.hil.simavr_rig import RigOptions, SimavrRig, sensors_command
@@ -178,3 +180,88 @@ def test_the_rig_refuses_bad_inputs(args):
                           timeout=TIMEOUT)
     assert proc.returncode == 2, proc.stderr
     assert "rig:" in proc.stderr
+
+
+# ----------------------------------------------------------------------------- limit switches
+
+SHOULDER_LOW = LimitSwitch(0, -0.002, -1, 12, 0)  # pin 12 = PB4, to ground on a pull-up
+ELBOW_HIGH = (1, 0.0005, 1, "A3", 1)  # pin A3 = PC3, active high
+
+
+def test_switch_levels_and_pins_come_from_the_board_file():
+    pp = PinPlant(SEED, q0=[-0.003, 0.0], switches=[SHOULDER_LOW, ELBOW_HIGH])
+    assert [p.number for _, p in pp.switch_pins] == [12, 17]
+    assert pp.power_up_levels == pp.input_levels() == {12: 0, 17: 0}
+    assert pp.rig_levels({12: 0, 17: 1}) == {"B4": 0, "C3": 1}
+    assert SHOULDER_LOW.level(-0.002) == 0 and SHOULDER_LOW.level(-0.0019) == 1  # q <= angle
+    sw = LimitSwitch(*ELBOW_HIGH)
+    assert sw.level(0.0005) == 1 and sw.level(0.0004) == 0  # q >= angle
+
+
+@pytest.mark.parametrize("switch, message", [
+    ((0, 0.1, 1, 2, 0), "already joint 'shoulder' pins.encoder_a"),
+    ((0, 0.1, 1, 8, 0), "already joint 'elbow' pins.dir"),
+    ((0, 0.1, 1, 0, 0), "UART RX"),
+    ((0, 0.1, 1, 20, 0), "has no pin 20"),
+    ((0, 0.1, 0, 12, 0), "side must be"),
+    ((0, 0.1, 1, 12, 2), "active level"),
+    ((2, 0.1, 1, 12, 0), "joint must be"),
+])
+def test_bad_switches_are_refused(switch, message):
+    with pytest.raises(CosimError, match=message):
+        PinPlant(SEED, switches=[switch])
+    with pytest.raises(CosimError, match="already limit switch"):
+        PinPlant(SEED, switches=[(0, 0.1, 1, 12, 0), (1, 0.1, 1, 12, 0)])
+
+
+def test_a_switch_flips_at_the_tick_whose_start_angle_crosses_it():
+    """Open-loop duty up, then down, across a switch at the upper end of the shoulder's
+    travel: each tick's level is the one of the true angle at that tick's start in the
+    plant's log, so it flips at the first tick starting at or past the trip angle."""
+    sw = LimitSwitch(0, 0.02, 1, 12, 1)
+    pp = PinPlant(SEED, switches=[sw])
+    pp.power_up(27_000)
+    levels, start_q = [], []
+    for k in range(60):
+        pp.tick([80 if k < 15 else 0, 20], 2)
+        levels.append(pp.input_levels()[12])
+        start_q.append(pp.log[pp.first_step + (k + 1) * pp.per_tick][0][0])
+    assert start_q[-1] == pp.plant.q[0]
+    assert levels == [int(q >= 0.02) for q in start_q]
+    up, down = np.flatnonzero(np.diff(levels))  # up through the trip angle, and back down
+    assert start_q[up] < 0.02 <= start_q[up + 1] and start_q[down] >= 0.02 > start_q[down + 1]
+
+
+def test_the_prediction_records_the_levels_each_tick_reads():
+    sw = [SHOULDER_LOW]
+    pred = predict(SEED, 60, 27_000, 3_000, switches=sw, hard_stops=[(0, -0.0024, -1)])
+    lv = pred.tick_inputs[12]
+    assert lv[0] == 1  # the power-up level: the arm starts above the trip angle
+    h = pred.t[1]
+    for k in range(1, 60):  # the level of the true angle at each tick's start
+        assert lv[k] == SHOULDER_LOW.level(pred.q[round(pred.tick_t[k] / h)][0])
+    assert 0 in lv and pred.q[:, 0].min() == -0.0024  # sagged onto the stop, past the switch
+
+
+@pytest.mark.simavr
+def test_switch_levels_reach_the_firmware_and_match_the_prediction():
+    """The seed arm's firmware holding its boot pose sags onto a hard stop below the
+    shoulder's switch and is lifted off both again: the PINB/PINC bits at every tick start
+    (the rig's --watch) are the levels the plant gave, and the prediction gives the same."""
+    from armloop.codegen.firmware_build import build_firmware
+
+    fw = build_firmware(SEED, "uno")
+    sw, stops = [SHOULDER_LOW, ELBOW_HIGH], [(0, -0.004, -1)]
+    PINB, PINC = 0x23, 0x26
+    mem: list = []
+    emu = cosimulate(SEED, fw.elf, 120, switches=sw, hard_stops=stops,
+                     watch=[f"{PINB}:1", f"{PINC}:1"], on_tick=lambda k, ev: mem.append(ev["mem"]))
+    pred = predict(SEED, len(emu.tick_duty), emu.first_tick_cycle, emu.tick_delay,
+                   switches=sw, hard_stops=stops)
+    assert np.array_equal(emu.tick_duty, pred.tick_duty)
+    assert [m[0] >> 4 & 1 for m in mem] == emu.tick_inputs[12].tolist()
+    assert [m[1] >> 3 & 1 for m in mem] == emu.tick_inputs[17].tolist()
+    for pin in (12, 17):
+        assert np.array_equal(emu.tick_inputs[pin], pred.tick_inputs[pin])
+        assert len(np.flatnonzero(np.diff(emu.tick_inputs[pin]))) >= 2  # on and off again
+    assert emu.q[:, 0].min() == -0.004
