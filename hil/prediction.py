@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from armloop.codegen import protocol as P
+from armloop.codegen.firmware_build import load_board, resolve_inputs
 from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.runtime_ref import HOLD, Runtime, Slot
 from armloop.hil.cosim import (
@@ -172,6 +173,34 @@ class ProbeDriver(Driver):
             rt.cmd_limp()
 
 
+# ----------------------------------------------------------------------------- the inputs
+
+
+@dataclass(frozen=True)
+class InputPins:
+    """The firmware's digital inputs on a board: per joint its homing input (Arduino pin
+    number, active level) or None, and the e-stop input's."""
+
+    homing: tuple[tuple[int, int] | None, ...]
+    estop: tuple[int, int] | None
+
+
+def input_pins(model: ArmModel, board: str = "uno") -> InputPins:
+    """Where ``model``'s homing and e-stop inputs are on ``board``."""
+    w = resolve_inputs(model, load_board(board))
+    homing = tuple(None if p is None else (p.number, j.homing.active)
+                   for j, p in zip(model.joints, w.homing, strict=True))
+    return InputPins(homing, None if w.estop is None else (w.estop.number, model.estop.active))
+
+
+def read_inputs(rt: Runtime, pins: InputPins, levels: dict[int, int]) -> None:
+    """The reference's inputs at a tick start from the pins' ``levels`` (a pin nothing
+    drives reads its inactive level: pulled up when active low)."""
+    rt.inputs = [p is not None and levels.get(p[0], 1 - p[1]) == p[1] for p in pins.homing]
+    e = pins.estop
+    rt.estop_input = e is not None and levels.get(e[0], 1 - e[1]) == e[1]
+
+
 # ----------------------------------------------------------------------------- the loop
 
 
@@ -195,6 +224,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
     pp = PinPlant(model, q0, nonideal, form, step, block, disturbance, switches=switches,
                   hard_stops=hard_stops, board=board)
     rt = Runtime(model, pp.formats)
+    reads = input_pins(model, board)
     drv = driver or Driver()
     rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": [], "state": [],
                            "setpoint_q8": [], "inputs": [], "first_tick_cycle": first_tick_cycle}
@@ -206,6 +236,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
         d = int(delays if isinstance(delays, (int, np.integer)) else delays[k])
         counts = firmware_counts(model, values)
         rec["inputs"].append(levels)  # what tick k reads at its start, with its counts
+        read_inputs(rt, reads, levels)
         duty = rt.tick(counts)
         rec["counts"].append(counts)
         rec["duty"].append(duty)
@@ -217,6 +248,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
         levels = pp.input_levels()
         rec["applied"].append(applied.tolist())
     rec["status"].update({"state": rt.state, "fault": rt.fault, "fault_joint": rt.fault_joint,
+                          "homed": rt.homed,
                           "torque": rt.last_torque})
     return build_result(pp, q_des, target, reference_end, "integer reference (Python)", rec)
 

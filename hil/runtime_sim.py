@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from armloop.codegen import protocol as P
 from armloop.codegen.firmware_build import FIRMWARE_TEST, FirmwareBuild, build_firmware
 from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
 from armloop.hil.cycles import _RIG_STATUS, F_CPU, SimavrError, Span, rig_spans
@@ -31,7 +32,8 @@ from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 SPAN_TICK = 1  # firmware/src/avr/isr_vector.c: RT_SPAN_TICK
 CYCLE_BUDGET_PER_JOINT = 1000
 CPU_SHARE_BUDGET = 0.40
-STATES = {0: "LIMP", 1: "HOLD", 2: "RUN", 3: "STOPPING", 4: "FAULT"}
+#: board state code -> name (the protocol table's)
+STATES = {code: name for name, code in P.codes("State").items()}
 
 
 @dataclass(frozen=True)
