@@ -83,3 +83,26 @@ def test_a_switch_that_never_trips_faults_homing():
     assert (run.final_state, run.final_fault) == ("FAULT", 11)  # HOMING
     assert run.homed == 0b10
     _identical(run)
+
+
+@pytest.mark.parametrize("reaction", ["hold", "limp"])
+def test_the_estop_input_at_the_pins_latches_at_once(reaction):
+    """An e-stop on pin 11 (active low), here a switch that reads pressed while the
+    shoulder is above 5°; the arm powers up at 10°: the first tick latches ESTOP_INPUT,
+    holding (or with every drive cut), the same in the firmware and the reference."""
+    from armloop.hil.cosim import cosimulate
+    from armloop.hil.prediction import predict
+    from armloop.hil.runtime_sim import build_probe
+    from tests.support import set_key
+    m = build_model(set_key(("estop",), {"pin": 11, "reaction": reaction}))
+    sw = [LimitSwitch(0, math.radians(5.0), 1, 11, 0)]
+    q0 = [math.radians(10.0), 0.0]
+    fw = build_probe(m, 40)
+    em = cosimulate(m, fw.elf, 40, q0=q0, switches=sw)
+    pr = predict(m, len(em.tick_duty), em.first_tick_cycle, em.tick_delay, q0=q0, switches=sw)
+    assert (pr.status["state"], pr.status["fault"]) == ("FAULT", 12)  # ESTOP_INPUT
+    assert np.array_equal(em.tick_duty, pr.tick_duty)
+    if reaction == "limp":
+        assert not em.tick_duty[1:].any()  # every drive cut from the latch on
+    else:
+        assert em.tick_duty[1:, 0].any()  # holding against gravity
