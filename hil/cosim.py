@@ -38,6 +38,7 @@ import numpy as np
 from armloop.codegen.firmware_build import load_board, resolve_pins
 from armloop.codegen.quantize import Formats, quantize
 from armloop.hil.simavr_rig import F_CPU, RigOptions, RigReport, SimavrRig
+from armloop.hil.wiring import SOUND, Wiring
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block, SimResult
 from armloop.host.model.errors import ArmloopError
@@ -148,17 +149,23 @@ class PinPlant:
 
     ``q0``: the power-up pose (rad); ``block``: links held still (an obstacle) during a time
     window; ``disturbance``: external link torque (N·m), constant or a function of t (s),
-    sampled at each tick start. :meth:`tick` integrates from the start of tick k to the
-    start of tick k + 1 and returns the sensor values there.
+    sampled at each tick start; ``wiring``: wiring faults (:class:`armloop.hil.wiring.Wiring`:
+    reversed motor leads negate the delivered torque, a dead encoder's reading stays what
+    it was at ``dead_at``). :meth:`tick` integrates from the start of tick k to the start of
+    tick k + 1 and returns the sensor values there.
     """
 
     def __init__(self, model: ArmModel, q0: Sequence[float] | None = None,
                  nonideal: Any = None, form: str = "full", step: float | None = None,
                  block: Block | None = None,
-                 disturbance: Callable[[float], Any] | Sequence[float] | None = None) -> None:
+                 disturbance: Callable[[float], Any] | Sequence[float] | None = None,
+                 wiring: Wiring | None = None) -> None:
         self.model = model
         self.formats = quantize(model)
         n = model.n
+        self.wiring = (wiring or SOUND).check(n)
+        self._sign = self.wiring.torque_sign(n)
+        self._dead: list[int] | None = None  # the dead encoders' readings, once dead
         self.q_boot = np.zeros(n) if q0 is None else np.array(q0, dtype=float)
         self.enabled = cosim_nonideal(model) if nonideal is None else nonideal
         dt = model.control.dt
@@ -202,7 +209,17 @@ class PinPlant:
         return (self.first_step + k * self.per_tick) * self.h
 
     def sensors(self) -> list[int]:
-        return sensor_values(self.model, self.formats, self.plant.q.tolist(), self.q_boot)
+        """The sensor values now (at the last plant step integrated)."""
+        out = sensor_values(self.model, self.formats, self.plant.q.tolist(), self.q_boot)
+        w = self.wiring
+        if w.dead_encoder and (len(self.log) - 1) * self.h >= w.dead_at - 1e-12:
+            if self._dead is None:
+                # the reading at dead_at: the plant step nearest it, from the log
+                q = self.log[min(len(self.log) - 1, round(w.dead_at / self.h))][0]
+                self._dead = sensor_values(self.model, self.formats, q, self.q_boot)
+            for i in w.dead_encoder:
+                out[i] = self._dead[i]
+        return out
 
     def tick(self, duty: Sequence[int], delay_steps: int) -> tuple[np.ndarray, list[int]]:
         """Tick k wrote ``duty`` ``delay_steps`` plant steps after its start: integrate to the
@@ -210,7 +227,7 @@ class PinPlant:
         t = self.tick_start(self.k)
         d = min(self.per_tick, max(0, int(delay_steps)))
         self._advance(self.applied, d, t)
-        self.applied = self.plant.applied_torque(duty_torque(self.formats, duty))
+        self.applied = self.plant.applied_torque(self._sign * duty_torque(self.formats, duty))
         self._advance(self.applied, self.per_tick - d, t)
         self.k += 1
         return self.applied, self.sensors()
@@ -225,7 +242,9 @@ class CosimResult(SimResult):
     metrics, plus per tick k: ``tick_counts`` (the counts the firmware read at its start),
     ``tick_duty`` (the duty it wrote), ``tick_applied`` (N·m delivered after the write),
     ``tick_delay`` (cycles from the tick start to the write), and ``tick_state`` /
-    ``tick_setpoint_q8`` when known (the firmware's report or the runtime reference)."""
+    ``tick_setpoint_q8`` when known (the firmware's report or the runtime reference), and
+    ``tick_torque`` (the control step's torque, torque Q, after the drive cuts) when the
+    runtime reference ran."""
 
     tick_counts: np.ndarray = field(default=None)  # type: ignore[assignment]
     tick_duty: np.ndarray = field(default=None)  # type: ignore[assignment]
@@ -233,6 +252,7 @@ class CosimResult(SimResult):
     tick_delay: np.ndarray = field(default=None)  # type: ignore[assignment]
     tick_state: list[str] = field(default_factory=list)
     tick_setpoint_q8: np.ndarray | None = None
+    tick_torque: np.ndarray | None = None
     first_tick_cycle: int = 0
     report: RigReport | None = None
     wall_seconds: float = 0.0
@@ -279,6 +299,8 @@ def build_result(pp: PinPlant, q_des: Callable[[np.ndarray], np.ndarray] | None,
         tick_state=list(ticks.get("state", [])),
         tick_setpoint_q8=(None if ticks.get("setpoint_q8") is None
                           else np.asarray(ticks["setpoint_q8"], dtype=np.int64).reshape(-1, n)),
+        tick_torque=(None if ticks.get("torque") is None
+                     else np.asarray(ticks["torque"], dtype=np.int64).reshape(-1, n)),
         first_tick_cycle=int(ticks.get("first_tick_cycle", 0)),
         report=ticks.get("report"), wall_seconds=float(ticks.get("wall", 0.0)),
         status=dict(ticks.get("status", {})))
@@ -397,16 +419,17 @@ def cosimulate(model: ArmModel, elf: str | Path, ticks: int, *, board: str = "un
                target: Sequence[float] | None = None, reference_end: float = 0.0,
                uart_log: Path | None = None, on_tick: Callable[[int, dict], None] | None = None,
                rig_options: dict[str, Any] | None = None,
-               watch: Sequence[str] = ()) -> CosimResult:
+               watch: Sequence[str] = (), wiring: Wiring | None = None) -> CosimResult:
     """Run the firmware ``elf`` on the emulated Uno against the plant for ``ticks`` control
     ticks (or until the firmware ends the run itself, as a probe build does).
 
-    ``q0`` is the arm's pose at power-up (rad). ``q_des``/``target``/``reference_end``
-    only feed the metrics (the firmware has its own setpoints). ``on_tick(k, io)`` is
-    called after each exchange (the ``io`` event). Raises :class:`CosimError` when the
-    firmware crashes, hangs or stops answering.
+    ``q0`` is the arm's pose at power-up (rad); ``wiring``: faults in the cables between
+    the board and the arm (:class:`armloop.hil.wiring.Wiring`). ``q_des``, ``target`` and
+    ``reference_end`` only feed the metrics (the firmware has its own setpoints).
+    ``on_tick(k, io)`` is called after each exchange (the ``io`` event). Raises
+    :class:`CosimError` when the firmware crashes, hangs or stops answering.
     """
-    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance)
+    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance, wiring)
     wall0 = time.perf_counter()
     rig = start_rig(model, elf, pp, board=board, uart_log=uart_log, watch=watch,
                     rig_options=rig_options)

@@ -10,8 +10,9 @@ runs the loop exactly as :func:`armloop.hil.cosim.cosimulate` does: the same
 tick timing (its first tick and each tick's computation delay: sensors read at the tick
 start, PWM written in the same tick), the same duty and sensor quantisation.
 
-Not modelled: encoder faults (the plant's edges are always valid) and overruns (the
-emulated run reports none; the scenarios check).
+Not modelled: encoder errors (edges too fast to count: the plant's edges are always
+valid; a dead encoder, :class:`armloop.hil.wiring.Wiring`, gives none at all, which both
+runs see alike) and overruns (the emulated run reports none; the scenarios check).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from armloop.codegen import protocol as P
 from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.runtime_ref import HOLD, Runtime, Slot
 from armloop.hil.cosim import CosimResult, PinPlant, build_result, firmware_counts, power_up_values
+from armloop.hil.wiring import Wiring
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
 
@@ -165,7 +167,8 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
             nonideal: Any = None, form: str = "full", step: float | None = None,
             block: Block | None = None, disturbance: Any = None,
             q_des: Callable[[np.ndarray], np.ndarray] | None = None,
-            target: Sequence[float] | None = None, reference_end: float = 0.0) -> CosimResult:
+            target: Sequence[float] | None = None, reference_end: float = 0.0,
+            wiring: Wiring | None = None) -> CosimResult:
     """The predicted closed loop over ``ticks`` ticks.
 
     Timing as the firmware has it: tick 0 starts at CPU cycle ``first_tick_cycle`` after
@@ -173,11 +176,11 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
     start. The first reading is the power-up one (count 0, ADC mid-scale), as on the rig.
     Other arguments as :func:`armloop.hil.cosim.cosimulate`.
     """
-    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance)
+    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance, wiring)
     rt = Runtime(model, pp.formats)
     drv = driver or Driver()
     rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": [], "state": [],
-                           "setpoint_q8": [], "first_tick_cycle": first_tick_cycle}
+                           "setpoint_q8": [], "torque": [], "first_tick_cycle": first_tick_cycle}
     rec["status"] = {"first_read_plant": pp.power_up(first_tick_cycle)}
     values = power_up_values(model, pp.q_boot)
     drv.before_first_tick(rt)
@@ -189,6 +192,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
         rec["duty"].append(duty)
         rec["state"].append(rt.state)
         rec["setpoint_q8"].append(list(rt.setpoint_q8))
+        rec["torque"].append(list(rt.last_torque))
         rec["delay"].append(d)
         drv.after_tick(rt)
         applied, values = pp.tick(duty, pp.steps_of(d))

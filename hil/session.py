@@ -44,6 +44,7 @@ from armloop.hil.flash import flash_emulated
 from armloop.hil.moves import seed_move, task_line
 from armloop.hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
 from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
+from armloop.hil.wiring import Wiring
 from armloop.host.link.errors import LinkError
 from armloop.host.link.faults import FaultProxy
 from armloop.host.link.messages import Start, State, piece_messages
@@ -126,6 +127,7 @@ class SessionResult:
     link_stats: dict[str, Any] = field(default_factory=dict)
     q0: np.ndarray | None = None
     block: Block | None = None
+    wiring: Wiring | None = None
 
     @property
     def start_ticks(self) -> list[int]:
@@ -253,7 +255,7 @@ def _stream_unfinished(link: Any, pieces: Sequence[FixedPiece], timeout: float) 
 def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "uno",
                 flash: bool = False, flash_file: str | Path | None = None,
                 q0: Sequence[float] | None = None, block: Block | None = None,
-                settle_s: float = SETTLE_S, max_seconds: float = 60.0,
+                wiring: Wiring | None = None, settle_s: float = SETTLE_S, max_seconds: float = 60.0,
                 progress: Callable[[str], None] | None = None) -> SessionResult:
     """Stream ``moves`` to the product firmware on the emulated board with the plant at its
     pins; the session's records (see :class:`SessionResult`).
@@ -261,8 +263,10 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     ``flash``: write the firmware into the emulated Uno's flash through Optiboot + avrdude
     first and boot it from there (``flash_file``, default a temporary file); otherwise the
     rig runs the ELF from reset. ``q0``: the arm's power-up pose (rad); ``block``: links held
-    still during a window (an obstacle). After the last move the loop runs ``settle_s``
-    more; ``max_seconds`` (emulated) bounds the whole session.
+    still during a window (an obstacle); ``wiring``: faults in the cables to the arm
+    (:class:`armloop.hil.wiring.Wiring`), which the prediction then sees too. After the last
+    move the loop runs ``settle_s`` more; ``max_seconds`` (emulated) bounds the whole
+    session.
     """
 
     say = progress or (lambda _m: None)
@@ -280,7 +284,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
         if not fr.verified:
             tmp.cleanup()
             raise SessionError(f"flashing the emulated Uno failed: {fr.as_dict()}")
-    pp = PinPlant(model, q0, block=block)
+    pp = PinPlant(model, q0, block=block, wiring=wiring)
     wall0 = time.perf_counter()
     say("starting the rig with the plant at the pins")
     rig = start_rig(model, None if flash else fw.elf, pp, board=board, watch=watches,
@@ -373,7 +377,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
                             "fault": inputs[-1].fault if inputs else 0})
     return SessionResult(model, emulated, outcomes, sent, inputs, list(tlog.rows),
                          fw.as_dict(), banner, flash_info, stats,
-                         np.array(pp.q_boot), block)
+                         np.array(pp.q_boot), block, pp.wiring)
 
 
 def _run_quietly(loop: PinLoop) -> None:
@@ -399,7 +403,7 @@ def predict_session(s: SessionResult) -> tuple[CosimResult, RecordedDriver]:
     e = s.emulated
     drv = RecordedDriver(s.sent, s.inputs)
     p = predict(s.model, len(e.tick_duty), e.first_tick_cycle, e.tick_delay, drv,
-                q0=s.q0, block=s.block)
+                q0=s.q0, block=s.block, wiring=s.wiring)
     return p, drv
 
 
