@@ -12,10 +12,12 @@ After the control step of every tick but in LIMP (``firmware/src/runtime/safety.
   while the joint moves by no more than one count: a blocked joint, a dead or unplugged
   encoder.
 * **RUNAWAY** -- the error beyond ``error_q8`` while at least a quarter of the torque
-  limit pushes to reduce it, and the joint moving against that torque, for
-  :data:`RUNAWAY_TICKS` ticks in a row: a motor (or an encoder) wired reversed, caught a
-  few ticks after the error passes the bound (a knock that moves the joint for one tick
-  is not one).
+  limit pushes to reduce it, and the joint's count moving against that torque on
+  :data:`RUNAWAY_TICKS` ticks with no tick between them moving with it (a tick whose count
+  did not change neither counts nor ends the run: a runaway slower than a count a tick,
+  a low-resolution sensor at a high rate, is caught as well): a motor (or an encoder)
+  wired reversed, caught a few ticks after the error passes the bound (a knock that moves
+  the joint for one tick, which the drive then pushes back, is not one).
 
 STUCK and RUNAWAY take the joint's ``on_drive_fault`` reaction: ``limp`` (that joint's
 drive cut, the others holding) or ``hold``; both latch the fault with the joint.
@@ -30,7 +32,8 @@ from armloop.codegen.quantize import Formats
 from armloop.host.model.arm import ArmModel
 
 MIN_ERROR_COUNTS = 8
-#: Ticks in a row a joint must move against the torque that should close its error.
+#: Ticks a joint's count must move against the torque that should close its error, with no
+#: tick moving with it in between.
 RUNAWAY_TICKS = 3
 MAX_ERROR_DEG = 10.0
 

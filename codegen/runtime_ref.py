@@ -319,12 +319,15 @@ class Runtime:
             dq = wrap(q - self.mon_prev[j], 32)
             self.mon_prev[j] = q
             if abs(e) > c.error_q8:
-                if (e > 0 and t >= c.push and dq < 0) or (e < 0 and t <= -c.push and dq > 0):
-                    self.mon_run[j] += 1
-                    if self.mon_run[j] >= RUNAWAY_TICKS:
-                        self.mon_run[j] = self.mon_track[j] = self.mon_sat[j] = 0
-                        self._drive_fault(RUNAWAY, j)
-                        continue
+                if (e > 0 and t >= c.push) or (e < 0 and t <= -c.push):
+                    if (dq < 0) if e > 0 else (dq > 0):
+                        self.mon_run[j] += 1
+                        if self.mon_run[j] >= RUNAWAY_TICKS:
+                            self.mon_run[j] = self.mon_track[j] = self.mon_sat[j] = 0
+                            self._drive_fault(RUNAWAY, j)
+                            continue
+                    elif dq != 0:  # moving with the torque; a still tick keeps the run
+                        self.mon_run[j] = 0
                 else:
                     self.mon_run[j] = 0
                 self.mon_track[j] = min(0xFFFF, self.mon_track[j] + 1)

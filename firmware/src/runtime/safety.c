@@ -522,7 +522,7 @@ static uint16_t mon_track[ARMLOOP_N_JOINTS]; /* ticks in a row beyond the error 
 static uint16_t mon_sat[ARMLOOP_N_JOINTS];   /* ticks at the torque limit without motion */
 static int32_t mon_anchor[ARMLOOP_N_JOINTS]; /* position where that run began, counts */
 static int32_t mon_prev[ARMLOOP_N_JOINTS];   /* last tick's measured position, counts */
-static uint8_t mon_run[ARMLOOP_N_JOINTS];    /* ticks in a row moving against the torque */
+static uint8_t mon_run[ARMLOOP_N_JOINTS];    /* ticks moving against the torque, no tick with it */
 
 static void monitor_reset(void)
 {
@@ -576,15 +576,20 @@ void safety_monitor(const int32_t *torque)
         mon_prev[j] = q;
         if (ae > (uint32_t)MON_I32(j, error_q8)) {
             /* a quarter of the torque pushes to close the error, the joint moves the other
-             * way */
+             * way; a tick without a count (a runaway slower than a count a tick) keeps the
+             * run, a tick moving with the torque or not pushing ends it */
             int32_t push = MON_I32(j, push);
-            if ((e > 0 && t >= push && dq < 0) || (e < 0 && t <= -push && dq > 0)) {
-                if (++mon_run[j] >= RT_RUNAWAY_TICKS) {
+            if ((e > 0 && t >= push) || (e < 0 && t <= -push)) {
+                if (e > 0 ? dq < 0 : dq > 0) {
+                    if (++mon_run[j] >= RT_RUNAWAY_TICKS) {
+                        mon_run[j] = 0;
+                        mon_track[j] = 0;
+                        mon_sat[j] = 0;
+                        drive_fault(RT_FAULT_RUNAWAY, j);
+                        continue;
+                    }
+                } else if (dq != 0) {
                     mon_run[j] = 0;
-                    mon_track[j] = 0;
-                    mon_sat[j] = 0;
-                    drive_fault(RT_FAULT_RUNAWAY, j);
-                    continue;
                 }
             } else {
                 mon_run[j] = 0;
