@@ -18,6 +18,14 @@ mid-move: decelerate, hold with gravity feedforward, fault LINK_LOSS), ``stream-
 (only the first half of the move streamed, without LAST: fault UNDERRUN) and
 ``stream-blocked-release``.
 
+Wiring faults (docs/safety.md, "Wiring faults on the emulated board"; not run by default):
+``wiring-blocked`` (the shoulder blocked mid-move: TRACKING's stop, then STUCK),
+``wiring-dead-encoder`` (its encoder unplugged mid-move: the same at the board, while the
+blind shoulder is driven on), ``wiring-reversed`` (its motor leads swapped: RUNAWAY at the
+boot hold) and ``stream-wiring-dead-encoder`` (unplugged in the boot hold, then the move
+streamed: nothing shows until the setpoint leaves); the judge checks the fault, its joint
+and tick against the drive watch's rules and bounds (:mod:`armloop.hil.wiring`).
+
 Probe scenarios (:data:`SCENARIOS`): ``boot-hold`` (power-up at the zero pose, arm horizontal
 under gravity: hold within two counts), ``seed-move`` (the seed's 90° shoulder trapezoid),
 ``task-line`` (to (30°, 45°), then the seed's straight tip line to (−30°, 45°)),
@@ -40,13 +48,27 @@ from typing import Any
 import numpy as np
 
 from armloop.codegen.firmware_build import build_firmware
+from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
-from armloop.codegen.runtime_ref import FAULT_NONE, LINK_LOSS, UNDERRUN
+from armloop.codegen.quantize import quantize
+from armloop.codegen.runtime_ref import (
+    FAULT,
+    FAULT_NONE,
+    LINK_LOSS,
+    RUN,
+    RUNAWAY,
+    STOPPING,
+    STUCK,
+    TRACKING,
+    UNDERRUN,
+)
 from armloop.hil.cosim import CosimResult, cosimulate
 from armloop.hil.moves import seed_move, task_line
 from armloop.hil.prediction import ProbeDriver, predict
 from armloop.hil.runtime_sim import build_probe, parse_probe
 from armloop.hil.session import StreamMove, predict_session, run_session
+from armloop.hil.simavr_rig import F_CPU
+from armloop.hil.wiring import Wiring, runaway_bound, tracking_stop_bound
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
 from armloop.host.model.errors import ArmloopError
@@ -56,13 +78,18 @@ from armloop.host.model.trajectory.pieces import PiecewisePolynomial
 
 HOLD_COUNTS = 2  # the boot hold must stay within this many counts once settled
 SETTLE_S = 0.5  # the hold is judged from this time on
+#: the drive watch's faults (docs/safety.md), judged by :func:`_judge_drive_fault`
+DRIVE_FAULTS = (TRACKING, STUCK, RUNAWAY)
 
 
 @dataclass(frozen=True)
 class Scenario:
     """One closed-loop run. Times in s (``block``: (joints, start, end) from power-up);
     ``truncate``: keep the pieces that start before this fraction of the move and
-    drop the LAST flag (an underrun); ``stop_at``: STOP this long after the move starts."""
+    drop the LAST flag (an underrun); ``stop_at``: STOP this long after the move starts;
+    ``wiring``: faults in the cables to the arm (:class:`armloop.hil.wiring.Wiring`; a hold
+    with wiring faults runs on the probe build, whose trace gives the fault and its joint);
+    ``expect_fault_joint``: the joint a drive-watch fault must name."""
 
     name: str
     description: str
@@ -74,6 +101,8 @@ class Scenario:
     expect_fault: int = FAULT_NONE
     stream: str | None = None  # streamed through the link: "full", "partial" or "pull"
     expect_error: str | None = None  # the streamer's error type, if it must raise one
+    wiring: Wiring | None = None
+    expect_fault_joint: int | None = None
 
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
@@ -101,6 +130,26 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("stream-blocked-release", "the 90° move streamed with the shoulder blocked for "
              "1 s from 0.5 s, then released", 1.5, seed_move, block=((0,), 0.5, 1.5),
              stream="full"),
+    # wiring faults (docs/safety.md, "Wiring faults on the emulated board")
+    Scenario("wiring-blocked", "the 90° move with the shoulder blocked from 0.5 s on (an "
+             "obstacle that stays): TRACKING begins a controlled stop, which outlasts the "
+             "stuck time, so STUCK latches and the shoulder's drive is cut", 1.2, seed_move,
+             block=((0,), 0.5, math.inf), expect_fault=STUCK, expect_fault_joint=0),
+    Scenario("wiring-dead-encoder", "the 90° move with the shoulder's encoder unplugged at "
+             "0.5 s: the board sees what a blocked joint shows (TRACKING's stop, then STUCK) "
+             "while the blind shoulder is driven on", 1.2, seed_move,
+             wiring=Wiring(dead_encoder=(0,), dead_at=0.5), expect_fault=STUCK,
+             expect_fault_joint=0),
+    Scenario("wiring-reversed", "power up with the shoulder's motor leads swapped: the boot "
+             "hold's gravity feedforward pushes it down, RUNAWAY cuts its drive; the limp "
+             "shoulder then falls under gravity", 0.3,
+             wiring=Wiring(reversed_motor=(0,)), expect_fault=RUNAWAY, expect_fault_joint=0),
+    Scenario("stream-wiring-dead-encoder", "the 90° move streamed to the product firmware "
+             "with the shoulder's encoder unplugged in the boot hold (40 ms after power-up, "
+             "before the host opens the port): nothing shows until the move leaves the "
+             "frozen reading, then TRACKING's stop and STUCK", 0.3, seed_move, stream="full",
+             wiring=Wiring(dead_encoder=(0,), dead_at=0.04), expect_fault=STUCK,
+             expect_fault_joint=0, expect_error="BoardFaultError"),
 )}
 #: The scenarios ``armloop hil --target simavr`` runs by default: the product path where it
 #: covers the probe's (the probe keeps STOP mid-move).
@@ -225,9 +274,12 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
     pieces: list[FixedPiece] = []
     with tempfile.TemporaryDirectory(prefix="armloop-cosim-") as tmp:
         log = Path(tmp) / "uart.bin"
-        if traj is None:
+        if traj is None and sc.wiring is None:
             fw = build_firmware(m, board)
             uart = None
+        elif traj is None:
+            fw = build_probe(m, ticks, None, trace=True, board=board)
+            uart = log
         else:
             pieces = _pieces(m, traj, sc.truncate)
             defines = {}
@@ -239,8 +291,8 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
             fw = build_probe(m, ticks, pieces, trace=True, board=board, defines=defines)
             uart = log
         block = None if sc.block is None else Block(tuple(sc.block[0]), *sc.block[1:])
-        emulated = cosimulate(m, fw.elf, ticks if traj is None else ticks + 10, q0=q0,
-                              uart_log=uart, block=block)
+        emulated = cosimulate(m, fw.elf, ticks if uart is None else ticks + 10, q0=q0,
+                              uart_log=uart, block=block, wiring=sc.wiring)
         if uart is not None:
             states, sp, status = _probe_trace(uart, m.n)
             emulated.tick_state = states
@@ -255,7 +307,7 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
     t_pred = time.perf_counter()
     predicted = predict(m, len(emulated.tick_duty), emulated.first_tick_cycle,
                         emulated.tick_delay, driver if pieces else None, q0=q0,
-                        block=block)
+                        block=block, wiring=sc.wiring)
     predict_s = time.perf_counter() - t_pred
     start = (predicted.tick_state.index("RUN") if "RUN" in predicted.tick_state else None)
     res = ScenarioResult(sc, m, emulated, predicted, notes, fw.as_dict(), start,
@@ -275,7 +327,7 @@ def run_streamed(model: ArmModel, sc: Scenario, board: str = "uno",
     traj = sc.move(model)
     mv = StreamMove(sc.name, traj, sc.stream, fraction=sc.truncate or 1.0)
     block = None if sc.block is None else Block(tuple(sc.block[0]), *sc.block[1:])
-    s = run_session(model, [mv], board=board, flash=flash, block=block,
+    s = run_session(model, [mv], board=board, flash=flash, block=block, wiring=sc.wiring,
                     settle_s=sc.seconds if settle is None else settle)
     t_pred = time.perf_counter()
     predicted, drv = predict_session(s)
@@ -341,7 +393,10 @@ def _judge(res: ScenarioResult) -> None:
     rate = res.model.control.rate_hz
     settled = int(SETTLE_S * rate)
     c = e.tick_counts
-    if sc.move is None:
+    if sc.expect_fault in DRIVE_FAULTS:
+        # the arm is not at a pose of its own choosing: the watch's rules are judged instead
+        _judge_drive_fault(res)
+    elif sc.move is None:
         dev = int(np.abs(c[settled:]).max()) if len(c) > settled else 0
         res.figures["hold_max_counts_after_settle"] = dev
         res.figures["hold_max_counts"] = int(np.abs(c).max())
@@ -362,6 +417,135 @@ def _judge(res: ScenarioResult) -> None:
         res.figures["peak_duty"] = np.abs(e.tick_duty).max(axis=0).tolist()
 
 
+def _first(states: list[str], name: str, start: int = 0) -> int | None:
+    return next((k for k in range(start, len(states)) if states[k] == name), None)
+
+
+def fault_start(sc: Scenario) -> float:
+    """When a scenario's wiring fault begins (s from power-up): the block, the encoder going
+    dead, else power-up (a reversed motor)."""
+    if sc.block is not None:
+        return float(sc.block[1])
+    if sc.wiring is not None and sc.wiring.dead_encoder:
+        return float(sc.wiring.dead_at)
+    return 0.0
+
+
+def _judge_drive_fault(res: ScenarioResult) -> None:
+    """A drive-watch fault against the watch's rules (docs/safety.md, "Wiring faults on the
+    emulated board"), from the emulated board's own trace (its counts, setpoints and states)
+    and the reference's torque (the duties equal the firmware's every tick):
+
+    * the fault names the expected joint, at the tick the prediction latches it;
+    * RUNAWAY on the RUNAWAY_TICKS-th tick, from the first beyond the error bound, whose
+      count moved against a torque of at least a quarter of the limit (no tick moving with
+      it between), and the joint's true excursion until its cut takes effect within
+      :func:`armloop.hil.wiring.runaway_bound`;
+    * TRACKING's stop (RUN to STOPPING) on the ``track_ticks``-th tick in a row beyond the
+      bound, no later than :func:`armloop.hil.wiring.tracking_stop_bound` after the joint
+      stopped following;
+    * STUCK on the ``stuck_ticks``-th tick in a row at the torque limit without a count of
+      motion;
+    * after STUCK or RUNAWAY a ``limp`` joint's drive is cut from the next tick on.
+    """
+    e, p, sc, model = res.emulated, res.predicted, res.scenario, res.model
+    j = sc.expect_fault_joint
+    n_e, n_p = len(e.tick_state), len(p.tick_state)
+    k_f, k_fp = _first(e.tick_state, FAULT), _first(p.tick_state, FAULT)
+    res.figures["fault_tick"] = k_f
+    res.figures["fault_tick_predicted"] = k_fp
+    if "fault_joint" in e.status:  # the probe's report (a streamed run's RAM watch has none)
+        res.checks["expected_fault_joint"] = e.status["fault_joint"] == j
+    res.checks["same_fault_tick"] = k_f is not None and k_f == k_fp
+    # a streamed run reports its states, not its setpoints: the reference's then
+    setpoints = e.tick_setpoint_q8 if e.tick_setpoint_q8 is not None else p.tick_setpoint_q8
+    if j is None or k_f is None or setpoints is None or p.tick_torque is None:
+        res.checks["watch_rule_as_derived"] = False
+        return
+    mon = monitor(model, quantize(model))[j]
+    dt = model.control.dt
+    cpr = model.joints[j].encoder.counts / (2 * math.pi)
+    n = min(n_e, n_p, len(e.tick_counts))
+    c = e.tick_counts[:n, j].astype(np.int64)
+    err = setpoints[:n, j].astype(np.int64) - (c << 8)
+    beyond = np.abs(err) > mon.error_q8
+    tq = p.tick_torque[:n, j].astype(np.int64)
+    t0 = fault_start(sc)
+    res.figures["fault_after_s"] = round(float(e.tick_t[k_f] - t0), 4)
+    rules = []
+    code = e.status.get("fault")
+    if code == RUNAWAY:
+        run, k_r = 0, None
+        for k in range(1, k_f + 1):
+            pushing = (err[k] > 0 and tq[k] >= mon.push) or (err[k] < 0 and tq[k] <= -mon.push)
+            dq = int(c[k] - c[k - 1])
+            if not (beyond[k] and pushing):
+                run = 0
+            elif (dq < 0) if err[k] > 0 else (dq > 0):
+                run += 1
+                if run >= RUNAWAY_TICKS:
+                    k_r = k
+                    break
+            elif dq != 0:
+                run = 0
+        first = int(np.argmax(beyond)) if beyond.any() else None
+        res.figures["error_beyond_bound_tick"] = first
+        rules.append(k_r == k_f)
+        if k_f + 1 < n:
+            t_cut = e.tick_t[k_f + 1] + e.tick_delay[k_f + 1] / F_CPU
+            i = int(np.searchsorted(e.t, t_cut, side="right"))
+            exc = float(np.abs(e.q[:i, j] - e.q[0, j]).max())
+            bound = runaway_bound(model, j)
+            res.figures["runaway_excursion_deg"] = round(math.degrees(exc), 3)
+            res.figures["runaway_bound_deg"] = round(math.degrees(bound.excursion), 3)
+            res.checks["runaway_excursion_within_bound"] = exc <= bound.excursion
+    k_t = _first(e.tick_state[:n], STOPPING)
+    if k_t is not None and k_t > 0 and e.tick_state[k_t - 1] == RUN:
+        k_e = k_t
+        while k_e > 0 and beyond[k_e - 1]:
+            k_e -= 1
+        res.figures["tracking_stop_tick"] = k_t
+        rules.append(bool(beyond[k_t]) and k_t - k_e + 1 == mon.track_ticks)
+        k0 = int(np.searchsorted(e.tick_t[:n], t0))
+        sp = setpoints[:n, j] / 256.0
+        k_move = max(1, k0)
+        while k_move < k_t and sp[k_move] == sp[k_move - 1]:
+            k_move += 1
+        if k_move > k0:
+            # the fault came in a hold: nothing to see until the setpoint leaves
+            res.figures["silent_ticks"] = k_move - k0
+            if res.session is not None:  # the fault each tick found, from the RAM watch
+                quiet = all(x.fault == FAULT_NONE for x in res.session.inputs[k0:k_move + 1])
+            else:
+                quiet = all(st_ in ("HOLD", RUN) for st_ in e.tick_state[k0:k_move])
+            res.checks["no_fault_until_the_setpoint_moves"] = quiet
+        elif 0 < k0 < k_t:
+            steps = np.diff(sp[k0 - 1:k_t + 1])
+            direction = 1.0 if steps.sum() >= 0 else -1.0
+            speed = float(np.min(np.abs(steps))) * cpr ** -1 / dt
+            e0 = direction * float(err[k0 - 1]) / 256.0 / cpr
+            if speed > 0:
+                bound_s = tracking_stop_bound(mon.error_q8 / 256.0 / cpr, e0, speed,
+                                              mon.track_ticks, dt)
+                res.figures["tracking_stop_after_s"] = round(float(e.tick_t[k_t] - t0), 4)
+                res.figures["tracking_stop_bound_s"] = round(bound_s, 4)
+                res.checks["tracking_stop_within_bound"] = bool(
+                    e.tick_t[k_t] - t0 <= bound_s + 1e-9)
+    if code == STUCK:
+        k1 = k_f - mon.stuck_ticks + 1
+        at_limit = np.abs(tq) >= mon.torque_limit
+        rules.append(k1 >= 1 and bool(at_limit[k1:k_f + 1].all()) and not at_limit[k1 - 1]
+                     and int(np.abs(c[k1:k_f + 1] - c[k1]).max()) <= 1)
+        res.figures["stuck_saturated_from_tick"] = k1
+    if code in (STUCK, RUNAWAY) and mon.limp and k_f + 1 < n:
+        res.checks["drive_cut_after_the_fault"] = bool(np.all(e.tick_duty[k_f + 1:, j] == 0))
+    if sc.wiring is not None and sc.wiring.dead_encoder and j in sc.wiring.dead_encoder:
+        i0 = int(np.searchsorted(e.t, t0))
+        res.figures["blind_travel_deg"] = round(math.degrees(float(
+            np.abs(e.q[i0:, j] - e.q[i0, j]).max())), 2)
+    res.checks["watch_rule_as_derived"] = bool(rules) and all(rules)
+
+
 def run_all(model: ArmModel, names: list[str] | None = None, board: str = "uno"
             ) -> list[ScenarioResult]:
     """Every scenario (or those named), in order."""
@@ -378,6 +562,7 @@ __all__ = [
     "Scenario",
     "ScenarioResult",
     "compare",
+    "fault_start",
     "run_all",
     "run_scenario",
     "run_streamed",
@@ -455,8 +640,8 @@ def write_report(results: list[ScenarioResult], out_dir: str | Path) -> Path:
               "|---|---|---:|---:|---:|---:|"]
     for r in results:
         f = r.firmware
-        kind = ("product" if r.scenario.move is None or r.scenario.stream else
-                "runtime + probe link hook")
+        kind = ("product" if (r.scenario.move is None and r.scenario.wiring is None)
+                or r.scenario.stream else "runtime + probe link hook")
         lines.append(f"| {r.scenario.name} | {kind} | {f['flash_bytes']} | {f['flash_budget']} "
                      f"| {f['ram_bytes']} | {f['ram_budget']} |")
     for r in results:
