@@ -4,6 +4,7 @@ mutations, a raw pty pair, and `armloop stream` in a subprocess against a native
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import queue
 import random
@@ -19,7 +20,7 @@ import numpy as np
 
 from armloop.hil.targets import native_board
 from armloop.host.link.messages import State
-from armloop.host.model.arm import ArmModel, model_from_dict
+from armloop.host.model.arm import ArmModel, Pins, model_from_dict
 from armloop.host.model.resources import example, examples_dir
 
 EXAMPLES = examples_dir()
@@ -88,6 +89,24 @@ def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
     data = {"name": f"generated-{seed}", "tip": {"gripper_mass": rng.uniform(0.0, 0.3)},
             "control": {"rate_hz": rng.choice([100.0, 200.0, 500.0, 1000.0])}, "joint": out}
     return model_from_dict(data, f"generated_arm({seed})")
+
+
+#: Uno wiring for the first two joints of any arm: (quadrature A, B, potentiometer, PWM, dir)
+UNO_JOINT_PINS = ((2, 4, "A2", 5, 7), ("A0", "A1", "A3", 6, 8))
+
+
+def on_uno_pins(model: ArmModel) -> ArmModel:
+    """``model`` (at most two joints) wired to the Uno's pins as the seed arm is: quadrature
+    joints on D2/D4 and A0/A1, potentiometers on A2 and A3, PWM on D5 and D6 (Timer0),
+    direction on D7 and D8 (the generated arms come without ``[joint.pins]``)."""
+    if model.n > len(UNO_JOINT_PINS):
+        raise ValueError(f"{model.n} joints: the test wiring covers {len(UNO_JOINT_PINS)}")
+    joints = []
+    for j, (a, b, pot, pwm, dr) in zip(model.joints, UNO_JOINT_PINS, strict=False):
+        pins = (Pins(analog=pot, pwm=pwm, dir=dr) if j.encoder.kind == "potentiometer"
+                else Pins(encoder_a=a, encoder_b=b, pwm=pwm, dir=dr))
+        joints.append(dataclasses.replace(j, pins=pins))
+    return dataclasses.replace(model, joints=tuple(joints))
 
 
 class StreamProcess:
