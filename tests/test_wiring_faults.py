@@ -21,6 +21,7 @@ from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.quantize import quantize
 from armloop.codegen.runtime_ref import FAULT, RUNAWAY, STOPPING, STUCK, TRACKING, Runtime
 from armloop.hil.cosim import PinPlant, duty_torque
+from armloop.hil.prediction import predict
 from armloop.hil.scenarios import SCENARIOS, fault_start, run_scenario
 from armloop.hil.simavr_rig import F_CPU
 from armloop.hil.wiring import Wiring, runaway_bound, tracking_stop_bound
@@ -123,6 +124,28 @@ def test_knocks_the_drive_pushes_back_are_not_a_runaway():
     assert rt.fault != RUNAWAY
 
 
+def test_the_runaway_bound_holds_on_generated_arms():
+    """The integer reference against the plant (no board): a reversed motor on each joint of
+    generated arms at the boot hold; RUNAWAY (or, on a coupled arm, first another joint's
+    fault) cuts it before it goes further than :func:`runaway_bound`."""
+    checked = 0
+    for seed, joints in [(s, 1) for s in range(0, 40, 3)] + [(s, 2) for s in (0, 3, 5, 19)]:
+        m = generated_arm(seed, joints)
+        rate = m.control.rate_hz
+        for j in range(m.n):
+            p = predict(m, int(0.3 * rate), 80_000, 3_000, wiring=Wiring(reversed_motor=(j,)))
+            d = p.tick_duty[:, j]
+            if not np.any(d == 0) or np.any(d[-1:] != 0):
+                continue  # an arm its torque cannot hold at the zero pose
+            k_cut = int(np.nonzero(d)[0].max()) + 1  # the first tick of no drive at all
+            assert p.status["fault"] != 0
+            t_cut = p.tick_t[k_cut] + 3_000 / F_CPU
+            excursion = np.abs(p.q[p.t <= t_cut, j] - p.q[0, j]).max()
+            assert excursion <= runaway_bound(m, j).excursion, (seed, joints, j)
+            checked += 1
+    assert checked >= 15
+
+
 # ----------------------------------------------------------------------------- emulated
 
 
@@ -219,10 +242,15 @@ def test_a_joint_that_stops_following_is_stopped_in_the_time_derived(arm, fault)
         assert np.all(e.tick_duty[k_f + 1:, 0] == 0)  # limp: the drive is cut
     else:
         assert e.status["fault"] == TRACKING and e.tick_state[k_f - 1] == STOPPING
-        run = 0
-        for k in range(k_t, k_f + 1):  # never stuck_ticks at the limit before the stop ended
-            run = run + 1 if at_limit[k] else 0
-            assert run < mon.stuck_ticks
+        k1 = k_f  # where the torque's run at its limit began (the count is frozen)
+        while k1 > 0 and at_limit[k1 - 1]:
+            k1 -= 1
+        k_s = k1 + mon.stuck_ticks - 1  # STUCK's time runs out here
+        assert k_s > k_f  # not before the stop ended
+        # still at its limit against the block: STUCK cuts the limp drive later, the first
+        # fault (TRACKING) kept
+        assert k_s + 1 < len(e.tick_duty) and at_limit[k_f:k_s + 1].all()
+        assert np.all(e.tick_duty[k_s + 1:, 0] == 0) and np.all(e.tick_duty[k1:k_s + 1, 0])
 
 
 @pytest.mark.simavr
