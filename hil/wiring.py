@@ -66,13 +66,12 @@ class Wiring:
 SOUND = Wiring()
 
 
-
 # ----------------------------------------------------------------------------- bounds
 
 
 def peak_acceleration(model: ArmModel, joint: int, samples: int = 17) -> float:
     """A bound A (rad/s²) on ``joint``'s acceleration while every drive delivers up to its
-    torque limit against gravity: the largest ``|(M⁻¹)_j·|·(τ_lim + |g|)`` over a grid of
+    torque limit, gravity adding to it: the largest ``|(M⁻¹)_j·|·(τ_lim + |g|)`` over a grid of
     the joint ranges (``samples`` per joint, at most 4,096 poses), 5 % added for the poses
     between the grid's."""
     lo = np.array([j.limits.q_min for j in model.joints])
