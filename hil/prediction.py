@@ -10,8 +10,9 @@ runs the loop exactly as :func:`armloop.hil.cosim.cosimulate` does: the same
 tick timing (its first tick and each tick's computation delay: sensors read at the tick
 start, PWM written in the same tick), the same duty and sensor quantisation.
 
-Not modelled: encoder faults (the plant's edges are always valid) and overruns (the
-emulated run reports none; the scenarios check).
+Not modelled: encoder errors (edges too fast to count: the plant's edges are always
+valid; a dead encoder, :class:`armloop.hil.wiring.Wiring`, gives none at all, which both
+runs see alike) and overruns (the emulated run reports none; the scenarios check).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from armloop.hil.cosim import (
     firmware_counts,
     power_up_values,
 )
+from armloop.hil.wiring import Wiring
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
 from armloop.host.model.plant import HardStop
@@ -210,7 +212,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
             block: Block | None = None, disturbance: Any = None,
             q_des: Callable[[np.ndarray], np.ndarray] | None = None,
             target: Sequence[float] | None = None, reference_end: float = 0.0,
-            switches: Sequence[LimitSwitch | tuple] = (),
+            wiring: Wiring | None = None, switches: Sequence[LimitSwitch | tuple] = (),
             hard_stops: Sequence[HardStop | tuple] = (), board: str = "uno") -> CosimResult:
     """The predicted closed loop over ``ticks`` ticks.
 
@@ -221,13 +223,14 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
     ``rec["inputs"]`` (pin -> level) beside its counts, and in the result's ``tick_inputs``.
     Other arguments as :func:`armloop.hil.cosim.cosimulate`.
     """
-    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance, switches=switches,
-                  hard_stops=hard_stops, board=board)
+    pp = PinPlant(model, q0, nonideal, form, step, block, disturbance, wiring,
+                  switches=switches, hard_stops=hard_stops, board=board)
     rt = Runtime(model, pp.formats)
     reads = input_pins(model, board)
     drv = driver or Driver()
     rec: dict[str, Any] = {"counts": [], "duty": [], "applied": [], "delay": [], "state": [],
-                           "setpoint_q8": [], "inputs": [], "first_tick_cycle": first_tick_cycle}
+                           "setpoint_q8": [], "torque": [], "inputs": [],
+                           "first_tick_cycle": first_tick_cycle}
     rec["status"] = {"first_read_plant": pp.power_up(first_tick_cycle)}
     values = power_up_values(model, pp.q_boot)
     levels = dict(pp.power_up_levels)
@@ -242,6 +245,7 @@ def predict(model: ArmModel, ticks: int, first_tick_cycle: int, delays: int | Se
         rec["duty"].append(duty)
         rec["state"].append(rt.state)
         rec["setpoint_q8"].append(list(rt.setpoint_q8))
+        rec["torque"].append(list(rt.last_torque))
         rec["delay"].append(d)
         drv.after_tick(rt)
         applied, values = pp.tick(duty, pp.steps_of(d))
