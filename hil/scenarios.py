@@ -29,8 +29,9 @@ and tick against the drive watch's rules and bounds (:mod:`armloop.hil.wiring`).
 Probe scenarios (:data:`SCENARIOS`): ``boot-hold`` (power-up at the zero pose, arm horizontal
 under gravity: hold within two counts), ``seed-move`` (the seed's 90° shoulder trapezoid),
 ``task-line`` (to (30°, 45°), then the seed's straight tip line to (−30°, 45°)),
-``blocked-release`` (the shoulder blocked for 1 s mid-move, then released: the integral
-stays within its limit and the arm reaches the target), ``underrun`` (the queue runs dry
+``blocked-release`` (the shoulder blocked for 0.2 s mid-move, shorter than the drive
+watch's times, then released: no fault, and the arm reaches the target; a longer block
+is ``wiring-blocked``), ``underrun`` (the queue runs dry
 half-way through the 90° move: decelerate at a_max, hold, fault UNDERRUN) and ``stop``
 (STOP mid-move: decelerate and hold, no fault).
 """
@@ -111,8 +112,9 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("seed-move", "the seed's 90° shoulder trapezoid, then rest", 3.2, seed_move),
     Scenario("task-line", "to (30°, 45°), then the seed's straight tip line to (−30°, 45°)",
              0.0, task_line),
-    Scenario("blocked-release", "the 90° move with the shoulder blocked for 1 s from 0.5 s, "
-             "then released (integral windup)", 4.5, seed_move, block=((0,), 0.5, 1.5)),
+    Scenario("blocked-release", "the 90° move with the shoulder blocked for 0.2 s from 0.5 s "
+             "(shorter than the drive watch's times), then released: no fault, the integral "
+             "recovers and the arm reaches the target", 3.5, seed_move, block=((0,), 0.5, 0.7)),
     Scenario("underrun", "the 90° move with the queue running dry half-way: decelerate, "
              "hold, fault UNDERRUN", 2.5, seed_move, truncate=0.5, expect_fault=UNDERRUN),
     Scenario("stop", "STOP 1.2 s into the 90° move: decelerate at a_max and hold", 2.5,
@@ -128,7 +130,7 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              "decelerate, hold, fault UNDERRUN", 1.0, seed_move, truncate=0.5,
              stream="partial", expect_fault=UNDERRUN, expect_error="BoardFaultError"),
     Scenario("stream-blocked-release", "the 90° move streamed with the shoulder blocked for "
-             "1 s from 0.5 s, then released", 1.5, seed_move, block=((0,), 0.5, 1.5),
+             "0.2 s from 0.5 s, then released", 1.5, seed_move, block=((0,), 0.5, 0.7),
              stream="full"),
     # wiring faults (docs/safety.md, "Wiring faults on the emulated board")
     Scenario("wiring-blocked", "the 90° move with the shoulder blocked from 0.5 s on (an "

@@ -236,3 +236,14 @@ def test_hil_report_options_need_the_simavr_target():
     from armloop.host.app.cli import main
 
     assert main(["hil", str(SEED_ARM), "--report", "/tmp/x"]) == 2
+
+
+@pytest.mark.simavr
+def test_a_short_block_mid_move_passes_the_drive_watch_and_the_arm_recovers():
+    """The shoulder blocked for 0.2 s at full speed (shorter than the watch's tracking and
+    stuck times): no fault, and the streamed move still ends at its pose, as predicted."""
+    from armloop.hil.scenarios import run_scenario
+
+    r = run_scenario(SEED, "stream-blocked-release")
+    assert r.passed, r.checks
+    assert r.emulated.status["fault"] == 0 and r.figures["state_mismatches"] == 0
