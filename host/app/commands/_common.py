@@ -334,6 +334,16 @@ def add_no_reset_argument(parser: argparse.ArgumentParser) -> None:
                              "does); docs/serial-port.md")
 
 
+def add_link_arguments(p: argparse.ArgumentParser) -> None:
+    """``--port``, ``--baud`` and ``--no-reset``: the options of every command that talks to
+    a board."""
+    p.add_argument("--port", metavar="PORT",
+                   help="serial port, or 'emulated' for the simavr Uno (default: find one)")
+    p.add_argument("--baud", type=BAUD, default=250000,
+                   help="baud rate (default 250000, the firmware's)")
+    add_no_reset_argument(p)
+
+
 def check_restart(port: str, link: BoardLink) -> Restart | None:
     """Whether the board on ``port`` restarted since this host last talked to it (its boot
     id differs from the one remembered) or as the port opened (its boot banner came)."""

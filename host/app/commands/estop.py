@@ -16,10 +16,9 @@ from pathlib import Path
 
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
-    BAUD,
     Ranged,
+    add_link_arguments,
     add_model_argument,
-    add_no_reset_argument,
     add_subcommand,
     check_restart,
     model_from_args,
@@ -52,11 +51,7 @@ def register(sub) -> None:
         example="armloop estop examples/seed_arm.toml --port /dev/ttyACM0 --no-reset",
     )
     add_model_argument(p)
-    p.add_argument("--port", metavar="PORT",
-                   help="serial port, or 'emulated' for the simavr Uno (default: find one)")
-    p.add_argument("--baud", type=BAUD, default=250000,
-                   help="baud rate (default 250000, the firmware's)")
-    add_no_reset_argument(p)
+    add_link_arguments(p)
     p.add_argument("--timeout", type=Ranged(0.1, 60.0, "s", "a stop is confirmed within "
                                             "a few ticks"),
                    default=CONFIRM_TIMEOUT_S, metavar="S",

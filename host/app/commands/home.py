@@ -17,10 +17,9 @@ from pathlib import Path
 from armloop.codegen.homing import search_speed, search_torque
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
-    BAUD,
     Ranged,
+    add_link_arguments,
     add_model_argument,
-    add_no_reset_argument,
     add_subcommand,
     check_restart,
     model_from_args,
@@ -53,11 +52,7 @@ def register(sub) -> None:
         example="armloop home examples/seed_arm.toml --port /dev/ttyACM0 --at-rest",
     )
     add_model_argument(p)
-    p.add_argument("--port", metavar="PORT",
-                   help="serial port, or 'emulated' for the simavr Uno (default: find one)")
-    p.add_argument("--baud", type=BAUD, default=250000,
-                   help="baud rate (default 250000, the firmware's)")
-    add_no_reset_argument(p)
+    add_link_arguments(p)
     p.add_argument("--joints", metavar="NAMES",
                    help="comma-separated joint names (default: every joint the action "
                         "applies to)")

@@ -25,11 +25,10 @@ import numpy as np
 
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
-    BAUD,
     Ranged,
     add_input,
+    add_link_arguments,
     add_model_argument,
-    add_no_reset_argument,
     add_output,
     add_subcommand,
     check_restart,
@@ -81,11 +80,7 @@ def register(sub) -> None:
         "--deg --telemetry run.csv",
     )
     add_model_argument(p)
-    p.add_argument("--port", metavar="PORT",
-                   help="serial port, or 'emulated' for the simavr Uno (default: find one)")
-    p.add_argument("--baud", type=BAUD, default=250000,
-                   help="baud rate (default 250000, the firmware's)")
-    add_no_reset_argument(p)
+    add_link_arguments(p)
     src = p.add_argument_group("the move (one of)")
     src.add_argument("--from", dest="q_from", metavar="Q1,Q2,...",
                      help="start pose, joint order (rad unless --deg); with --to")
