@@ -135,18 +135,22 @@ class NativeBoard:
     """A running ``board_native`` on a pseudo-terminal; use as a context manager.
 
     ``port``: the pty slave to open with pyserial; ``info``: the program's first line
-    (pty, pid, boot_id, rate_mhz, n_joints, queue_depth, model_hash, fast, plant).
+    (pty, pid, boot_id, rate_mhz, n_joints, queue_depth, model_hash, fast, step, plant).
+    ``step=True``: ticks run only on :meth:`run_ticks` (the link layer's clock is the tick
+    count, as on the AVR), and :meth:`block` holds joints still.
     Leaving the context sends SIGTERM and waits for the exit.
     """
 
     def __init__(self, model: ArmModel, fast: bool = False, record: str | Path | None = None,
                  plant: str = "ideal", pose: Sequence[int] | None = None,
                  boot_id: int | None = None, sanitize: bool = False,
-                 extra_args: Sequence[str] = ()) -> None:
+                 extra_args: Sequence[str] = (), step: bool = False) -> None:
         exe = build_board_native(model, sanitize=sanitize)
         args = [str(exe), "--pty", "--plant", plant]
         if fast:
             args.append("--fast")
+        if step:
+            args.append("--step")
         if record is not None:
             args += ["--record", str(record)]
         if pose is not None:
@@ -180,6 +184,36 @@ class NativeBoard:
                                f"{STARTUP_TIMEOUT_S:g} s")
         return self.proc.stdout.readline().decode(errors="replace")
 
+    def _command(self, line: str) -> str:
+        """``--step``: send one command line, return the program's answer line."""
+        try:
+            self.proc.stdin.write(line.encode() + b"\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            raise ArmloopError(f"board_native has stopped: {self._exit_text()}") from None
+        answer = self.proc.stdout.readline().decode(errors="replace").strip()
+        if not answer:
+            raise ArmloopError(f"board_native has stopped: {self._exit_text()}")
+        return answer
+
+    def _exit_text(self) -> str:
+        code = self.close()
+        return f"exit {code}: {self.stderr.strip()[-2000:]}"
+
+    def run_ticks(self, n: int) -> int:
+        """``--step``: run ``n`` ticks (the link served before each); the tick count after."""
+        answer = self._command(f"t {int(n)}")
+        kind, _, value = answer.partition(" ")
+        if kind != "t":
+            raise ArmloopError(f"board_native answered {answer!r} to 't {n}'")
+        return int(value)
+
+    def block(self, mask: int) -> None:
+        """``--step``: the joints of ``mask`` keep their measured count (0 frees them)."""
+        answer = self._command(f"b {int(mask)}")
+        if answer != f"b {int(mask)}":
+            raise ArmloopError(f"board_native answered {answer!r} to 'b {mask}'")
+
     def close(self, timeout: float = 10.0) -> int:
         """SIGTERM, wait, and return the exit code (kills it after ``timeout``); idempotent."""
         if self.proc.stderr.closed:
@@ -206,9 +240,14 @@ class NativeBoard:
 
 
 def record_dtype(n: int) -> np.dtype:
-    """One tick of a ``--record`` file: tick, state, fault, mode, q_des[n] (counts Q8)."""
+    """One tick of a ``--record`` file: tick, state, fault, mode, queue_used (committed
+    slots after the tick), then per joint q_des (counts Q8, the tick's setpoint), q_meas
+    (counts, read at its start), qd_des (the desired velocity after the clamp), hold_q8
+    (the held pose after the tick), torque (torque Q) and duty."""
     return np.dtype([("tick", "<u4"), ("state", "u1"), ("fault", "u1"), ("mode", "u1"),
-                     ("pad", "u1"), ("q_des", "<i4", (n,))])
+                     ("queue_used", "u1"), ("q_des", "<i4", (n,)), ("q_meas", "<i4", (n,)),
+                     ("qd_des", "<i4", (n,)), ("hold_q8", "<i4", (n,)),
+                     ("torque", "<i4", (n,)), ("duty", "<i4", (n,))])
 
 
 def read_record(path: str | Path, n: int) -> np.ndarray:

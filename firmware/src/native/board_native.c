@@ -1,8 +1,8 @@
 /* board_native: the firmware's link layer, piece queue, safety, piece evaluation and
  * generated control step as a host program that talks over a pseudo-terminal.
  *
- *   board_native --pty [--fast] [--record FILE] [--plant ideal|hold] [--pose C,C,...]
- *                [--boot-id N] [--max-ticks N]
+ *   board_native --pty [--fast | --step] [--record FILE] [--plant ideal|hold]
+ *                [--pose C,C,...] [--boot-id N] [--max-ticks N]
  *
  * The generic runtime sources (isr.c's rt_tick, safety.c, queue.c) and the link layer
  * run on the native port of the board interface (board.h, native/board_port.h). One
@@ -11,7 +11,15 @@
  *   default  in real time at the model's rate (Timer1's exact period; ppoll for bytes
  *            until the deadline, clock_nanosleep to it);
  *   --fast   free-running: one tick whenever a pass of the loop read nothing.
- * The link layer's clock (heartbeats, host silence) is the wall clock in both modes.
+ *   --step   ticks on the host's word (stdin, a pipe): the line "t N" runs N ticks, the
+ *            link polled before each, and is answered "t TICK" on stdout once they ran;
+ *            "b MASK" blocks the joints of the bit mask (their measured count stays
+ *            where it is, a joint held by an obstacle; "b 0" frees them), answered
+ *            "b MASK". Between commands the link is served and no tick runs, so a host
+ *            that waits for its frames' answers before it asks for ticks gets the same
+ *            run every time.
+ * The link layer's clock (heartbeats, host silence) is the wall clock in the first two
+ * modes; with --step it is the tick count, as on the AVR.
  *
  * Sensors (--plant): "ideal" feeds back q_meas = the previous tick's setpoint rounded
  * to whole counts (a perfect actuator one tick behind); "hold" keeps every joint at
@@ -20,8 +28,11 @@
  * Output: the first line on stdout is JSON: {"pty": slave path, "pid", "boot_id",
  * "rate_mhz", "n_joints", "queue_depth", "model_hash", "fast", "plant"}.
  * --record FILE: one little-endian record per tick: u32 tick, u8 state, u8 fault,
- * u8 mode (the control step's: 0 LIMP, 1 HOLD, 2 TRACK), u8 0, i32 q_des[n] (counts
- * Q8, the tick's setpoint).
+ * u8 mode (the control step's: 0 LIMP, 1 HOLD, 2 TRACK), u8 queue_used (committed
+ * slots after the tick), then per joint i32 q_des[n] (counts Q8, the tick's setpoint),
+ * q_meas[n] (counts, read at the tick's start), qd_des[n] (the control step's desired
+ * velocity, after the clamp), hold_q8[n] (the held pose after the tick, counts Q8),
+ * torque[n] (commanded, torque Q, after the cuts) and duty[n].
  * Exit 0 on SIGTERM/SIGINT, on end of file of stdin when stdin is a pipe or socket (the
  * parent went away), or after --max-ticks; 2 on a usage or system error. */
 #define _GNU_SOURCE
@@ -43,6 +54,7 @@
 #include "linklayer.h"
 #include "queue.h"
 #include "runtime.h"
+#include "safety.h"
 #include "uart.h"
 
 #define N ARMLOOP_N_JOINTS
@@ -53,6 +65,8 @@ static uint64_t period_ns;
 static uint32_t boot_id;
 static FILE *record;
 static int plant_hold;
+static int step_mode;
+static uint32_t blocked; /* --step "b MASK": joints whose measured count stays put */
 static int32_t pose[N];
 static const uint8_t sensor_pot[N] = NATIVE_SENSOR_POT;
 static const uint8_t sensor_index[N] = NATIVE_SENSOR_INDEX;
@@ -66,8 +80,9 @@ static void die(const char *what)
 
 static void usage(const char *msg)
 {
-    fprintf(stderr, "board_native: %s\nusage: board_native --pty [--fast] [--record FILE] "
-                    "[--plant ideal|hold] [--pose C,C,...] [--boot-id N] [--max-ticks N]\n",
+    fprintf(stderr, "board_native: %s\nusage: board_native --pty [--fast | --step] "
+                    "[--record FILE] [--plant ideal|hold] [--pose C,C,...] [--boot-id N] "
+                    "[--max-ticks N]\n",
             msg);
     exit(2);
 }
@@ -91,6 +106,9 @@ static struct timespec ts_of(uint64_t ns)
 
 uint32_t link_platform_clock(void)
 {
+    if (step_mode) {
+        return rt_tick_count;
+    }
     return (uint32_t)((mono_ns() - t0_ns) / period_ns);
 }
 
@@ -121,18 +139,24 @@ static void write_sensors(const int32_t *counts)
     (void)encoder_bits;
 }
 
+static void put_i32s(uint8_t *at, const int32_t *v)
+{
+    memcpy(at, v, 4 * N); /* little-endian hosts only (x86-64, aarch64) */
+}
+
 static void run_tick(void)
 {
     static rt_status_t st;
     static int32_t meas[N];
     static int have_setpoint;
-    uint8_t rec[8 + 4 * N];
+    uint8_t rec[8 + 4 * N * 6];
+    int32_t duty[N];
     uint8_t j, mode;
 
     for (j = 0; j < N; j++) {
         if (plant_hold || !have_setpoint) {
             meas[j] = pose[j];
-        } else {
+        } else if (!(blocked >> j & 1u)) {
             meas[j] = (int32_t)(((int64_t)st.setpoint_q8[j] + 128) >> 8);
         }
     }
@@ -149,8 +173,16 @@ static void run_tick(void)
     rec[4] = st.state;
     rec[5] = st.fault;
     rec[6] = mode;
-    rec[7] = 0;
-    memcpy(rec + 8, st.setpoint_q8, 4 * N);
+    rec[7] = st.queue_used;
+    for (j = 0; j < N; j++) {
+        duty[j] = st.duty[j];
+    }
+    put_i32s(rec + 8, st.setpoint_q8);
+    put_i32s(rec + 8 + 4 * N, st.q_meas);
+    put_i32s(rec + 8 + 8 * N, rt_in.qd_des);
+    put_i32s(rec + 8 + 12 * N, rt_s.hold_q8);
+    put_i32s(rec + 8 + 16 * N, st.torque);
+    put_i32s(rec + 8 + 20 * N, duty);
     if (fwrite(rec, sizeof rec, 1, record) != 1) {
         die("writing the record file");
     }
@@ -223,6 +255,75 @@ static void on_signal(int sig)
     quit = 1;
 }
 
+/* --step: one command line from the host; the ticks it asks for (0: none). */
+static unsigned long step_command(const char *line)
+{
+    char *end;
+    unsigned long v;
+    if ((line[0] == 't' || line[0] == 'b') && line[1] == ' ') {
+        v = strtoul(line + 2, &end, 0);
+        if (end != line + 2 && *end == '\0') {
+            if (line[0] == 't') {
+                if (v == 0) {
+                    printf("t %lu\n", (unsigned long)rt_tick_count);
+                    fflush(stdout);
+                }
+                return v;
+            }
+            blocked = (uint32_t)v;
+            printf("b %lu\n", v);
+            fflush(stdout);
+            return 0;
+        }
+    }
+    fprintf(stderr, "board_native: unknown --step command '%s'\n", line);
+    exit(2);
+}
+
+/* --step: the main loop. Returns when stdin ends or a signal asks. */
+static void step_loop(int master, const sigset_t *unblocked)
+{
+    char line[64];
+    size_t len = 0;
+    unsigned long pending = 0;
+    while (!quit) {
+        struct pollfd fds[2];
+        struct timespec timeout = ts_of(50000000ull);
+        int got = io_pass(master);
+        if (pending > 0) {
+            run_tick();
+            if (--pending == 0) {
+                if (record != NULL) {
+                    fflush(record);
+                }
+                printf("t %lu\n", (unsigned long)rt_tick_count);
+                fflush(stdout);
+            }
+            continue;
+        }
+        if (got) {
+            continue;
+        }
+        fds[0].fd = master;
+        fds[0].events = (short)(POLLIN | (uart_tx_empty() ? 0 : POLLOUT));
+        fds[1].fd = 0;
+        fds[1].events = POLLIN;
+        if (ppoll(fds, 2, &timeout, unblocked) > 0 && (fds[1].revents & (POLLIN | POLLHUP))) {
+            char c;
+            if (read(0, &c, 1) <= 0) {
+                return; /* the parent went away */
+            }
+            if (c == '\n') {
+                line[len] = '\0';
+                len = 0;
+                pending = step_command(line);
+            } else if (len + 1 < sizeof line) {
+                line[len++] = c;
+            }
+        }
+    }
+}
+
 static void parse_pose(const char *s)
 {
     uint8_t j;
@@ -264,6 +365,8 @@ int main(int argc, char **argv)
             use_pty = 1;
         } else if (strcmp(a, "--fast") == 0) {
             fast = 1;
+        } else if (strcmp(a, "--step") == 0) {
+            step_mode = 1;
         } else if (strcmp(a, "--record") == 0 && i + 1 < argc) {
             record_path = argv[++i];
         } else if (strcmp(a, "--plant") == 0 && i + 1 < argc) {
@@ -286,6 +389,9 @@ int main(int argc, char **argv)
     if (!use_pty) {
         usage("--pty is required (the only transport)");
     }
+    if (step_mode && fast) {
+        usage("--fast and --step exclude each other");
+    }
     if (record_path != NULL && (record = fopen(record_path, "wb")) == NULL) {
         die(record_path);
     }
@@ -302,6 +408,9 @@ int main(int argc, char **argv)
 
     master = open_pty(path, sizeof path, &slave);
     watch_stdin = fstat(0, &sb) == 0 && (S_ISFIFO(sb.st_mode) || S_ISSOCK(sb.st_mode));
+    if (step_mode && !watch_stdin) {
+        usage("--step takes its commands on stdin, a pipe");
+    }
 
     period_ns = 1000000000ull * ARMLOOP_TIMER1_PRESCALER * (ARMLOOP_TIMER1_TOP + 1ull) /
                 ARMLOOP_F_CPU;
@@ -312,12 +421,16 @@ int main(int argc, char **argv)
 
     printf("{\"pty\": \"%s\", \"pid\": %ld, \"boot_id\": %lu, \"rate_mhz\": %llu, "
            "\"n_joints\": %u, \"queue_depth\": %u, \"model_hash\": \"%s\", \"fast\": %s, "
-           "\"plant\": \"%s\"}\n",
+           "\"step\": %s, \"plant\": \"%s\"}\n",
            path, (long)getpid(), (unsigned long)boot_id,
            (unsigned long long)(1000000000000ull / period_ns), (unsigned)N,
            (unsigned)RT_QUEUE_DEPTH, ARMLOOP_MODEL_HASH, fast ? "true" : "false",
-           plant_hold ? "hold" : "ideal");
+           step_mode ? "true" : "false", plant_hold ? "hold" : "ideal");
     fflush(stdout);
+    if (step_mode) {
+        step_loop(master, &unblocked);
+        quit = 1;
+    }
 
     next = t0_ns + period_ns;
     while (!quit) {
