@@ -200,9 +200,11 @@ class NativeBoard:
         code = self.close()
         return f"exit {code}: {self.stderr.strip()[-2000:]}"
 
-    def run_ticks(self, n: int) -> int:
-        """``--step``: run ``n`` ticks (the link served before each); the tick count after."""
-        answer = self._command(f"t {int(n)}")
+    def run_ticks(self, n: int, written: int | None = None) -> int:
+        """``--step``: run ``n`` ticks (the link served before each); the tick count after.
+        ``written``: the bytes the host has written to the port so far; the ticks wait
+        until the board has read them all."""
+        answer = self._command(f"t {int(n)}" if written is None else f"t {int(n)} {written}")
         kind, _, value = answer.partition(" ")
         if kind != "t":
             raise ArmloopError(f"board_native answered {answer!r} to 't {n}'")

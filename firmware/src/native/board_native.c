@@ -11,8 +11,12 @@
  *   default  in real time at the model's rate (Timer1's exact period; ppoll for bytes
  *            until the deadline, clock_nanosleep to it);
  *   --fast   free-running: one tick whenever a pass of the loop read nothing.
- *   --step   ticks on the host's word (stdin, a pipe): the line "t N" runs N ticks, the
- *            link polled before each, and is answered "t TICK" on stdout once they ran;
+ *   --step   ticks on the host's word (stdin, a pipe): the line "t N [B]" runs N ticks,
+ *            the link polled before each, and is answered "t TICK" on stdout once they
+ *            ran; with B (the bytes the host has written to the pty so far) the ticks
+ *            wait until the board has read that many (or its receive ring is full), so
+ *            a frame written before the command is taken before the ticks, whatever the
+ *            kernel's pty latency;
  *            "b MASK" blocks the joints of the bit mask (their measured count stays
  *            where it is, a joint held by an obstacle; "b 0" frees them), answered
  *            "b MASK". Between commands the link is served and no tick runs, so a host
@@ -67,6 +71,7 @@ static FILE *record;
 static int plant_hold;
 static int step_mode;
 static uint32_t blocked; /* --step "b MASK": joints whose measured count stays put */
+static unsigned long long rx_total; /* bytes read from the pty */
 static int32_t pose[N];
 static const uint8_t sensor_pot[N] = NATIVE_SENSOR_POT;
 static const uint8_t sensor_index[N] = NATIVE_SENSOR_INDEX;
@@ -232,6 +237,7 @@ static int io_pass(int master)
                 uart_native_rx_put(buf[i]);
             }
             got = (int)r;
+            rx_total += (unsigned long long)r;
         } else if (r < 0 && errno != EAGAIN && errno != EIO && errno != EINTR) {
             die("reading the pty");
         }
@@ -255,13 +261,19 @@ static void on_signal(int sig)
     quit = 1;
 }
 
-/* --step: one command line from the host; the ticks it asks for (0: none). */
-static unsigned long step_command(const char *line)
+/* --step: one command line from the host; the ticks it asks for (0: none), and in
+ * *want_rx the bytes to have read before them. */
+static unsigned long step_command(const char *line, unsigned long long *want_rx)
 {
     char *end;
     unsigned long v;
     if ((line[0] == 't' || line[0] == 'b') && line[1] == ' ') {
         v = strtoul(line + 2, &end, 0);
+        if (line[0] == 't' && end != line + 2 && *end == ' ') {
+            char *end2;
+            *want_rx = strtoull(end + 1, &end2, 0);
+            end = end2;
+        }
         if (end != line + 2 && *end == '\0') {
             if (line[0] == 't') {
                 if (v == 0) {
@@ -286,10 +298,24 @@ static void step_loop(int master, const sigset_t *unblocked)
     char line[64];
     size_t len = 0;
     unsigned long pending = 0;
+    unsigned long long want_rx = 0;
     while (!quit) {
         struct pollfd fds[2];
         struct timespec timeout = ts_of(50000000ull);
         int got = io_pass(master);
+        if (pending > 0 && rx_total < want_rx && uart_native_rx_free() > 0) {
+            /* the host's bytes are on their way through the pty: wait for them (and
+             * end with the host) */
+            fds[0].fd = master;
+            fds[0].events = POLLIN;
+            fds[1].fd = 0;
+            fds[1].events = 0;
+            timeout = ts_of(1000000ull);
+            if (ppoll(fds, 2, &timeout, unblocked) > 0 && (fds[1].revents & POLLHUP)) {
+                return;
+            }
+            continue;
+        }
         if (pending > 0) {
             run_tick();
             if (--pending == 0) {
@@ -316,7 +342,7 @@ static void step_loop(int master, const sigset_t *unblocked)
             if (c == '\n') {
                 line[len] = '\0';
                 len = 0;
-                pending = step_command(line);
+                pending = step_command(line, &want_rx);
             } else if (len + 1 < sizeof line) {
                 line[len++] = c;
             }
