@@ -25,6 +25,13 @@
 #endif
 
 #define SEQ_NONE 0xFFFFFFFFUL
+/* A block the control tick cannot interrupt (natively one thread: the tick runs between
+ * passes of the main loop). */
+#if defined(__AVR__)
+#define LINK_ATOMIC ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+#else
+#define LINK_ATOMIC
+#endif
 /* Wire bytes of a frame with a payload of n bytes (COBS adds one, then the delimiter). */
 #define WIRE_OF(n) (LINK_MIN_FRAME + (n) + 2u)
 #define ACK_WIRE WIRE_OF(LINK_ACK_SIZE) /* an ACK frame on the wire */
@@ -393,17 +400,34 @@ static uint8_t on_piece(const link_frame_t *f)
 }
 
 /* The envelope check of the frame's joints ended with status: commit the slot once its
- * last joint passed, or drop the assembly. */
+ * last joint passed, or drop the assembly. A slot checked as the continuation of a
+ * committed piece is committed only while that piece is still queued: an underrun, a
+ * lost link or a fault may have flushed it (and the board stopped) while the slot was
+ * assembled or checked, and the slot would then begin a new move at the old one's
+ * speed, not at rest (DISCONTINUOUS, the slot dropped). */
 static uint8_t piece_checked(uint8_t status)
 {
     rt_slot_t *s = asm_slot;
+    uint8_t orphan = 0;
     if (status != LINK_ACK_OK || s == 0) {
         discard_assembly();
         return status;
     }
     asm_next = (uint8_t)(chk_first + chk_count);
     if (asm_next == ARMLOOP_N_JOINTS) {
-        rt_queue_commit();
+        LINK_ATOMIC
+        {
+            /* the tick pops and flushes the queue: test and commit without one between */
+            if (asm_continues && rt_queue_used() == 0) {
+                orphan = 1;
+            } else {
+                rt_queue_commit();
+            }
+        }
+        if (orphan) {
+            discard_assembly();
+            return LINK_ACK_DISCONTINUOUS;
+        }
         rt_env_accept();
         have_prev = (s->flags & RT_PIECE_LAST) == 0;
         prev_end = s->start_tick + s->ticks;
