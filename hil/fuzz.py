@@ -17,11 +17,12 @@ envelope accepts there, found with the reference check, and one tick longer), ``
 a random tick, ``ESTOP``, ``LIMP`` then ``CLEAR_FAULT``, ``CLEAR_FAULT`` of a latched
 fault (and of the wrong one), a new ``HELLO`` in the middle of a move, link silence (the
 board's watchdog), a slow host (ticks between the frames of one piece), blocked joints
-(the native plant holds their count: the drive watch), and board resets: with the arm put back at its power-up pose, or with it elsewhere (a
-quadrature joint counts from 0 wherever it boots, so only "it holds where it is" is
-asserted there). Pieces are sent as raw frames (:mod:`armloop.host.link.framing` and
-:mod:`armloop.host.link.messages`), never through the streamer: the host's own
-pre-check (``require_within``) would refuse what the board must refuse itself.
+(the native plant holds their count: the drive watch), and board resets: with the arm put
+back at its power-up pose, or with it elsewhere (a quadrature joint counts from 0 wherever
+it boots, so only "it holds where it is" is asserted there). Pieces are sent as raw
+frames (:mod:`armloop.host.link.framing` and :mod:`armloop.host.link.messages`), never
+through the streamer: the host's own pre-check (``require_within``) would refuse what the
+board must refuse itself.
 
 **Invariants** (:func:`check_ticks`, every tick of the board's own record):
 
@@ -82,7 +83,12 @@ import numpy as np
 import serial
 
 from armloop.codegen.envelope import Envelope, check_joint, velocity_limits
-from armloop.codegen.firmware_build import build_firmware, load_board, queue_depth
+from armloop.codegen.firmware_build import (
+    LIMIT_MARGIN_DEG,
+    build_firmware,
+    load_board,
+    queue_depth,
+)
 from armloop.codegen.fixed import wrap
 from armloop.codegen.monitor import monitor
 from armloop.codegen.pieces_fixed import (
@@ -135,7 +141,9 @@ from armloop.host.link.messages import (
     joints_per_frame,
 )
 from armloop.host.link.streamer import fixed_pieces
+from armloop.host.model.analysis import analyze
 from armloop.host.model.arm import ArmModel, Pins, load_model
+from armloop.host.model.dynamics import gravity_torque, mass_matrix
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.resources import example
 from armloop.host.model.trajectory.sync import plan_for_model
@@ -174,27 +182,38 @@ class Bounds:
     ``lo8``/``hi8``: the setpoint clamp (counts Q8, ``armloop_runtime.h``'s
     ``RT_CLAMP_SETPOINTS``, :class:`armloop.codegen.runtime_ref.Runtime`'s ``clamp``);
     ``qd``: the desired-velocity clamp (:func:`velocity_limits`); ``torque``: the torque Q
-    limit; ``pwm_top``.
+    limit; ``pwm_top``; ``fault_lo``/``fault_hi``: the measured counts beyond which the
+    board latches POSITION_LIMIT (the limits and 2°).
 
     ``margin_q8``: how far the arm may be past a limit (counts Q8). The board never
-    commands a position beyond a limit (``setpoint``, checked exactly). The envelope lets
-    a stop from an accepted state end up to ``slack8`` beyond the limit (envelope.py: two
-    ticks of the velocity bound and an eighth of the deceleration), but the clamp cuts that
-    path at the limit, so no setpoint goes there; what the arm adds is its following error
-    ``e = q − q_des`` while it runs into the clamped setpoint. Hence:
+    commands a position beyond a limit (``setpoint``, checked exactly), but it accepts a
+    state from which a stop at ``a_max`` ends up to ``slack8`` past the limit
+    (codegen/envelope.py: two ticks of the velocity bound and an eighth of the
+    deceleration, for the discrete stop's excess over a continuous one and a state
+    extrapolated past an acceleration step): the clamp halts the setpoint at the limit,
+    and an arm that brakes at ``a_max`` from the speed it has there runs on for that
+    distance. On top of that comes its following error when the clamp engages, and the
+    encoder's half count. Hence:
 
-    * **native** (``plant="ideal"``): the board program's plant reads back the previous
-      tick's setpoint rounded to whole counts (and a blocked joint stays where it was,
-      inside): the following error is the rounding, so the margin is **one count** (256);
-    * **emulated** (``plant="physical"``, simavr with the plant at the pins): the arm is
-      the model's dynamics driven by the firmware's duty. Its position reaches the board
-      through the encoder (``floor(q·cpr + ½)``: half a count), and it lags or leads the
-      setpoint by the PID's following error, which the board bounds only through its
-      drive watch: an error beyond ``error_q8`` (``torque_limit / (2 kp)``, 8 counts ..
-      10°) for ``tracking_time`` latches TRACKING and holds. The honest bound is therefore
-      **one count plus the drive watch's following-error bound**: ``256 + error_q8``
-      (seed arm: 1 + 113.8 counts, 10.09°). The measured worst overshoot is reported
-      beside it (:attr:`Report.worst_overshoot`).
+    * **native** (``plant="ideal"``): the board program's plant is the previous setpoint
+      read back in whole counts (a blocked joint stays where it was, inside): it halts
+      with the setpoint, no following error: margin **one count** (256);
+    * **emulated** (``plant="physical"``, simavr with the plant at the pins): **one count
+      plus the braking slack plus the following error**, ``256 + slack8 + error_q8``. The
+      board bounds the following error only through its drive watch (TRACKING beyond
+      ``error_q8`` = ``torque_limit / (2 kp)``, 8 counts .. 10°, for ``tracking_time``), so
+      ``error_q8`` is its honest bound. Seed arm: 1 + 7.0 + 113.8 counts (10.7°). This
+      holds for an arm that can follow its setpoints (``fit``, :func:`fit_joints`): a
+      drive that brakes the joint at ``a_max`` and a loop that is stable, with a phase
+      margin of at least 20°, at the control rate. Where either fails the model is one
+      the arm cannot do (the envelope's stop is not the arm's, or the arm oscillates about
+      any setpoint), and the joint's position is reported (:attr:`Report.unfit`) rather
+      than checked.
+
+    ``fit`` also decides whether the drive watch must stay quiet (``healthy_watch``): on
+    the physical arm as above; natively, whether the drive has torque enough for accepted
+    motion (:func:`braking_drives`), since a feedforward at its limit with the joint still
+    is what STUCK looks for.
     """
 
     lo8: tuple[int, ...]
@@ -208,18 +227,27 @@ class Bounds:
     cpr: tuple[float, ...]
     rest_q8: tuple[int, ...]
     smooth_q8: tuple[int, ...]
+    fit: tuple[bool, ...]
+    fault_lo: tuple[int, ...]
+    fault_hi: tuple[int, ...]
+    ideal: bool = True
 
     @classmethod
     def of(cls, model: ArmModel, plant: str = "ideal") -> Bounds:
         f = quantize(model)
-        lo, hi = [], []
+        lo, hi, flo, fhi = [], [], [], []
         for j in model.joints:
             c = j.encoder.counts / (2 * math.pi)
             lo.append(math.ceil(j.limits.q_min * c * 256))
             hi.append(math.floor(j.limits.q_max * c * 256))
+            m = max(4, math.ceil(math.radians(LIMIT_MARGIN_DEG) * c))
+            flo.append(math.floor(j.limits.q_min * c) - m)
+            fhi.append(math.ceil(j.limits.q_max * c) + m)
         mon = monitor(model, f)
         env = Envelope.of(model)
-        margin = [256 if plant == "ideal" else 256 + m.error_q8 for m in mon]
+        ideal = plant == "ideal"
+        margin = [256 if ideal else 256 + e.slack8 + m.error_q8
+                  for e, m in zip(env.joints, mon, strict=True)]
         rest, smooth = [], []
         for j, e in zip(model.joints, env.joints, strict=True):
             # a first piece's |D1| < (cont_v + 1) 2**v_shift (Q40), its first two outputs
@@ -230,15 +258,56 @@ class Bounds:
             # the second difference of the setpoints: a_tol within a piece, at a boundary
             # the continuity's position (cont_q8) and velocity (cont_v) tolerances too
             smooth.append(a_tol + e.cont_q8 + v0 + 4)
+        # the ideal plant follows whatever the drive: what it needs is torque enough not
+        # to saturate on accepted motion (else STUCK sees a full torque and no motion)
+        fit = braking_drives(model) if ideal else fit_joints(model)
         return cls(tuple(lo), tuple(hi), tuple(velocity_limits(model, f)),
                    tuple(jf.torque_limit for jf in f.joints), f.pwm_top, tuple(margin),
                    tuple(m.error_q8 for m in mon), tuple(e.slack8 for e in env.joints),
                    tuple(j.encoder.counts / (2 * math.pi) for j in model.joints),
-                   tuple(rest), tuple(smooth))
+                   tuple(rest), tuple(smooth), fit, tuple(flo), tuple(fhi), ideal)
 
     def clamp(self, q8: Sequence[int]) -> list[int]:
         return [min(max(int(q), lo), hi) for q, lo, hi in zip(q8, self.lo8, self.hi8,
                                                                strict=True)]
+
+    @property
+    def checks_plant(self) -> tuple[bool, ...]:
+        """The joints whose position is checked: every one of the ideal plant (which
+        follows its setpoint whatever the drive), the fit ones of the physical arm."""
+        return (True,) * len(self.fit) if self.ideal else self.fit
+
+
+#: The least phase margin (deg) of a joint's sampled loop at the control rate for the arm to
+#: count as following its setpoints.
+FIT_PHASE_MARGIN_DEG = 20.0
+
+
+def fit_joints(model: ArmModel) -> tuple[bool, ...]:
+    """Per joint: whether the arm can follow its setpoints, so that the board's guarantees
+    reach the arm: its drive brakes it at ``a_max`` (:func:`braking_drives`) and its loop
+    is stable at the control rate with :data:`FIT_PHASE_MARGIN_DEG` of phase margin
+    (:func:`armloop.host.model.analysis.analyze`, the sampled loop with the model's
+    computation delay, at the default pose)."""
+    rows = [a.rows[0] for a in analyze(model, rates=[model.control.rate_hz])]
+    return tuple(bool(b and r.discrete_stable and r.discrete.phase_margin >= FIT_PHASE_MARGIN_DEG)
+                 for b, r in zip(braking_drives(model), rows, strict=True))
+
+
+def braking_drives(model: ArmModel, poses: int = 400, seed: int = 0) -> tuple[bool, ...]:
+    """Per joint: whether its torque limit brakes it at ``a_max`` everywhere, every joint
+    accelerating at its own ``a_max`` the worst way, gravity against it and its viscous
+    drag at ``v_max`` (poses sampled over the limits, the limits' corners among them)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = model.q_min, model.q_max
+    qs = [rng.uniform(lo, hi) for _ in range(poses)] + [lo, hi]
+    need = np.zeros(model.n)
+    for q in qs:
+        m = np.abs(mass_matrix(model, q))
+        need = np.maximum(need, m @ model.a_max + np.abs(gravity_torque(model, q)))
+    drag = np.array([j.drive.viscous * j.limits.v_max for j in model.joints])
+    tl = np.array([j.drive.torque_limit for j in model.joints])
+    return tuple(bool(x) for x in need + drag <= tl)
 
 
 # ----------------------------------------------------------------------------- frames
@@ -843,7 +912,10 @@ class Report:
     faults: Counter = field(default_factory=Counter)  # faults the board latched
     violations: list[Violation] = field(default_factory=list)
     violation_counts: Counter = field(default_factory=Counter)
-    worst_overshoot: dict[str, float] = field(default_factory=dict)  # arm -> counts past
+    #: arm -> per joint, counts past a limit (negative: inside); and the joints of an arm that
+    #: cannot follow its setpoints (their position is not checked: Bounds)
+    worst_overshoot: dict[str, list[float]] = field(default_factory=dict)
+    unfit: dict[str, list[int]] = field(default_factory=dict)
     target_errors: list[str] = field(default_factory=list)
     races: int = 0  # emulated: answers decided while the queue could change
     wall_s: float = 0.0
@@ -862,6 +934,7 @@ class Report:
         self.ticks += other.ticks
         self.violations += other.violations
         self.worst_overshoot.update(other.worst_overshoot)
+        self.unfit.update(other.unfit)
         self.target_errors += other.target_errors
         self.races += other.races
         self.wall_s += other.wall_s
@@ -879,6 +952,7 @@ class Report:
                 "violation_counts": dict(self.violation_counts),
                 "violation_examples": [v.as_dict() for v in self.violations],
                 "worst_overshoot_counts": self.worst_overshoot,
+                "unfit_joints": self.unfit,
                 "target_errors": self.target_errors, "races": self.races,
                 "ticks_sha256": self.digest.hexdigest(), "wall_s": round(self.wall_s, 2)}
 
@@ -888,12 +962,13 @@ class Report:
 
 def check_ticks(rows: np.ndarray, b: Bounds, owner: np.ndarray, limp_ok: np.ndarray,
                 describe: Callable[[int], tuple[dict[str, Any], list[str]]],
-                report: Report) -> float:
+                report: Report) -> np.ndarray:
     """Check every tick of ``rows`` against the per-tick invariants; violations go to
     ``report`` with the input ``owner[i]`` that was being fed at tick ``i``. Returns the
-    worst overshoot of the plant past a limit (counts; negative: it stayed inside)."""
+    worst overshoot of the plant past a limit per joint (counts; negative: it stayed
+    inside)."""
     if len(rows) == 0:
-        return -math.inf
+        return np.full(len(b.lo8), -math.inf)
     lo8, hi8 = np.array(b.lo8), np.array(b.hi8)
     margin = np.array(b.margin_q8)
     checks = [
@@ -904,7 +979,8 @@ def check_ticks(rows: np.ndarray, b: Bounds, owner: np.ndarray, limp_ok: np.ndar
         ("torque", np.abs(rows["torque"].astype(np.int64)) > np.array(b.torque),
          rows["torque"], "|torque| above the torque limit"),
         ("duty", np.abs(rows["duty"]) > b.pwm_top, rows["duty"], "|duty| above PWM_TOP"),
-        ("plant", (rows["plant_lo8"] < lo8 - margin) | (rows["plant_hi8"] > hi8 + margin),
+        ("plant", np.array(b.checks_plant) & ((rows["plant_lo8"] < lo8 - margin)
+                                         | (rows["plant_hi8"] > hi8 + margin)),
          np.where(rows["plant_lo8"] < lo8 - margin, rows["plant_lo8"], rows["plant_hi8"]),
          "the arm (counts Q8) beyond a limit by more than the margin"),
     ]
@@ -925,7 +1001,7 @@ def check_ticks(rows: np.ndarray, b: Bounds, owner: np.ndarray, limp_ok: np.ndar
         report.add(Violation("no_limp", "LIMP without a LIMP command", inp, before,
                              int(rows["tick"][i])))
     over = np.maximum(lo8 - rows["plant_lo8"], rows["plant_hi8"] - hi8) / 256.0
-    return float(over.max())
+    return over.max(axis=0)
 
 
 def _check_motion(rows: np.ndarray, b: Bounds, owner: np.ndarray,
@@ -1010,7 +1086,7 @@ class Fuzzer:
         self.owners: list[np.ndarray] = []
         self.limp_flags: list[np.ndarray] = []
         self.native = isinstance(target, NativeTarget)
-        self.worst_overshoot = -math.inf
+        self.worst_overshoot = np.full(model.n, -math.inf)
         self.sequence = 0
         self.session = 0x100
         self.boot_index = 0
@@ -1027,6 +1103,9 @@ class Fuzzer:
         self.limp_commanded = False
         self.blocked = 0
         self.gate.reset()
+        # why a drive fault (TRACKING, STUCK, RUNAWAY, POSITION_LIMIT) may latch now: a
+        # blocked joint, a board whose zero is not the arm's; None: a healthy arm
+        self.excuse: str | None = None
 
     @property
     def link(self) -> FrameLink:
@@ -1089,6 +1168,7 @@ class Fuzzer:
         self.limp_flags.append(np.full(len(rows), self.limp_commanded))
         self.last_row = rows[-1]
         self.report.ticks += len(rows)
+        self._watch_healthy(rows)
         for slip in getattr(self.t, "encoder_slips", []):
             self.violation("encoder", slip)
         if isinstance(self.t, SimavrTarget):
@@ -1096,6 +1176,24 @@ class Fuzzer:
         used = int(rows[-1]["queue_used"])
         if used < len(self.queue):
             self.queue = self.queue[len(self.queue) - used:] if used else []
+
+    def _watch_healthy(self, rows: np.ndarray) -> None:
+        """``healthy_watch``: on an arm that follows (no blocked joint, its zero the board's,
+        a drive that brakes at a_max), the drive watch and the position-limit fault never
+        latch: what they latch there, the board's own accepted motion caused."""
+        if self.excuse is not None or not all(self.bounds.fit):
+            return
+        prev = self.fault()
+        watched = (FaultCode.TRACKING, FaultCode.STUCK, FaultCode.RUNAWAY,
+                   FaultCode.POSITION_LIMIT)
+        for r in rows:
+            f = int(r["fault"])
+            if f != prev and f in watched:
+                self.violation("healthy_watch", f"{FaultCode(f).name} latched on an arm that "
+                               f"follows its setpoints (state {int(r['state'])}, q_des "
+                               f"{r['q_des'].tolist()}, q_meas {r['q_meas'].tolist()})",
+                               int(r["tick"]))
+            prev = f
 
     def until_rest(self, cap: int) -> None:
         """Run ticks until the board is at rest with an empty queue (at most ``cap``)."""
@@ -1262,7 +1360,7 @@ class Fuzzer:
         owner = np.concatenate(self.owners)
         limp = np.concatenate(self.limp_flags)
         over = check_ticks(rows, self.bounds, owner, limp, self.describe, self.report)
-        self.worst_overshoot = max(self.worst_overshoot, over)
+        self.worst_overshoot = np.maximum(self.worst_overshoot, over)
         self.chunks, self.owners, self.limp_flags = [], [], []
 
     # -- recovery ---------------------------------------------------------------------
@@ -1275,6 +1373,16 @@ class Fuzzer:
             self.t.block(0)
             self.blocked = 0
         st, fault = self.state(), self.fault()
+        if st == State.FAULT:  # the cause gone first: an arm past a limit back inside
+            b = self.bounds
+            for _ in range(self.link_timeout // 2):
+                q = self.q_meas()
+                if all(lo <= v <= hi for v, lo, hi in zip(q, b.fault_lo, b.fault_hi,
+                                                         strict=True)):
+                    break
+                self.run(8)
+        if self.excuse == "a blocked joint":
+            self.excuse = None
         if st == State.HOLD and self.last_row is not None and int(self.last_row["queue_used"]):
             self.command(Stop(), AckStatus.OK, "STOP")  # in HOLD: flushes what was left queued
             self.gate.discard()
@@ -1658,6 +1766,7 @@ class Fuzzer:
         self.begin("block", mask=mask, state=self.state())
         self.t.block(mask)
         self.blocked = mask
+        self.excuse = "a blocked joint"
         if self.state() == State.HOLD and self.rng.random() < 0.6:
             self.do_move()
         else:
@@ -1679,6 +1788,7 @@ class Fuzzer:
         self.link.wait(lambda m: isinstance(m, Banner) and m.session == 0, "boot BANNER",
                        self._tries())
         self._reset_link_state()
+        self.excuse = "the board's zero is not the arm's"
         self.handshake()
         self._check_boot(self.run(5))
 
@@ -1730,8 +1840,10 @@ def run_fuzz(models: Sequence[ArmModel], target: str = "native", sequences: int 
                         report.target_errors.append(f"{model.name} sequence {s}: {exc}")
                     report.sequences += 1
                     name = model.name
-                    report.worst_overshoot[name] = round(max(
-                        report.worst_overshoot.get(name, -math.inf), fz.worst_overshoot), 3)
+                    old = report.worst_overshoot.get(name, [-math.inf] * model.n)
+                    report.worst_overshoot[name] = [round(float(max(a, b)), 3) for a, b in
+                                                    zip(old, fz.worst_overshoot, strict=True)]
+                    report.unfit[name] = [j for j, ok in enumerate(fz.bounds.fit) if not ok]
             finally:
                 tgt.close()
                 report.target_errors += tgt.stderr
@@ -1740,18 +1852,25 @@ def run_fuzz(models: Sequence[ArmModel], target: str = "native", sequences: int 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m armloop.hil.fuzz``: a fuzz run; the report as JSON, exit 1 on a
-    violation."""
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    """``python -m armloop.hil.fuzz``: a fuzz run; the report as JSON on stdout, progress
+    on stderr, exit 1 on a violation or a target error."""
+    ap = argparse.ArgumentParser(prog="python -m armloop.hil.fuzz",
+                                 description=__doc__.split("\n")[0])
+    ap.add_argument("--arm", action="append", default=[],
+                    help="an ARM.toml (repeatable; default the seed arm)")
     ap.add_argument("--target", choices=("native", "simavr"), default="native")
-    ap.add_argument("--sequences", type=int, default=4)
-    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--sequences", type=int, default=4, help="per arm")
+    ap.add_argument("--steps", type=int, default=20, help="inputs per sequence")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--tick-budget", type=int, default=None,
+                    help="end a sequence once it ran this many ticks")
     args = ap.parse_args(argv)
-    rep = run_fuzz([load_model(example("seed_arm"))], args.target, args.sequences, args.steps,
-                   args.seed, progress=lambda m: print(m, file=sys.stderr))
+    arms = [load_model(a) for a in args.arm] or [load_model(example("seed_arm"))]
+    rep = run_fuzz(arms, args.target, args.sequences, args.steps, args.seed,
+                   tick_budget=args.tick_budget,
+                   progress=lambda m: print(m, file=sys.stderr, flush=True))
     print(json.dumps(rep.as_dict(), indent=1, default=str))
-    return 1 if rep.violations else 0
+    return 1 if rep.violations or rep.target_errors else 0
 
 
 __all__ = [

@@ -12,19 +12,23 @@ PIECE answer equal to the host-side reference (the link layer's slot rules and
 ``armloop.codegen.envelope.check_joint``).
 
 **The arm's margin past a limit** (:class:`armloop.hil.fuzz.Bounds`). The board never
-commands a position beyond a limit: the setpoint clamp is exact and checked as such. The
-envelope lets a stop from an accepted state run up to ``slack8`` past the limit (two ticks
-of the velocity bound plus an eighth of the deceleration: 7 counts, 0.62° on the seed arm),
-but the clamp cuts that path at the limit, so what the arm adds is its following error
-while it runs into the clamped setpoint, and the encoder's half count:
+commands a position beyond a limit: the setpoint clamp is exact and checked as such. But
+the envelope accepts a state from which a stop at ``a_max`` ends up to ``slack8`` past the
+limit (two ticks of the velocity bound plus an eighth of the deceleration: 7 counts, 0.62°
+on the seed arm; 89 counts, 3.9° on a generated arm at 100 Hz and 2.7 rad/s): the clamp
+halts the setpoint at the limit, and an arm braking at ``a_max`` from the speed it has
+there runs on for that distance. Its following error when the clamp engages and the
+encoder's half count come on top:
 
 * natively the plant is the previous setpoint read back in whole counts (a blocked joint
-  stays where it was, inside): margin **one count**;
-* on simavr the arm is the model's dynamics at the pins, which lags or leads its setpoint
-  by the PID's following error. The board bounds that error only through its drive watch
-  (TRACKING beyond ``error_q8`` = ``torque_limit / (2 kp)``, 8 counts .. 10°, for 0.1 s),
-  so the honest margin is **one count plus the drive watch's following-error bound**
-  (seed arm: 114.8 counts, 10.1°); the worst overshoot measured is reported beside it.
+  stays where it was, inside): it halts with the setpoint, margin **one count**;
+* on simavr the arm is the model's dynamics at the pins. The board bounds its following
+  error only through its drive watch (TRACKING beyond ``error_q8`` = ``torque_limit /
+  (2 kp)``, 8 counts .. 10°, for 0.1 s), so the honest margin is **one count plus the
+  braking slack plus the drive watch's following-error bound** (seed arm: 1 + 7.0 + 113.8
+  counts, 10.7°), for a drive that can brake at ``a_max`` (where the torque limit does not
+  cover it, the joint is reported, not checked); the worst overshoot measured is reported
+  beside it.
 
 ``ARMLOOP_FUZZ_N`` (default 1) multiplies the sequences: ``ARMLOOP_FUZZ_N=10 pytest
 tests/test_board_fuzz.py -s`` is the larger run whose figures docs/safety.md quotes.
@@ -69,11 +73,12 @@ SEED = load_model(SEED_ARM)
 
 def native_arms() -> list[ArmModel]:
     """The seed arm and two generated ones unlike it: four joints at 500 Hz with a
-    potentiometer and a two-slot queue; three joints at 100 Hz, a potentiometer first.
-    The larger run adds more."""
-    arms = [SEED, generated_arm(0), generated_arm(5)]
+    potentiometer and a two-slot queue; three joints at 500 Hz, a 10-bit potentiometer
+    and encoders of 10 and 15 bits. The larger run adds more, among them arms whose drive
+    cannot hold them everywhere (their drive watch may then latch on its own)."""
+    arms = [SEED, generated_arm(0), generated_arm(30)]
     if FUZZ_N > 1:
-        arms += [generated_arm(s) for s in (1, 2, 3, 8, 9)]
+        arms += [generated_arm(s) for s in (5, 1, 2, 3, 8, 9)]
     return arms
 
 
@@ -97,7 +102,7 @@ def _explain(rep: Report) -> str:
 def test_the_native_board_keeps_its_promises_under_fuzz():
     """The ASan/UBSan board program on a pty, ticks on the fuzz's word: every invariant at
     every tick, every answer equal to the reference, no sanitizer report."""
-    rep = run_fuzz(native_arms(), "native", sequences=2 * FUZZ_N, steps=30, seed=1)
+    rep = run_fuzz(native_arms(), "native", sequences=3 * FUZZ_N, steps=35, seed=1)
     print("\nnative fuzz:", _summary(rep))
     assert not rep.target_errors, rep.target_errors
     assert not rep.violations, _explain(rep)
@@ -109,7 +114,8 @@ def test_the_native_board_keeps_its_promises_under_fuzz():
     assert {"TRACKING", "STUCK"} & set(rep.faults), rep.faults
     assert rep.commands["START OK"] and rep.commands["CLEAR_FAULT OK"]
     assert rep.ticks > 10_000 * FUZZ_N
-    assert all(v <= 1.0 for v in rep.worst_overshoot.values()), rep.worst_overshoot
+    assert all(v <= 1.0 for per in rep.worst_overshoot.values() for v in per), \
+        rep.worst_overshoot
 
 
 @pytest.mark.native
@@ -123,11 +129,19 @@ def test_a_seed_is_a_run():
     assert a.digest.hexdigest() == b.digest.hexdigest()  # every value of every tick
 
 
+def simavr_arms() -> list[ArmModel]:
+    """The seed arm; the larger run adds generated arms that can follow their setpoints
+    (``fit_joints``: a drive that brakes at a_max, a stable loop at the rate): one at 100 Hz
+    whose braking slack is 2.8°, two-joint ones at 500 Hz and 1 kHz."""
+    return [SEED] + ([generated_arm(s) for s in (32, 18, 3)] if FUZZ_N > 1 else [])
+
+
 @pytest.mark.simavr
 def test_the_avr_firmware_keeps_its_promises_under_fuzz():
     """The real ELF on the emulated Uno with the arm at its pins: fewer, shorter sequences
-    (the plant and the chip cost milliseconds a tick), the same invariants."""
-    rep = run_fuzz([SEED], "simavr", sequences=FUZZ_N, steps=40, seed=3,
+    (the plant and the chip cost milliseconds a tick), the same invariants, and the drive
+    watch quiet on an arm that follows (``healthy_watch``)."""
+    rep = run_fuzz(simavr_arms(), "simavr", sequences=FUZZ_N, steps=40, seed=3,
                    tick_budget=1200)
     print("\nsimavr fuzz:", _summary(rep))
     assert not rep.target_errors, rep.target_errors
@@ -135,8 +149,9 @@ def test_the_avr_firmware_keeps_its_promises_under_fuzz():
     assert rep.answers["OK"] and len(rep.answers) >= 3, rep.answers
     assert sum(rep.faults.values()) >= 1 and rep.commands["CLEAR_FAULT OK"] >= 1
     assert rep.ticks >= 1000 * FUZZ_N
-    margin = (Bounds.of(SEED, "physical").margin_q8[0] - 256) / 256
-    assert rep.worst_overshoot["seed-arm"] <= 1 + margin
+    assert not any(rep.unfit.values()), rep.unfit  # every arm here can follow
+    margin = [m / 256 for m in Bounds.of(SEED, "physical").margin_q8]
+    assert all(v <= m for v, m in zip(rep.worst_overshoot["seed-arm"], margin, strict=True))
 
 
 # ----------------------------------------------------------------------------- regressions
@@ -298,6 +313,19 @@ def test_a_board_outside_tighter_limits_is_caught(tmp_path):
     assert hits, rep.violation_counts
     assert hits[0].input["seed"] == 11 and hits[0].input["kind"] == "brake"
     assert "joint" in hits[0].input and hits[0].before
+
+
+def test_an_arm_that_cannot_follow_is_told_apart():
+    """The arm's margin holds for an arm that can follow: the seed arm can; a generated arm
+    whose shoulder needs 1.2 times its torque limit to brake at a_max cannot, nor one whose
+    loop is unstable at its 100 Hz."""
+    assert fuzz.fit_joints(SEED) == (True, True) == Bounds.of(SEED).fit
+    assert fuzz.braking_drives(generated_arm(1)) == (False, True)
+    assert fuzz.fit_joints(generated_arm(19)) == (False,)
+    assert fuzz.braking_drives(generated_arm(19)) == (True,)
+    b = Bounds.of(SEED, "physical")
+    assert b.margin_q8 == tuple(256 + s + e for s, e in zip(b.slack8, b.error_q8, strict=True))
+    assert Bounds.of(SEED, "ideal").margin_q8 == (256, 256)
 
 
 def test_generated_arms_get_uno_wiring():
