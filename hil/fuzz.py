@@ -811,10 +811,10 @@ class SimavrTarget:
             row = self._pending_row
             offset = np.where(self._quad, row.pop("fed") - q_meas, 0)
             if self._offset is None or self._settling:
-                # a boot's offset; after a reset from its second tick on (the reset drops
-                # the edges still on their way at the first)
+                # a boot's offset; after a reset, once two ticks in a row agree on it (the
+                # reset drops the edges still on their way when it comes)
+                self._settling = self._offset is None or bool(np.any(offset != self._offset))
                 self._offset = offset
-                self._settling = False
             elif np.any(offset != self._offset) and len(self.encoder_slips) < 20:
                 self.encoder_slips.append(f"tick {row['tick']}: the firmware reads {q_meas}, "
                                           f"the arm shows {q_meas + offset} (boot offset "
