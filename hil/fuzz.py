@@ -760,6 +760,8 @@ class SimavrTarget:
         self._ready = []
         self._offset: np.ndarray | None = None  # this boot's rig count at the firmware's 0
         self._settling = False
+        self._held: list[dict[str, Any]] = []
+        self._last: np.ndarray | None = None
         n = self.model.n
         self._quad = np.array([not is_potentiometer(self.model, j) for j in range(n)])
         self._cpr = np.array([jf.counts_per_rad for jf in self.pp.formats.joints])
@@ -810,27 +812,16 @@ class SimavrTarget:
             # the previous tick's values, as its successor found them in the chip's RAM
             row = self._pending_row
             offset = np.where(self._quad, row.pop("fed") - q_meas, 0)
-            if self._offset is None or self._settling:
-                # a boot's offset; after a reset from its second tick on (the reset drops
-                # the edges still on their way at the first)
-                self._offset = offset
-                self._settling = False
-            elif np.any(offset != self._offset) and len(self.encoder_slips) < 20:
-                self.encoder_slips.append(f"tick {row['tick']}: the firmware reads {q_meas}, "
-                                          f"the arm shows {q_meas + offset} (boot offset "
-                                          f"{self._offset})")
-            rel = row.pop("rel8") - (self._offset * 256)[:, None]
             row.update(state=State[inputs.state] if inputs.state in State.__members__ else 255,
                        fault=inputs.fault, queue_used=inputs.queue_used, q_meas=q_meas,
-                       q_des=vals[n:2 * n], qd_des=vals[2 * n:3 * n], torque=vals[3 * n:],
-                       plant_lo8=np.floor(rel.min(axis=1)).astype(np.int64),
-                       plant_hi8=np.ceil(rel.max(axis=1)).astype(np.int64))
-            self._ready.append(row)
+                       q_des=vals[n:2 * n], qd_des=vals[2 * n:3 * n], torque=vals[3 * n:])
+            self._take_row(row, offset)
         start = len(pp.log)
         _, sensors = pp.tick(ev["duty"], pp.steps_of(delay))
         seg = np.array([e[0] for e in pp.log[start - 1:]]).T  # (n, steps + 1), rad
         base = np.where(self._quad, pp.q_boot, 0.0)[:, None]
         self._pending_row = {"tick": k, "duty": list(ev["duty"]), "fed": self._fed,
+                             "limp_req": int("limp" in inputs.requests),
                              "rel8": (seg - base) * self._cpr[:, None] * 256.0}
         self.k = k + 1
         self._fed = np.array(firmware_counts(model, sensors))
@@ -843,9 +834,40 @@ class SimavrTarget:
             self._pending_row = None
             self._offset = None
             self._settling = True
+            self._held, self._last = [], None
             pp.applied = np.zeros(n)  # unpowered until the new boot drives the pins
         if self.link is not None:
             self.link.read()
+
+    def _take_row(self, row: dict[str, Any], offset: np.ndarray) -> None:
+        """Place the row's plant extent in the board's frame. A boot's first row gives the
+        offset; after a reset the rows wait until two in a row agree on it (edges on their
+        way when the chip reset, and those before its encoder count began, are lost to it:
+        the offset settles once it counts), then all take that one."""
+        if self._offset is None and not self._settling:
+            self._offset = offset
+        if self._settling:
+            self._held.append(row)
+            if (self._last is not None and np.array_equal(offset, self._last)) \
+                    or len(self._held) >= 40:
+                self._offset = offset
+                self._settling = False
+                rows, self._held = self._held, []
+            else:
+                self._last = offset
+                return
+        else:
+            if np.any(offset != self._offset) and len(self.encoder_slips) < 20:
+                self.encoder_slips.append(f"tick {row['tick']}: the firmware reads "
+                                          f"{row['q_meas']}, the arm shows "
+                                          f"{row['q_meas'] + offset} (boot offset "
+                                          f"{self._offset})")
+            rows = [row]
+        for r in rows:
+            rel = r.pop("rel8") - (self._offset * 256)[:, None]
+            r["plant_lo8"] = np.floor(rel.min(axis=1)).astype(np.int64)
+            r["plant_hi8"] = np.ceil(rel.max(axis=1)).astype(np.int64)
+            self._ready.append(r)
 
     def pump(self) -> None:
         self._exchange()
@@ -873,7 +895,8 @@ def row_dtype(n: int) -> np.dtype:
     """One checked tick, whatever the target: the board's values after the tick and the
     plant's extent over it (counts Q8, the board's frame)."""
     return np.dtype([("tick", "<u4"), ("boot", "<u2"), ("state", "u1"), ("fault", "u1"),
-                     ("queue_used", "u1"), ("q_des", "<i4", (n,)), ("q_meas", "<i4", (n,)),
+                     ("queue_used", "u1"), ("limp_req", "u1"),
+                     ("q_des", "<i4", (n,)), ("q_meas", "<i4", (n,)),
                      ("qd_des", "<i4", (n,)),
                      ("hold_q8", "<i4", (n,)), ("torque", "<i4", (n,)), ("duty", "<i4", (n,)),
                      ("plant_lo8", "<i8", (n,)), ("plant_hi8", "<i8", (n,))])
@@ -995,8 +1018,16 @@ def check_ticks(rows: np.ndarray, b: Bounds, owner: np.ndarray, limp_ok: np.ndar
                                  f"limits {b.lo8[j]}..{b.hi8[j]}", inp, before,
                                  int(rows["tick"][i]), int(j)))
     _check_motion(rows, b, owner, describe, report)
-    limp = (rows["state"] == State.LIMP) & ~limp_ok
-    for i in np.nonzero(limp)[0]:
+    # LIMP only from a tick that took a LIMP request (or, natively, while the host had sent
+    # one), or before a boot's first hold
+    limp = rows["state"] == State.LIMP
+    first = np.r_[True, rows["boot"][1:] != rows["boot"][:-1]]
+    enters = limp & (first | np.r_[True, ~limp[:-1]])
+    boot_start = np.maximum.accumulate(np.where(first, np.arange(len(rows)), 0))
+    other = np.r_[0, np.cumsum(~limp)]  # rows not in LIMP before each row
+    before_hold = other[np.arange(len(rows))] - other[boot_start] == 0
+    bad = enters & ~(rows["limp_req"].astype(bool) | limp_ok | before_hold)
+    for i in np.nonzero(bad)[0]:
         inp, before = describe(int(owner[i]))
         report.add(Violation("no_limp", "LIMP without a LIMP command", inp, before,
                              int(rows["tick"][i])))
@@ -1316,7 +1347,8 @@ class Fuzzer:
         self._check_boot(self.run(5))
 
     def _check_boot(self, rows: np.ndarray) -> None:
-        """The first ticks of a boot: out of LIMP at once, holding the measured pose."""
+        """The first ticks of a boot: out of LIMP at once, holding the measured pose, still
+        (in HOLD, or in FAULT if the watch latched on an arm still moving from before)."""
         held = np.nonzero(rows["state"] != State.LIMP)[0]
         if not len(held):
             self.violation("boot_holds", "the board did not leave LIMP after boot")
@@ -1325,7 +1357,8 @@ class Fuzzer:
         q = [int(v) for v in first[0]["q_meas"]]
         want = self.bounds.clamp([v << 8 for v in q])
         got = [[int(v) for v in r] for r in first["q_des"]]
-        if any(g != want for g in got) or np.any(first["state"] != State.HOLD):
+        if any(g != want for g in got) or np.any(~np.isin(first["state"],
+                                                          (State.HOLD, State.FAULT))):
             self.violation("boot_holds", f"after boot the board commands {got} in states "
                            f"{first['state'].tolist()}, measured {q} (clamped {want})",
                            int(first[0]["tick"]))
@@ -1400,13 +1433,8 @@ class Fuzzer:
                            else None, "CLEAR_FAULT")
         if ans.status != AckStatus.OK:
             return
-        rows = self.run(2)
-        self.limp_commanded = False
-        r = rows[0] if self.native else rows[-1]
-        if int(r["state"]) != State.HOLD or int(r["fault"]) != 0:
-            self.violation("clear_recovers", f"after CLEAR_FAULT({FaultCode(code).name}) "
-                           f"in state {State(st).name} the board is in state "
-                           f"{int(r['state'])} with fault {int(r['fault'])}", int(r["tick"]))
+        self._check_cleared(st, code, self.run(2))
+        self.limp_commanded = False  # after the ticks: the emulated ones ran meanwhile
 
     # -- the inputs -------------------------------------------------------------------
 
@@ -1719,12 +1747,25 @@ class Fuzzer:
         ans = self.command(ClearFault(code), expected_clear(st, fault, code) if self.native
                            else None, "CLEAR_FAULT")
         if ans.status == AckStatus.OK:
+            self._check_cleared(st, code, self.run(2))
             self.limp_commanded = False
-            rows = self.run(1)
-            if int(rows[0]["state"]) != State.HOLD or int(rows[0]["fault"]) != 0:
-                self.violation("clear_recovers", f"after CLEAR_FAULT({code}) in state {st} "
-                               f"the board is in state {int(rows[0]['state'])} with fault "
-                               f"{int(rows[0]['fault'])}", int(rows[0]["tick"]))
+
+    def _check_cleared(self, st: int, code: int, rows: np.ndarray) -> None:
+        """``clear_recovers``: the tick that took an accepted CLEAR_FAULT (natively the
+        first of ``rows``; emulated the last, the ACK may come ticks before it is taken)
+        is in HOLD without a fault. An arm that cannot follow (``Bounds.fit``) may latch
+        a new drive-watch fault in that very tick (a feedforward at the torque limit that
+        held it still); the cleared one must be gone all the same."""
+        r = rows[0] if self.native else rows[-1]
+        f = int(r["fault"])
+        if int(r["state"]) == State.HOLD and f == 0:
+            return
+        if (f not in (0, code) and f in (FaultCode.STUCK, FaultCode.TRACKING, FaultCode.RUNAWAY)
+                and not all(self.bounds.fit)):
+            return
+        self.violation("clear_recovers", f"after CLEAR_FAULT({FaultCode(code).name}) in state "
+                       f"{State(st).name} the board is in state {int(r['state'])} with fault "
+                       f"{f}", int(r["tick"]))
 
     def do_silence(self) -> None:
         """The host says nothing for longer than the board's link timeout."""
@@ -1790,7 +1831,12 @@ class Fuzzer:
         self._reset_link_state()
         self.excuse = "the board's zero is not the arm's"
         self.handshake()
-        self._check_boot(self.run(5))
+        rows = self.run(5)
+        for _ in range(10):  # the rows wait until the board's frame has settled
+            if np.any(rows["state"] != State.LIMP):
+                break
+            rows = np.concatenate([rows, self.run(5)])
+        self._check_boot(rows)
 
     def do_reset_home(self) -> None:
         self._reset(True)
