@@ -941,6 +941,7 @@ class Report:
     unfit: dict[str, list[int]] = field(default_factory=dict)
     target_errors: list[str] = field(default_factory=list)
     races: int = 0  # emulated: answers decided while the queue could change
+    isr_worst_cycles: int = 0  # emulated: the control tick's worst, as the rig measured it
     wall_s: float = 0.0
     digest: Any = field(default_factory=hashlib.sha256, repr=False)  # of every tick checked
 
@@ -960,6 +961,7 @@ class Report:
         self.unfit.update(other.unfit)
         self.target_errors += other.target_errors
         self.races += other.races
+        self.isr_worst_cycles = max(self.isr_worst_cycles, other.isr_worst_cycles)
         self.wall_s += other.wall_s
 
     @property
@@ -977,6 +979,7 @@ class Report:
                 "worst_overshoot_counts": self.worst_overshoot,
                 "unfit_joints": self.unfit,
                 "target_errors": self.target_errors, "races": self.races,
+                "isr_worst_cycles": self.isr_worst_cycles,
                 "ticks_sha256": self.digest.hexdigest(), "wall_s": round(self.wall_s, 2)}
 
 
@@ -1893,6 +1896,8 @@ def run_fuzz(models: Sequence[ArmModel], target: str = "native", sequences: int 
             finally:
                 tgt.close()
                 report.target_errors += tgt.stderr
+                report.isr_worst_cycles = max(report.isr_worst_cycles,
+                                              getattr(tgt, "worst_tick_cycles", 0))
     report.wall_s = time.perf_counter() - t0
     return report
 

@@ -15,7 +15,7 @@ PIECE answer equal to the host-side reference (the link layer's slot rules and
 commands a position beyond a limit: the setpoint clamp is exact and checked as such. But
 the envelope accepts a state from which a stop at ``a_max`` ends up to ``slack8`` past the
 limit (two ticks of the velocity bound plus an eighth of the deceleration: 7 counts, 0.62°
-on the seed arm; 89 counts, 3.9° on a generated arm at 100 Hz and 2.7 rad/s): the clamp
+on the seed arm; 63 counts, 2.8° on a generated arm at 100 Hz and 2.1 rad/s): the clamp
 halts the setpoint at the limit, and an arm braking at ``a_max`` from the speed it has
 there runs on for that distance. Its following error when the clamp engages and the
 encoder's half count come on top:
