@@ -9,6 +9,7 @@ cycle counts and mismatch counts (``armloop bench`` prints it).
 
 from __future__ import annotations
 
+import json
 import struct
 import tempfile
 from dataclasses import dataclass
@@ -202,6 +203,5 @@ def measure(max_cycles: int = DEFAULT_MAX_CYCLES) -> dict[str, Any]:
 
 
 if __name__ == "__main__":  # python -m armloop.hil.cycles
-    import json
 
     print(json.dumps(measure(), indent=2))

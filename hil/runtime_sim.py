@@ -11,6 +11,7 @@ variant, runs a degree-5 move and returns the ISR cycles, flash and RAM.
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 import tempfile
@@ -334,6 +335,5 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
 
 
 if __name__ == "__main__":  # python -m armloop.hil.runtime_sim
-    import json
 
     print(json.dumps([measure_isr(n) for n in (1, 2, 4, 5)], indent=2))

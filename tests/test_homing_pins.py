@@ -106,3 +106,27 @@ def test_the_estop_input_at_the_pins_latches_at_once(reaction):
         assert not em.tick_duty[1:].any()  # every drive cut from the latch on
     else:
         assert em.tick_duty[1:, 0].any()  # holding against gravity
+
+
+@pytest.mark.parametrize("seed", [3, 9])
+def test_generated_arms_home_on_a_hard_stop_within_one_count(seed):
+    """One-joint generated arms (13-bit encoders at 200 Hz, unlike the seed's) wired to the
+    Uno: a hard stop 2° inside the lower limit, power-up 5° above it."""
+    import dataclasses
+
+    from armloop.codegen.homing import search_speed
+    from armloop.host.model.arm import Homing
+    from tests.support import generated_arm, on_uno_pins
+
+    m = generated_arm(seed, joints=1)
+    j = m.joints[0]
+    assert j.encoder.kind == "quadrature"
+    stop = j.limits.q_min + math.radians(2.0)
+    j = dataclasses.replace(j, homing=Homing("hard_stop", stop, -1))
+    m = on_uno_pins(dataclasses.replace(m, joints=(j,)))
+    seconds = math.radians(5.0) / search_speed(m, 0) * 1.5 + j.safety.stuck_time + 0.5
+    run = home_on_pins(m, [stop + math.radians(5.0)], seconds,
+                       hard_stops=[HardStop(0, stop, -1)])
+    assert (run.final_state, run.final_fault, run.homed) == ("HOLD", 0, 0b1)
+    _identical(run)
+    assert abs(run.count_error[0]) <= 1.0, run.count_error

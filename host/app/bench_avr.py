@@ -12,6 +12,7 @@ mismatches of the chip's integer outputs against the integer reference (0 expect
 from __future__ import annotations
 
 import copy
+import json
 import struct
 import tomllib
 from pathlib import Path
@@ -239,6 +240,5 @@ def bench_avr(quick: bool) -> dict[str, Any]:
 
 
 if __name__ == "__main__":  # python -m armloop.host.app.bench_avr
-    import json
 
     print(json.dumps(bench_avr(False), indent=2))
