@@ -42,7 +42,7 @@ import math
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +50,7 @@ import numpy as np
 
 from armloop.codegen.firmware_build import build_firmware
 from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
-from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
+from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.quantize import quantize
 from armloop.codegen.runtime_ref import (
     FAULT,
@@ -63,13 +63,22 @@ from armloop.codegen.runtime_ref import (
     TRACKING,
     UNDERRUN,
 )
-from armloop.hil.cosim import CosimResult, cosimulate
-from armloop.hil.moves import seed_move, task_line
+from armloop.hil.arm_timing import (
+    MIN_SETTLE_TICKS,
+    ArmCannotSettle,
+    ArmTiming,
+    arm_timing,
+    hold_band_counts,
+    require_holdable,
+)
+from armloop.hil.cosim import CosimResult, cosimulate, firmware_counts, sensor_values
+from armloop.hil.moves import MoveUnavailable, joint_move, seed_move, start_pose, task_line
 from armloop.hil.prediction import ProbeDriver, predict
 from armloop.hil.runtime_sim import build_probe, parse_probe
 from armloop.hil.session import StreamMove, predict_session, run_session
 from armloop.hil.simavr_rig import F_CPU
 from armloop.hil.wiring import Wiring, runaway_bound, tracking_stop_bound
+from armloop.host.link.streamer import fixed_pieces
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
 from armloop.host.model.errors import ArmloopError
@@ -78,7 +87,7 @@ from armloop.host.model.plotting import pyplot, save_atomic
 from armloop.host.model.trajectory.pieces import PiecewisePolynomial
 
 HOLD_COUNTS = 2  # the boot hold must stay within this many counts once settled
-SETTLE_S = 0.5  # the hold is judged from this time on
+PROBE_START_TICKS = 2  # the probe starts the move at tick 1 (the boot hold is tick 0)
 #: the drive watch's faults (docs/safety.md), judged by :func:`_judge_drive_fault`
 DRIVE_FAULTS = (TRACKING, STUCK, RUNAWAY)
 
@@ -104,54 +113,221 @@ class Scenario:
     expect_error: str | None = None  # the streamer's error type, if it must raise one
     wiring: Wiring | None = None
     expect_fault_joint: int | None = None
+    #: the arm's own scenario from this template (:func:`for_arm`); None: already concrete
+    derive: Callable[[Scenario, ArmModel, ArmTiming], Scenario] | None = None
+    pull_after_s: float = 0.8  # "pull": emulated s after the tick that took START
+    block_from_start: bool = False  # ``block`` times count from the streamed START
+
+
+class ScenarioSkipped(ArmloopError):
+    """The scenario cannot be run on this arm; the message says why."""
+
+
+def for_arm(model: ArmModel, sc: Scenario) -> Scenario:
+    """The scenario as it runs on ``model``: a template's times, block, stop and expected
+    fault derived from the arm (:mod:`armloop.hil.arm_timing`); :class:`ScenarioSkipped`
+    with the reason where the arm cannot run it. A scenario given its own ``seconds`` is
+    run as given."""
+    if sc.derive is None or sc.seconds:
+        return sc
+    try:
+        require_holdable(model, start_pose(model), "at its start pose")
+        if sc.move is not None:
+            try:
+                traj = sc.move(model)
+            except MoveUnavailable as exc:
+                raise ScenarioSkipped(str(exc)) from None
+            t = np.linspace(0.0, traj.duration, 64)
+            require_holdable(model, traj.sample(t).q, f"along the {sc.name} move")
+        return replace(sc.derive(sc, model, arm_timing(model)), derive=None)
+    except ArmCannotSettle as exc:
+        raise ScenarioSkipped(str(exc)) from None
+
+
+def settled_band(model: ArmModel) -> np.ndarray:
+    """Counts each settled joint stays within: :data:`HOLD_COUNTS` (a count of quantisation
+    at the pins, one of the firmware's) plus the whole counts of
+    :func:`~armloop.hil.arm_timing.hold_band_counts` (the drive's duty step)."""
+    return np.array([HOLD_COUNTS + math.floor(hold_band_counts(model, j))
+                     for j in range(model.n)], dtype=np.int64)
+
+
+def _settle(m: ArmModel) -> float:
+    """The arm's settling time (s; :mod:`armloop.hil.arm_timing`), or the scenario's length
+    where its loop never settles (holds are then judged on the prediction alone)."""
+    t = arm_timing(m).settle_s
+    return t if math.isfinite(t) else 0.0
+
+
+def _line_move(m: ArmModel) -> PiecewisePolynomial:
+    try:
+        return task_line(m)
+    except MoveUnavailable as exc:
+        raise ScenarioSkipped(str(exc)) from None
+
+
+def _hold(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    t.require_settling(m)
+    return replace(sc, seconds=2 * t.settle_s)
+
+
+def _move(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    t.require_settling(m)
+    return replace(sc, seconds=PROBE_START_TICKS * m.control.dt + t.move_s + t.settle_s)
+
+
+def _line(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    t.require_settling(m)
+    return replace(sc, seconds=PROBE_START_TICKS * m.control.dt
+                   + _line_move(m).duration + t.settle_s)
+
+
+def _block_window(m: ArmModel, t: ArmTiming) -> tuple[float, float]:
+    if t.block_s < m.control.dt:
+        raise ScenarioSkipped(
+            f"the drive watch leaves no block of a tick: the first joint's setpoint leaves "
+            f"its following-error bound within {t.block_s * 2 * 1000:.1f} ms at the joint "
+            f"move's peak speed (TRACKING would start at once)")
+    return t.block_start_s, t.block_s
+
+
+def _blocked(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    t.require_settling(m)
+    a, d = _block_window(m, t)
+    t0 = PROBE_START_TICKS * m.control.dt
+    return replace(sc, block=((0,), t0 + a, t0 + a + d),
+                   seconds=t0 + t.move_s + d + 2 * t.settle_s)
+
+
+def _underrun(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    return replace(sc, seconds=PROBE_START_TICKS * m.control.dt + t.move_s + t.stop_s
+                   + t.settle_s)
+
+
+def _stop(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    t.require_settling(m)
+    return replace(sc, stop_at=t.stop_at_s,
+                   seconds=PROBE_START_TICKS * m.control.dt + t.stop_at_s + t.stop_s
+                   + t.settle_s)
+
+
+def _stream_settle(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    t.require_settling(m)
+    if sc.move is task_line:
+        _line_move(m)
+    return replace(sc, seconds=t.settle_s)
+
+
+def _stream_braked(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    """A streamed move the board brakes (a pulled cable, an underrun): the settle after
+    the streamer returns covers the brake and the loop's settling."""
+    return replace(sc, seconds=t.stop_s + t.settle_s, pull_after_s=t.pull_after_s)
+
+
+def _stream_blocked(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    t.require_settling(m)
+    a, d = _block_window(m, t)
+    return replace(sc, block=((0,), a, a + d), block_from_start=True,
+                   seconds=d + 2 * t.settle_s)
+
+
+def _wiring_mid_move(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    """A wiring fault half-way into the joint move. TRACKING's controlled stop brakes from
+    the move's speed at a_max: when the brake outlasts the stuck time twice over the
+    blocked joint is STUCK first, when it ends within half of it TRACKING latches; in
+    between the order is not the model's to say and the scenario is skipped."""
+    mon = monitor(m, quantize(m))[0]
+    stuck_s = mon.stuck_ticks / m.control.rate_hz
+    if t.stop_s >= 2 * stuck_s:
+        fault = STUCK
+    elif t.stop_s <= 0.5 * stuck_s:
+        fault = TRACKING
+    else:
+        raise ScenarioSkipped(f"the tracking stop ({t.stop_s:.3f} s) and the stuck time "
+                              f"({stuck_s:.3f} s) are too close to say which fault latches")
+    t_mid = PROBE_START_TICKS * m.control.dt + t.move_s / 2
+    kw: dict[str, Any] = ({"block": ((0,), t_mid, math.inf)} if sc.block is not None
+                          else {"wiring": Wiring(dead_encoder=(0,), dead_at=t_mid)})
+    return replace(sc, seconds=t_mid + t.stop_s + 2 * stuck_s + 0.1, expect_fault=fault, **kw)
+
+
+def _wiring_boot(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    """A reversed motor at power-up: RUNAWAY within the watch's bound
+    (:func:`armloop.hil.wiring.runaway_bound`), judged over that and the stuck time."""
+    mon = monitor(m, quantize(m))[0]
+    b = runaway_bound(m, 0)
+    return replace(sc, seconds=b.v / b.a + 2 * b.dt + mon.stuck_ticks / m.control.rate_hz)
+
+
+def _stream_wiring(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    """An encoder dead in the boot hold, before the host opens the port: STUCK once the
+    streamed move leaves the frozen reading (the stop outlasts the stuck time) or TRACKING."""
+    mon = monitor(m, quantize(m))[0]
+    stuck_s = mon.stuck_ticks / m.control.rate_hz
+    if t.stop_s >= 2 * stuck_s:
+        fault = STUCK
+    elif t.stop_s <= 0.5 * stuck_s:
+        fault = TRACKING
+    else:
+        raise ScenarioSkipped(f"the tracking stop ({t.stop_s:.3f} s) and the stuck time "
+                              f"({stuck_s:.3f} s) are too close to say which fault latches")
+    return replace(sc, seconds=t.stop_s + 2 * stuck_s, expect_fault=fault)
 
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
-    Scenario("boot-hold", "power up at the zero pose (horizontal, full gravity load) and hold "
-             "with gravity feedforward", 2.0),
-    Scenario("seed-move", "the seed's 90° shoulder trapezoid, then rest", 3.2, seed_move),
-    Scenario("task-line", "to (30°, 45°), then the seed's straight tip line to (−30°, 45°)",
-             0.0, task_line),
-    Scenario("blocked-release", "the 90° move with the shoulder blocked for 0.2 s from 0.5 s "
-             "(shorter than the drive watch's times), then released: no fault, the integral "
-             "recovers and the arm reaches the target", 3.5, seed_move, block=((0,), 0.5, 0.7)),
-    Scenario("underrun", "the 90° move with the queue running dry half-way: decelerate, "
-             "hold, fault UNDERRUN", 2.5, seed_move, truncate=0.5, expect_fault=UNDERRUN),
-    Scenario("stop", "STOP 1.2 s into the 90° move: decelerate at a_max and hold", 2.5,
-             seed_move, stop_at=1.2),
-    Scenario("stream-seed-move", "the seed's 90° shoulder trapezoid streamed by the host to "
-             "the product firmware", 0.6, seed_move, stream="full"),
-    Scenario("stream-task-line", "to (30°, 45°), then the straight tip line to (−30°, 45°), "
-             "streamed", 0.6, task_line, stream="full"),
-    Scenario("stream-link-pulled", "the 90° move streamed through a cable pulled 0.8 s after "
-             "START: decelerate, hold with gravity feedforward, fault LINK_LOSS", 1.0,
-             seed_move, stream="pull", expect_fault=LINK_LOSS, expect_error="LinkLostError"),
-    Scenario("stream-underrun", "only the first half of the 90° move streamed (no LAST): "
-             "decelerate, hold, fault UNDERRUN", 1.0, seed_move, truncate=0.5,
-             stream="partial", expect_fault=UNDERRUN, expect_error="BoardFaultError"),
-    Scenario("stream-blocked-release", "the 90° move streamed with the shoulder blocked for "
-             "0.2 s from 0.5 s, then released", 1.5, seed_move, block=((0,), 0.5, 0.7),
-             stream="full"),
+    Scenario("boot-hold", "power up at the start pose (full gravity load) and hold with "
+             "gravity feedforward", 0.0, derive=_hold),
+    Scenario("seed-move", "the joint move (the first joint 60 % of the way to its farther "
+             "limit; the seed's 90° shoulder trapezoid), then rest", 0.0, joint_move,
+             derive=_move),
+    Scenario("task-line", "to the line's first pose, then the straight tip line to its "
+             "second (the seed: (30°, 45°) to (−30°, 45°))", 0.0, task_line, derive=_line),
+    Scenario("blocked-release", "the joint move with the first joint blocked a quarter into "
+             "the move, for half the drive watch's shorter time, then released: no fault, "
+             "the integral recovers and the arm reaches the target", 0.0, joint_move,
+             derive=_blocked),
+    Scenario("underrun", "the joint move with the queue running dry half-way: decelerate, "
+             "hold, fault UNDERRUN", 0.0, joint_move, truncate=0.5, expect_fault=UNDERRUN,
+             derive=_underrun),
+    Scenario("stop", "STOP half-way into the joint move: decelerate at a_max and hold", 0.0,
+             joint_move, derive=_stop),
+    Scenario("stream-seed-move", "the joint move streamed by the host to the product "
+             "firmware", 0.0, joint_move, stream="full", derive=_stream_settle),
+    Scenario("stream-task-line", "to the line's first pose, then the straight tip line, "
+             "streamed", 0.0, task_line, stream="full", derive=_stream_settle),
+    Scenario("stream-link-pulled", "the joint move streamed through a cable pulled 40 % of "
+             "the move after START: decelerate, hold with gravity feedforward, fault "
+             "LINK_LOSS", 0.0, joint_move, stream="pull", expect_fault=LINK_LOSS,
+             expect_error="LinkLostError", derive=_stream_braked),
+    Scenario("stream-underrun", "only the first half of the joint move streamed (no LAST): "
+             "decelerate, hold, fault UNDERRUN", 0.0, joint_move, truncate=0.5,
+             stream="partial", expect_fault=UNDERRUN, expect_error="BoardFaultError",
+             derive=_stream_braked),
+    Scenario("stream-blocked-release", "the joint move streamed with the first joint blocked "
+             "a quarter into the move (from START), then released", 0.0, joint_move,
+             stream="full", derive=_stream_blocked),
     # wiring faults (docs/safety.md, "Wiring faults on the emulated board")
-    Scenario("wiring-blocked", "the 90° move with the shoulder blocked from 0.5 s on (an "
-             "obstacle that stays): TRACKING begins a controlled stop, which outlasts the "
-             "stuck time, so STUCK latches and the shoulder's drive is cut", 1.2, seed_move,
-             block=((0,), 0.5, math.inf), expect_fault=STUCK, expect_fault_joint=0),
-    Scenario("wiring-dead-encoder", "the 90° move with the shoulder's encoder unplugged at "
-             "0.5 s: the board sees what a blocked joint shows (TRACKING's stop, then STUCK) "
-             "while the blind shoulder is driven on", 1.2, seed_move,
-             wiring=Wiring(dead_encoder=(0,), dead_at=0.5), expect_fault=STUCK,
-             expect_fault_joint=0),
-    Scenario("wiring-reversed", "power up with the shoulder's motor leads swapped: the boot "
-             "hold's gravity feedforward pushes it down, RUNAWAY cuts its drive; the limp "
-             "shoulder then falls under gravity", 0.3,
-             wiring=Wiring(reversed_motor=(0,)), expect_fault=RUNAWAY, expect_fault_joint=0),
-    Scenario("stream-wiring-dead-encoder", "the 90° move streamed to the product firmware "
-             "with the shoulder's encoder unplugged in the boot hold (40 ms after power-up, "
-             "before the host opens the port): nothing shows until the move leaves the "
-             "frozen reading, then TRACKING's stop and STUCK", 0.3, seed_move, stream="full",
-             wiring=Wiring(dead_encoder=(0,), dead_at=0.04), expect_fault=STUCK,
-             expect_fault_joint=0, expect_error="BoardFaultError"),
+    Scenario("wiring-blocked", "the joint move with the first joint blocked from half-way on "
+             "(an obstacle that stays): TRACKING begins a controlled stop; when the stop "
+             "outlasts the stuck time STUCK latches and the joint's drive is cut, else "
+             "TRACKING", 0.0, joint_move, block=((0,), 0.0, math.inf), expect_fault=STUCK,
+             expect_fault_joint=0, derive=_wiring_mid_move),
+    Scenario("wiring-dead-encoder", "the joint move with the first joint's encoder unplugged "
+             "half-way: the board sees what a blocked joint shows (TRACKING's stop, then "
+             "STUCK when the stop outlasts the stuck time) while the blind joint is driven on",
+             0.0, joint_move, wiring=Wiring(dead_encoder=(0,), dead_at=0.0),
+             expect_fault=STUCK, expect_fault_joint=0, derive=_wiring_mid_move),
+    Scenario("wiring-reversed", "power up with the first joint's motor leads swapped: the "
+             "boot hold's gravity feedforward pushes it the wrong way, RUNAWAY cuts its "
+             "drive; the limp joint then falls under gravity", 0.0,
+             wiring=Wiring(reversed_motor=(0,)), expect_fault=RUNAWAY, expect_fault_joint=0,
+             derive=_wiring_boot),
+    Scenario("stream-wiring-dead-encoder", "the joint move streamed to the product firmware "
+             "with the first joint's encoder unplugged in the boot hold (40 ms after "
+             "power-up, before the host opens the port): nothing shows until the move leaves "
+             "the frozen reading, then TRACKING's stop and STUCK", 0.0, joint_move,
+             stream="full", wiring=Wiring(dead_encoder=(0,), dead_at=0.04), expect_fault=STUCK,
+             expect_fault_joint=0, expect_error="BoardFaultError", derive=_stream_wiring),
 )}
 #: The scenarios ``armloop hil --target simavr`` runs by default: the product path where it
 #: covers the probe's (the probe keeps STOP mid-move).
@@ -236,11 +412,8 @@ def compare(emulated: CosimResult, predicted: CosimResult) -> dict[str, Any]:
 
 def _pieces(model: ArmModel, traj: PiecewisePolynomial, truncate: float | None
             ) -> list[FixedPiece]:
-    cpr = model.joints[0].encoder.counts / (2 * math.pi)
-    if any(j.encoder.counts != model.joints[0].encoder.counts for j in model.joints):
-        raise ArmloopError("moves on the emulated board need the same encoder resolution "
-                           "on every joint (one counts-per-rad for the pieces)")
-    pieces = quantize_trajectory(traj, cpr, model.control.rate_hz, widths=fd_widths(model))
+    """The move as the host streams it (each joint in its own counts), cut at ``truncate``."""
+    pieces = fixed_pieces(model, traj)
     if truncate is not None:
         total = sum(p.ticks for p in pieces)
         pieces = [p for p in pieces if p.start_tick < truncate * total]
@@ -262,7 +435,7 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
     ``seconds`` overrides the scenario's length (0 in a scenario: the move plus 1 s).
     """
 
-    sc = SCENARIOS[scenario] if isinstance(scenario, str) else scenario
+    sc = for_arm(model, SCENARIOS[scenario] if isinstance(scenario, str) else scenario)
     if sc.stream is not None:
         return run_streamed(model, sc, board, seconds)
     m, notes = model, []
@@ -270,9 +443,9 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
     traj = sc.move(m) if sc.move is not None else None
     length = seconds if seconds is not None else sc.seconds
     if length <= 0:
-        length = (traj.duration if traj is not None else 0.0) + 1.0
+        length = (traj.duration if traj is not None else 0.0) + _settle(m)
     ticks = max(2, round(length * rate))
-    q0 = np.zeros(m.n)
+    q0 = start_pose(m)
     pieces: list[FixedPiece] = []
     with tempfile.TemporaryDirectory(prefix="armloop-cosim-") as tmp:
         log = Path(tmp) / "uart.bin"
@@ -325,12 +498,15 @@ def run_streamed(model: ArmModel, sc: Scenario, board: str = "uno",
     streamer over the pty, the plant at the pins; ``settle`` (s) after the move overrides
     the scenario's ``seconds``."""
 
+    sc = for_arm(model, sc)
     assert sc.move is not None and sc.stream is not None
     traj = sc.move(model)
-    mv = StreamMove(sc.name, traj, sc.stream, fraction=sc.truncate or 1.0)
+    mv = StreamMove(sc.name, traj, sc.stream, fraction=sc.truncate or 1.0,
+                    pull_after_s=sc.pull_after_s)
     block = None if sc.block is None else Block(tuple(sc.block[0]), *sc.block[1:])
     s = run_session(model, [mv], board=board, flash=flash, block=block, wiring=sc.wiring,
-                    settle_s=sc.seconds if settle is None else settle)
+                    settle_s=sc.seconds if settle is None else settle,
+                    q0=start_pose(model), block_from_start=sc.block_from_start)
     t_pred = time.perf_counter()
     predicted, drv = predict_session(s)
     predict_s = time.perf_counter() - t_pred
@@ -393,25 +569,34 @@ def _judge(res: ScenarioResult) -> None:
     if e.report is not None:
         res.figures["overruns_span"] = e.report.tick.get("skipped_periods")
     rate = res.model.control.rate_hz
-    settled = int(SETTLE_S * rate)
+    settled = int(_settle(res.model) * rate)
     c = e.tick_counts
     if sc.expect_fault in DRIVE_FAULTS:
         # the arm is not at a pose of its own choosing: the watch's rules are judged instead
         _judge_drive_fault(res)
     elif sc.move is None:
-        dev = int(np.abs(c[settled:]).max()) if len(c) > settled else 0
+        # the boot hold holds the pose it read at power-up
+        dev = int(np.abs(c[settled:] - c[0]).max()) if len(c) > settled else 0
+        band = settled_band(res.model)
+        devs = (np.abs(c[settled:] - c[0]).max(axis=0) if len(c) > settled
+                else np.zeros(res.model.n, dtype=np.int64))
+        res.figures["settle_s"] = round(settled / rate, 4)
         res.figures["hold_max_counts_after_settle"] = dev
-        res.figures["hold_max_counts"] = int(np.abs(c).max())
-        res.checks["holds_within_two_counts"] = dev <= HOLD_COUNTS
+        res.figures["hold_max_counts"] = int(np.abs(c - c[0]).max())
+        res.figures["hold_band_counts"] = band.tolist()
+        res.checks["holds_within_its_band"] = bool(np.all(devs <= band))
     else:
-        cpr = np.array([j.encoder.counts / (2 * math.pi) for j in res.model.joints])
-        tgt = np.rint(e.target * cpr).astype(int)
-        last = c[-max(1, int(0.1 * rate)):]
+        m = res.model
+        tgt = np.array(firmware_counts(m, sensor_values(m, quantize(m), e.target, e.q0)))
+        last = c[-max(1, MIN_SETTLE_TICKS):]
+        mets = e.metrics()
+        band = settled_band(m)
         res.figures["final_error_counts"] = (last[-1] - tgt).tolist()
         res.figures["final_spread_counts"] = int(np.ptp(last, axis=0).max())
-        res.checks["at_rest_at_the_end"] = int(np.ptp(last, axis=0).max()) <= HOLD_COUNTS
-        res.checks["reaches_its_end_pose"] = bool(np.all(np.abs(last[-1] - tgt) <= 2 * HOLD_COUNTS))
-        mets = e.metrics()
+        res.figures["end_band_counts"] = band.tolist()
+        res.checks["at_rest_at_the_end"] = bool(np.all(np.ptp(last, axis=0) <= band))
+        res.checks["reaches_its_end_pose"] = bool(np.all(
+            np.abs(last[-1] - tgt) <= band + HOLD_COUNTS))
         res.figures["peak_error_deg"] = [round(math.degrees(x.peak_error), 3) for x in mets]
         res.figures["overshoot_deg"] = [round(math.degrees(x.overshoot), 3) for x in mets]
         res.figures["settling_time_s"] = [None if math.isinf(x.settling_time)
@@ -548,14 +733,28 @@ def _judge_drive_fault(res: ScenarioResult) -> None:
     res.checks["watch_rule_as_derived"] = bool(rules) and all(rules)
 
 
-def run_all(model: ArmModel, names: list[str] | None = None, board: str = "uno"
-            ) -> list[ScenarioResult]:
-    """Every scenario (or those named), in order."""
+def plan_scenarios(model: ArmModel, names: list[str] | None = None
+                   ) -> tuple[list[Scenario], dict[str, str]]:
+    """The scenarios (default :data:`DEFAULT_SCENARIOS`) as they run on ``model``, and
+    those it cannot run with the reason (name -> reason); nothing is built yet."""
     names = list(DEFAULT_SCENARIOS) if names is None else names
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown:
         raise ArmloopError(f"unknown scenario {unknown[0]!r}; known: {', '.join(SCENARIOS)}")
-    return [run_scenario(model, n, board) for n in names]
+    runnable, skipped = [], {}
+    for n in names:
+        try:
+            runnable.append(for_arm(model, SCENARIOS[n]))
+        except ScenarioSkipped as exc:
+            skipped[n] = str(exc)
+    return runnable, skipped
+
+
+def run_all(model: ArmModel, names: list[str] | None = None, board: str = "uno"
+            ) -> tuple[list[ScenarioResult], dict[str, str]]:
+    """Every scenario (or those named), in order, and those skipped with the reason."""
+    runnable, skipped = plan_scenarios(model, names)
+    return [run_scenario(model, sc, board) for sc in runnable], skipped
 
 
 __all__ = [
@@ -564,7 +763,10 @@ __all__ = [
     "Scenario",
     "ScenarioResult",
     "compare",
+    "ScenarioSkipped",
     "fault_start",
+    "for_arm",
+    "plan_scenarios",
     "run_all",
     "run_scenario",
     "run_streamed",
@@ -609,8 +811,10 @@ def _plot(res: ScenarioResult, path: Path) -> None:
     save_atomic(fig, path, dpi=90)
 
 
-def write_report(results: list[ScenarioResult], out_dir: str | Path) -> Path:
-    """``report.md`` and one PNG per scenario in ``out_dir``; the Markdown path."""
+def write_report(results: list[ScenarioResult], out_dir: str | Path,
+                 skipped: dict[str, str] | None = None) -> Path:
+    """``report.md`` and one PNG per scenario in ``out_dir`` (``skipped``: scenario -> why
+    it was not run); the Markdown path."""
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -637,6 +841,8 @@ def write_report(results: list[ScenarioResult], out_dir: str | Path) -> Path:
                      f"{s['emulated_s']:.2f} | {s['wall_s'] + s['predict_wall_s']:.1f} | "
                      f"{s['speed']:.2f} | {tc['worst_cycles']} of {tc['period']} | "
                      f"{tc['jitter_pp']} |")
+    for name, why in (skipped or {}).items():
+        lines.append(f"| {name} | skipped: {why} | | | | | | | | |")
     lines += ["", "Flash and RAM of the builds (bytes):", "",
               "| scenario | firmware | flash | of | static RAM | of |",
               "|---|---|---:|---:|---:|---:|"]

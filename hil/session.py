@@ -41,7 +41,7 @@ from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.toolchain import require
 from armloop.hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
 from armloop.hil.flash import flash_emulated
-from armloop.hil.moves import seed_move, task_line
+from armloop.hil.moves import MoveUnavailable, joint_move, joint_target, start_pose, task_line
 from armloop.hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
 from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
 from armloop.hil.wiring import Wiring
@@ -79,7 +79,7 @@ class StreamMove:
     LAST, wait for HOLD), ``partial`` (only the pieces starting before ``fraction`` of the
     move, none with LAST, then START: the queue runs dry, fault UNDERRUN) or ``pull`` (as
     full, through a :class:`armloop.host.link.faults.FaultProxy` whose cable is pulled
-    ``pull_after_s`` wall seconds after the START went through: fault LINK_LOSS)."""
+    ``pull_after_s`` emulated seconds after the tick that took the START: fault LINK_LOSS)."""
 
     name: str
     trajectory: PiecewisePolynomial
@@ -256,7 +256,8 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
                 flash: bool = False, flash_file: str | Path | None = None,
                 q0: Sequence[float] | None = None, block: Block | None = None,
                 wiring: Wiring | None = None, settle_s: float = SETTLE_S, max_seconds: float = 60.0,
-                progress: Callable[[str], None] | None = None) -> SessionResult:
+                progress: Callable[[str], None] | None = None,
+                block_from_start: bool = False) -> SessionResult:
     """Stream ``moves`` to the product firmware on the emulated board with the plant at its
     pins; the session's records (see :class:`SessionResult`).
 
@@ -264,7 +265,9 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     first and boot it from there (``flash_file``, default a temporary file); otherwise the
     rig runs the ELF from reset. ``q0``: the arm's power-up pose (rad); ``block``: links held
     still during a window (an obstacle); ``wiring``: faults in the cables to the arm
-    (:class:`armloop.hil.wiring.Wiring`), which the prediction then sees too. After the last
+    (:class:`armloop.hil.wiring.Wiring`), which the prediction then sees too;
+    ``block_from_start``: the block's times count from the tick that took the first START
+    (the session's :attr:`SessionResult.block` is then the block in plant time). After the last
     move the loop runs ``settle_s`` more; ``max_seconds`` (emulated) bounds the whole
     session.
     """
@@ -284,13 +287,15 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
         if not fr.verified:
             tmp.cleanup()
             raise SessionError(f"flashing the emulated Uno failed: {fr.as_dict()}")
-    pp = PinPlant(model, q0, block=block, wiring=wiring)
+    q0 = start_pose(model) if q0 is None else q0
+    pp = PinPlant(model, q0, block=None if block_from_start else block, wiring=wiring)
     wall0 = time.perf_counter()
     say("starting the rig with the plant at the pins")
     rig = start_rig(model, None if flash else fw.elf, pp, board=board, watch=watches,
                     flash_file=flash_file if flash else None)
     pacer = _HostPacer()
-    loop = PinLoop(model, rig, pp, round(max_seconds * rate), on_tick=pacer.on_tick)
+    starts = _AtStart(pp, block if block_from_start else None, pacer.on_tick)
+    loop = PinLoop(model, rig, pp, round(max_seconds * rate), on_tick=starts)
     thread = threading.Thread(target=_run_quietly, args=(loop,), name="pin-loop", daemon=True)
     thread.start()
     outcomes: list[MoveOutcome] = []
@@ -306,6 +311,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
         if any(m.kind == "pull" for m in moves):
             proxy = FaultProxy(rig.pty).start()
             port = proxy.port
+            starts.proxy = proxy
         say(f"handshake on {rig.pty}")
         link = BoardLink.open(port, model, model.name, handshake_timeout=HANDSHAKE_S,
                               telemetry=tlog, link_timeout=HOST_LINK_TIMEOUT_S)
@@ -324,7 +330,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
                     _stream_unfinished(link, pieces, 3 * duration + 20.0)
                 else:
                     if mv.kind == "pull" and proxy is not None:
-                        proxy.cut_after_start_s = mv.pull_after_s
+                        starts.pull_after_ticks = round(mv.pull_after_s * rate)
                     sent += [(p, i == len(pieces) - 1) for i, p in enumerate(pieces)]
                     try:
                         out.result = stream_move(
@@ -377,7 +383,37 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
                             "fault": inputs[-1].fault if inputs else 0})
     return SessionResult(model, emulated, outcomes, sent, inputs, list(tlog.rows),
                          fw.as_dict(), banner, flash_info, stats,
-                         np.array(pp.q_boot), block, pp.wiring)
+                         np.array(pp.q_boot), pp.block if block_from_start else block,
+                         pp.wiring)
+
+
+class _AtStart:
+    """A tick hook for what counts from the move's START (the tick that took it, from the
+    rig's RAM watch): it places ``block`` (times from the START) in plant time, and pulls
+    :attr:`proxy`'s cable :attr:`pull_after_ticks` emulated ticks after the START (emulated
+    time: the same point of the move however fast the emulator runs); then calls ``then``."""
+
+    def __init__(self, pp: PinPlant, block: Block | None,
+                 then: Callable[[int, dict], None]) -> None:
+        self.pp, self.block, self.then = pp, block, then
+        self.start_tick: int | None = None
+        self.proxy: FaultProxy | None = None
+        self.pull_after_ticks: int | None = None
+
+    def __call__(self, k: int, ev: dict) -> None:
+        if self.start_tick is None and ev.get("mem") and (
+                "start" in TickInputs.decode(ev["mem"]).requests):
+            self.start_tick = k
+            if self.block is not None:
+                t0 = self.pp.tick_start(k)
+                self.pp.block = Block(self.block.joints, t0 + self.block.start,
+                                      t0 + self.block.end)
+        if (self.start_tick is not None and self.proxy is not None
+                and self.pull_after_ticks is not None
+                and k >= self.start_tick + self.pull_after_ticks):
+            self.proxy.pull_cable()
+            self.pull_after_ticks = None
+        self.then(k, ev)
 
 
 def _run_quietly(loop: PinLoop) -> None:
@@ -426,16 +462,19 @@ __all__ = [
 
 
 def demo_moves(model: ArmModel, line: bool = True) -> list[StreamMove]:
-    """The seed's moves: the 90° shoulder move, back, and (``line``) the approach to
-    (30°, 45°) with the straight tip line to (−30°, 45°)."""
+    """The arm's moves (:mod:`armloop.hil.moves`): the joint move, back, and (``line``, where
+    the arm has one) the approach to the tip line and the line itself."""
 
-    out = StreamMove("seed 90° shoulder move", seed_move(model))
-    q1 = np.zeros(model.n)
-    q1[0] = np.radians(90.0)
-    back = StreamMove("back to 0°", trapezoid_reference(model, q1, np.zeros(model.n)))
+    q0 = start_pose(model)
+    q1 = joint_target(model, q0)
+    out = StreamMove(f"{model.joint_names[0]} to {np.degrees(q1[0]):.1f}°", joint_move(model))
+    back = StreamMove(f"back to {np.degrees(q0[0]):.1f}°", trapezoid_reference(model, q1, q0))
     moves = [out, back]
     if line:
-        moves.append(StreamMove("task-space line (30°, 45°) -> (−30°, 45°)", task_line(model)))
+        try:
+            moves.append(StreamMove("task-space tip line", task_line(model)))
+        except MoveUnavailable:
+            pass
     return moves
 
 

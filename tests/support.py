@@ -65,6 +65,11 @@ def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
     """A seeded arm unlike the examples: 1-4 joints (or ``joints``), mixed encoders
     (quadrature of 10-16 bits homed at rest at 0°, 10-bit potentiometers), asymmetric
     limits, rates from 100 Hz to 1 kHz, limits, masses and gains spread over decades."""
+    return model_from_dict(generated_arm_data(seed, joints), f"generated_arm({seed})")
+
+
+def generated_arm_data(seed: int, joints: int | None = None) -> dict:
+    """:func:`generated_arm`'s description as the plain dict a TOML file holds."""
     rng = random.Random(seed)
     n = joints or rng.randint(1, 4)
     out = []
@@ -90,7 +95,7 @@ def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
             out[-1]["homing"] = {"method": "rest"}
     data = {"name": f"generated-{seed}", "tip": {"gripper_mass": rng.uniform(0.0, 0.3)},
             "control": {"rate_hz": rng.choice([100.0, 200.0, 500.0, 1000.0])}, "joint": out}
-    return model_from_dict(data, f"generated_arm({seed})")
+    return data
 
 
 #: Uno wiring for the first two joints of any arm: (quadrature A, B, potentiometer, PWM, dir)
@@ -160,3 +165,54 @@ def wait_running(rec: Path, timeout: float = 60.0, after_s: float = 0.4) -> None
             return
         time.sleep(0.02)
     raise AssertionError("the board never ran the move")
+
+
+def uno_pins_data(data: dict) -> dict:
+    """:func:`on_uno_pins` on an arm's plain dict (at most two joints): a copy with
+    ``[joint.pins]``."""
+    data = copy.deepcopy(data)
+    if len(data["joint"]) > len(UNO_JOINT_PINS):
+        raise ValueError(f"{len(data['joint'])} joints: the test wiring covers "
+                         f"{len(UNO_JOINT_PINS)}")
+    for j, (a, b, pot, pwm, dr) in zip(data["joint"], UNO_JOINT_PINS, strict=False):
+        j["pins"] = ({"analog": pot, "pwm": pwm, "dir": dr}
+                     if j["encoder"]["kind"] == "potentiometer"
+                     else {"encoder_a": a, "encoder_b": b, "pwm": pwm, "dir": dr})
+    return data
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML form for {v!r}")
+
+
+def _toml_table(lines: list[str], prefix: str, table: dict) -> None:
+    for k, v in table.items():
+        if not isinstance(v, dict) and not (isinstance(v, list) and v
+                                            and isinstance(v[0], dict)):
+            lines.append(f"{k} = {_toml_value(v)}")
+    for k, v in table.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            lines += ["", f"[{name}]"]
+            _toml_table(lines, name + ".", v)
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            for item in v:
+                lines += ["", f"[[{name}]]"]
+                _toml_table(lines, name + ".", item)
+
+
+def write_arm_toml(data: dict, path: Path) -> Path:
+    """An arm's plain dict (nested tables, ``joint`` an array of tables) as a TOML file."""
+    lines: list[str] = []
+    _toml_table(lines, "", data)
+    path.write_text("\n".join(lines) + "\n")
+    assert model_from_dict(tomllib.loads(path.read_text()), str(path)) is not None
+    return path

@@ -6,7 +6,7 @@ import argparse
 import time
 from collections.abc import Callable
 
-from armloop.hil.scenarios import run_all, write_report
+from armloop.hil.scenarios import plan_scenarios, run_scenario, write_report
 from armloop.hil.targets.native_control import NativeControl, SanitizedControl, check_target
 from armloop.hil.targets.pil import (
     check_pil,
@@ -108,19 +108,21 @@ def register(sub) -> None:
 def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
 
 
+    scenarios, skipped = plan_scenarios(model, args.scenario)
     pil = _pil_part(args, model, "simavr")
     t0 = time.perf_counter()
-    results = run_all(model, args.scenario)
+    results = [run_scenario(model, sc) for sc in scenarios]
     wall = time.perf_counter() - t0
     summaries = [r.summary() for r in results]
-    md = write_report(results, args.report) if args.report else None
+    md = write_report(results, args.report, skipped) if args.report and results else None
     failed = [s["scenario"] for s in summaries if s["verdict"] != "PASS"]
     if pil.get("mismatches") or not pil.get("float_budget", {}).get("within", True):
         failed.append("pil")
     emulated = sum(s["emulated_s"] for s in summaries)
     if args.json:
         print_json({"model": model.name, "model_hash": model.model_hash(), "target": "simavr",
-                    "scenarios": summaries, "failed": failed, "wall_s": round(wall, 2),
+                    "scenarios": summaries, "skipped": skipped, "failed": failed,
+                    "wall_s": round(wall, 2),
                     "emulated_s": round(emulated, 3), "report": str(md) if md else None,
                     "pil": pil, "functions": pil.get("functions", {})})
     else:
@@ -134,11 +136,14 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
                   f"max Δcount {f['max_count_diff']}  max Δduty {f['max_duty_diff']}  "
                   f"{s['emulated_s']:.2f} s emulated in {s['wall_s']:.1f} s "
                   f"(+{s['predict_wall_s']:.1f} s prediction)")
+        for name, why in skipped.items():
+            print(f"  {name:16s} skipped: {why}")
         print(f"emulated {emulated:.1f} s in {wall:.1f} s of wall time")
         _print_pil(pil, "  PIL (the real ELF, emulated Uno): ")
         if md:
             print(f"report: {md}")
-        print("PASS: every scenario within one count of the prediction at every tick"
+        ran = "every scenario run" if skipped else "every scenario"
+        print(f"PASS: {ran} within one count of the prediction at every tick"
               if not failed else f"FAIL: {', '.join(failed)}")
     return 0 if not failed else 1
 
