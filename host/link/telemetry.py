@@ -75,6 +75,25 @@ class TelemetryLog:
         self.rows.append(row)
         return row
 
+    def tracking(self) -> dict[str, Any] | None:
+        """The move's tracking error (desired − measured), per joint in degrees, from the
+        rows: the peak over the rows in RUN or STOPPING and the last row's (the pose the
+        board came to rest at); ``rows`` how many were moving. None without a model's
+        scale or a moving row. Telemetry samples every few ticks: the peak is the largest
+        sampled, at most the true one."""
+        if not self.counts_per_rad:
+            return None
+        moving = [r for r in self.rows if r["state"] in ("RUN", "STOPPING")]
+        if not moving:
+            return None
+
+        def err(r: dict[str, Any], name: str) -> float:
+            return math.degrees(r[f"{name}.q_des"] - r[f"{name}.q"])
+
+        return {"peak_deg": [max(abs(err(r, n)) for r in moving) for n in self.joint_names],
+                "final_deg": [err(self.rows[-1], n) for n in self.joint_names],
+                "rows": len(moving)}
+
     def columns(self) -> list[str]:
         cols = ["host_s", "tick"] + (["t"] if self.rate_hz else []) + ["state"]
         for name in self.joint_names:

@@ -344,6 +344,13 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
     add_no_reset_argument(p)
 
 
+def add_bare_argument(p: argparse.ArgumentParser) -> None:
+    """``--bare``: the emulated board without the arm at its pins."""
+    p.add_argument("--bare", action="store_true",
+                   help="--port emulated: the chip alone, no arm at its pins (by default the "
+                   "arm is co-simulated there from the model, in real time)")
+
+
 def check_restart(port: str, link: BoardLink) -> Restart | None:
     """Whether the board on ``port`` restarted since this host last talked to it (its boot
     id differs from the one remembered) or as the port opened (its boot banner came)."""

@@ -21,10 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from armloop.hil.ports import board_port, link_options
+from armloop.hil.ports import EMULATED, board_port, link_options
 from armloop.host.app.commands._common import (
     BAUD,
     Ranged,
+    add_bare_argument,
     add_input,
     add_no_reset_argument,
     add_output,
@@ -73,6 +74,7 @@ def register(sub) -> None:
     add_input(p, "--replay", metavar="FILE.csv",
                    help="plot a recorded telemetry CSV instead of reading a port")
     p.add_argument("--quiet", action="store_true", help="no live lines")
+    add_bare_argument(p)
     p.set_defaults(func=run)
 
 
@@ -240,7 +242,11 @@ def run(args: argparse.Namespace) -> int:
     if args.model:
 
         model = load_model(args.model)
-    with board_port(args.port) as port:
+    if args.port == EMULATED and model is None and not args.bare:
+        raise ArmloopError("--port emulated runs the arm at the board's pins from its model: "
+                           "give --model ARM.toml (the arm `armloop flash` wrote the firmware "
+                           "for), or --bare for the chip alone")
+    with board_port(args.port, model=None if args.bare else model) as port:
         log = monitor(port, model, Path(args.model).name if args.model else "the model",
                       args.baud, args.duration, None if args.quiet else sys.stdout,
                       no_reset=args.no_reset)

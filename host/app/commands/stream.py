@@ -26,6 +26,7 @@ import numpy as np
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
     Ranged,
+    add_bare_argument,
     add_input,
     add_link_arguments,
     add_model_argument,
@@ -102,6 +103,7 @@ def register(sub) -> None:
                    help="record the board's JOINTS telemetry (measured, desired, effort)")
     p.add_argument("--clear-fault", action="store_true",
                    help="clear a latched fault (or leave LIMP) before streaming")
+    add_bare_argument(p)
     p.add_argument("--json", action="store_true", help="machine-readable summary")
     p.set_defaults(func=run)
 
@@ -351,7 +353,9 @@ def run(args: argparse.Namespace) -> int:
     pieces = fixed_pieces(model, pp)
     log = TelemetryLog.for_model(model)
     name = Path(args.model).name
-    with board_port(args.port) as port:
+    emulated: list[Any] = []
+    with board_port(args.port, model=None if args.bare else model,
+                    on_emulated=emulated.append) as port:
         link = BoardLink.open(port, model, name, baud=args.baud, telemetry=log,
                               no_reset=args.no_reset, **link_options(port))
         try:
@@ -392,9 +396,12 @@ def run(args: argparse.Namespace) -> int:
                                f"{result.final_state}) but its telemetry was not saved: "
                                f"{exc}") from None
     info = result.as_dict()
+    tracking = log.tracking()
     info.update(model=model.name, port=port, move=what, duration=pp.duration,
                 telemetry=args.telemetry, boot_id=b.boot_id,
-                restart=None if restart is None else restart.as_dict(model, name))
+                restart=None if restart is None else restart.as_dict(model, name),
+                tracking=tracking,
+                emulated_board=emulated[0].figures() if emulated else None)
     if args.json:
         print_json(info)
         return 0
@@ -403,6 +410,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"done: {result.pieces} pieces in {result.frames} frames, {result.ticks} ticks "
           f"({result.ticks / model.control.rate_hz:.3f} s); {st['retransmissions']} "
           f"retransmissions{rtt}; board {result.final_state}")
+    if tracking is not None:
+        print("tracking error, desired − measured (telemetry, "
+              f"{tracking['rows']} rows in motion): " + ", ".join(
+                  f"{n} peak {p:.3f}° final {f:+.3f}°" for n, p, f in zip(
+                      model.joint_names, tracking["peak_deg"], tracking["final_deg"],
+                      strict=True)))
+    if emulated:
+        print(f"emulated board: the arm co-simulated at its pins from "
+              f"{emulated[0].figures()['start_pose_deg']}° (--bare: the chip alone)")
     if args.telemetry:
         print(f"wrote {args.telemetry} ({len(log.rows)} telemetry rows)")
     return 0
