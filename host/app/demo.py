@@ -20,6 +20,7 @@ import numpy as np
 
 from armloop.codegen.firmware_build import build_firmware, check_isr_code, load_board
 from armloop.hil.flash import flash_port
+from armloop.hil.moves import joint_target, start_pose
 from armloop.hil.runtime_sim import measure_model
 from armloop.hil.session import run_emulated_demo
 from armloop.hil.targets.native_control import NativeControl, check_target
@@ -33,6 +34,7 @@ from armloop.host.model.analysis import analyze, bode_plot
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import (
     headline_model,
+    headline_poses,
     headline_table,
     simulate,
     trapezoid_reference,
@@ -85,16 +87,17 @@ def step_seed_figures(model: ArmModel, out: Path, report: Report) -> str:
 
 
 def step_profiles(model: ArmModel, out: Path, report: Report) -> str:
-    q0 = np.zeros(model.n)
-    q1 = np.zeros(model.n)
-    q1[0] = math.radians(90.0)
-    report.section("The seed's 90° shoulder move, three profiles")
+    q0 = start_pose(model)
+    q1 = joint_target(model, q0)
+    report.section(f"The joint move ({model.joint_names[0]} {np.degrees(q0[0]):.1f}° → "
+                   f"{np.degrees(q1[0]):.1f}°; the seed arm's 90° shoulder move), three "
+                   "profiles")
     rows = []
     for profile in PROFILE_NAMES:
         move = plan_move(model, q0, q1, profile=profile)
         s = move.trajectory.sample(dense_times(move.trajectory, 1e-3))
         png = plot_trajectory(s, model.joint_names, out / f"move_{profile}.png",
-                              f"{model.name}: 90° shoulder move, {profile}")
+                              f"{model.name}: joint move, {profile}")
         rows.append([profile, f"{move.duration:.4f}", f"{np.abs(s.qd[:, 0]).max():.4f}",
                      f"{np.abs(s.qdd[:, 0]).max():.4f}", str(len(move.trajectory.pieces)),
                      f"![]({png.name})"])
@@ -133,9 +136,7 @@ def step_closed_loop(model: ArmModel, out: Path, report: Report) -> str:
 
     rows = headline_table(model)
     m = headline_model(model)
-    q0 = np.zeros(m.n)
-    q1 = np.zeros(m.n)
-    q1[0] = math.radians(90.0)
+    q0, q1 = headline_poses(m)
     traj = trapezoid_reference(m, q0, q1)
     base = ("viscous", "coulomb", "quantization")
     for name, ref in (("step", q1), ("full_stack", traj)):
@@ -143,9 +144,10 @@ def step_closed_loop(model: ArmModel, out: Path, report: Report) -> str:
         plot_sim(r, str(out / f"closed_loop_{name}.png"))
     count = math.degrees(model.joints[0].encoder.resolution)
     report.section("Closed loop: the target written straight in, against the full stack")
-    report.add("The seed's 90° shoulder move on the simulated arm (full dynamics, viscous and "
+    report.add(f"The first joint {math.degrees(q0[0]):g}° → {math.degrees(q1[0]):.1f}° (the "
+               "seed arm's 90° shoulder move) on the simulated arm (full dynamics, viscous and "
                "Coulomb friction, encoder quantisation), PID with computed-torque feedforward. "
-               f"One encoder count is {count:.4f}°.", "")
+               f"One encoder count is {count:.4f}°.", *rows.notes, "")
     table = []
     for row in rows:
         j = row.metrics[0]
@@ -264,10 +266,9 @@ def real_board_step(port: str) -> Step:
         flash_port(fw.hex, port)
         telemetry = TelemetryLog.for_model(model)
         link = BoardLink.open(port, model, model.source, telemetry=telemetry)
-        q90 = np.zeros(model.n)
-        q90[0] = math.radians(90.0)
-        moves = [("seed 90° shoulder move", np.zeros(model.n), q90),
-                 ("back to 0°", q90, np.zeros(model.n))]
+        q0 = start_pose(model)
+        q1 = joint_target(model, q0)
+        moves = [("the joint move", q0, q1), ("back", q1, q0)]
         done = []
         try:
             link.handshake()

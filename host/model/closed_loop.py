@@ -390,13 +390,18 @@ def trapezoid_reference(model: ArmModel, q0, q1) -> PiecewisePolynomial:
     return plan_for_model(model, q0, q1, "trapezoid").to_pieces()
 
 
-HEADLINE_MOVE_DEG = ((0.0, 0.0), (90.0, 0.0))
+#: The headline moves the first joint this fraction of the way from the zero pose to its
+#: farther limit (the seed arm: 90° of its 150°), the others hold 0.
+HEADLINE_MOVE_FRACTION = 0.6
 # Sizes used by the headline when the model leaves a non-ideality at zero (plausible for
 # a small geared hobby arm): Coulomb 0.05 N·m, static 0.08 N·m, backlash 0.2°,
-# joint spring 500 N·m/rad (~40 Hz) with 0.02 N·m·s/rad, supply 3 N·m with 20 %/N·m sag.
+# joint spring 500 N·m/rad (~40 Hz) with 0.02 N·m·s/rad.
 HEADLINE_SIZES = {"coulomb": 0.05, "static": 0.08, "backlash": math.radians(0.2),
                   "stiffness": 500.0, "spring_damping": 0.02}
-HEADLINE_SUPPLY = (3.0, 0.2)
+#: A supply the model does not size: the seed article's bench supply, 3 N·m for its two
+#: 8 N·m drives, as that share of the arm's summed torque limits, with 20 %/N·m sag.
+HEADLINE_SUPPLY = (3.0 / 16.0, 0.2)
+HEADLINE_SUPPLY_REF = 3.0  # N·m: the supply the sag above is per N·m of
 
 
 @dataclass(frozen=True)
@@ -408,7 +413,8 @@ class HeadlineRow:
 
 
 def headline_model(model: ArmModel) -> ArmModel:
-    """The model with every zero-sized non-ideality given its :data:`HEADLINE_SIZES`."""
+    """The model with every zero-sized non-ideality given its :data:`HEADLINE_SIZES`, and a
+    supply (:data:`HEADLINE_SUPPLY`) sized from its torque limits where it gives none."""
     joints = []
     for j in model.joints:
         p = j.plant
@@ -418,32 +424,63 @@ def headline_model(model: ArmModel) -> ArmModel:
         joints.append(replace(j, plant=replace(p, **changes)))
     plant = model.plant
     if plant.supply_limit == 0:
-        plant = replace(plant, supply_limit=HEADLINE_SUPPLY[0], supply_sag=HEADLINE_SUPPLY[1])
+        share, sag = HEADLINE_SUPPLY
+        limit = share * sum(j.drive.torque_limit for j in model.joints)
+        # the sag scaled with the supply: it falls to nothing at the same multiple of its
+        # limit as the seed's 3 N·m at 0.2/(N·m)
+        plant = replace(plant, supply_limit=limit, supply_sag=sag * HEADLINE_SUPPLY_REF / limit)
     return replace(model, joints=tuple(joints), plant=plant)
 
 
-def _headline_poses(m: ArmModel) -> tuple[np.ndarray, np.ndarray]:
-    q0 = np.zeros(m.n)
-    q1 = np.zeros(m.n)
-    q1[0] = math.radians(HEADLINE_MOVE_DEG[1][0])
+def headline_poses(m: ArmModel) -> tuple[np.ndarray, np.ndarray]:
+    """The headline's move (rad): from the zero pose (clipped into the limits) the first
+    joint :data:`HEADLINE_MOVE_FRACTION` of the way to its farther limit."""
+    q0 = np.clip(np.zeros(m.n), m.q_min, m.q_max)
+    q1 = q0.copy()
+    far = m.q_max[0] if m.q_max[0] - q0[0] >= q0[0] - m.q_min[0] else m.q_min[0]
+    q1[0] = q0[0] + HEADLINE_MOVE_FRACTION * (far - q0[0])
     return q0, q1
 
 
 def headline_duration(model: ArmModel) -> float:
     """The headline's default simulated time (s): its move plus 1 s."""
     m = headline_model(model)
-    return trapezoid_reference(m, *_headline_poses(m)).duration + 1.0
+    return trapezoid_reference(m, *headline_poses(m)).duration + 1.0
+
+
+def _supply_notes(m: ArmModel, q0: np.ndarray, q1: np.ndarray, demand: float) -> list[str]:
+    """Why the headline leaves the supply row out, if it does: a supply that cannot carry
+    the arm's static load, or one the full stack's peak demand ``demand`` (N·m, summed over
+    the joints) drives past the most it delivers, ``(1 + sag·L) / (2·sag)`` (beyond it the
+    supply collapses and the row would show the arm falling, not the sag)."""
+    lim, sag = m.plant.supply_limit, m.plant.supply_sag
+    load = max(float(np.abs(dynamics.gravity_torque(m, q)).sum()) for q in (q0, q1))
+    if load >= lim:
+        return [f"full stack + supply: left out: the supply ({lim:.3g} N·m) cannot "
+                f"carry the arm's static load of {load:.3g} N·m"]
+    if sag > 0 and demand > (1 + sag * lim) / (2 * sag):
+        return [f"full stack + supply: left out: the move's peak demand ({demand:.3g} N·m) "
+                f"is past the most the supply delivers ({(1 + sag * lim) / (2 * sag):.3g} N·m "
+                f"for {lim:.3g} N·m with {sag:.3g}/(N·m) sag): it would collapse"]
+    return []
+
+
+class HeadlineRows(list):
+    """The headline's rows; :attr:`notes`: the rows it left out, and why."""
+
+    notes: list[str]
 
 
 def headline_table(model: ArmModel, duration: float | None = None,
                    step: float | None = None) -> list[HeadlineRow]:
-    """The seed's 90° shoulder move (0, 0) → (90°, 0), PID + computed-torque feedforward,
+    """The headline move (:func:`headline_poses`; the seed arm: its 90° shoulder move
+    (0, 0) → (90°, 0)), PID + computed-torque feedforward,
     on a plant with viscous and Coulomb friction and encoder quantisation: commanded as a
     step, as a trapezoid (the full stack), then the full stack with each remaining
     non-ideality switched on in turn. The first joint moves, the others hold 0;
     ``duration`` defaults to the move plus 1 s."""
     m = headline_model(model)
-    q0, q1 = _headline_poses(m)
+    q0, q1 = headline_poses(m)
     traj = trapezoid_reference(m, q0, q1)
     dur = traj.duration + 1.0 if duration is None else duration
     base = ("viscous", "coulomb", "quantization")
@@ -451,8 +488,14 @@ def headline_table(model: ArmModel, duration: float | None = None,
     for extra in NONIDEALITIES:
         if extra not in base:
             runs.append((f"full stack + {extra}", "trapezoid", base + (extra,)))
-    rows = []
+    rows = HeadlineRows()
+    rows.notes = []
     for label, kind, en in runs:
+        if label == "full stack + supply":
+            demand = sum(x.peak_torque for x in rows[1].metrics)
+            rows.notes = _supply_notes(m, q0, q1, demand)
+            if rows.notes:
+                continue
         ref = q1 if kind == "step" else traj
         r = simulate(m, ref, dur, "pid+computed-torque", en, q0=q0, step=step)
         rows.append(HeadlineRow(label, kind, en, tuple(r.metrics())))

@@ -22,6 +22,7 @@ from armloop.host.model.closed_loop import (
     LOG_MEMORY_BUDGET,
     SimResult,
     headline_duration,
+    headline_poses,
     headline_table,
     log_bytes,
     max_duration,
@@ -206,8 +207,10 @@ def _headline(model, args) -> int:
                     for r in rows])
         return 0
     name = model.joint_names[0]
-    print(f"{model.name}: {name} 0° → 90°, pid+computed-torque; plant with viscous + Coulomb "
-          "friction and encoder quantisation")
+    q0, q1 = headline_poses(model)
+    print(f"{model.name}: {name} {math.degrees(q0[0]):g}° → {math.degrees(q1[0]):g}° (60 % of "
+          "the way to its farther limit; the seed arm's 90°), pid+computed-torque; plant with "
+          "viscous + Coulomb friction and encoder quantisation")
     print(f"{'run':<28} {'peak err°':>10} {'overshoot°':>11} {'settle s':>8} "
           f"{'final err°':>11} {'peak N·m':>9} {'resid p-p°':>11}")
     for r in rows:
@@ -216,6 +219,8 @@ def _headline(model, args) -> int:
               f"{math.degrees(m.overshoot):11.4f} {_fmt_time(m.settling_time)} "
               f"{math.degrees(m.steady_state_error):11.4f} {m.peak_torque:9.3f} "
               f"{math.degrees(m.residual_vibration):11.4f}")
+    for note in rows.notes:
+        print(note)
     print(f"one encoder count = {math.degrees(model.joints[0].encoder.resolution):.4f}°")
     return 0
 
