@@ -200,6 +200,7 @@ def _blocked(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
 
 
 def _underrun(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
+    t.require_settling(m)
     return replace(sc, seconds=PROBE_START_TICKS * m.control.dt + t.move_s + t.stop_s
                    + t.settle_s)
 
@@ -221,6 +222,7 @@ def _stream_settle(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
 def _stream_braked(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
     """A streamed move the board brakes (a pulled cable, an underrun): the settle after
     the streamer returns covers the brake and the loop's settling."""
+    t.require_settling(m)
     return replace(sc, seconds=t.stop_s + t.settle_s, pull_after_s=t.pull_after_s)
 
 
@@ -231,20 +233,27 @@ def _stream_blocked(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
                    seconds=d + 2 * t.settle_s)
 
 
+def _drive_fault(m: ArmModel, t: ArmTiming) -> tuple[int, float]:
+    """The fault a joint blocked (or blind) mid-move latches, and the stuck time (s): STUCK
+    when TRACKING's controlled stop lasts twice the stuck time, TRACKING when the stop and
+    the tracking time together end within it; in between the order is not the model's to
+    say and :class:`ScenarioSkipped` says so."""
+    mon = monitor(m, quantize(m))[0]
+    rate = m.control.rate_hz
+    stuck_s, track_s = mon.stuck_ticks / rate, mon.track_ticks / rate
+    if t.stop_s >= 2 * stuck_s:
+        return STUCK, stuck_s
+    if t.stop_s + track_s <= stuck_s:
+        return TRACKING, stuck_s
+    raise ScenarioSkipped(f"the tracking stop ({t.stop_s:.3f} s) and the stuck time "
+                          f"({stuck_s:.3f} s) are too close to say which fault latches first")
+
+
 def _wiring_mid_move(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
     """A wiring fault half-way into the joint move. TRACKING's controlled stop brakes from
     the move's speed at a_max: when the brake outlasts the stuck time twice over the
-    blocked joint is STUCK first, when it ends within half of it TRACKING latches; in
-    between the order is not the model's to say and the scenario is skipped."""
-    mon = monitor(m, quantize(m))[0]
-    stuck_s = mon.stuck_ticks / m.control.rate_hz
-    if t.stop_s >= 2 * stuck_s:
-        fault = STUCK
-    elif t.stop_s <= 0.5 * stuck_s:
-        fault = TRACKING
-    else:
-        raise ScenarioSkipped(f"the tracking stop ({t.stop_s:.3f} s) and the stuck time "
-                              f"({stuck_s:.3f} s) are too close to say which fault latches")
+    blocked joint is STUCK first, else TRACKING latches (:func:`_drive_fault`)."""
+    fault, stuck_s = _drive_fault(m, t)
     t_mid = PROBE_START_TICKS * m.control.dt + t.move_s / 2
     kw: dict[str, Any] = ({"block": ((0,), t_mid, math.inf)} if sc.block is not None
                           else {"wiring": Wiring(dead_encoder=(0,), dead_at=t_mid)})
@@ -252,25 +261,20 @@ def _wiring_mid_move(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
 
 
 def _wiring_boot(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
-    """A reversed motor at power-up: RUNAWAY within the watch's bound
-    (:func:`armloop.hil.wiring.runaway_bound`), judged over that and the stuck time."""
+    """A reversed motor at power-up: RUNAWAY within the watch's excursion bound
+    (:func:`armloop.hil.wiring.runaway_bound`); the run lasts four times what that excursion
+    takes at the bound's peak acceleration (the drive pushes with less), then the stuck
+    time."""
     mon = monitor(m, quantize(m))[0]
     b = runaway_bound(m, 0)
-    return replace(sc, seconds=b.v / b.a + 2 * b.dt + mon.stuck_ticks / m.control.rate_hz)
+    return replace(sc, seconds=4 * math.sqrt(2 * b.excursion / b.accel)
+                   + mon.stuck_ticks / m.control.rate_hz)
 
 
 def _stream_wiring(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
     """An encoder dead in the boot hold, before the host opens the port: STUCK once the
     streamed move leaves the frozen reading (the stop outlasts the stuck time) or TRACKING."""
-    mon = monitor(m, quantize(m))[0]
-    stuck_s = mon.stuck_ticks / m.control.rate_hz
-    if t.stop_s >= 2 * stuck_s:
-        fault = STUCK
-    elif t.stop_s <= 0.5 * stuck_s:
-        fault = TRACKING
-    else:
-        raise ScenarioSkipped(f"the tracking stop ({t.stop_s:.3f} s) and the stuck time "
-                              f"({stuck_s:.3f} s) are too close to say which fault latches")
+    fault, stuck_s = _drive_fault(m, t)
     return replace(sc, seconds=t.stop_s + 2 * stuck_s, expect_fault=fault)
 
 

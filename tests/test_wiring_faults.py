@@ -21,6 +21,7 @@ from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.quantize import quantize
 from armloop.codegen.runtime_ref import FAULT, RUNAWAY, STOPPING, STUCK, TRACKING, Runtime
 from armloop.hil.cosim import PinPlant, duty_torque
+from armloop.hil.moves import start_pose
 from armloop.hil.prediction import predict
 from armloop.hil.scenarios import SCENARIOS, fault_start, run_scenario
 from armloop.hil.simavr_rig import F_CPU
@@ -150,10 +151,12 @@ def test_the_runaway_bound_holds_on_generated_arms():
 
 
 def joint_move(model):
-    """The first joint's trapezoid from 0 to 60 % of its upper limit, the others still."""
-    q1 = np.zeros(model.n)
-    q1[0] = 0.6 * model.joints[0].limits.q_max
-    return trapezoid_reference(model, np.zeros(model.n), q1)
+    """The first joint's trapezoid from the rig's start pose (a potentiometer joint where it
+    reads, the middle of its range) 60 % of the way to its upper limit, the others still."""
+    q0 = start_pose(model)
+    q1 = q0.copy()
+    q1[0] += 0.6 * (model.joints[0].limits.q_max - q0[0])
+    return trapezoid_reference(model, q0, q1)
 
 
 def _case(arm: str, fault: str):

@@ -109,6 +109,10 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
 
 
     scenarios, skipped = plan_scenarios(model, args.scenario)
+    if not scenarios:
+        reasons = sorted(set(skipped.values()))
+        raise ArmloopError(f"no closed-loop scenario can run on {model.name}: "
+                           + "; ".join(reasons))
     pil = _pil_part(args, model, "simavr")
     t0 = time.perf_counter()
     results = [run_scenario(model, sc) for sc in scenarios]

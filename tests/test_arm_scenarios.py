@@ -1,0 +1,268 @@
+"""The rig, its scenarios, the demo and the emulated port on arms nobody tuned them to.
+
+Generated arms wired to the Uno's pins (tests/support.py): a one-joint potentiometer arm at
+500 Hz, a one-joint 16-bit quadrature arm at 500 Hz, a two-joint arm at 1 kHz mixing an
+11-bit quadrature joint with a 10-bit potentiometer, and a one-joint potentiometer arm at
+100 Hz. The scenarios' times and bands come from each arm (armloop.hil.arm_timing); what
+an arm cannot run is skipped with the reason before anything is built.
+
+``armloop hil --target simavr`` runs the default scenarios (measured here, sequentially:
+about 28 s of scenarios on the potentiometer arm, 30 s on the two-joint arm, plus the
+build and the PIL vectors); the suite runs the whole default set on the one-joint
+potentiometer arm and a subset on the others. ``ARMLOOP_ARM_SCENARIOS=full`` runs every
+default scenario on all three.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from armloop.codegen.firmware_build import build_firmware
+from armloop.hil.arm_timing import arm_timing, hold_band_counts
+from armloop.hil.moves import MoveUnavailable, joint_target, start_pose, task_line
+from armloop.hil.prediction import ProbeDriver, predict
+from armloop.hil.scenarios import DEFAULT_SCENARIOS, SCENARIOS, plan_scenarios
+from armloop.host.app.cli import main
+from armloop.host.link.streamer import fixed_pieces
+from armloop.host.model.arm import load_model, model_from_dict
+from armloop.host.model.closed_loop import headline_table
+from armloop.host.model.trajectory.planner import plan_move
+from tests.support import SEED_ARM, generated_arm_data, uno_pins_data, write_arm_toml
+
+FULL = os.environ.get("ARMLOOP_ARM_SCENARIOS") == "full"
+#: (seed, joints) of generated arms: what each one is
+POT_500 = (25, 1)  # potentiometer, 500 Hz
+QUAD16_500 = (14, 1)  # 16-bit quadrature, 500 Hz
+MIXED_1K = (13, 2)  # 11-bit quadrature + 10-bit potentiometer, 1 kHz
+POT_100 = (11, 1)  # potentiometer, 100 Hz
+UNSTABLE = (4, 1)  # its sampled loop is unstable at 100 Hz
+TOO_HEAVY = (2, 1)  # gravity needs more than its drive gives
+
+
+def arm_data(which):
+    return uno_pins_data(generated_arm_data(*which))
+
+
+def arm(which):
+    return model_from_dict(arm_data(which), f"generated{which}")
+
+
+@pytest.fixture
+def arm_file(tmp_path):
+    def make(which):
+        return write_arm_toml(arm_data(which), tmp_path / f"arm-{which[0]}-{which[1]}.toml")
+    return make
+
+
+# ----------------------------------------------------------------------------- derived
+
+
+def test_the_arm_test_set_is_what_it_claims():
+    kinds = {w: [(j.encoder.kind, j.encoder.bits) for j in arm(w).joints]
+             for w in (POT_500, QUAD16_500, MIXED_1K, POT_100)}
+    assert kinds[POT_500] == [("potentiometer", 10)] and arm(POT_500).control.rate_hz == 500
+    assert kinds[QUAD16_500] == [("quadrature", 16)]
+    assert kinds[MIXED_1K] == [("quadrature", 11), ("potentiometer", 10)]
+    assert arm(MIXED_1K).control.rate_hz == 1000 and arm(POT_100).control.rate_hz == 100
+
+
+def test_the_seed_arm_keeps_the_seed_articles_moves():
+    seed = load_model(SEED_ARM)
+    assert np.degrees(joint_target(seed)) == pytest.approx([90.0, 0.0])
+    s = task_line(seed).sample(np.array([0.0]))
+    assert np.degrees(s.q[0]) == pytest.approx([0.0, 0.0], abs=1e-9)
+
+
+@pytest.mark.parametrize("which", [POT_500, QUAD16_500, MIXED_1K, POT_100, (0, 2), (7, 2)])
+def test_every_scenario_is_derived_from_the_arm_and_stays_within_it(which):
+    """Moves within the limits from the start pose (a potentiometer joint where it reads,
+    the middle of its range); the block shorter than the drive watch's times; every length
+    covers the arm's own move, brake and settling."""
+    m = arm(which)
+    t = arm_timing(m)
+    q0 = start_pose(m)
+    for i, j in enumerate(m.joints):
+        if j.encoder.kind == "potentiometer":
+            assert q0[i] == pytest.approx((j.limits.q_min + j.limits.q_max) / 2)
+    runnable, skipped = plan_scenarios(m, list(SCENARIOS))
+    assert runnable, skipped
+    for sc in runnable:
+        if sc.move is not None:
+            traj = sc.move(m)
+            q = traj.sample(np.linspace(0, traj.duration, 200)).q
+            assert np.all(q >= m.q_min - 1e-9) and np.all(q <= m.q_max + 1e-9), sc.name
+            assert traj.sample(np.array([0.0])).q[0] == pytest.approx(q0, abs=1e-9)
+        assert math.isfinite(sc.seconds) and sc.seconds > 0, sc.name
+        if sc.name == "blocked-release":
+            a, b = sc.block[1], sc.block[2]
+            assert b - a == pytest.approx(t.block_s)
+            assert b - a < m.joints[0].safety.stuck_time
+    for name, why in skipped.items():
+        assert why and "Traceback" not in why, name
+
+
+def test_what_an_arm_cannot_run_is_skipped_with_the_reason():
+    _, skipped = plan_scenarios(arm(POT_500))
+    assert set(skipped) == {"stream-task-line"}
+    assert "two joints" in skipped["stream-task-line"]
+    with pytest.raises(MoveUnavailable):
+        task_line(arm(POT_500))
+    _, skipped = plan_scenarios(arm(UNSTABLE))
+    assert "unstable" in skipped["boot-hold"] and "armloop analyze" in skipped["boot-hold"]
+    _, skipped = plan_scenarios(arm(TOO_HEAVY))
+    assert set(skipped) == set(DEFAULT_SCENARIOS)
+    assert "cannot hold" in skipped["boot-hold"] and "torque_limit" in skipped["boot-hold"]
+
+
+def test_hold_bands_come_from_the_drive_resolution():
+    """Half a duty step of proportional torque: under a count on the seed arm (the old
+    two-count band stands), three counts on the 16-bit arm."""
+    seed = load_model(SEED_ARM)
+    assert hold_band_counts(seed, 0) < 1.0
+    assert 3.0 < hold_band_counts(arm(QUAD16_500), 0) < 4.0
+
+
+def test_the_headline_uses_the_arms_own_figures():
+    """The seed arm's 90° move and 3 N·m supply stay; an arm whose supply would collapse
+    under the move's demand, or cannot carry its load, gets no supply row, and says why."""
+    rows = headline_table(arm(QUAD16_500), step=1e-3, duration=1.5)
+    labels = [r.label for r in rows]
+    assert "full stack + supply" not in labels and "collapse" in rows.notes[0]
+    rows = headline_table(arm(TOO_HEAVY), step=1e-3, duration=1.0)
+    assert "static load" in rows.notes[0]
+    for r in rows:  # nothing falls 200°: the rows that are printed are the arm's
+        assert all(math.degrees(x.peak_error) < 120 for x in r.metrics), r.label
+
+
+def test_hil_refuses_an_arm_that_can_run_no_scenario_before_building(arm_file, capsys):
+    assert main(["hil", str(arm_file(TOO_HEAVY)), "--target", "simavr"]) == 2
+    err = capsys.readouterr().err
+    assert "no closed-loop scenario can run" in err and "cannot hold" in err
+    assert "Traceback" not in err
+
+
+# ----------------------------------------------------------------------------- simavr
+
+
+def _hil(path, capsys, scenarios=None):
+    args = ["hil", str(path), "--target", "simavr", "--json", "--vectors", "500"]
+    for s in scenarios or ():
+        args += ["--scenario", s]
+    rc = main(args)
+    return rc, json.loads(capsys.readouterr().out)
+
+
+def _passed(out):
+    bad = {s["scenario"]: {k: v for k, v in s["checks"].items() if not v}
+           for s in out["scenarios"] if s["verdict"] != "PASS"}
+    assert not bad and out["failed"] == [], bad
+    for s in out["scenarios"]:
+        assert s["figures"]["max_count_diff"] <= 1 and s["figures"]["max_duty_diff"] == 0
+
+
+@pytest.mark.simavr
+def test_hil_simavr_default_scenarios_on_a_one_joint_potentiometer_arm(arm_file, capsys):
+    rc, out = _hil(arm_file(POT_500), capsys)
+    assert rc == 0
+    _passed(out)
+    assert [s["scenario"] for s in out["scenarios"]] == [
+        s for s in DEFAULT_SCENARIOS if s != "stream-task-line"]
+    assert "two joints" in out["skipped"]["stream-task-line"]
+    hold = out["scenarios"][0]
+    assert hold["scenario"] == "boot-hold"
+    assert hold["figures"]["hold_max_counts_after_settle"] <= hold["figures"]["hold_band_counts"][0]
+
+
+@pytest.mark.simavr
+def test_hil_simavr_on_a_16_bit_one_joint_arm(arm_file, capsys):
+    subset = None if FULL else ["boot-hold", "stream-seed-move", "stop"]
+    rc, out = _hil(arm_file(QUAD16_500), capsys, subset)
+    assert rc == 0
+    _passed(out)
+
+
+@pytest.mark.simavr
+def test_hil_simavr_on_a_two_joint_arm_of_mixed_encoders(arm_file, capsys):
+    """An 11-bit encoder beside a 10-bit potentiometer at 1 kHz: the pieces in each joint's
+    counts, the tip line and the block derived from the arm."""
+    subset = None if FULL else ["stream-task-line", "stream-blocked-release"]
+    rc, out = _hil(arm_file(MIXED_1K), capsys, subset)
+    assert rc == 0 and out["skipped"] == {}
+    _passed(out)
+    line = next(s for s in out["scenarios"] if s["scenario"] == "stream-task-line")
+    assert line["figures"]["streamer"] == "ok"
+    assert out["pil"]["mismatches"] == 0
+
+
+@pytest.mark.simavr
+def test_demo_on_a_one_joint_arm(arm_file, tmp_path, capsys):
+    rc = main(["demo", str(arm_file(QUAD16_500)), "--out", str(tmp_path / "demo"), "--quiet"])
+    assert rc == 0
+    report = (tmp_path / "demo" / "report.md").read_text()
+    assert "On the emulated Arduino Uno" in report and "**FAIL**" not in report
+
+
+@pytest.mark.simavr
+def test_stream_on_the_emulated_port_runs_the_arm_and_tracks_as_predicted(
+        arm_file, tmp_path, capsys, monkeypatch):
+    """`armloop stream --port emulated` with the arm at the pins: the potentiometer joint
+    holds where it reads, the move runs, and the telemetry's tracking figures agree with
+    the prediction (the runtime's integer reference against the same plant).
+
+    Bounds: the emulated board equals its prediction within a count at every tick (the
+    scenarios' check). Telemetry samples every P ticks at a phase the test does not know,
+    so its peak lies between the smallest peak any phase of the prediction shows and the
+    prediction's true peak, each widened by a count; the last row is taken within P ticks
+    after the move's end, so the final error lies within the prediction's range there,
+    widened by a count. The prediction runs with the emulated board's median tick delay
+    and its first tick (the delay varies by a few hundred cycles: far below a count)."""
+    path = arm_file(POT_100)
+    m = load_model(path)
+    monkeypatch.setenv("ARMLOOP_EMULATED_FLASH", str(tmp_path / "flash.bin"))
+    assert main(["flash", str(path)]) == 0
+    capsys.readouterr()
+    q0, q1 = start_pose(m), joint_target(m)
+    tel = tmp_path / "run.csv"
+    rc = main(["stream", str(path), "--port", "emulated", "--from",
+               ",".join(f"{x:.9f}" for x in q0), "--to", ",".join(f"{x:.9f}" for x in q1),
+               "--telemetry", str(tel), "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["final_state"] == "HOLD"
+    board = out["emulated_board"]
+    assert board["start_pose_deg"] == pytest.approx(np.degrees(q0), abs=1e-3)
+    # the prediction of the same move
+    pieces = fixed_pieces(m, plan_move(m, q0, q1, profile="trapezoid").trajectory)
+    fw = build_firmware(m, "uno")
+    ticks = sum(p.ticks for p in pieces) + 2 * round(m.control.rate_hz)
+    p = predict(m, ticks, board["first_tick_cycle"], board["tick_delay_cycles"][1],
+                ProbeDriver(pieces, fw.queue_depth), q0=q0)
+    cpr = m.joints[0].encoder.counts / (2 * math.pi)
+    err = (p.tick_setpoint_q8[:, 0] / 256.0 - p.tick_counts[:, 0]) / cpr  # rad
+    run = [k for k, s in enumerate(p.tick_state) if s in ("RUN", "STOPPING")]
+    k0, k1 = run[0], run[-1]
+    with tel.open() as f:
+        rows = list(csv.DictReader(f))
+    period = int(np.median(np.diff([int(r["tick"]) for r in rows])))
+    count = 1.0 / cpr
+    phases = [np.abs(err[k0 + ph:k1 + 1:period]).max() for ph in range(period)]
+    peak = math.radians(out["tracking"]["peak_deg"][0])
+    assert min(phases) - count <= peak <= np.abs(err[k0:]).max() + count
+    tail = err[k1:k1 + period + 1]
+    final = math.radians(out["tracking"]["final_deg"][0])
+    assert tail.min() - count <= final <= tail.max() + count
+    # and the arm really moved: the last row's measured pose is the target's within a count
+    # plus the tracking error there
+    q_end = float(rows[-1][f"{m.joint_names[0]}.q"])
+    assert abs(q_end - q1[0]) <= abs(final) + 2 * count
+
+
+def test_monitor_on_the_emulated_port_needs_the_model_or_bare(capsys):
+    assert main(["monitor", "--port", "emulated", "--duration", "0.1"]) == 2
+    assert "--model" in capsys.readouterr().err
