@@ -30,8 +30,11 @@ from armloop.codegen.quantize import quantize
 from armloop.hil.moves import joint_move, start_pose
 from armloop.host.model.analysis import discrete_closed_loop, joint_gains, linear_plant
 from armloop.host.model.arm import ArmModel
+from armloop.host.model.closed_loop import simulate
 from armloop.host.model.dynamics import gravity_torque
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.plant import default_nonideal
+from armloop.host.model.trajectory.pieces import PiecewisePolynomial
 
 SETTLE_BAND = 0.02  # settled: the response to an initial error stays within 2 % of it
 MIN_SETTLE_TICKS = 20
@@ -106,6 +109,40 @@ def hold_band_counts(model: ArmModel, joint: int) -> float:
     return 0.5 / (duty_per_nm * kp) * model.joints[joint].encoder.counts / (2 * math.pi)
 
 
+#: Step (s) of the float simulation that judges whether the arm can follow a move.
+FOLLOW_STEP_S = 5e-4
+_FOLLOWS: dict[tuple[str, str], float | str] = {}
+
+
+def require_followable(model: ArmModel, traj: PiecewisePolynomial, what: str) -> None:
+    """:class:`ArmCannotSettle` naming the joint if the model's own closed loop
+    (:func:`armloop.host.model.closed_loop.simulate`: the firmware's controller, the arm's
+    non-idealities with the drive's saturation, from the start pose) leaves the drive
+    watch's following-error bound on ``traj``: the board would stop the move with TRACKING
+    and the scenario's expectations would not hold. Cached per model and move."""
+    key = (model.model_hash(), what)
+    if key not in _FOLLOWS:
+        r = simulate(model, traj, traj.duration + MIN_SETTLE_TICKS * model.control.dt,
+                     q0=start_pose(model), step=FOLLOW_STEP_S,
+                     nonideal=sorted(default_nonideal(model) | {"saturation"}))
+        err = np.abs(r.q_des - r.q).max(axis=0)
+        f = quantize(model)
+        mon = monitor(model, f)
+        _FOLLOWS[key] = ""
+        for j, jt in enumerate(model.joints):
+            bound = mon[j].error_q8 / 256.0 / f.joints[j].counts_per_rad
+            if err[j] > bound:
+                _FOLLOWS[key] = (
+                    f"joint '{jt.name}' cannot follow {what}: the model's closed loop lags "
+                    f"{math.degrees(err[j]):.3g}° behind, beyond the drive watch's "
+                    f"{math.degrees(bound):.3g}° (its drive of {jt.drive.torque_limit:.3g} "
+                    f"N·m is short of the move's v_max and a_max: lower [joint.limits] a_max "
+                    f"or v_max, or a stronger drive)")
+                break
+    if _FOLLOWS[key]:
+        raise ArmCannotSettle(str(_FOLLOWS[key]))
+
+
 @dataclass(frozen=True)
 class ArmTiming:
     """The arm's scenario times (s; ``block_*`` from the move's start)."""
@@ -156,4 +193,4 @@ def arm_timing(model: ArmModel) -> ArmTiming:
 
 
 __all__ = ["ArmCannotSettle", "ArmTiming", "arm_timing", "hold_band_counts",
-           "loop_settling_time", "require_holdable"]
+           "loop_settling_time", "require_followable", "require_holdable"]

@@ -69,6 +69,7 @@ from armloop.hil.arm_timing import (
     ArmTiming,
     arm_timing,
     hold_band_counts,
+    require_followable,
     require_holdable,
 )
 from armloop.hil.cosim import CosimResult, cosimulate, firmware_counts, sensor_values
@@ -137,8 +138,7 @@ def for_arm(model: ArmModel, sc: Scenario) -> Scenario:
                 traj = sc.move(model)
             except MoveUnavailable as exc:
                 raise ScenarioSkipped(str(exc)) from None
-            t = np.linspace(0.0, traj.duration, 64)
-            require_holdable(model, traj.sample(t).q, f"along the {sc.name} move")
+            require_followable(model, traj, f"the {sc.move.__name__.replace('_', ' ')}")
         return replace(sc.derive(sc, model, arm_timing(model)), derive=None)
     except ArmCannotSettle as exc:
         raise ScenarioSkipped(str(exc)) from None

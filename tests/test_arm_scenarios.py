@@ -43,6 +43,7 @@ MIXED_1K = (13, 2)  # 11-bit quadrature + 10-bit potentiometer, 1 kHz
 POT_100 = (11, 1)  # potentiometer, 100 Hz
 UNSTABLE = (4, 1)  # its sampled loop is unstable at 100 Hz
 TOO_HEAVY = (2, 1)  # gravity needs more than its drive gives
+TOO_WEAK_FOR_ITS_MOVES = (18, 2)  # holds, but lags its own v_max/a_max beyond the watch
 
 
 def arm_data(which):
@@ -115,6 +116,10 @@ def test_what_an_arm_cannot_run_is_skipped_with_the_reason():
         task_line(arm(POT_500))
     _, skipped = plan_scenarios(arm(UNSTABLE))
     assert "unstable" in skipped["boot-hold"] and "armloop analyze" in skipped["boot-hold"]
+    runnable, skipped = plan_scenarios(arm(TOO_WEAK_FOR_ITS_MOVES))
+    assert [sc.name for sc in runnable] == ["boot-hold"]
+    assert "cannot follow the joint move" in skipped["stop"]
+    assert "drive watch" in skipped["stop"] and "a_max" in skipped["stop"]
     _, skipped = plan_scenarios(arm(TOO_HEAVY))
     assert set(skipped) == set(DEFAULT_SCENARIOS)
     assert "cannot hold" in skipped["boot-hold"] and "torque_limit" in skipped["boot-hold"]

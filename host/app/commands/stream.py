@@ -74,7 +74,8 @@ def register(sub) -> None:
         "else the command says how to fix it. Pieces go out with sequence numbers, are "
         "retransmitted on loss, and are kept flowing by the board's queue credits. "
         "Without --port: the one Arduino/CH340/FTDI board connected, else the emulated Uno "
-        "(`--port emulated`, flashed with `armloop flash`). The port is this command's "
+        "(`--port emulated`, flashed with `armloop flash`, with the arm co-simulated at its "
+        "pins in real time; --bare for the chip alone). The port is this command's "
         "alone while it runs. Ctrl-C stops the move (STOP) and waits until the board is at "
         "rest; a second Ctrl-C sends ESTOP.",
         example="armloop stream examples/seed_arm.toml --port /dev/ttyACM0 --from 0,0 --to 90,0 "
