@@ -30,7 +30,7 @@ from armloop.codegen.quantize import quantize
 from armloop.hil.moves import joint_move, start_pose
 from armloop.host.model.analysis import discrete_closed_loop, joint_gains, linear_plant
 from armloop.host.model.arm import ArmModel
-from armloop.host.model.closed_loop import simulate
+from armloop.host.model.closed_loop import Block, simulate
 from armloop.host.model.dynamics import gravity_torque
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.plant import default_nonideal
@@ -114,27 +114,45 @@ FOLLOW_STEP_S = 5e-4
 _FOLLOWS: dict[tuple[str, str], float | str] = {}
 
 
-def require_followable(model: ArmModel, traj: PiecewisePolynomial, what: str) -> None:
+def _longest_run(flags: np.ndarray) -> int:
+    """The longest run of True in ``flags``."""
+    edges = np.diff(np.concatenate(([0], np.asarray(flags, dtype=np.int8), [0])))
+    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+    return int((ends - starts).max()) if starts.size else 0
+
+
+def require_followable(model: ArmModel, traj: PiecewisePolynomial, what: str,
+                       block: Block | None = None) -> None:
     """:class:`ArmCannotSettle` naming the joint if the model's own closed loop
     (:func:`armloop.host.model.closed_loop.simulate`: the firmware's controller, the arm's
     non-idealities with the drive's saturation, from the start pose) leaves the drive
     watch's following-error bound on ``traj``: the board would stop the move with TRACKING
-    and the scenario's expectations would not hold. Cached per model and move."""
-    key = (model.model_hash(), what)
+    and the scenario's expectations would not hold. ``block``: links held still meanwhile
+    (times from the move's start), and the run goes on to the settling time after the
+    release. Cached per model, move and block."""
+    key = (model.model_hash(), what + ("" if block is None else repr(block)))
     if key not in _FOLLOWS:
-        r = simulate(model, traj, traj.duration + MIN_SETTLE_TICKS * model.control.dt,
-                     q0=start_pose(model), step=FOLLOW_STEP_S,
+        extra = MIN_SETTLE_TICKS * model.control.dt
+        if block is not None:
+            extra += block.end - block.start
+        r = simulate(model, traj, traj.duration + extra,
+                     q0=start_pose(model), step=FOLLOW_STEP_S, block=block,
                      nonideal=sorted(default_nonideal(model) | {"saturation"}))
-        err = np.abs(r.q_des - r.q).max(axis=0)
+        err = np.abs(r.q_des - r.q)
         f = quantize(model)
         mon = monitor(model, f)
         _FOLLOWS[key] = ""
         for j, jt in enumerate(model.joints):
             bound = mon[j].error_q8 / 256.0 / f.joints[j].counts_per_rad
-            if err[j] > bound:
+            beyond = err[:, j] > bound
+            # the blocked joint may be beyond the bound while it catches up, for less than
+            # the tracking time; any other joint beyond it may already be a RUNAWAY
+            allowed = (mon[j].track_ticks * model.control.dt
+                       if block is not None and j in block.joints else 0.0)
+            if _longest_run(beyond) * FOLLOW_STEP_S > allowed:
                 _FOLLOWS[key] = (
                     f"joint '{jt.name}' cannot follow {what}: the model's closed loop lags "
-                    f"{math.degrees(err[j]):.3g}° behind, beyond the drive watch's "
+                    f"{math.degrees(err[:, j].max()):.3g}° behind, beyond the drive watch's "
                     f"{math.degrees(bound):.3g}° (its drive of {jt.drive.torque_limit:.3g} "
                     f"N·m is short of the move's v_max and a_max: lower [joint.limits] a_max "
                     f"or v_max, or a stronger drive)")

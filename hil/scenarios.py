@@ -183,11 +183,19 @@ def _line(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
 
 
 def _block_window(m: ArmModel, t: ArmTiming) -> tuple[float, float]:
+    """The block (start from the move's start, length; s); :class:`ScenarioSkipped` when it
+    is shorter than a tick, or when the model's own closed loop of the blocked move leaves
+    the drive watch's bound on any joint (the others are dragged by the coupling)."""
     if t.block_s < m.control.dt:
         raise ScenarioSkipped(
             f"the drive watch leaves no block of a tick: the first joint's setpoint leaves "
             f"its following-error bound within {t.block_s * 2 * 1000:.1f} ms at the joint "
             f"move's peak speed (TRACKING would start at once)")
+    try:
+        require_followable(m, joint_move(m), "the joint move with the first joint blocked",
+                           Block((0,), t.block_start_s, t.block_start_s + t.block_s))
+    except ArmCannotSettle as exc:
+        raise ScenarioSkipped(str(exc)) from None
     return t.block_start_s, t.block_s
 
 

@@ -44,6 +44,9 @@ POT_100 = (11, 1)  # potentiometer, 100 Hz
 UNSTABLE = (4, 1)  # its sampled loop is unstable at 100 Hz
 TOO_HEAVY = (2, 1)  # gravity needs more than its drive gives
 TOO_WEAK_FOR_ITS_MOVES = (18, 2)  # holds, but lags its own v_max/a_max beyond the watch
+#: follows its move, but not with the first joint blocked (on simavr: RUNAWAY on the second,
+#: dragged by the coupling, 38 ticks after START)
+COUPLED_BLOCK = (35, 2)
 
 
 def arm_data(which):
@@ -120,6 +123,9 @@ def test_what_an_arm_cannot_run_is_skipped_with_the_reason():
     assert [sc.name for sc in runnable] == ["boot-hold"]
     assert "cannot follow the joint move" in skipped["stop"]
     assert "drive watch" in skipped["stop"] and "a_max" in skipped["stop"]
+    _, skipped = plan_scenarios(arm(COUPLED_BLOCK))
+    assert set(skipped) == {"stream-task-line", "stream-blocked-release"}
+    assert "with the first joint blocked" in skipped["stream-blocked-release"]
     _, skipped = plan_scenarios(arm(TOO_HEAVY))
     assert set(skipped) == set(DEFAULT_SCENARIOS)
     assert "cannot hold" in skipped["boot-hold"] and "torque_limit" in skipped["boot-hold"]
