@@ -298,10 +298,13 @@ def test_cli_serial_pil_needs_the_limp_confirmation(capsys):
     assert "--limp-ok" in capsys.readouterr().err
 
 
-def test_cli_six_joints_over_pil_is_a_clean_error(capsys):
+def test_cli_six_joints_over_pil_is_skipped_with_the_reason(capsys):
+    """An arm the PIL frames cannot carry is not an error of the arm: the target says it is
+    skipped and why, as the serial target without a port does."""
     from armloop.host.app.cli import main
 
     rc = main(["hil", str(SIX_ARM), "--target",
                "native-board"])
-    assert rc == 2
-    assert "at most 3 joints" in capsys.readouterr().err
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "native-board: skipped:" in out and "at most 3 joints" in out

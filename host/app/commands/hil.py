@@ -225,7 +225,16 @@ def _print_pil(pil: dict, head: str) -> None:
 
 def _run_pil(args: argparse.Namespace, model: ArmModel) -> int:
 
-    require_supported(model)
+    if not pil_supported(model.n):
+        try:
+            require_supported(model)
+        except ArmloopError as exc:
+            why = str(exc)
+        if args.json:
+            print_json({"model": model.name, "target": args.target, "skipped": why})
+        else:
+            print(f"{args.target}: skipped: {why}")
+        return 0
     pil = _pil_part(args, model, args.target)
     bad = pil["mismatches"] + (0 if pil.get("float_budget", {}).get("within", True) else 1)
     if args.json:
