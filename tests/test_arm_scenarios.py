@@ -220,20 +220,23 @@ def test_demo_on_a_one_joint_arm(arm_file, tmp_path, capsys):
 
 
 @pytest.mark.simavr
+@pytest.mark.parametrize("which", [POT_100, MIXED_1K], ids=["pot-100Hz", "mixed-1kHz"])
 def test_stream_on_the_emulated_port_runs_the_arm_and_tracks_as_predicted(
-        arm_file, tmp_path, capsys, monkeypatch):
-    """`armloop stream --port emulated` with the arm at the pins: the potentiometer joint
+        which, arm_file, tmp_path, capsys, monkeypatch):
+    """`armloop stream --port emulated` with the arm at the pins: a potentiometer joint
     holds where it reads, the move runs, and the telemetry's tracking figures agree with
     the prediction (the runtime's integer reference against the same plant).
 
     Bounds: the emulated board equals its prediction within a count at every tick (the
     scenarios' check). Telemetry samples every P ticks at a phase the test does not know,
     so its peak lies between the smallest peak any phase of the prediction shows and the
-    prediction's true peak, each widened by a count; the last row is taken within P ticks
-    after the move's end, so the final error lies within the prediction's range there,
-    widened by a count. The prediction runs with the emulated board's median tick delay
-    and its first tick (the delay varies by a few hundred cycles: far below a count)."""
-    path = arm_file(POT_100)
+    prediction's true peak, each widened by a count. The last row (the host stops at HOLD,
+    some status frames after the move's end) is placed in the prediction by its tick
+    counted from the first row whose setpoint moved, which is within a period after
+    START, so the final error lies within the prediction's range over that period, widened
+    by a count. The prediction runs with the emulated board's median tick delay and its
+    first tick (the delay varies by a few hundred cycles: far below a count)."""
+    path = arm_file(which)
     m = load_model(path)
     monkeypatch.setenv("ARMLOOP_EMULATED_FLASH", str(tmp_path / "flash.bin"))
     assert main(["flash", str(path)]) == 0
@@ -254,24 +257,30 @@ def test_stream_on_the_emulated_port_runs_the_arm_and_tracks_as_predicted(
     ticks = sum(p.ticks for p in pieces) + 2 * round(m.control.rate_hz)
     p = predict(m, ticks, board["first_tick_cycle"], board["tick_delay_cycles"][1],
                 ProbeDriver(pieces, fw.queue_depth), q0=q0)
-    cpr = m.joints[0].encoder.counts / (2 * math.pi)
-    err = (p.tick_setpoint_q8[:, 0] / 256.0 - p.tick_counts[:, 0]) / cpr  # rad
     run = [k for k, s in enumerate(p.tick_state) if s in ("RUN", "STOPPING")]
     k0, k1 = run[0], run[-1]
     with tel.open() as f:
         rows = list(csv.DictReader(f))
-    period = int(np.median(np.diff([int(r["tick"]) for r in rows])))
-    count = 1.0 / cpr
-    phases = [np.abs(err[k0 + ph:k1 + 1:period]).max() for ph in range(period)]
-    peak = math.radians(out["tracking"]["peak_deg"][0])
-    assert min(phases) - count <= peak <= np.abs(err[k0:]).max() + count
-    tail = err[k1:k1 + period + 1]
-    final = math.radians(out["tracking"]["final_deg"][0])
-    assert tail.min() - count <= final <= tail.max() + count
-    # and the arm really moved: the last row's measured pose is the target's within a count
-    # plus the tracking error there
-    q_end = float(rows[-1][f"{m.joint_names[0]}.q"])
-    assert abs(q_end - q1[0]) <= abs(final) + 2 * count
+    ticks_of = [int(r["tick"]) for r in rows]
+    period = int(np.median(np.diff(ticks_of)))
+    # the board's START lies within the period before the first row whose setpoint left
+    # the start pose; the last row is that many ticks (to a period) into the prediction
+    first = next(i for i, r in enumerate(rows) if any(
+        r[f"{n}.q_des_q8"] != rows[0][f"{n}.q_des_q8"] for n in m.joint_names))
+    k_last = k0 + ticks_of[-1] - ticks_of[first]
+    for j, name in enumerate(m.joint_names):
+        cpr = m.joints[j].encoder.counts / (2 * math.pi)
+        err = (p.tick_setpoint_q8[:, j] / 256.0 - p.tick_counts[:, j]) / cpr  # rad
+        count = 1.0 / cpr
+        phases = [np.abs(err[k0 + ph:k1 + 1:period]).max() for ph in range(period)]
+        peak = math.radians(out["tracking"]["peak_deg"][j])
+        assert min(phases) - count <= peak <= np.abs(err[k0:]).max() + count, name
+        tail = err[max(k0, k_last - 1):k_last + period + 2]
+        final = math.radians(out["tracking"]["final_deg"][j])
+        assert tail.min() - count <= final <= tail.max() + count, name
+        # the arm really moved: the last row's pose is the target's within the error there
+        q_end = float(rows[-1][f"{name}.q"])
+        assert abs(q_end - q1[j]) <= abs(final) + 2 * count, name
 
 
 def test_monitor_on_the_emulated_port_needs_the_model_or_bare(capsys):
