@@ -153,7 +153,7 @@ class _FakeLink:
 @pytest.fixture
 def fake_board(monkeypatch):
     @contextmanager
-    def port(_name):
+    def port(_name, **_kw):
         yield "fake"
 
     def unwritable(self, path):
