@@ -118,9 +118,19 @@ class EmulatedArm:
         self.plant = PinPlant(model, start_pose(model))
         self.rig = start_rig(model, None, self.plant, flash_file=flash_file,
                              rig_options={"realtime": True})
-        self.loop = PinLoop(model, self.rig, self.plant, EMULATED_TICKS)
+        self.loop = PinLoop(model, self.rig, self.plant, EMULATED_TICKS, on_tick=self._trim)
         self._thread = threading.Thread(target=self._serve, name="emulated-arm", daemon=True)
         self._thread.start()
+
+    def _trim(self, k: int, _ev: dict) -> None:
+        """Keep the records bounded (a monitor may run for hours): the plant's log to its
+        last step, the loop's per-tick records to the last :data:`KEEP_TICKS`."""
+        if k % KEEP_TICKS == 0 and k:
+            del self.plant.log[:-1]
+            del self.plant.tau_log[:-1]
+            for rows in self.loop.rec.values():
+                if isinstance(rows, list):
+                    del rows[:-KEEP_TICKS]
 
     def _serve(self) -> None:
         try:
@@ -134,7 +144,8 @@ class EmulatedArm:
 
     def figures(self) -> dict[str, Any]:
         """What the plant loop saw: ticks served, the arm's pose now (deg), the firmware's
-        PWM write delay after each tick's start (cycles, min and median)."""
+        PWM write delay after each tick's start (cycles, min and median over the last
+        :data:`KEEP_TICKS` ticks)."""
         delay = self.loop.rec["delay"]
         return {"plant": "co-simulated at the pins", "ticks": self.loop.k,
                 "start_pose_deg": [round(math.degrees(x), 4) for x in self.plant.q_boot],
@@ -159,6 +170,7 @@ class EmulatedArm:
 
 #: Ticks the emulated arm serves at most (a day at 1 kHz; it runs until closed).
 EMULATED_TICKS = 86_400_000
+KEEP_TICKS = 1000  # per-tick records the emulated arm keeps
 
 
 def _flash_file(flash_file: str | Path | None) -> Path:

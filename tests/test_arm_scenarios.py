@@ -6,11 +6,12 @@ Generated arms wired to the Uno's pins (tests/support.py): a one-joint potentiom
 100 Hz. The scenarios' times and bands come from each arm (armloop.hil.arm_timing); what
 an arm cannot run is skipped with the reason before anything is built.
 
-``armloop hil --target simavr`` runs the default scenarios (measured here, sequentially:
-about 28 s of scenarios on the potentiometer arm, 30 s on the two-joint arm, plus the
-build and the PIL vectors); the suite runs the whole default set on the one-joint
-potentiometer arm and a subset on the others. ``ARMLOOP_ARM_SCENARIOS=full`` runs every
-default scenario on all three.
+``armloop hil --target simavr`` runs the default scenarios: 28 s of scenarios on the
+potentiometer arm, 26 s on the 16-bit arm, 30 s on the two-joint arm on a quiet machine
+(63 s, 15 s and 65 s with the build and PIL on a loaded one). The suite runs the whole
+default set on the one-joint potentiometer arm and a subset on the others (the file:
+70 s quiet, 2 min loaded); ``ARMLOOP_ARM_SCENARIOS=full`` runs every default scenario on
+all three.
 """
 
 from __future__ import annotations
