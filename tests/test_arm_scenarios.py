@@ -282,6 +282,17 @@ def test_stream_on_the_emulated_port_runs_the_arm_and_tracks_as_predicted(
         # the arm really moved: the last row's pose is the target's within the error there
         q_end = float(rows[-1][f"{name}.q"])
         assert abs(q_end - q1[j]) <= abs(final) + 2 * count, name
+    if which == POT_100:
+        # monitor powers a new emulated board up: the arm at its start pose, held there
+        mon = tmp_path / "monitor.csv"
+        assert main(["monitor", "--port", "emulated", "--model", str(path), "--duration",
+                     "0.6", "--quiet", "--csv", str(mon)]) == 0
+        with mon.open() as f:
+            held = list(csv.DictReader(f))
+        assert held and all(r["state"] == "HOLD" for r in held[1:])
+        band = (2 + math.floor(hold_band_counts(m, 0))) / (m.joints[0].encoder.counts
+                                                           / (2 * math.pi))
+        assert all(abs(float(r[f"{m.joint_names[0]}.q"]) - q0[0]) <= band for r in held)
 
 
 def test_monitor_on_the_emulated_port_needs_the_model_or_bare(capsys):
