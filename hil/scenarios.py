@@ -19,21 +19,27 @@ mid-move: decelerate, hold with gravity feedforward, fault LINK_LOSS), ``stream-
 ``stream-blocked-release``.
 
 Wiring faults (docs/safety.md, "Wiring faults on the emulated board"; not run by default):
-``wiring-blocked`` (the shoulder blocked mid-move: TRACKING's stop, then STUCK),
-``wiring-dead-encoder`` (its encoder unplugged mid-move: the same at the board, while the
-blind shoulder is driven on), ``wiring-reversed`` (its motor leads swapped: RUNAWAY at the
-boot hold) and ``stream-wiring-dead-encoder`` (unplugged in the boot hold, then the move
+``wiring-blocked`` (the first joint blocked half-way into the move: TRACKING's stop, then
+STUCK where the stop outlasts the stuck time), ``wiring-dead-encoder`` (its encoder
+unplugged half-way: the same at the board, while the blind joint is driven on),
+``wiring-reversed`` (its motor leads swapped: RUNAWAY at the boot hold) and ``stream-wiring-dead-encoder`` (unplugged in the boot hold, then the move
 streamed: nothing shows until the setpoint leaves); the judge checks the fault, its joint
 and tick against the drive watch's rules and bounds (:mod:`armloop.hil.wiring`).
 
-Probe scenarios (:data:`SCENARIOS`): ``boot-hold`` (power-up at the zero pose, arm horizontal
-under gravity: hold within two counts), ``seed-move`` (the seed's 90° shoulder trapezoid),
-``task-line`` (to (30°, 45°), then the seed's straight tip line to (−30°, 45°)),
-``blocked-release`` (the shoulder blocked for 0.2 s mid-move, shorter than the drive
-watch's times, then released: no fault, and the arm reaches the target; a longer block
-is ``wiring-blocked``), ``underrun`` (the queue runs dry
-half-way through the 90° move: decelerate at a_max, hold, fault UNDERRUN) and ``stop``
-(STOP mid-move: decelerate and hold, no fault).
+Probe scenarios (:data:`SCENARIOS`): ``boot-hold`` (power-up at the start pose under
+gravity: hold within the arm's band), ``seed-move`` (the joint move: the first joint 60 %
+of the way to its farther limit, the seed's 90° shoulder trapezoid on the seed arm),
+``task-line`` (the approach and the straight tip line of :func:`armloop.hil.moves.task_line`),
+``blocked-release`` (the first joint blocked a quarter into the move, shorter than the
+drive watch's times, then released: no fault, and the arm reaches the target; a longer
+block is ``wiring-blocked``), ``underrun`` (the queue runs dry half-way through the move:
+decelerate at a_max, hold, fault UNDERRUN) and ``stop`` (STOP half-way: decelerate and
+hold, no fault).
+
+Every scenario is a template made the arm's own by :func:`for_arm` (times, bands, the
+block, the pulled cable and the expected drive fault from :mod:`armloop.hil.arm_timing`);
+:func:`plan_scenarios` sets aside, with the reason, what an arm cannot run before anything
+is built (docs/hil.md, "Scenarios derived from the arm").
 """
 
 from __future__ import annotations
@@ -153,8 +159,8 @@ def settled_band(model: ArmModel) -> np.ndarray:
 
 
 def _settle(m: ArmModel) -> float:
-    """The arm's settling time (s; :mod:`armloop.hil.arm_timing`), or the scenario's length
-    where its loop never settles (holds are then judged on the prediction alone)."""
+    """The arm's settling time (s; :mod:`armloop.hil.arm_timing`); 0 where its loop never
+    settles (a scenario given its own length on such an arm is judged from power-up)."""
     t = arm_timing(m).settle_s
     return t if math.isfinite(t) else 0.0
 
