@@ -22,8 +22,9 @@ Wiring faults (docs/safety.md, "Wiring faults on the emulated board"; not run by
 ``wiring-blocked`` (the first joint blocked half-way into the move: TRACKING's stop, then
 STUCK where the stop outlasts the stuck time), ``wiring-dead-encoder`` (its encoder
 unplugged half-way: the same at the board, while the blind joint is driven on),
-``wiring-reversed`` (its motor leads swapped: RUNAWAY at the boot hold) and ``stream-wiring-dead-encoder`` (unplugged in the boot hold, then the move
-streamed: nothing shows until the setpoint leaves); the judge checks the fault, its joint
+``wiring-reversed`` (its motor leads swapped: RUNAWAY at the boot hold) and
+``stream-wiring-dead-encoder`` (unplugged in the boot hold, then the move streamed:
+nothing shows until the setpoint leaves); the judge checks the fault, its joint
 and tick against the drive watch's rules and bounds (:mod:`armloop.hil.wiring`).
 
 Probe scenarios (:data:`SCENARIOS`): ``boot-hold`` (power-up at the start pose under
