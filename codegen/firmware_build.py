@@ -34,7 +34,14 @@ from armloop.codegen.envelope import Envelope, velocity_limits
 from armloop.codegen.homing import boot_homed, homing
 from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.pieces_fixed import FD_FRAC_BITS, fd_widths
-from armloop.codegen.protocol import PROTOCOL_HEADER, render_protocol_header
+from armloop.codegen.protocol import (
+    CONSTANTS_BY_NAME,
+    MAX_PAYLOAD,
+    MAX_WIRE,
+    MIN_FRAME,
+    PROTOCOL_HEADER,
+    render_protocol_header,
+)
 from armloop.codegen.quantize import quantize
 from armloop.codegen.render import render
 from armloop.codegen.toolchain import (
@@ -173,6 +180,25 @@ def load_board(name: str) -> Board:
                  tuple(data["pwm_timers"]), pins)
 
 
+#: The boards an arm's wiring is tried on, in order, when no board is named.
+WIRING_BOARD_ORDER = ("uno", "nano", "mega")
+
+
+def wired_board(model: ArmModel) -> str:
+    """The board the arm's pins are wired for: the first of :data:`WIRING_BOARD_ORDER` on
+    which every pin the model names (joints, homing, e-stop) resolves; ``uno`` for an arm
+    without pins. :class:`PinConflict` (the Uno's complaint) if none takes them."""
+    first: PinConflict | None = None
+    for name in WIRING_BOARD_ORDER:
+        try:
+            resolve_pins(model, load_board(name))
+            return name
+        except PinConflict as exc:
+            first = first or exc
+    assert first is not None
+    raise first
+
+
 # ----------------------------------------------------------------------------- wiring
 
 
@@ -289,6 +315,71 @@ def queue_depth(model: ArmModel, board: Board) -> int:
     while depth * 2 <= QUEUE_MAX_DEPTH and depth * 2 * slot <= QUEUE_RAM_SHARE * board.ram:
         depth *= 2
     return depth
+
+
+#: Bytes of the transmit ring (firmware/src/link/uart.h) and what the main loop keeps free
+#: in it before it reads another byte: the answers to one frame (the largest frame and an
+#: ACK; linklayer.c ANSWER_ROOM).
+UART_TX_BYTES = 128
+ANSWER_ROOM_BYTES = MAX_WIRE + MIN_FRAME + 5 + 2  # + the ACK's 5-byte payload, COBS, 0x00
+#: The control tick's cycles per joint and its fixed part, about (armloop bench: 700-1,000
+#: a joint on the AVR); only to size the receive ring.
+TICK_CYCLES_PER_JOINT = 1000
+#: Boards with at least this much RAM get the larger receive ring and the frame hold.
+LINK_BIG_RAM = 4096
+#: Of the RAM, at most, for the frames held during a piece check (linklayer.c).
+HOLD_RAM_SHARE = 0.06
+HELD_FRAME_BYTES = 5 + MAX_PAYLOAD  # type, flags, length, seq and the payload
+LINK_WINDOW = 8  # the host's sequenced frames in flight (docs/protocol.md)
+LINK_BAUD = CONSTANTS_BY_NAME["BAUD"]
+ENV_STATES_DEFAULT = 16  # firmware/src/runtime/envelope.h
+#: A piece-check state's worst cycles on the AVR with the control tick's share on top
+#: (a state near a limit does the stop-distance test's 64-bit products): 59,000 cycles
+#: measured for one poll of 16 states, six joints at 1 kHz on the ATmega2560.
+ENV_STATE_WORST_CYCLES = 3700
+
+
+def uart_rx_size(model: ArmModel, board: Board) -> int:
+    """Bytes of the UART receive ring: what arrives at the link's baud rate while the main
+    loop does not read, which is while the transmit ring lacks room for the answers to a
+    frame (the ring drains ANSWER_ROOM_BYTES at the same rate) plus one control tick of
+    the model's joints. A power of two of 64 or 128 (the ring's one-byte indices); 64 on
+    boards with less than :data:`LINK_BIG_RAM` of RAM, where the bytes cost the queue."""
+    cycles_per_byte = 10 * board.f_cpu / LINK_BAUD
+    tick = TICK_CYCLES_PER_JOINT * (model.n + 1)
+    needed = ANSWER_ROOM_BYTES + math.ceil(tick / cycles_per_byte)
+    size = 64
+    while size < needed and size < 128 and board.ram >= LINK_BIG_RAM:
+        size *= 2
+    return size
+
+
+def hold_frames(board: Board) -> int:
+    """Sequenced frames the link layer keeps while a piece is checked instead of dropping
+    them (linklayer.c): the host's window less the frame being checked, as far as
+    :data:`HOLD_RAM_SHARE` of the RAM holds them; 0 on boards under :data:`LINK_BIG_RAM`
+    (frames that arrive during a check are dropped and resent after a NAK(GAP))."""
+    if board.ram < LINK_BIG_RAM:
+        return 0
+    return min(LINK_WINDOW - 1, int(HOLD_RAM_SHARE * board.ram) // HELD_FRAME_BYTES)
+
+
+def env_states_per_poll(model: ArmModel, board: Board) -> int:
+    """Joint-states the piece check runs per poll of the main loop (envelope.h): on boards
+    with the frame hold, as many as keep one poll within a quarter of the time the receive
+    ring takes to fill at the link's baud rate, at :data:`ENV_STATE_WORST_CYCLES` a state;
+    elsewhere the runtime's default (16)."""
+    if hold_frames(board) == 0:
+        return ENV_STATES_DEFAULT
+    fill = uart_rx_size(model, board) * 10 * board.f_cpu / LINK_BAUD
+    return max(1, min(ENV_STATES_DEFAULT, int(fill / 4 / ENV_STATE_WORST_CYCLES)))
+
+
+def link_flags(model: ArmModel, board: Board) -> list[str]:
+    """The link layer's build settings for the model on the board (``-D`` flags)."""
+    return [f"-DUART_RX_SIZE={uart_rx_size(model, board)}u",
+            f"-DLINK_HOLD_FRAMES={hold_frames(board)}",
+            f"-DRT_ENV_STATES_PER_RUN={env_states_per_poll(model, board)}u"]
 
 
 def _ocr(pwm: str) -> str:
@@ -552,7 +643,8 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
     size = require("avr-size", "install binutils-avr")
     files = generated_files(model, board) | (extra_files or {})
     srcs = static_sources(link) + [Path(p) for p in extra_sources if Path(p) not in LINK_SOURCES]
-    flags = [f"-mmcu={board.mcu}", f"-DF_CPU={board.f_cpu}UL", *FIRMWARE_FLAGS, *extra_flags]
+    flags = [f"-mmcu={board.mcu}", f"-DF_CPU={board.f_cpu}UL", *FIRMWARE_FLAGS,
+             *(link_flags(model, board) if link else []), *extra_flags]
     headers = _static_headers(link) + (sorted(FIRMWARE_TEST.glob("*.h")) if extra_sources else [])
     key = cache_key(["firmware", board.name, tool_identity(gcc), *flags], srcs + headers,
                     [f"{k}\0{v}" for k, v in sorted(files.items())])

@@ -64,9 +64,11 @@ class CosimError(ArmloopError):
 
 def joint_specs(model: ArmModel, board: str = "uno",
                 q_boot: Sequence[float] | None = None) -> list[str]:
-    """The rig's ``--joint`` strings (``pwm=OC0B,dir=D7,enc=D2:D4`` or ``...,pot=CH,raw=V``)
-    from the model's ``[joint.pins]`` resolved on ``board``, a potentiometer showing the
-    power-up pose ``q_boot`` (rad); :class:`CosimError` if a joint is not wired."""
+    """The rig's ``--joint`` strings (``pwm=OC0B:D5,dir=D7,enc=D2:D4`` or ``...,pot=CH,raw=V``)
+    from the model's ``[joint.pins]`` resolved on ``board``: the PWM channel and its pin,
+    the ports and bits, the ADC channel all come from the board file
+    (``firmware/boards/<board>.toml``); a potentiometer shows the power-up pose ``q_boot``
+    (rad). :class:`CosimError` if a joint is not wired."""
 
     out = []
     raw = power_up_values(model, q_boot)
@@ -75,7 +77,7 @@ def joint_specs(model: ArmModel, board: str = "uno",
         if w.pwm is None or w.dir is None or (w.analog is None and w.encoder_a is None):
             raise CosimError(f"joint '{j.name}' has no [joint.pins] wiring (pwm, dir and an "
                              "encoder or analog pin): the plant cannot be connected to it")
-        spec = f"pwm={w.pwm.pwm},dir={w.dir.port}{w.dir.bit}"
+        spec = f"pwm={w.pwm.pwm}:{w.pwm.port}{w.pwm.bit},dir={w.dir.port}{w.dir.bit}"
         if w.analog is not None:
             spec += f",pot={w.analog.adc},raw={raw[i]}"
         else:
@@ -500,12 +502,17 @@ def start_rig(model: ArmModel, elf: str | Path | None, pp: PinPlant, *, board: s
               flash_file: str | Path | None = None,
               rig_options: dict[str, Any] | None = None) -> SimavrRig:
     """A started rig in ``--lockstep`` with the plant's joints: the application ``elf``, or
-    (``elf=None``) the emulated Uno booting the program in ``flash_file`` through Optiboot.
+    (``elf=None``) the emulated Uno booting the program in ``flash_file`` through Optiboot
+    (board mode: the Uno only). The chip is ``board``'s (``uno``: ATmega328P, ``mega``:
+    ATmega2560).
     ``watch``: ``ADDR:LEN`` data-space ranges reported at each tick start. The plant's limit
     switches are declared as ``--input`` pins at their power-up levels."""
     extra = dict(rig_options or {})
     inputs = {**pp.rig_levels(pp.power_up_levels), **extra.pop("inputs", {})}
-    opts = RigOptions(joints=joint_specs(model, board, pp.q_boot), lockstep=True,
+    b = load_board(board)
+    pcint = {f"{p.port}{p.bit}": p.pcint for p in b.pins.values() if p.pcint and p.port}
+    opts = RigOptions(mcu=b.mcu, joints=joint_specs(model, board, pp.q_boot), pcint=pcint,
+                      lockstep=True,
                       hang_periods=50, uart_log=uart_log, watch=tuple(watch), inputs=inputs,
                       **extra)
     try:

@@ -22,7 +22,7 @@ import numpy as np
 
 from armloop.codegen import toolchain as tc
 from armloop.codegen.envelope import OK, Envelope, check_joint
-from armloop.codegen.firmware_build import generated_files, load_board
+from armloop.codegen.firmware_build import generated_files, load_board, wired_board
 from armloop.codegen.pieces_fixed import FD_FRAC_BITS, MAX_DEGREE, FixedPiece
 from armloop.hil.cycles import SimavrError, run_elf
 from armloop.host.link.streamer import fixed_pieces
@@ -128,7 +128,7 @@ def _render(model: ArmModel, cases: Sequence[Case]) -> str:
 
 
 def _files(model: ArmModel, cases: Sequence[Case]) -> dict[str, str]:
-    files = generated_files(model, load_board("uno"))
+    files = generated_files(model, load_board(wired_board(model)))
     files["envelope_cases.inc"] = _render(model, cases)
     return files
 

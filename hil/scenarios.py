@@ -293,8 +293,8 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
             fw = build_probe(m, ticks, pieces, trace=True, board=board, defines=defines)
             uart = log
         block = None if sc.block is None else Block(tuple(sc.block[0]), *sc.block[1:])
-        emulated = cosimulate(m, fw.elf, ticks if uart is None else ticks + 10, q0=q0,
-                              uart_log=uart, block=block, wiring=sc.wiring)
+        emulated = cosimulate(m, fw.elf, ticks if uart is None else ticks + 10, board=board,
+                              q0=q0, uart_log=uart, block=block, wiring=sc.wiring)
         if uart is not None:
             states, sp, status = _probe_trace(uart, m.n)
             emulated.tick_state = states
@@ -309,7 +309,7 @@ def run_scenario(model: ArmModel, scenario: Scenario | str, board: str = "uno",
     t_pred = time.perf_counter()
     predicted = predict(m, len(emulated.tick_duty), emulated.first_tick_cycle,
                         emulated.tick_delay, driver if pieces else None, q0=q0,
-                        block=block, wiring=sc.wiring)
+                        block=block, wiring=sc.wiring, board=board)
     predict_s = time.perf_counter() - t_pred
     start = (predicted.tick_state.index("RUN") if "RUN" in predicted.tick_state else None)
     res = ScenarioResult(sc, m, emulated, predicted, notes, fw.as_dict(), start,

@@ -36,14 +36,14 @@ from typing import Any
 
 import numpy as np
 
-from armloop.codegen.firmware_build import CLONE_SUFFIX, build_firmware
+from armloop.codegen.firmware_build import CLONE_SUFFIX, build_firmware, load_board
 from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.toolchain import require
 from armloop.hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
 from armloop.hil.flash import flash_emulated
 from armloop.hil.moves import seed_move, task_line
 from armloop.hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
-from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
+from armloop.hil.simavr_rig import BOARD_MODE_MCU, EMULATED_LINK_TIMEOUT_S
 from armloop.hil.wiring import Wiring
 from armloop.host.link.errors import LinkError
 from armloop.host.link.faults import FaultProxy
@@ -276,7 +276,11 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     tmp = tempfile.TemporaryDirectory(prefix="armloop-session-")
     flash_info = None
     if flash:
-
+        if load_board(board).mcu != BOARD_MODE_MCU:
+            tmp.cleanup()
+            raise SessionError(f"flashing the emulated {board} is not supported: board mode "
+                               "(a bootloader) runs on the emulated Uno only; stream to the "
+                               "ELF run from reset instead (flash=False)")
         flash_file = Path(flash_file) if flash_file else Path(tmp.name) / "flash.bin"
         say("flashing the emulated Uno through Optiboot + avrdude")
         fr = flash_emulated(fw.hex, flash_file)
@@ -284,7 +288,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
         if not fr.verified:
             tmp.cleanup()
             raise SessionError(f"flashing the emulated Uno failed: {fr.as_dict()}")
-    pp = PinPlant(model, q0, block=block, wiring=wiring)
+    pp = PinPlant(model, q0, block=block, wiring=wiring, board=board)
     wall0 = time.perf_counter()
     say("starting the rig with the plant at the pins")
     rig = start_rig(model, None if flash else fw.elf, pp, board=board, watch=watches,
@@ -403,7 +407,8 @@ def predict_session(s: SessionResult) -> tuple[CosimResult, RecordedDriver]:
     e = s.emulated
     drv = RecordedDriver(s.sent, s.inputs)
     p = predict(s.model, len(e.tick_duty), e.first_tick_cycle, e.tick_delay, drv,
-                q0=s.q0, block=s.block, wiring=s.wiring)
+                q0=s.q0, block=s.block, wiring=s.wiring,
+                board=s.firmware.get("board", "uno"))
     return p, drv
 
 

@@ -1,5 +1,5 @@
-"""The simavr HIL rig from Python: start the emulated Uno, find its serial port, drive
-it through the control channel and read its reports.
+"""The simavr HIL rig from Python: start the emulated Uno or Mega (``RigOptions.mcu``), find
+its serial port, drive it through the control channel and read its reports.
 
 The rig (``hil/rig/rig.c``, built by :func:`armloop.hil.rig_build.build_rig`) prints one JSON
 object per line on stdout and takes one command per line on stdin (docs/hil.md).
@@ -7,15 +7,17 @@ object per line on stdout and takes one command per line on stdin (docs/hil.md).
 :meth:`SimavrRig.wait_event` waits for one, and the last event, ``exit``, becomes a
 :class:`RigReport` (status, exit code, cycles, tick statistics).
 
-Two modes: an application ELF run from reset (``elf=``), or a board (``board=True``):
-Optiboot as the reset vector and the flash kept in ``flash_file`` across restarts,
-flashed with avrdude over the pty (:mod:`armloop.hil.flash`).
+Two modes: an application ELF run from reset (``elf=``, either chip), or a board
+(``board=True``, the Uno only): Optiboot as the reset vector and the flash kept in
+``flash_file`` across restarts, flashed with avrdude over the pty (:mod:`armloop.hil.flash`).
 """
 
 from __future__ import annotations
 
 import json
+import mmap
 import os
+import struct
 import subprocess
 import tempfile
 import threading
@@ -39,6 +41,8 @@ F_CPU = 16_000_000
 FAILURES = {"crash": "crashed", "halted": "halted (sleep with interrupts off)", "hang": "hung",
             "watchdog": "was reset by its watchdog", "done": "ended with a non-zero code"}
 START_TIMEOUT = 30.0
+#: The chip board mode emulates: the Uno with Optiboot (hil/rig_build.py).
+BOARD_MODE_MCU = "atmega328p"
 
 
 class RigError(ArmloopError):
@@ -101,6 +105,9 @@ class RigReport:
 class RigOptions:
     """Command-line options of the rig (see docs/hil.md); None leaves the rig's default."""
 
+    #: the chip: ``atmega328p`` (the Uno, the rig's default) or ``atmega2560`` (the Mega;
+    #: application mode only), as a board file's ``mcu`` names it
+    mcu: str | None = None
     realtime: bool = False
     hold: bool = False
     reset_on_open: bool = False
@@ -112,9 +119,14 @@ class RigOptions:
     max_cycles: int | None = None
     allow_watchdog: bool = False
     joints: Sequence[str] = ()
+    #: pin ("K0") -> (group, bit) of its pin-change interrupt, from the board file; the rig
+    #: raises those simavr does not model (the ATmega2560's ports E0, J and K)
+    pcint: Mapping[str, tuple[int, int]] = field(default_factory=dict)
     lockstep: bool = False
     edge_cycles: int | None = None
     uart_log: Path | None = None
+    #: the rig keeps its emulated time (cycles, uint64 LE) in this file: :meth:`SimavrRig.clock`
+    clock_file: Path | None = None
     watch: Sequence[str] = ()  # "ADDR:LEN" data-space ranges reported at each tick start
     #: digital inputs driven from outside (limit switches): "B0" (port letter + bit) -> the
     #: level from power-up; changed by ``pins``/``sensors`` (:func:`sensors_command`)
@@ -126,7 +138,7 @@ class RigOptions:
     peek: Sequence[int] = ()  # data-space addresses reported in the exit event
 
     def argv(self) -> list[str]:
-        out: list[str] = []
+        out: list[str] = [] if self.mcu is None else ["--mcu", self.mcu]
         for flag, on in (("--realtime", self.realtime), ("--hold", self.hold),
                          ("--reset-on-open", self.reset_on_open),
                          ("--allow-watchdog", self.allow_watchdog),
@@ -137,13 +149,16 @@ class RigOptions:
                         ("--hang-periods", self.hang_periods),
                         ("--first-tick-cycles", self.first_tick_cycles),
                         ("--stall-cycles", self.stall_cycles), ("--max-cycles", self.max_cycles),
-                        ("--edge-cycles", self.edge_cycles), ("--uart-log", self.uart_log)):
+                        ("--edge-cycles", self.edge_cycles), ("--uart-log", self.uart_log),
+                        ("--clock-file", self.clock_file)):
             if v is not None:
                 out += [flag, str(v)]
         for j in self.joints:
             out += ["--joint", j]
         for w in self.watch:
             out += ["--watch", w]
+        for pin, (group, bit) in self.pcint.items():
+            out += ["--pcint", f"{pin}={group}:{bit}"]
         for pin, level in self.inputs.items():
             out += ["--input", f"{pin}={int(level)}"]
         for ch, mv in self.adc.items():
@@ -171,7 +186,8 @@ def sensors_command(values: Sequence[int], levels: Mapping[str, int] | None = No
 
 
 class SimavrRig:
-    """One emulated Uno. Use as a context manager; :attr:`pty` is its serial port.
+    """One emulated board (the Uno unless ``options.mcu`` says otherwise). Use as a context
+    manager; :attr:`pty` is its serial port.
 
     ``elf``: run that application from reset. ``board=True``: Optiboot + the flash in
     ``flash_file`` (created erased when absent). Raises :class:`RigError` if the rig
@@ -185,11 +201,15 @@ class SimavrRig:
             raise ValueError("give an application ELF or board=True, not both")
         if board and flash_file is None:
             raise ValueError("board mode needs a flash_file")
+        self.options = options or RigOptions(**kw)
+        if board and self.options.mcu not in (None, BOARD_MODE_MCU):
+            raise RigError(f"the emulated {self.options.mcu} runs application ELFs only: "
+                           "board mode (flashing through a bootloader) is for the Uno "
+                           f"({BOARD_MODE_MCU}); run the ELF instead")
         self.elf = Path(elf) if elf else None
         self.board = board
         self.flash_file = Path(flash_file) if flash_file else None
         self.bootloader = Path(bootloader) if bootloader else None
-        self.options = options or RigOptions(**kw)
         self.events: list[dict[str, Any]] = []
         self.pty: str = ""
         self.pid = 0
@@ -199,6 +219,7 @@ class SimavrRig:
         self._proc: subprocess.Popen[str] | None = None
         self._stderr = tempfile.TemporaryFile(mode="w+")
         self._reader: threading.Thread | None = None
+        self._clock: mmap.mmap | None = None
 
     # -- life cycle ---------------------------------------------------------------------
 
@@ -318,6 +339,21 @@ class SimavrRig:
         stays stopped until ``sensors``."""
         if levels:
             self.send("pins " + pin_levels(levels))
+
+    def clock(self) -> float:
+        """Emulated seconds since power-up (to 250 us), from ``options.clock_file``: a host
+        whose timers run on it sees the board at its own speed, however fast the emulator
+        runs. :class:`RigError` without a clock file."""
+        if self._clock is None:
+            if self.options.clock_file is None:
+                raise RigError("the rig was started without a clock file (RigOptions.clock_file)")
+            with open(self.options.clock_file, "rb") as f:
+                self._clock = mmap.mmap(f.fileno(), 8, access=mmap.ACCESS_READ)
+        return struct.unpack_from("<Q", self._clock, 0)[0] / F_CPU
+
+    def clear_stats(self) -> None:
+        """Start the rig's span and tick statistics afresh (``clear-stats``)."""
+        self.send("clear-stats")
 
     def stats(self, timeout: float = 30.0) -> dict[str, Any]:
         """The rig's running statistics now (same fields as the exit report)."""

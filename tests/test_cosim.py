@@ -33,13 +33,14 @@ F = quantize(SEED)
 
 
 def test_joint_specs_of_the_seed_arm():
-    assert joint_specs(SEED) == ["pwm=OC0B,dir=D7,enc=D2:D4", "pwm=OC0A,dir=B0,enc=C0:C1"]
+    # the PWM channel with its pin from the board file (the rig checks it is the chip's OCnX)
+    assert joint_specs(SEED) == ["pwm=OC0B:D5,dir=D7,enc=D2:D4", "pwm=OC0A:D6,dir=B0,enc=C0:C1"]
 
 
 def test_the_rig_runs_the_real_wiring():
     """Direction D7 beside the encoder on D2/D4: the rig's external drive keeps the inputs."""
     assert QUAD_RIG_OFFSET == 0
-    assert joint_specs(SEED)[0] == "pwm=OC0B,dir=D7,enc=D2:D4"
+    assert joint_specs(SEED)[0] == "pwm=OC0B:D5,dir=D7,enc=D2:D4"
 
 
 def test_duty_torque_known_cases():
@@ -85,7 +86,7 @@ def test_potentiometer_reading_through_the_adc():
     assert firmware_counts(m, vals)[1] == 90 * 4  # 12 bits: 4 counts per ADC step
     assert rig_values(m, vals)[1] == 512 + 90  # no offset on the ADC
     # the rig shows the power-up angle on the potentiometer from reset on
-    assert joint_specs(m, q_boot=[0.0, q])[1] == "pwm=OC0A,dir=B0,pot=2,raw=602"
+    assert joint_specs(m, q_boot=[0.0, q])[1] == "pwm=OC0A:D6,dir=B0,pot=2,raw=602"
     assert joint_specs(m)[1].endswith("pot=2,raw=512")
 
 

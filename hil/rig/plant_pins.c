@@ -7,6 +7,7 @@
 
 #include "avr_adc.h"
 #include "avr_ioport.h"
+#include "avr_timer.h"
 #include "sim_cycle_timers.h"
 #include "sim_io.h"
 #include "sim_irq.h"
@@ -16,11 +17,14 @@
 #define MAX_WATCH 16
 #define MAX_WATCH_BYTES 64
 #define MAX_INPUTS 16
+#define N_PORTS 12 /* A..L */
 
 typedef struct {
-    uint8_t ocr, tccra, tccrb, com_shift; /* data addresses of the 8-bit PWM channel */
+    uint16_t ocr, tccra, tccrb; /* data addresses of the PWM channel (OCR: its low byte) */
+    uint8_t com_shift;
+    int timer, channel;
     int has_pwm;
-    char pwm_port;
+    char pwm_port;              /* the output pin, 0 if not given */
     uint8_t pwm_bit;
     char dir_port;
     uint8_t dir_bit;
@@ -38,6 +42,24 @@ typedef struct {
     avr_t *avr;
 } joint_t;
 
+static int port_index(char port)
+{
+    return port - 'A';
+}
+
+int pins_adc_channels = 8;
+int pins_pcint_vector0 = 3;
+/* Pin-change interrupts simavr does not model (on the ATmega2560 its ports J and K and
+ * pin E0 have none): --pcint PIN=GROUP:BIT (the board file's pcint) per pin; the rig
+ * raises PCINTn itself when such a pin changes and its PCMSKn bit is set. */
+#define ADDR_PCICR 0x68
+#define ADDR_PCIFR 0x3B
+#define ADDR_PCMSK0 0x6B
+static uint8_t pc_group[N_PORTS][8]; /* group + 1, 0: none given */
+static uint8_t pc_bit[N_PORTS][8];
+static uint8_t pc_emulated[N_PORTS]; /* the port's pins whose changes the rig raises */
+static avr_int_vector_t pc_vector[3];
+static int pc_vector_on[3];
 static joint_t joints[MAX_JOINTS];
 static int n_joints;
 static int lockstep;
@@ -49,8 +71,8 @@ static avr_irq_t *adc_irq;
 /* Encoder inputs are declared externally driven (AVR_IOCTL_IOPORT_SET_EXTERNAL): simavr
  * re-applies a port's pull-ups to its input pins on every write to PORTx or DDRx, which
  * would pull an input the rig holds low back to 1. With the pin in the port's external
- * mask it re-applies the external value instead, the phase the rig drives. Per port B, C, D. */
-static uint8_t ext_mask[3], ext_value[3];
+ * mask it re-applies the external value instead, the phase the rig drives. Per port A..L. */
+static uint8_t ext_mask[N_PORTS], ext_value[N_PORTS];
 /* Memory watched at each tick start and reported in the io event ("mem"). */
 static struct {
     uint16_t addr, len;
@@ -67,31 +89,14 @@ static struct {
 } inputs[MAX_INPUTS];
 static int n_inputs;
 
-static const struct {
-    const char *name;
-    uint8_t ocr, tccra, tccrb, com_shift;
-    char port; /* the output pin */
-    uint8_t bit;
-} pwm_channels[] = {
-    {"OC0A", 0x47, 0x44, 0x45, 6, 'D', 6},
-    {"OC0B", 0x48, 0x44, 0x45, 4, 'D', 5},
-    {"OC2A", 0xB3, 0xB0, 0xB1, 6, 'B', 3},
-    {"OC2B", 0xB4, 0xB0, 0xB1, 4, 'D', 3},
-};
-
-static uint8_t port_addr(char port)
+/* PORTx data address of port A..L (PINx = PORTx - 2, DDRx = PORTx - 1); 0 if none. */
+uint16_t pins_port_addr(char port)
 {
-    switch (port) {
-    case 'B':
-        return 0x25;
-    case 'C':
-        return 0x28;
-    case 'D':
-        return 0x2B;
-    default:
-        return 0;
-    }
+    static const uint16_t addr[N_PORTS] = {0x22, 0x25, 0x28, 0x2B, 0x2E, 0x31,
+                                           0x34, 0x102, 0,   0x105, 0x108, 0x10B};
+    return port >= 'A' && port <= 'L' ? addr[port - 'A'] : 0;
 }
+#define port_addr pins_port_addr
 
 static int parse_pin(const char *s, char *port, uint8_t *bit)
 {
@@ -102,6 +107,31 @@ static int parse_pin(const char *s, char *port, uint8_t *bit)
     *bit = (uint8_t)(s[1] - '0');
     return 0;
 }
+
+/* pwm=OCnX[:Pb] (timer n, channel X, the output pin the board file names); 0 on success.
+ * The registers are resolved at init from simavr's model of the chip (pwm_resolve). */
+static int parse_pwm(const char *val, joint_t *j)
+{
+    if (strlen(val) < 4 || strncmp(val, "OC", 2) || val[2] < '0' || val[2] > '9' ||
+        val[3] < 'A' || val[3] > 'C' || (val[4] != 0 && val[4] != ':')) {
+        return -1;
+    }
+    j->timer = val[2] - '0';
+    j->channel = val[3] - 'A';
+    j->pwm_port = 0;
+    if (val[4] == ':') {
+        char port;
+        uint8_t bit;
+        if (parse_pin(val + 5, &port, &bit) || val[7] != 0) {
+            return -1;
+        }
+        j->pwm_port = port;
+        j->pwm_bit = bit;
+    }
+    j->has_pwm = 1;
+    return 0;
+}
+
 
 static int parse_joint(const char *spec)
 {
@@ -119,25 +149,13 @@ static int parse_joint(const char *spec)
     for (tok = strtok_r(buf, ",", &save); tok; tok = strtok_r(NULL, ",", &save)) {
         char *eq = strchr(tok, '=');
         const char *key = tok, *val;
-        size_t c;
         if (eq == NULL) {
             goto bad;
         }
         *eq = 0;
         val = eq + 1;
         if (!strcmp(key, "pwm")) {
-            for (c = 0; c < sizeof pwm_channels / sizeof pwm_channels[0]; c++) {
-                if (!strcmp(val, pwm_channels[c].name)) {
-                    j->ocr = pwm_channels[c].ocr;
-                    j->tccra = pwm_channels[c].tccra;
-                    j->tccrb = pwm_channels[c].tccrb;
-                    j->com_shift = pwm_channels[c].com_shift;
-                    j->pwm_port = pwm_channels[c].port;
-                    j->pwm_bit = pwm_channels[c].bit;
-                    j->has_pwm = 1;
-                }
-            }
-            if (!j->has_pwm) {
+            if (parse_pwm(val, j)) {
                 goto bad;
             }
         } else if (!strcmp(key, "dir")) {
@@ -152,7 +170,7 @@ static int parse_joint(const char *spec)
             j->has_enc = 1;
         } else if (!strcmp(key, "pot")) {
             j->pot = atoi(val);
-            if (j->pot < 0 || j->pot > 7) {
+            if (j->pot < 0 || j->pot > 15) {
                 goto bad;
             }
         } else if (!strcmp(key, "raw")) {
@@ -170,7 +188,7 @@ static int parse_joint(const char *spec)
     n_joints++;
     return 0;
 bad:
-    fprintf(stderr, "rig: bad --joint %s (pwm=OCnX,dir=Pb,enc=Pa:Pb | pot=CH[,raw=V])\n",
+    fprintf(stderr, "rig: bad --joint %s (pwm=OCnX[:Pb],dir=Pb,enc=Pa:Pb | pot=CH[,raw=V])\n",
             spec);
     return -1;
 }
@@ -227,6 +245,19 @@ int plant_option(const char *arg, const char *value, int *index)
         (*index)++;
         return 1;
     }
+    if (!strcmp(arg, "--pcint") && value) {
+        char port;
+        uint8_t bit;
+        if (parse_pin(value, &port, &bit) || value[2] != '=' || value[3] < '0' ||
+            value[3] > '2' || value[4] != ':' || value[5] < '0' || value[5] > '7' || value[6]) {
+            fprintf(stderr, "rig: bad --pcint %s (PIN=GROUP:BIT, e.g. K0=2:0)\n", value);
+            exit(2);
+        }
+        pc_group[port_index(port)][bit] = (uint8_t)(value[3] - '0' + 1);
+        pc_bit[port_index(port)][bit] = (uint8_t)(value[5] - '0');
+        (*index)++;
+        return 1;
+    }
     if (!strcmp(arg, "--lockstep")) {
         lockstep = 1;
         return 1;
@@ -238,7 +269,7 @@ int plant_option(const char *arg, const char *value, int *index)
             n = strtoul(colon + 1, NULL, 0);
         }
         if (n_watches == MAX_WATCH || n < 1 || watch_total + (int)n > MAX_WATCH_BYTES ||
-            a + n > 0x900) {
+            a + n > 0x2200) {
             fprintf(stderr, "rig: bad --watch %s (ADDR[:LEN], at most %d bytes in all)\n",
                     value, MAX_WATCH_BYTES);
             exit(2);
@@ -284,10 +315,6 @@ int plant_uses_adc(int channel)
 
 static const uint8_t phase_ab[4] = {0x0, 0x2, 0x3, 0x1}; /* (A << 1) | B */
 
-static int port_index(char port)
-{
-    return port == 'B' ? 0 : port == 'C' ? 1 : 2;
-}
 
 int pins_claim_input(char port, uint8_t bit)
 {
@@ -307,6 +334,12 @@ void pins_drive_input(avr_t *avr, char port, uint8_t bit, uint8_t level)
 {
     int p = port_index(port);
     avr_ioport_external_t e;
+    if ((pc_emulated[p] & (1u << bit)) && ((ext_value[p] >> bit) & 1u) != level) {
+        int g = pc_group[p][bit] - 1;
+        if (avr->data[ADDR_PCMSK0 + g] & (1u << pc_bit[p][bit])) {
+            avr_raise_interrupt(avr, &pc_vector[g]);
+        }
+    }
     if (level) {
         ext_value[p] |= (uint8_t)(1u << bit);
     } else {
@@ -415,14 +448,119 @@ static void set_pot(joint_t *j, int32_t raw)
     avr_raise_irq(adc_irq + ADC_IRQ_ADC0 + j->pot, mv);
 }
 
+static int port_exists(avr_t *avr, char port)
+{
+    return avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(port), 0) != NULL;
+}
+
+static char port_of_addr(uint16_t port_reg)
+{
+    char p;
+    for (p = 'A'; p <= 'L'; p++) {
+        if (pins_port_addr(p) != 0 && pins_port_addr(p) == port_reg) {
+            return p;
+        }
+    }
+    return 0;
+}
+
+/* The PWM channel's registers and output pin from simavr's model of this chip (its timer
+ * module: OCRnX's low byte, the COMnX bits in TCCRnA, the clock-select register, the OCnX
+ * pin), so one joint spec works on every chip simavr models; the firmware runs each PWM
+ * timer in an 8-bit mode, so the low byte is the duty. A pin given in the spec must be the
+ * chip's OCnX pin (the board file and the chip agree). 0 on success. */
+static int pwm_resolve(avr_t *avr, joint_t *j, int index)
+{
+    avr_io_t *io;
+    avr_timer_comp_t *comp;
+    char pin_port;
+    for (io = avr->io_port; io; io = io->next) {
+        if (io->irq_ioctl_get == (uint32_t)AVR_IOCTL_TIMER_GETIRQ('0' + j->timer)) {
+            break;
+        }
+    }
+    if (io == NULL) {
+        fprintf(stderr, "rig: joint %d: this chip has no Timer%d\n", index, j->timer);
+        return -1;
+    }
+    comp = &((avr_timer_t *)io)->comp[j->channel];
+    if (comp->r_ocr == 0 || comp->com.reg == 0) {
+        fprintf(stderr, "rig: joint %d: Timer%d has no channel %c\n", index, j->timer,
+                'A' + j->channel);
+        return -1;
+    }
+    j->ocr = comp->r_ocr;
+    j->tccra = comp->com.reg;
+    j->com_shift = comp->com.bit;
+    j->tccrb = ((avr_timer_t *)io)->cs[0].reg;
+    pin_port = port_of_addr(comp->com_pin.reg);
+    if (j->pwm_port && pin_port && (j->pwm_port != pin_port || j->pwm_bit != comp->com_pin.bit)) {
+        fprintf(stderr, "rig: joint %d: OC%d%c is pin %c%u on this chip, not %c%u\n", index,
+                j->timer, 'A' + j->channel, pin_port, comp->com_pin.bit, j->pwm_port,
+                j->pwm_bit);
+        return -1;
+    }
+    if (!j->pwm_port && pin_port) {
+        j->pwm_port = pin_port;
+        j->pwm_bit = comp->com_pin.bit;
+    }
+    return 0;
+}
+
+/* Which --pcint pins the rig must raise itself: those on ports whose simavr model has
+ * no pin-change vector; their groups' vectors registered (once). */
+static int pcint_init(avr_t *avr)
+{
+    avr_io_t *io;
+    int p, b;
+    for (p = 0; p < N_PORTS; p++) {
+        avr_ioport_t *port = NULL;
+        for (io = avr->io_port; io; io = io->next) {
+            if (io->irq_ioctl_get == (uint32_t)AVR_IOCTL_IOPORT_GETIRQ('A' + p)) {
+                port = (avr_ioport_t *)io;
+            }
+        }
+        for (b = 0; b < 8; b++) {
+            int g = pc_group[p][b] - 1;
+            if (g < 0 || port == NULL || port->pcint.vector != 0) {
+                continue;
+            }
+            pc_emulated[p] |= (uint8_t)(1u << b);
+            if (!pc_vector_on[g]) {
+                pc_vector[g].enable = (avr_regbit_t)AVR_IO_REGBIT(ADDR_PCICR, g);
+                pc_vector[g].raised = (avr_regbit_t)AVR_IO_REGBIT(ADDR_PCIFR, g);
+                pc_vector[g].vector = (uint8_t)(pins_pcint_vector0 + g);
+                avr_register_vector(avr, &pc_vector[g]);
+                pc_vector_on[g] = 1;
+            }
+        }
+    }
+    return 0;
+}
+
 int plant_init(avr_t *avr)
 {
     int i;
+    pcint_init(avr);
     avr->vcc = avr->avcc = avr->aref = VCC_MV;
     adc_irq = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, 0);
+    for (i = 0; i < n_watches; i++) {
+        if (watches[i].addr + watches[i].len > avr->ramend + 1u) {
+            fprintf(stderr, "rig: --watch 0x%x:%u is beyond the RAM (ends at 0x%x)\n",
+                    watches[i].addr, watches[i].len, avr->ramend);
+            return -1;
+        }
+    }
     for (i = 0; i < n_joints; i++) {
         joint_t *j = &joints[i];
         j->avr = avr;
+        if (j->has_pwm && pwm_resolve(avr, j, i) != 0) {
+            return -1;
+        }
+        if (j->has_pwm && !port_exists(avr, j->dir_port)) {
+            fprintf(stderr, "rig: joint %d: this chip has no port %c\n", i, j->dir_port);
+            return -1;
+        }
         if (j->has_enc) {
             j->a_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(j->a_port), j->a_bit);
             j->b_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(j->b_port), j->b_bit);
@@ -434,8 +572,8 @@ int plant_init(avr_t *avr)
                 fprintf(stderr, "rig: the encoder pins of joint %d are driven twice\n", i);
                 return -1;
             }
-        } else if (adc_irq == NULL) {
-            fprintf(stderr, "rig: no ADC on this core\n");
+        } else if (adc_irq == NULL || j->pot >= pins_adc_channels) {
+            fprintf(stderr, "rig: joint %d: this chip has no ADC channel %d\n", i, j->pot);
             return -1;
         }
     }
@@ -446,7 +584,7 @@ int plant_init(avr_t *avr)
         for (k = 0; k < n_joints; k++) {
             joint_t *j = &joints[k];
             if ((j->has_pwm && j->dir_port == port && j->dir_bit == bit) ||
-                (j->has_pwm && j->pwm_port == port && j->pwm_bit == bit)) {
+                (j->has_pwm && j->pwm_port && j->pwm_port == port && j->pwm_bit == bit)) {
                 fprintf(stderr, "rig: --input %c%u is an output of joint %d\n", port, bit, k);
                 return -1;
             }

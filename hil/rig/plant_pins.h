@@ -4,13 +4,19 @@
  * channel for a potentiometer).
  *
  * Options (rig command line):
- *   --joint pwm=OC0B,dir=D7,enc=D2:D4    one per joint, in joint order; enc=PA:PB
+ *   --joint pwm=OC0B,dir=D7,enc=D2:D4    one per joint, in joint order; enc=PA:PB;
+ *                                        pwm=OCnX[:Pb] any 8-bit-mode PWM channel of
+ *                                        timers 0-5 the chip has (:Pb its output pin)
  *   --joint pwm=OC0A,dir=B0,pot=3,raw=600 (pins as port letter + bit) or pot=ADC channel,
  *                                        raw= its value at power-up (default 512)
  *   --lockstep                           exchange with the plant after every tick
  *   --edge-cycles N                      shortest time between two encoder edges (64)
  *   --watch ADDR[:LEN]                   data-space bytes copied at every tick start and
  *                                        reported in the io event as "mem" (repeatable)
+ *   --pcint PIN=G:B                      the pin's pin-change interrupt (group G = PCINTG
+ *                                        vector and PCMSKG, bit B), from the board file;
+ *                                        used where simavr models none (the ATmega2560's
+ *                                        ports E0, J, K): the rig raises the vector itself
  *   --input B0[=L]                       a digital input driven from outside (a limit
  *                                        switch), level L (0 or 1, default 0) from
  *                                        power-up; pins as port letter + bit (repeatable)
@@ -65,6 +71,12 @@ int plant_uses_adc(int channel);
  * externally driven mask. Drive sets its level in that declaration (raise the pin's IRQ
  * after it, for the PIN bit and the pin-change interrupt). */
 int pins_claim_input(char port, uint8_t bit);
+/* PORTx data address of port A..L (PINx = PORTx - 2); 0 for no such letter. */
+uint16_t pins_port_addr(char port);
+/* ADC channels of the chip (8 on the ATmega328P, 16 on the ATmega2560), set before init. */
+extern int pins_adc_channels;
+/* The vector number of PCINT0 (3 on the ATmega328P, 9 on the ATmega2560); PCINT1, 2 follow. */
+extern int pins_pcint_vector0;
 void pins_drive_input(avr_t *avr, char port, uint8_t bit, uint8_t level);
 
 #endif

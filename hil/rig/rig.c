@@ -1,7 +1,8 @@
-/* The HIL rig: an emulated Arduino Uno (ATmega328P, 16 MHz) on Debian's libsimavr.
+/* The HIL rig: an emulated Arduino Uno (ATmega328P, 16 MHz) or Mega 2560 (ATmega2560,
+ * --mcu atmega2560) on Debian's libsimavr.
  *
- *   rig --elf APP.elf [options]                          application mode
- *   rig --board --bootloader OPTIBOOT.hex --flash FILE   board mode
+ *   rig [--mcu MCU] --elf APP.elf [options]              application mode
+ *   rig --board --bootloader OPTIBOOT.hex --flash FILE   board mode (ATmega328P only)
  *
  * Application mode runs an ELF (or, with --hex, an Intel hex image at 0) from reset.
  * Board mode is a Uno: Optiboot at 0x7E00 is the reset vector (BOOTRST), the rest of
@@ -14,6 +15,7 @@
  *   reset            external reset (EXTRF), what the Uno's DTR line does
  *   hold             keep the chip in reset until the next "reset" (or port open)
  *   stats            emit a "stats" event now
+ *   clear-stats      start the span and tick statistics afresh (e.g. after a boot)
  *   pace realtime|free
  *   quit             save the flash, report and exit 0
  * End of stdin is "quit". With --reset-on-open, a client opening the pty (seen by
@@ -26,8 +28,14 @@
  * Markers: a write of id to GPIOR0 opens span id, a write of id to GPIOR1 closes
  * it. The tick span (--tick-span, default 1, the runtime's Timer1 ISR) also gets
  * start-time statistics: interval, deviation from the nominal period grid and
- * latency from the Timer1 compare-A interrupt request. A write to GPIOR2 ends the
- * run with that code.
+ * latency from the Timer1 compare-A interrupt request, and the cycles other interrupt
+ * handlers (the UART's, pin changes) ran nested inside it (simavr's per-vector "running"
+ * signal): worst_cycles includes them, exclusive_worst_cycles does not. A write to
+ * GPIOR2 ends the run with that code.
+ *
+ * --clock-file FILE: the emulated time, cycles since power-up as a little-endian uint64
+ * at offset 0 of FILE (shared mapping), updated every 250 us of emulated time, so a host
+ * can run its timers on the board's clock (the emulator is slower than real time).
  *
  * Exit status: 0 clean (quit, end of stdin, --max-cycles reached, GPIOR2 = 0),
  * 2 usage or load error, 3 GPIOR2 non-zero, 4 crashed or halted, 5 hang,
@@ -43,6 +51,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/inotify.h>
+#include <sys/mman.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -60,8 +69,7 @@
 #include "stimulus.h"
 
 #define F_CPU 16000000u
-#define FLASH_SIZE 32768u
-#define BOOT_START 0x7E00u
+#define FLASH_MAX 262144u
 #define ADDR_GPIOR0 0x3E
 #define ADDR_GPIOR1 0x4A
 #define ADDR_GPIOR2 0x4B
@@ -72,9 +80,27 @@
 #define MCUSR_PORF 0x01
 #define MCUSR_EXTRF 0x02
 #define MCUSR_WDRF 0x08
-#define VECTOR_TIMER1_COMPA 11
 #define N_SPANS 256
 #define HOUSEKEEPING_CYCLES 4000u /* 250 us of emulated time */
+
+/* What differs between the chips the rig emulates; the I/O registers it uses (GPIOR0-2,
+ * MCUSR, Timer1) sit at the same data addresses on both. */
+typedef struct {
+    const char *name;
+    uint32_t flash;           /* bytes */
+    uint32_t boot_start;      /* byte address of the boot section board mode uses */
+    int vector_timer1_compa;  /* interrupt vector number */
+    int adc_channels;
+    int pcint_vector0;        /* vector number of PCINT0 */
+} mcu_t;
+
+static const mcu_t mcus[] = {
+    {"atmega328p", 32768u, 0x7E00u, 11, 8, 3},
+    {"atmega2560", 262144u, 0x3E000u, 17, 16, 9},
+};
+static const mcu_t *mcu = &mcus[0];
+#define FLASH_SIZE (mcu->flash)
+#define BOOT_START (mcu->boot_start)
 
 enum { RC_OK = 0, RC_USAGE = 2, RC_EXIT_CODE = 3, RC_CRASH = 4, RC_HANG = 5, RC_WATCHDOG = 6 };
 
@@ -105,6 +131,11 @@ static uart_pty_t pty;
 static span_t spans[N_SPANS];
 static tick_t tick;
 static uint64_t unmatched;
+/* Interrupt handlers nested inside the open tick span: depth, start of the outermost,
+ * cycles so far in this tick; per tick the exclusive cycles (span less nested). */
+static int nested_depth;
+static uint64_t nested_start, nested_cycles;
+static uint64_t excl_max, excl_sum, excl_count, nested_max;
 static int tick_span = 1;
 static uint64_t ticks_since_reset;
 
@@ -114,7 +145,7 @@ static uint64_t last_raw_cycle;
 
 static int board_mode;
 static const char *flash_path;
-static uint8_t saved_flash[FLASH_SIZE];
+static uint8_t saved_flash[FLASH_MAX];
 static int realtime;
 static struct timespec pace_wall0;
 static uint64_t pace_cycle0;
@@ -131,6 +162,7 @@ static uint64_t hang_periods, first_tick_cycles, stall_cycles, max_cycles;
 static uint32_t stall_pc = 0xFFFFFFFFu;
 static uint64_t stall_since;
 static FILE *uart_log;
+static volatile uint64_t *clock_map;
 
 static void (*core_reset)(struct avr_t *);
 
@@ -253,6 +285,8 @@ static void on_begin(struct avr_t *a, avr_io_addr_t addr, uint8_t v, void *param
     spans[v].start = t;
     spans[v].open = 1;
     if (v == tick_span) {
+        nested_depth = 0;
+        nested_cycles = 0;
         tick_start(t);
         plant_tick_start(avr, t);
     }
@@ -281,6 +315,19 @@ static void on_end(struct avr_t *a, avr_io_addr_t addr, uint8_t v, void *param)
     s->count++;
     if (v == tick_span) {
         uint64_t t = now_cycles(), next = tick.last + tick.period;
+        if (nested_depth > 0) { /* a handler still running (cannot be: the span closes in
+                                   the tick's own code); count it up to here */
+            nested_cycles += t - nested_start;
+            nested_depth = 0;
+        }
+        if (d - nested_cycles > excl_max) {
+            excl_max = d - nested_cycles;
+        }
+        if (nested_cycles > nested_max) {
+            nested_max = nested_cycles;
+        }
+        excl_sum += d - nested_cycles;
+        excl_count++;
         plant_set_next_tick(tick.period && next > t ? next - t : 0);
         plant_tick_end(avr, t);
     }
@@ -301,6 +348,23 @@ static void on_compa_pending(struct avr_irq_t *irq, uint32_t value, void *param)
     if (value) {
         tick.match = now_cycles();
         tick.match_valid = 1;
+    }
+}
+
+/* Any vector but the tick's starts (value 1) or returns (0) while the tick span is open. */
+static void on_vector_running(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)param;
+    if (!spans[tick_span].open) {
+        return;
+    }
+    if (value) {
+        if (nested_depth++ == 0) {
+            nested_start = now_cycles();
+        }
+    } else if (nested_depth > 0 && --nested_depth == 0) {
+        nested_cycles += now_cycles() - nested_start;
     }
 }
 
@@ -344,7 +408,9 @@ static void print_stats(const char *event, const char *extra)
                  "\"interval_min\":%llu,\"interval_max\":%llu,\"skipped_periods\":%llu,"
                  "\"start_dev_min\":%lld,\"start_dev_max\":%lld,\"jitter_pp\":%lld,"
                  "\"start_dev_std\":%.2f,"
-                 "\"latency_min\":%llu,\"latency_max\":%llu,\"latency_mean\":%.1f},"
+                 "\"latency_min\":%llu,\"latency_max\":%llu,\"latency_mean\":%.1f,"
+                 "\"exclusive_worst_cycles\":%llu,\"exclusive_mean_cycles\":%.1f,"
+                 "\"nested_worst_cycles\":%llu},"
                  "\"realtime\":%s,\"lag_max_us\":%.1f}\n",
             tick_span, (unsigned long long)ts->count, (unsigned long long)tick.period,
             (unsigned long long)ts->max, ts->count ? (double)ts->sum / (double)ts->count : 0.0,
@@ -356,7 +422,8 @@ static void print_stats(const char *event, const char *extra)
             (long long)(tick.n > 1 ? tick.dev_max - tick.dev_min : 0), var > 0 ? sqrt(var) : 0.0,
             (unsigned long long)tick.lat_min, (unsigned long long)tick.lat_max,
             tick.lat_n ? (double)tick.lat_sum / (double)tick.lat_n : 0.0,
-            realtime ? "true" : "false", (double)lag_max_ns / 1000.0);
+            (unsigned long long)excl_max, excl_count ? (double)excl_sum / (double)excl_count : 0.0,
+            (unsigned long long)nested_max, realtime ? "true" : "false", (double)lag_max_ns / 1000.0);
     fflush(ctl);
 }
 
@@ -496,6 +563,27 @@ static void external_reset(const char *cause)
 static char cmd_buf[1024];
 static size_t cmd_len;
 
+static void clear_stats(void)
+{
+    int id;
+    for (id = 0; id < N_SPANS; id++) {
+        int open = spans[id].open;
+        uint64_t start = spans[id].start;
+        memset(&spans[id], 0, sizeof spans[id]);
+        spans[id].open = open;
+        spans[id].start = start;
+    }
+    excl_max = excl_sum = excl_count = nested_max = 0;
+    unmatched = 0;
+    {
+        uint64_t period = tick.period;
+        int given = tick.period_given;
+        memset(&tick, 0, sizeof tick);
+        tick.period = period;
+        tick.period_given = given;
+    }
+}
+
 static void pace_restart(void)
 {
     clock_gettime(CLOCK_MONOTONIC, &pace_wall0);
@@ -520,6 +608,8 @@ static void command(char *line)
         reset_hold = 1;
     } else if (!strcmp(line, "stats")) {
         print_stats("stats", "");
+    } else if (!strcmp(line, "clear-stats")) {
+        clear_stats();
     } else if (!strcmp(line, "quit")) {
         exit_requested = 1;
     } else if (!strcmp(line, "pace") && arg) {
@@ -748,6 +838,9 @@ static int run(int ino)
             continue;
         }
         next_house = t + HOUSEKEEPING_CYCLES;
+        if (clock_map) {
+            *clock_map = t;
+        }
         rc = check_hang(t);
         if (rc >= 0) {
             return rc;
@@ -776,11 +869,12 @@ static int run(int ino)
 static void usage(void)
 {
     fprintf(stderr,
-            "usage: rig (--elf FILE | --hex FILE | --board --bootloader HEX --flash FILE)\n"
+            "usage: rig [--mcu atmega328p|atmega2560]\n"
+            "           (--elf FILE | --hex FILE | --board --bootloader HEX --flash FILE)\n"
             "           [--realtime] [--hold] [--reset-on-open] [--tick-span ID]\n"
             "           [--period CYCLES] [--hang-periods N] [--first-tick-cycles C]\n"
             "           [--stall-cycles C] [--max-cycles C] [--allow-watchdog]\n"
-            "           [--uart-log FILE] [plant options, see plant_pins.h]\n"
+            "           [--uart-log FILE] [--clock-file FILE] [plant options, see plant_pins.h]\n"
             "           [--adc CH:MV] [--quad PORT:A:B:STEPS:PERIOD:AT] [--peek ADDR]\n");
 }
 
@@ -796,6 +890,16 @@ int main(int argc, char **argv)
 #define TAKE() (i++, v)
         if (!strcmp(a, "--elf") && v) {
             elf = TAKE();
+        } else if (!strcmp(a, "--mcu") && v) {
+            size_t m;
+            const char *name = TAKE();
+            for (m = 0; m < sizeof mcus / sizeof mcus[0] && strcmp(name, mcus[m].name); m++) {
+            }
+            if (m == sizeof mcus / sizeof mcus[0]) {
+                fprintf(stderr, "rig: unknown --mcu %s (atmega328p or atmega2560)\n", name);
+                return RC_USAGE;
+            }
+            mcu = &mcus[m];
         } else if (!strcmp(a, "--hex") && v) {
             hex = TAKE();
         } else if (!strcmp(a, "--board")) {
@@ -827,6 +931,18 @@ int main(int argc, char **argv)
             max_cycles = strtoull(TAKE(), NULL, 10);
         } else if (!strcmp(a, "--uart-log") && v) {
             uart_log_path = TAKE();
+        } else if (!strcmp(a, "--clock-file") && v) {
+            const char *path = TAKE();
+            int fd = open(path, O_RDWR | O_CREAT, 0644);
+            void *m;
+            if (fd < 0 || ftruncate(fd, 8) != 0 ||
+                (m = mmap(NULL, 8, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0)) == MAP_FAILED) {
+                perror(path);
+                return RC_USAGE;
+            }
+            close(fd);
+            clock_map = m;
+            *clock_map = 0;
         } else if (plant_option(a, v, &i) || stim_option(a, v, &i)) {
             /* taken */
         } else {
@@ -839,6 +955,10 @@ int main(int argc, char **argv)
         usage();
         return RC_USAGE;
     }
+    if (board_mode && mcu != &mcus[0]) {
+        fprintf(stderr, "rig: board mode (a bootloader) is for the atmega328p only\n");
+        return RC_USAGE;
+    }
 
     /* The control channel keeps the real stdout; libsimavr's chatter goes to stderr. */
     ctl = fdopen(dup(1), "w");
@@ -848,9 +968,9 @@ int main(int argc, char **argv)
     }
     setvbuf(stdout, NULL, _IOLBF, 0);
 
-    avr = avr_make_mcu_by_name("atmega328p");
+    avr = avr_make_mcu_by_name(mcu->name);
     if (avr == NULL) {
-        fprintf(stderr, "rig: simavr has no atmega328p\n");
+        fprintf(stderr, "rig: simavr has no %s\n", mcu->name);
         return RC_USAGE;
     }
     avr_init(avr);
@@ -863,7 +983,7 @@ int main(int argc, char **argv)
             return RC_USAGE;
         }
         fw.frequency = F_CPU;
-        strcpy(fw.mmcu, "atmega328p");
+        snprintf(fw.mmcu, sizeof fw.mmcu, "%s", mcu->name);
         avr_load_firmware(avr, &fw);
     } else if (hex) {
         if (load_app_hex(hex) != 0) {
@@ -903,10 +1023,18 @@ int main(int argc, char **argv)
     avr_register_io_write(avr, ADDR_GPIOR0, on_begin, NULL);
     avr_register_io_write(avr, ADDR_GPIOR1, on_end, NULL);
     avr_register_io_write(avr, ADDR_GPIOR2, on_exit_write, NULL);
-    avr_irq_register_notify(avr_get_interrupt_irq(avr, VECTOR_TIMER1_COMPA), on_compa_pending,
+    avr_irq_register_notify(avr_get_interrupt_irq(avr, mcu->vector_timer1_compa), on_compa_pending,
                             NULL);
+    pins_adc_channels = mcu->adc_channels;
+    pins_pcint_vector0 = mcu->pcint_vector0;
     if (plant_init(avr) != 0 || stim_init(avr, now_cycles) != 0) {
         return RC_USAGE;
+    }
+    for (i = 0; i < avr->interrupts.vector_count; i++) {
+        avr_int_vector_t *vec = avr->interrupts.vector[i];
+        if (vec->vector != mcu->vector_timer1_compa) {
+            avr_irq_register_notify(vec->irq + AVR_INT_IRQ_RUNNING, on_vector_running, NULL);
+        }
     }
     if (reset_on_open) {
         ino = inotify_init1(IN_NONBLOCK | IN_CLOEXEC);
@@ -923,9 +1051,10 @@ int main(int argc, char **argv)
     plant_reset(avr); /* the reset cleared the PIN bits of inputs driven high */
     stim_reset(avr);
     reset_hold = hold;
-    emit("{\"event\":\"ready\",\"pty\":\"%s\",\"mode\":\"%s\",\"f_cpu\":%u,\"pid\":%d,"
+    emit("{\"event\":\"ready\",\"pty\":\"%s\",\"mode\":\"%s\",\"mcu\":\"%s\",\"f_cpu\":%u,"
+         "\"pid\":%d,"
          "\"reset_on_open\":%s,\"realtime\":%s,\"hold\":%s,\"joints\":%d,\"inputs\":%d}",
-         pty.pty.slavename, board_mode ? "board" : "app", F_CPU, (int)getpid(),
+         pty.pty.slavename, board_mode ? "board" : "app", mcu->name, F_CPU, (int)getpid(),
          reset_on_open ? "true" : "false", realtime ? "true" : "false", hold ? "true" : "false",
          plant_joints(), plant_inputs());
     pace_restart();

@@ -60,7 +60,7 @@ static int number(const char *s, char end, long long lo, long long hi, long long
 static int parse_adc(const char *s)
 {
     long long ch, mv;
-    if (n_adcs == MAX_ADC || number(s, ':', 0, 7, &ch, &s) || number(s, 0, 0, 1000000, &mv, &s)) {
+    if (n_adcs == MAX_ADC || number(s, ':', 0, 15, &ch, &s) || number(s, 0, 0, 1000000, &mv, &s)) {
         return -1;
     }
     adcs[n_adcs].channel = (int)ch;
@@ -74,7 +74,7 @@ static int parse_quad(const char *s)
     stim_quad_t *q = &quads[n_quads];
     long long a, b, steps, period, at;
     char port = s[0];
-    if (n_quads == MAX_QUAD || port == 0 || strchr("BCD", port) == NULL || s[1] != ':') {
+    if (n_quads == MAX_QUAD || port == 0 || pins_port_addr(port) == 0 || s[1] != ':') {
         return -1;
     }
     if (number(s + 2, ':', 0, 7, &a, &s) || number(s, ':', 0, 7, &b, &s) ||
@@ -131,9 +131,9 @@ int stim_option(const char *arg, const char *value, int *index)
     return 1;
 }
 
-static uint8_t pin_addr(char port)
+static uint16_t pin_addr(char port)
 {
-    return port == 'B' ? 0x23 : port == 'C' ? 0x26 : 0x29;
+    return (uint16_t)(pins_port_addr(port) - 2u);
 }
 
 /* The external value first (a PORT write in between re-applies the new level), then
@@ -170,6 +170,11 @@ int stim_init(avr_t *avr, uint64_t (*clock)(void))
     int i;
     now = clock;
     for (i = 0; i < n_adcs; i++) {
+        if (adcs[i].channel >= pins_adc_channels) {
+            fprintf(stderr, "rig: --adc %d: this chip has %d ADC channels\n", adcs[i].channel,
+                    pins_adc_channels);
+            return -1;
+        }
         if (plant_uses_adc(adcs[i].channel)) {
             fprintf(stderr, "rig: --adc %d: that channel is a potentiometer joint's\n",
                     adcs[i].channel);

@@ -2,10 +2,10 @@
  * edges without a plant in the loop, and data-space bytes read at the end of the run.
  *
  * Options (rig command line, each repeatable):
- *   --adc CH:MV                      analog input CH (0..7) held at MV millivolts;
+ *   --adc CH:MV                      analog input CH (0..15) held at MV millivolts;
  *                                    simavr converts MV x 1023 / AVcc, AVcc = 5000 mV
  *   --quad PORT:A:B:STEPS:PERIOD:AT  quadrature on PORT bits A and B (pins as PORT letter
- *                                    B, C or D and bit numbers): |STEPS| 4x steps,
+ *                                    A..L and bit numbers): |STEPS| 4x steps,
  *                                    backwards when negative, one every PERIOD cycles,
  *                                    the first at cycle AT of emulated time; A leads B
  *                                    going forward (00 -> 10 -> 11 -> 01); both inputs

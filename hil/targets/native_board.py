@@ -36,8 +36,10 @@ from armloop.codegen.firmware_build import (
     FirmwareBuild,
     build_firmware,
     generated_files,
+    hold_frames,
     load_board,
     resolve_pins,
+    wired_board,
 )
 from armloop.codegen.toolchain import (
     FIRMWARE_SRC,
@@ -105,7 +107,9 @@ def build_board_native(model: ArmModel, sanitize: bool = False, board: str = "un
     files = native_files(model, board)
     # the envelope check a whole piece per poll: the host's CPU checks one in microseconds,
     # and the loop sleeps between polls when no byte came (the AVR checks 16 states a poll)
-    flags = [*(SANITIZE_FLAGS if sanitize else NATIVE_FLAGS), "-DRT_ENV_STATES_PER_RUN=65535u"]
+    # the check in one poll (no byte waits on a pty); the board's frame hold, as on the AVR
+    flags = [*(SANITIZE_FLAGS if sanitize else NATIVE_FLAGS), "-DRT_ENV_STATES_PER_RUN=65535u",
+             f"-DLINK_HOLD_FRAMES={hold_frames(load_board(board))}"]
     srcs = [*RUNTIME_SOURCES, *(FIRMWARE_SRC / s for s in CORE_SOURCES), *LINK_SOURCES,
             *NATIVE_SOURCES]
     name = "board-native-asan" if sanitize else "board-native"
@@ -144,8 +148,9 @@ class NativeBoard:
     def __init__(self, model: ArmModel, fast: bool = False, record: str | Path | None = None,
                  plant: str = "ideal", pose: Sequence[int] | None = None,
                  boot_id: int | None = None, sanitize: bool = False,
-                 extra_args: Sequence[str] = (), step: bool = False) -> None:
-        exe = build_board_native(model, sanitize=sanitize)
+                 extra_args: Sequence[str] = (), step: bool = False,
+                 board: str | None = None) -> None:
+        exe = build_board_native(model, sanitize=sanitize, board=board or wired_board(model))
         args = [str(exe), "--pty", "--plant", plant]
         if fast:
             args.append("--fast")

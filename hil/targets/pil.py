@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from armloop.codegen import protocol as P
-from armloop.codegen.firmware_build import build_firmware
+from armloop.codegen.firmware_build import build_firmware, load_board, wired_board
 from armloop.codegen.intref import (
     FF_DYNAMICS,
     FF_GRAVITY,
@@ -510,33 +510,38 @@ class PilControl:
 # ----------------------------------------------------------------------------- opening
 
 
-def _native_board(model: ArmModel, stack: contextlib.ExitStack) -> str:
+def _native_board(model: ArmModel, board: str, stack: contextlib.ExitStack) -> str:
 
-    return stack.enter_context(NativeBoard(model)).port
+    return stack.enter_context(NativeBoard(model, board=board)).port
 
 
-def _simavr(model: ArmModel, stack: contextlib.ExitStack) -> str:
+def _simavr(model: ArmModel, board: str, stack: contextlib.ExitStack) -> str:
 
-    fw = build_firmware(model, "uno")
-    rig = SimavrRig(fw.elf, options=RigOptions(hold=True, reset_on_open=True))
+    fw = build_firmware(model, board)
+    rig = SimavrRig(fw.elf, options=RigOptions(mcu=load_board(board).mcu, hold=True,
+                                               reset_on_open=True))
     return stack.enter_context(rig).pty
 
 
 def open_pil(model: ArmModel, target: str, port: str | None = None,
-             window: int | None = None, model_name: str = "the model") -> PilControl:
+             window: int | None = None, model_name: str = "the model",
+             board: str | None = None) -> PilControl:
     """Start ``target`` (``native-board``, ``simavr``) or open ``port`` (``serial``),
     handshake (the banner must match ``model``), go LIMP: a started :class:`PilControl`.
+    ``board``: the board the firmware is built for (default: the one the arm's pins are
+    wired for, :func:`armloop.codegen.firmware_build.wired_board`).
     ``window`` defaults to the protocol's 8 for the native board (a pty, no UART ring) and
     :func:`uart_window` for the others. Close it (or use ``with``) to stop what was started."""
     require_supported(model)
     if target not in TARGETS:
         raise PilError(f"unknown PIL target {target!r}: one of {', '.join(TARGETS)}")
+    board = board or wired_board(model)
     stack = contextlib.ExitStack()
     try:
         if target == "native-board":
-            port = _native_board(model, stack)
+            port = _native_board(model, board, stack)
         elif target == "simavr":
-            port = _simavr(model, stack)
+            port = _simavr(model, board, stack)
         elif not port:
             raise PilError("the serial target needs a port (--port)")
         extra = {}
@@ -556,9 +561,9 @@ def open_pil(model: ArmModel, target: str, port: str | None = None,
 
 @contextlib.contextmanager
 def pil_target(model: ArmModel, target: str, port: str | None = None,
-               window: int | None = None) -> Iterator[PilControl]:
+               window: int | None = None, board: str | None = None) -> Iterator[PilControl]:
     """:func:`open_pil` as a context manager."""
-    pil = open_pil(model, target, port, window)
+    pil = open_pil(model, target, port, window, board=board)
     try:
         yield pil
     finally:

@@ -81,6 +81,26 @@ static uint8_t checking;
 static uint8_t chk_first, chk_count;
 static uint8_t chk_dropped;    /* a later frame was dropped during the check */
 
+/* Sequenced frames that arrive while a piece is checked wait here, in order, instead of
+ * being dropped: LINK_HOLD_FRAMES from the build (codegen/firmware_build.py, hold_frames:
+ * the frames the host's window can have in flight behind the one being checked, as the
+ * board's RAM allows). A frame the hold has no room for is dropped, and one NAK(GAP) when
+ * the check ends sends the host back to it. Unsequenced frames (ESTOP, HEARTBEAT, HELLO)
+ * are still taken at once. */
+#ifndef LINK_HOLD_FRAMES
+#define LINK_HOLD_FRAMES 0
+#endif
+#if LINK_HOLD_FRAMES > 0
+typedef struct {
+    uint8_t type, flags, len;
+    uint16_t seq;
+    uint8_t payload[LINK_MAX_PAYLOAD];
+} held_frame_t;
+static held_frame_t held[LINK_HOLD_FRAMES];
+static uint8_t held_first;
+#endif
+static uint8_t held_count;
+
 /* reports */
 static uint16_t joints_period = (uint16_t)LINK_JOINTS_PERIOD_DEFAULT;
 static uint16_t status_period = (uint16_t)LINK_STATUS_PERIOD_DEFAULT;
@@ -296,6 +316,7 @@ static void discard_assembly(void)
         rt_env_cancel();
         checking = 0;
         chk_dropped = 0;
+        held_count = 0; /* they follow the frame whose check ends unanswered: resent */
     }
 }
 
@@ -584,6 +605,52 @@ static void check_poll(void)
     }
 }
 
+/* Keep frame f (d = its distance from expected) while a check runs: 1 if it was kept
+ * (or is a copy of one kept), 0 if there is no room for it. */
+static uint8_t hold_frame(const link_frame_t *f, uint16_t d)
+{
+    if (d <= held_count) {
+        return 1; /* the host sent a held frame again */
+    }
+#if LINK_HOLD_FRAMES > 0
+    if (d == held_count + 1u && held_count < LINK_HOLD_FRAMES) {
+        uint8_t i = (uint8_t)(held_first + held_count);
+        held_frame_t *h = &held[i >= LINK_HOLD_FRAMES ? i - LINK_HOLD_FRAMES : i];
+        h->type = f->type;
+        h->flags = f->flags;
+        h->seq = f->seq;
+        h->len = f->payload_len;
+        memcpy(h->payload, f->payload, f->payload_len);
+        held_count++;
+        return 1;
+    }
+#else
+    (void)f;
+#endif
+    return 0;
+}
+
+static void on_sequenced(const link_frame_t *f, uint8_t flags_ok);
+
+/* The held frames in order, once no check runs and the answers have room. */
+static void hold_poll(void)
+{
+#if LINK_HOLD_FRAMES > 0
+    while (held_count && !checking && uart_tx_free() >= ANSWER_ROOM) {
+        const held_frame_t *h = &held[held_first];
+        link_frame_t f;
+        f.type = h->type;
+        f.flags = h->flags;
+        f.seq = h->seq;
+        f.payload = h->payload;
+        f.payload_len = h->len;
+        held_first = (uint8_t)(held_first + 1u == LINK_HOLD_FRAMES ? 0u : held_first + 1u);
+        held_count--;
+        on_sequenced(&f, (f.flags & (uint8_t)~LINK_FLAG_RETX) == 0);
+    }
+#endif
+}
+
 static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
 {
     uint16_t d;
@@ -616,9 +683,11 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
         }
         answer(f->seq, status);
     } else if (d < 0x8000u) {
-        if (checking) {
-            /* a later frame while the one before is checked: dropped; one NAK(GAP) when
-             * the check ends sends the host back to it at once */
+        if ((checking || held_count) && hold_frame(f, d)) {
+            /* a later frame while the one before is checked: held */
+        } else if (checking) {
+            /* no room in the hold: dropped; one NAK(GAP) when the check ends sends the
+             * host back to it at once */
             chk_dropped = 1;
         } else if (!gap_naked) {
             gap_naked = 1;
@@ -640,6 +709,7 @@ static void on_hello(const link_frame_t *f)
 {
     session_open = 1;
     session_id = get16(f->payload + LINK_HELLO_AT_SESSION);
+    held_count = 0;
     expected = 1;
     last_status = LINK_ACK_OK;
     gap_naked = 0;
@@ -738,12 +808,14 @@ void rt_link_poll(void)
     uint8_t b;
     uint32_t now;
     check_poll();
+    hold_poll();
     while (!hello_pending && uart_tx_free() >= ANSWER_ROOM && uart_getc(&b)) {
         if (link_decoder_feed(&dec, b) == LINK_OK) {
             link_frame_t f;
             link_decoder_frame(&dec, &f);
             on_frame(&f);
             check_poll(); /* a piece just loaded: its first part now, before more bytes */
+            hold_poll();
         }
     }
     if (hello_pending) {

@@ -4,6 +4,7 @@
 #define UART_BARRIER() __asm__ __volatile__("" ::: "memory")
 
 static uint8_t rx_buf[UART_RX_SIZE];
+volatile uint8_t uart_rx_dropped; /* bytes the full ring dropped (saturates at 255) */
 static volatile uint8_t rx_head; /* written by the receiver (ISR / native backend) */
 static volatile uint8_t rx_tail; /* written by uart_getc */
 static uint8_t tx_buf[UART_TX_SIZE];
@@ -56,6 +57,8 @@ ISR(UART0_RX_VECT)
         rx_buf[h & (UART_RX_SIZE - 1u)] = b;
         UART_BARRIER();
         rx_head = (uint8_t)(h + 1u);
+    } else if (uart_rx_dropped != 0xFFu) {
+        uart_rx_dropped++;
     }
 }
 

@@ -27,13 +27,21 @@
 #define LINK_BAUD LINK_DEFAULT_BAUD
 #endif
 
+/* The receive ring's size comes from the build (codegen/firmware_build.py, uart_rx_size:
+ * from the link's byte rate, the transmit backlog that holds the reader back and the
+ * board's RAM); 64 bytes unless it says otherwise. */
+#ifndef UART_RX_SIZE
 #define UART_RX_SIZE 64u
+#endif
 #define UART_TX_SIZE 128u
 
 #if (UART_RX_SIZE & (UART_RX_SIZE - 1u)) || (UART_TX_SIZE & (UART_TX_SIZE - 1u)) || \
     UART_RX_SIZE > 128u || UART_TX_SIZE > 128u
 #error "UART ring sizes must be powers of two of at most 128"
 #endif
+
+/* Bytes the receive ring had no room for since boot (saturates at 255; for the rig). */
+extern volatile uint8_t uart_rx_dropped;
 
 /* Set up UART0 (8N1, LINK_BAUD) and its interrupts; rings empty. */
 void uart_init(void);

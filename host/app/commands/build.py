@@ -12,6 +12,7 @@ from armloop.codegen.firmware_build import (
     check_isr_code,
     load_board,
     publish_firmware,
+    wired_board,
 )
 from armloop.codegen.toolchain import ToolMissing, build_dir
 from armloop.hil.runtime_sim import measure_model
@@ -41,8 +42,9 @@ def register(sub) -> None:
         example="armloop build examples/seed_arm.toml --board uno --out build/seed-uno",
     )
     add_model_argument(p)
-    p.add_argument("--board", default="uno", metavar="BOARD",
-                   help="target board: uno, nano or mega (default: uno)")
+    p.add_argument("--board", default=None, metavar="BOARD",
+                   help="target board: uno, nano or mega (default: the first of uno, nano, "
+                   "mega the arm's pins fit; uno for an arm without pins)")
     add_output(p, "--out", folder=True, metavar="DIR",
                help="folder for the generated sources, ELF and hex, left as it was when the "
                "build fails (default: firmware-<model>-<board> in the build cache, "
@@ -56,7 +58,7 @@ def register(sub) -> None:
 def run(args: argparse.Namespace) -> int:
 
     model = model_from_args(args)
-    board = load_board(args.board)
+    board = load_board(args.board or wired_board(model))
     out = Path(args.out) if args.out else build_dir() / f"firmware-{model.name}-{board.name}"
     # Built in the build cache and copied into --out only once every check has passed: a
     # build that fails (over budget, a forbidden routine in the tick) leaves --out as it was.

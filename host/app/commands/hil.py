@@ -6,6 +6,12 @@ import argparse
 import time
 from collections.abc import Callable
 
+from armloop.codegen.firmware_build import (
+    WIRING_BOARD_ORDER,
+    board_names,
+    load_board,
+    wired_board,
+)
 from armloop.hil.scenarios import run_all, write_report
 from armloop.hil.targets.native_control import NativeControl, SanitizedControl, check_target
 from armloop.hil.targets.pil import (
@@ -73,8 +79,9 @@ def register(sub) -> None:
         "random and edge vectors through every generated function and count the results "
         "that differ from the Python integer reference. Exit 1 on any mismatch. With "
         "--target simavr: build the firmware, run the closed-loop scenarios on the emulated "
-        "Uno with the plant co-simulated at its pins, and compare each tick with the Python "
-        "prediction (within one encoder count), and run PIL vectors through the real ELF. "
+        "board (Uno or Mega, --board) with the plant co-simulated at its pins, and compare "
+        "each tick with the Python prediction (within one encoder count), and run PIL "
+        "vectors through the real ELF. "
         "PIL (--target native-board, simavr, serial --port PORT): the control step of the "
         "product firmware through PIL_STEP frames, every result compared with the integer "
         "reference; the board is put LIMP (torque cut) for the run and holds again after. "
@@ -90,6 +97,11 @@ def register(sub) -> None:
                    "4000 on simavr and serial)")
     p.add_argument("--port", default=None,
                    help="serial: the port of a board running this model's firmware")
+    p.add_argument("--board", default=None, metavar="BOARD", choices=board_names(),
+                   help="simavr, native-board: the board the firmware is built for and "
+                   f"emulated ({', '.join(board_names())}; default: the first of "
+                   f"{', '.join(WIRING_BOARD_ORDER)} the arm's pins fit, the uno for an arm "
+                   "without pins)")
     p.add_argument("--limp-ok", action="store_true",
                    help="serial: confirm that the real arm may go limp (torque cut) during the "
                    "PIL run — support it or rest it at a mechanical stop first")
@@ -108,9 +120,10 @@ def register(sub) -> None:
 def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
 
 
+    board = load_board(args.board)
     pil = _pil_part(args, model, "simavr")
     t0 = time.perf_counter()
-    results = run_all(model, args.scenario)
+    results = run_all(model, args.scenario, board.name)
     wall = time.perf_counter() - t0
     summaries = [r.summary() for r in results]
     md = write_report(results, args.report) if args.report else None
@@ -120,12 +133,13 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
     emulated = sum(s["emulated_s"] for s in summaries)
     if args.json:
         print_json({"model": model.name, "model_hash": model.model_hash(), "target": "simavr",
-                    "scenarios": summaries, "failed": failed, "wall_s": round(wall, 2),
+                    "board": board.name, "mcu": board.mcu, "scenarios": summaries,
+                    "failed": failed, "wall_s": round(wall, 2),
                     "emulated_s": round(emulated, 3), "report": str(md) if md else None,
                     "pil": pil, "functions": pil.get("functions", {})})
     else:
-        print(f"{model.name} on simavr (emulated Uno, plant at the pins) against the "
-              "Python prediction:")
+        print(f"{model.name} on simavr (emulated {board.description}, plant at the pins) "
+              "against the Python prediction:")
         for note in results[0].wiring_notes if results else ():
             print(f"  wiring for the rig: {note}")
         for s in summaries:
@@ -135,7 +149,7 @@ def _run_simavr(args: argparse.Namespace, model: ArmModel) -> int:
                   f"{s['emulated_s']:.2f} s emulated in {s['wall_s']:.1f} s "
                   f"(+{s['predict_wall_s']:.1f} s prediction)")
         print(f"emulated {emulated:.1f} s in {wall:.1f} s of wall time")
-        _print_pil(pil, "  PIL (the real ELF, emulated Uno): ")
+        _print_pil(pil, f"  PIL (the real ELF, emulated {board.name}): ")
         if md:
             print(f"report: {md}")
         print("PASS: every scenario within one count of the prediction at every tick"
@@ -159,6 +173,10 @@ def run(args: argparse.Namespace) -> int:
             "PIL on a real board puts it LIMP (torque cut) for the run, so a loaded arm "
             "would drop: support the arm or rest it at a stop, then add --limp-ok")
     model = model_from_args(args)
+    if args.board and args.target not in ("simavr", "native-board"):
+        raise ArmloopError("--board is for --target simavr and native-board (the serial "
+                           "target is whatever board is on the port)")
+    args.board = args.board or wired_board(model)
     if args.target == "simavr":
         return _run_simavr(args, model)
     if args.report or args.scenario:
@@ -191,7 +209,7 @@ def _pil_part(args: argparse.Namespace, model: ArmModel, target: str) -> dict:
     if not pil_supported(model.n):
         return {"skipped": f"{model.n} joints: PIL frames carry arms of at most 3 joints"}
     vectors = args.vectors or PIL_VECTORS[target]
-    with pil_target(model, target, args.port, args.window) as pil:
+    with pil_target(model, target, args.port, args.window, board=args.board) as pil:
         return check_pil(pil, model, vectors, args.seed)
 
 
