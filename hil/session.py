@@ -291,8 +291,12 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     pp = PinPlant(model, q0, block=block, wiring=wiring, board=board)
     wall0 = time.perf_counter()
     say("starting the rig with the plant at the pins")
+    # the host's timers (retransmission, heartbeats, link loss) on the board's emulated
+    # clock: the rig runs the chip and its plant slower than real time, and on wall time the
+    # host would time out frames the board has had no time to answer
     rig = start_rig(model, None if flash else fw.elf, pp, board=board, watch=watches,
-                    flash_file=flash_file if flash else None)
+                    flash_file=flash_file if flash else None,
+                    rig_options={"clock_file": Path(tmp.name) / "clock"})
     pacer = _HostPacer()
     loop = PinLoop(model, rig, pp, round(max_seconds * rate), on_tick=pacer.on_tick)
     thread = threading.Thread(target=_run_quietly, args=(loop,), name="pin-loop", daemon=True)
@@ -312,7 +316,8 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
             port = proxy.port
         say(f"handshake on {rig.pty}")
         link = BoardLink.open(port, model, model.name, handshake_timeout=HANDSHAKE_S,
-                              telemetry=tlog, link_timeout=HOST_LINK_TIMEOUT_S)
+                              telemetry=tlog, link_timeout=HOST_LINK_TIMEOUT_S,
+                              clock=rig.clock)
         banner = dict(link.banner.__dict__) if link.banner is not None else {}
         link.prepare(timeout=PREPARE_S)
         lost = False

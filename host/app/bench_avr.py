@@ -29,6 +29,7 @@ from armloop.codegen.render import _env, context, render
 from armloop.hil.cycles import SimavrError, run_elf
 from armloop.hil.envelope_check import avr_check_cycles
 from armloop.hil.mul_check import simavr_check
+from armloop.hil.product_bench import max_rate_within, stream_on_rig
 from armloop.hil.runtime_sim import measure_isr
 from armloop.hil.targets.native_control import control_vectors, reference_control
 from armloop.host.app.bench import section
@@ -236,6 +237,65 @@ def bench_avr(quick: bool) -> dict[str, Any]:
                   "worst over a move (isr_stop_*: over the same move stopped halfway); "
                   "isr_cycles_per_added_joint: the slope from 1 to 5 joints; "
                   f"target {1000} cycles per joint and 40 % of a 1 kHz tick")
+    return out
+
+
+# ----------------------------------------------------------------------------- product firmware
+
+#: Joint counts of the product-firmware bench per board: as many as it has PWM pins for
+#: (four on the Uno: Timer0 and Timer2; six on the Mega); --quick: the ends.
+PRODUCT_JOINTS = {"uno": (1, 2, 3, 4), "mega": (1, 2, 3, 4, 5, 6)}
+PRODUCT_QUICK = {"uno": (1, 4), "mega": (1, 6)}
+#: The Uno's joint wiring (docs/wiring.md): encoder A, B, PWM, direction; the Mega's is the
+#: six-joint example's own.
+UNO_WIRING = ((2, 4, 5, 7), ("A0", "A1", 6, 8), (12, 13, 3, 9), ("A2", "A3", 11, 10))
+CPU_SHARE_LIMIT = 0.40
+
+
+def wired_sub_arm(n: int, board: str) -> ArmModel:
+    """The first ``n`` joints of the six-joint example arm, wired to ``board``'s pins."""
+    data = copy.deepcopy(tomllib.loads(SIX_JOINT_ARM.read_text()))
+    data["joint"] = data["joint"][:n]
+    if board != "mega":
+        for j, (a, b, pwm, d) in zip(data["joint"], UNO_WIRING, strict=False):
+            j["pins"] = {"encoder_a": a, "encoder_b": b, "pwm": pwm, "dir": d}
+    data["name"] = f"six-joint-arm-first-{n}-{board}"
+    return model_from_dict(data, f"{SIX_JOINT_ARM}[:{n}] on the {board}")
+
+
+def measure_product(n: int, board: str) -> dict[str, Any]:
+    """The product firmware of :func:`wired_sub_arm` on the emulated board while a move
+    streams (``armloop.hil.product_bench.stream_on_rig``)."""
+    r = stream_on_rig(wired_sub_arm(n, board), board)
+    worst = r["worst_cycles"] or 0
+    r["max_rate_hz_within_40pct"] = max_rate_within(worst, CPU_SHARE_LIMIT)
+    return r
+
+
+@section("avr_product", "the product firmware's whole tick on the emulated Uno and Mega "
+         "while a move streams (link and telemetry on)")
+def bench_avr_product(quick: bool, boards: dict[str, tuple[int, ...]] | None = None
+                      ) -> dict[str, Any]:
+    counts = boards or (PRODUCT_QUICK if quick else PRODUCT_JOINTS)
+    out: dict[str, Any] = {"arm": f"examples/{SIX_JOINT_ARM.name}, first n joints at its "
+                           f"{load_model(SIX_JOINT_ARM).control.rate_hz:g} Hz"}
+    for board, joints in counts.items():
+        rows: dict[str, Any] = {}
+        for n in joints:
+            rows[f"joints_{n}"] = measure_product(n, board)
+        fits = [r["joints"] for r in rows.values() if r["cpu_share"] <= CPU_SHARE_LIMIT]
+        rows["max_joints_within_40pct_at_arm_rate"] = max(fits) if fits else 0
+        out[board] = rows
+    out["figures"] = (
+        "worst_cycles: the control tick's worst span, first instruction of its vector to "
+        "reti, with the interrupt handlers that nest inside it (the UART's receive and "
+        "transmit, pin changes); exclusive_worst_cycles: the same less those handlers; "
+        "over every tick from the handshake's end to the end of a trapezoid move streamed "
+        "by the host with the default telemetry on; cpu_share: worst_cycles over the "
+        "arm's tick period; max_rate_hz_within_40pct: the rate at which worst_cycles is "
+        f"{CPU_SHARE_LIMIT:.0%} of the period; flash/RAM from avr-size; queue_depth: "
+        "piece slots; link: the host's counters (NAKs, retransmissions); ring_drops: "
+        "bytes the UART receive ring dropped")
     return out
 
 

@@ -1,0 +1,130 @@
+"""The product firmware on the emulated board while the host streams a move to it.
+
+:func:`stream_on_rig` builds the model's product firmware (the serial link in, as it is
+flashed) for a board, runs it on the simavr rig (``hil/rig``; the Uno's ATmega328P or the
+Mega's ATmega2560), opens the link over the rig's pty with the default telemetry on,
+streams an S-curve and reads the rig's tick statistics: the control tick's worst cycles
+*including* the interrupt handlers that nest inside it (the UART's receive and transmit
+interrupts, pin changes) and *exclusive* of them, and the link's counters (NAKs,
+retransmissions).
+
+The host's timers (retransmission timeout, heartbeats, link loss) run on the rig's
+emulated clock (``RigOptions.clock_file``): the emulator runs slower than real time on a
+loaded machine, and a host on wall time would see a board several times slower than the
+chip and retransmit frames the board has not had the time to answer. On the emulated
+clock the host is simply a fast host.
+
+No arm is at the pins (:func:`armloop.hil.runtime_sim.without_arm`: the drive watch's
+thresholds beyond the run; the tick's cost is the same), so the run needs no plant loop
+and the emulator runs at its full speed.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from armloop.codegen.firmware_build import build_firmware, load_board, wired_board
+from armloop.hil.runtime_sim import without_arm
+from armloop.hil.session import elf_symbols
+from armloop.hil.simavr_rig import F_CPU, RigOptions, SimavrRig
+from armloop.host.link.session import BoardLink
+from armloop.host.link.streamer import fixed_pieces, stream_move
+from armloop.host.model.arm import ArmModel
+from armloop.host.model.errors import ArmloopError
+from armloop.host.model.trajectory.sync import plan_for_model
+
+#: Emulated seconds the handshake may take (the chip boots from reset on the port's open).
+HANDSHAKE_S = 5.0
+
+
+def bench_target(model: ArmModel, reach: float = 1.0) -> list[float]:
+    """A move from the zero pose for every joint: alternately up and down by ``reach`` rad,
+    at most half the room to the limit on that side (rad)."""
+    out = []
+    for i, j in enumerate(model.joints):
+        up = i % 2 == 0
+        room = j.limits.q_max if up else -j.limits.q_min
+        out.append((1 if up else -1) * max(0.0, min(reach, 0.5 * room)))
+    return out
+
+
+def stream_on_rig(model: ArmModel, board: str | None = None,
+                  target: Sequence[float] | None = None, profile: str = "trapezoid",
+                  timeout_s: float = 600.0) -> dict[str, Any]:
+    """Stream a ``profile`` move from the zero pose to ``target`` (rad; default
+    :func:`bench_target`) to the product firmware on the emulated ``board`` (default: the
+    one the arm is wired for). Returns the board, joints, rate, the firmware's sizes and
+    queue depth, the stream's result, the link's counters and the tick's figures
+    (``worst_cycles`` inclusive of nested interrupts, ``exclusive_worst_cycles`` not;
+    cycles at 16 MHz, over the ticks from the handshake's end to the move's end). A move
+    the board ends early (an underrun of a queue too short for the pieces, a refusal) is
+    reported in ``stream_error`` with the figures up to there; ``ring_drops``: bytes the
+    UART receive ring had no room for (``uart_rx_dropped``)."""
+    board = board or wired_board(model)
+    b = load_board(board)
+    m = without_arm(model)
+    fw = build_firmware(m, b)
+    drop_addr = elf_symbols(fw.elf)[(None, "uart_rx_dropped")][0]
+    q1 = list(target) if target is not None else bench_target(m)
+    pieces = fixed_pieces(m, plan_for_model(m, np.zeros(m.n), q1, profile).to_pieces())
+    wall0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="armloop-product-") as tmp:
+        opts = RigOptions(mcu=b.mcu, hold=True, reset_on_open=True,
+                          clock_file=Path(tmp) / "clock", peek=(drop_addr,))
+        with SimavrRig(fw.elf, options=opts) as rig:
+            link = BoardLink.open(rig.pty, m, model.name, clock=rig.clock,
+                                  handshake_timeout=HANDSHAKE_S)
+            error = None
+            try:
+                link.prepare(timeout=HANDSHAKE_S)
+                rig.clear_stats()
+                try:
+                    result = stream_move(link, pieces, timeout=timeout_s).as_dict()
+                except ArmloopError as exc:
+                    error = f"{type(exc).__name__}: {exc}"
+                    result = {"final_state": link.state_name(), "stats": link.stats.as_dict()}
+                stats = rig.stats(timeout=60.0)
+            finally:
+                link.close()
+            emulated = rig.clock()
+            drops = rig.quit().peeks.get(drop_addr)
+    tick = stats.get("tick", {})
+    period = F_CPU / model.control.rate_hz
+    link_stats = dict(result.get("stats", {}))
+    link_stats.pop("rtt_samples", None)
+    return {
+        "board": b.name, "mcu": b.mcu, "joints": model.n, "rate_hz": model.control.rate_hz,
+        "profile": profile, "pieces": len(pieces), "move_ticks": sum(p.ticks for p in pieces),
+        "flash_bytes": fw.flash, "ram_bytes": fw.ram, "flash_budget": fw.flash_budget,
+        "ram_budget": fw.ram_budget, "queue_depth": fw.queue_depth,
+        "ticks": tick.get("count"), "tick_cycles": round(period),
+        "worst_cycles": tick.get("worst_cycles"),
+        "exclusive_worst_cycles": tick.get("exclusive_worst_cycles"),
+        "nested_worst_cycles": tick.get("nested_worst_cycles"),
+        "mean_cycles": tick.get("mean_cycles"),
+        "cpu_share": round(tick.get("worst_cycles", 0) / period, 4),
+        "exclusive_cpu_share": round(tick.get("exclusive_worst_cycles", 0) / period, 4),
+        "skipped_periods": tick.get("skipped_periods"),
+        "final_state": result.get("final_state"), "stream_error": error,
+        "ring_drops": drops,
+        "link": {k: link_stats.get(k) for k in ("frames_sent", "bytes_sent", "sequenced_sent",
+                                                 "retransmissions", "timeouts", "naks",
+                                                 "frames_received", "board_frames_lost")},
+        "emulated_s": round(emulated, 3), "wall_s": round(time.perf_counter() - wall0, 2),
+    }
+
+
+def max_rate_within(cycles: int, share: float = 0.40, f_cpu: int = F_CPU) -> float:
+    """The highest control rate (Hz) at which a tick of ``cycles`` stays within ``share``
+    of the CPU."""
+    return math.floor(share * f_cpu / cycles) if cycles else math.inf
+
+
+__all__ = ["bench_target", "max_rate_within", "stream_on_rig"]

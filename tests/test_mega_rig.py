@@ -1,0 +1,97 @@
+"""The Mega 2560 in the simavr rig: the ATmega2560 with the plant at its pins, the board
+taken from the arm's wiring, and the product firmware's UART path while a move streams."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+from armloop.codegen.firmware_build import wired_board
+from armloop.hil.rig_build import build_rig, build_test_firmware
+from armloop.hil.scenarios import run_scenario
+from armloop.hil.simavr_rig import RigError, RigOptions, SimavrRig
+from armloop.host.app.bench_avr import bench_avr_product, wired_sub_arm
+from armloop.host.app.cli import main
+from armloop.host.model.arm import load_model
+from tests.support import SEED_ARM, SIX_ARM, build_model
+
+TIMEOUT = 120
+
+
+def test_the_board_comes_from_the_wiring():
+    assert wired_board(load_model(SIX_ARM)) == "mega"  # pins 22-27, 50-53, A8-A11
+    assert wired_board(load_model(SEED_ARM)) == "uno"
+    assert wired_board(build_model(lambda d: [j.pop("pins") for j in d["joint"]])) == "uno"
+    assert wired_board(wired_sub_arm(3, "uno")) == "uno"
+    assert wired_board(wired_sub_arm(3, "mega")) == "mega"
+
+
+def test_hil_board_is_for_the_emulated_targets(capsys):
+    assert main(["hil", str(SEED_ARM), "--target", "native", "--board", "mega"]) == 2
+    err = capsys.readouterr().err
+    assert "--board is for --target simavr and native-board" in err and "Traceback" not in err
+
+
+@pytest.mark.simavr
+def test_the_mega_holds_six_joints_at_its_pins_as_predicted():
+    """Boot hold of the six-joint arm on the emulated ATmega2560: PWM on Timer3 and Timer4
+    (8-bit phase-correct mode of the 16-bit timers), directions on port A, encoders on
+    port B (simavr's PCINT0) and port K (PCINT2, which simavr does not model: the rig raises
+    it from the board file's pcint). Every tick within one count of the prediction."""
+    r = run_scenario(load_model(SIX_ARM), "boot-hold", "mega", seconds=0.3)
+    assert r.firmware["board"] == "mega"
+    assert r.checks["runs_to_the_end"] and r.checks["within_one_count_every_tick"], r.figures
+    assert r.figures["max_duty_diff"] == 0
+
+
+@pytest.mark.simavr
+def test_board_mode_is_the_uno_only(tmp_path):
+    with pytest.raises(RigError, match="atmega2560 runs application ELFs only"):
+        SimavrRig(board=True, flash_file=tmp_path / "f.bin",
+                  options=RigOptions(mcu="atmega2560"))
+
+
+@pytest.mark.simavr
+@pytest.mark.parametrize("args", [
+    ["--joint", "pwm=OC3A,dir=D7,enc=D2:D4"],            # no Timer3 on the ATmega328P
+    ["--joint", "pwm=OC0B:D6,dir=D7,enc=D2:D4"],         # OC0B is D5 on the ATmega328P
+    ["--joint", "pwm=OC0B,dir=A0,enc=D2:D4"],            # no port A on the ATmega328P
+    ["--joint", "pwm=OC0B,dir=D7,pot=8"],                # 8 ADC channels on the ATmega328P
+    ["--mcu", "atmega8"],
+])
+def test_the_rig_refuses_what_the_chip_lacks(args):
+    fw = build_test_firmware()
+    proc = subprocess.run([str(build_rig()), "--elf", str(fw.elf), "--max-cycles", "1000", *args],
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=TIMEOUT)
+    assert proc.returncode == 2, proc.stderr
+
+
+@pytest.mark.simavr
+def test_product_bench_one_joint_on_the_mega():
+    """``armloop bench``'s avr_product section, one board and one joint count: the product
+    firmware on the emulated Mega while a move streams."""
+    out = bench_avr_product(False, {"mega": (1,)})
+    r = out["mega"]["joints_1"]
+    assert r["final_state"] == "HOLD" and r["stream_error"] is None
+    assert r["link"]["naks"] == {} and r["link"]["retransmissions"] == 0
+    assert r["ring_drops"] == 0 and r["skipped_periods"] == 0
+    assert 0 < r["exclusive_worst_cycles"] <= r["worst_cycles"] < r["tick_cycles"] == 16_000
+    assert r["cpu_share"] == round(r["worst_cycles"] / 16_000, 4)
+    assert r["queue_depth"] > 0 and 0 < r["ram_bytes"] <= r["ram_budget"]
+    assert out["mega"]["max_joints_within_40pct_at_arm_rate"] == (1 if r["cpu_share"] <= 0.4
+                                                                  else 0)
+
+
+@pytest.mark.simavr
+def test_six_joints_at_1khz_on_the_mega_lose_no_frame():
+    """Six joints at 1 kHz streamed to the emulated ATmega2560 (the host on the board's
+    clock): the frames that arrive while a piece is checked wait in the frame hold and the
+    receive ring drops no byte, so the board sends no NAK."""
+    from armloop.hil.product_bench import stream_on_rig
+
+    r = stream_on_rig(load_model(SIX_ARM), "mega")
+    assert r["final_state"] == "HOLD" and r["stream_error"] is None
+    assert r["link"]["naks"] == {} and r["ring_drops"] == 0
+    assert r["link"]["board_frames_lost"] == 0
