@@ -272,6 +272,29 @@ def measure_product(n: int, board: str) -> dict[str, Any]:
     return r
 
 
+def product_table(out: dict[str, Any], counts: dict[str, tuple[int, ...]]) -> list[str]:
+    """The avr_product figures as text rows (``armloop bench`` prints them)."""
+    lines = [f"{'board':5} {'n':>2} {'incl.':>6} {'excl.':>6} {'share':>6} {'40% up to':>10} "
+             f"{'flash':>6} {'RAM':>5} {'queue':>5}  link"]
+    for board, joints in counts.items():
+        for n in joints:
+            r = out[board][f"joints_{n}"]
+            link = r["link"]
+            state = ("clean" if not link["naks"] and not link["retransmissions"]
+                     and not r["ring_drops"] else
+                     f"{sum(link['naks'].values())} NAK, {link['retransmissions']} retx, "
+                     f"{r['ring_drops']} bytes dropped")
+            if r["stream_error"]:
+                state += f"; ended {r['final_state']}: {r['stream_error'].split(':')[0]}"
+            lines.append(f"{board:5} {n:>2} {r['worst_cycles']:>6} "
+                         f"{r['exclusive_worst_cycles']:>6} {r['cpu_share']:>6.1%} "
+                         f"{r['max_rate_hz_within_40pct']:>7} Hz {r['flash_bytes']:>6} "
+                         f"{r['ram_bytes']:>5} {r['queue_depth']:>5}  {state}")
+        lines.append(f"{board}: {out[board]['max_joints_within_40pct_at_arm_rate']} joints "
+                     "within 40 % of the CPU at the arm's rate (inclusive)")
+    return lines
+
+
 @section("avr_product", "the product firmware's whole tick on the emulated Uno and Mega "
          "while a move streams (link and telemetry on)")
 def bench_avr_product(quick: bool, boards: dict[str, tuple[int, ...]] | None = None
@@ -286,6 +309,7 @@ def bench_avr_product(quick: bool, boards: dict[str, tuple[int, ...]] | None = N
         fits = [r["joints"] for r in rows.values() if r["cpu_share"] <= CPU_SHARE_LIMIT]
         rows["max_joints_within_40pct_at_arm_rate"] = max(fits) if fits else 0
         out[board] = rows
+    out["table"] = product_table(out, counts)
     out["figures"] = (
         "worst_cycles: the control tick's worst span, first instruction of its vector to "
         "reti, with the interrupt handlers that nest inside it (the UART's receive and "

@@ -52,6 +52,10 @@ def _print_figures(figures: dict, indent: str) -> None:
         if isinstance(value, dict):
             print(f"{indent}{key}")
             _print_figures(value, indent + "  ")
+        elif isinstance(value, list) and value and all(isinstance(v, str) for v in value):
+            print(f"{indent}{key}")
+            for line in value:
+                print(f"{indent}  {line}", flush=True)
         else:
             shown = f"{value:.4g}" if isinstance(value, float) else value
             print(f"{indent}{key:<44} {shown}", flush=True)
