@@ -95,3 +95,23 @@ def test_six_joints_at_1khz_on_the_mega_lose_no_frame():
     assert r["final_state"] == "HOLD" and r["stream_error"] is None
     assert r["link"]["naks"] == {} and r["ring_drops"] == 0
     assert r["link"]["board_frames_lost"] == 0
+
+
+def _seed_on_the_mega(d):
+    # encoders on port K (A8/A9) and port J (14/15): the pin-change groups the rig raises;
+    # PWM on Timer4 and Timer5, directions on port A
+    for j, (a, b, pwm, dr) in zip(d["joint"], (("A8", "A9", 7, 26), (14, 15, 44, 27)),
+                                  strict=True):
+        j["pins"] = {"encoder_a": a, "encoder_b": b, "pwm": pwm, "dir": dr}
+
+
+@pytest.mark.simavr
+def test_the_seed_arm_wired_to_the_mega_streams_as_predicted():
+    """The same scenario on a Mega-wired arm: the seed's 90° move streamed to the product
+    firmware on the emulated ATmega2560, every tick within one count of the prediction."""
+    m = build_model(_seed_on_the_mega)
+    assert wired_board(m) == "mega"
+    r = run_scenario(m, "stream-seed-move", wired_board(m))
+    assert r.firmware["board"] == "mega"
+    assert r.passed, (r.checks, r.figures)
+    assert r.session.link_stats["naks"] == {}
