@@ -351,6 +351,14 @@ class SimavrRig:
                 self._clock = mmap.mmap(f.fileno(), 8, access=mmap.ACCESS_READ)
         return struct.unpack_from("<Q", self._clock, 0)[0] / F_CPU
 
+    def peek(self, addr: int, length: int = 1, timeout: float = 30.0) -> bytes:
+        """``length`` (1-64) data-space bytes at ``addr`` now (``peek``)."""
+        self.send(f"peek {int(addr)} {int(length)}")
+        ev = self.wait_event("peek", timeout)
+        if ev is None:
+            raise RigError("the simavr rig did not answer 'peek'")
+        return bytes(ev["bytes"])
+
     def clear_stats(self) -> None:
         """Start the rig's span and tick statistics afresh (``clear-stats``)."""
         self.send("clear-stats")

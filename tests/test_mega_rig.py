@@ -115,3 +115,19 @@ def test_the_seed_arm_wired_to_the_mega_streams_as_predicted():
     assert r.firmware["board"] == "mega"
     assert r.passed, (r.checks, r.figures)
     assert r.session.link_stats["naks"] == {}
+
+
+@pytest.mark.simavr
+def test_peek_and_the_emulated_clock_while_the_chip_runs(tmp_path):
+    """``peek`` reads data-space bytes of a running chip; the clock file's emulated time
+    advances with it."""
+    fw = build_test_firmware(["TICK"], "tick")
+    with SimavrRig(fw.elf, options=RigOptions(clock_file=tmp_path / "clock")) as rig:
+        rig.stats()
+        t0 = rig.clock()
+        assert rig.peek(0x81)[0] & 0x08  # TCCR1B: Timer1 in CTC mode (WGM12), the 1 kHz tick
+        assert len(rig.peek(0x100, 64)) == 64
+        rig.stats()
+        assert rig.clock() >= t0
+    with pytest.raises(RigError, match="without a clock file"):
+        SimavrRig(fw.elf).clock()

@@ -16,6 +16,7 @@
  *   hold             keep the chip in reset until the next "reset" (or port open)
  *   stats            emit a "stats" event now
  *   clear-stats      start the span and tick statistics afresh (e.g. after a boot)
+ *   peek ADDR [LEN]  emit a "peek" event with LEN (default 1, at most 64) data-space bytes
  *   pace realtime|free
  *   quit             save the flash, report and exit 0
  * End of stdin is "quit". With --reset-on-open, a client opening the pty (seen by
@@ -610,6 +611,20 @@ static void command(char *line)
         print_stats("stats", "");
     } else if (!strcmp(line, "clear-stats")) {
         clear_stats();
+    } else if (!strcmp(line, "peek") && arg) {
+        char *end, out[64 * 4 + 1] = "";
+        unsigned long a = strtoul(arg, &end, 0), n = *end ? strtoul(end, NULL, 0) : 1, i;
+        if (n < 1 || n > 64 || a + n > (unsigned long)avr->ramend + 1u) {
+            emit("{\"event\":\"error\",\"what\":\"bad peek (ADDR [LEN], LEN 1-64, inside the "
+                 "data space)\",\"command\":\"peek %.32s\"}", arg);
+        } else {
+            for (i = 0; i < n; i++) {
+                snprintf(out + strlen(out), sizeof out - strlen(out), "%s%u", i ? "," : "",
+                         avr->data[a + i]);
+            }
+            emit("{\"event\":\"peek\",\"addr\":%lu,\"cycle\":%llu,\"bytes\":[%s]}", a,
+                 (unsigned long long)now_cycles(), out);
+        }
     } else if (!strcmp(line, "quit")) {
         exit_requested = 1;
     } else if (!strcmp(line, "pace") && arg) {
