@@ -36,14 +36,14 @@ from typing import Any
 
 import numpy as np
 
-from armloop.codegen.firmware_build import CLONE_SUFFIX, build_firmware
+from armloop.codegen.firmware_build import CLONE_SUFFIX, build_firmware, load_board
 from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.toolchain import require
 from armloop.hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
 from armloop.hil.flash import flash_emulated
 from armloop.hil.moves import MoveUnavailable, joint_move, joint_target, start_pose, task_line
 from armloop.hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predict
-from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
+from armloop.hil.simavr_rig import BOARD_MODE_MCU, EMULATED_LINK_TIMEOUT_S
 from armloop.hil.wiring import Wiring
 from armloop.host.link.errors import LinkError
 from armloop.host.link.faults import FaultProxy
@@ -279,7 +279,11 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     tmp = tempfile.TemporaryDirectory(prefix="armloop-session-")
     flash_info = None
     if flash:
-
+        if load_board(board).mcu != BOARD_MODE_MCU:
+            tmp.cleanup()
+            raise SessionError(f"flashing the emulated {board} is not supported: board mode "
+                               "(a bootloader) runs on the emulated Uno only; stream to the "
+                               "ELF run from reset instead (flash=False)")
         flash_file = Path(flash_file) if flash_file else Path(tmp.name) / "flash.bin"
         say("flashing the emulated Uno through Optiboot + avrdude")
         fr = flash_emulated(fw.hex, flash_file)
@@ -288,11 +292,16 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
             tmp.cleanup()
             raise SessionError(f"flashing the emulated Uno failed: {fr.as_dict()}")
     q0 = start_pose(model) if q0 is None else q0
-    pp = PinPlant(model, q0, block=None if block_from_start else block, wiring=wiring)
+    pp = PinPlant(model, q0, block=None if block_from_start else block, wiring=wiring,
+                  board=board)
     wall0 = time.perf_counter()
     say("starting the rig with the plant at the pins")
+    # the host's timers (retransmission, heartbeats, link loss) on the board's emulated
+    # clock: the rig runs the chip and its plant slower than real time, and on wall time the
+    # host would time out frames the board has had no time to answer
     rig = start_rig(model, None if flash else fw.elf, pp, board=board, watch=watches,
-                    flash_file=flash_file if flash else None)
+                    flash_file=flash_file if flash else None,
+                    rig_options={"clock_file": Path(tmp.name) / "clock"})
     pacer = _HostPacer()
     starts = _AtStart(pp, block if block_from_start else None, pacer.on_tick)
     loop = PinLoop(model, rig, pp, round(max_seconds * rate), on_tick=starts)
@@ -314,7 +323,8 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
             starts.proxy = proxy
         say(f"handshake on {rig.pty}")
         link = BoardLink.open(port, model, model.name, handshake_timeout=HANDSHAKE_S,
-                              telemetry=tlog, link_timeout=HOST_LINK_TIMEOUT_S)
+                              telemetry=tlog, link_timeout=HOST_LINK_TIMEOUT_S,
+                              clock=rig.clock)
         banner = dict(link.banner.__dict__) if link.banner is not None else {}
         link.prepare(timeout=PREPARE_S)
         lost = False
@@ -439,7 +449,8 @@ def predict_session(s: SessionResult) -> tuple[CosimResult, RecordedDriver]:
     e = s.emulated
     drv = RecordedDriver(s.sent, s.inputs)
     p = predict(s.model, len(e.tick_duty), e.first_tick_cycle, e.tick_delay, drv,
-                q0=s.q0, block=s.block, wiring=s.wiring)
+                q0=s.q0, block=s.block, wiring=s.wiring,
+                board=s.firmware.get("board", "uno"))
     return p, drv
 
 
