@@ -19,7 +19,7 @@ import json
 import struct
 from dataclasses import asdict, dataclass
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 #: Bytes of :func:`protocol_hash` carried in the BANNER.
 PROTOCOL_HASH_BYTES = 8
 
@@ -169,6 +169,9 @@ CONSTANTS: tuple[Constant, ...] = (
     Constant("LINK_TIMEOUT_MS", "LINK_TIMEOUT_MS", 500),
     Constant("JOINTS_PERIOD_MS", "LINK_JOINTS_PERIOD_MS", 20),
     Constant("STATUS_PERIOD_MS", "LINK_STATUS_PERIOD_MS", 100),
+    # a CREDITS report is repeated this often while slots stay free in RUN (the first
+    # one may be lost) and the queued move has not reached its LAST piece
+    Constant("CREDITS_REPEAT_MS", "LINK_CREDITS_REPEAT_MS", 20),
 )
 
 # ----------------------------------------------------------------------------- codes
@@ -235,11 +238,14 @@ MESSAGES: tuple[Message, ...] = (
             _f("tick:u32 state:u8 fault:u8 queue_used:u8 credits:u8 overruns:u16 "
                "isr_worst_cycles:u16 underruns:u16 rx_ok:u16 rx_bad_cobs:u16 rx_bad_crc:u16 "
                "rx_too_long:u16 rx_too_short:u16 rx_gaps:u16 rx_dups:u16 "
-               "rx_bad_message:u16 homed:u8")),
+               "rx_bad_message:u16 homed:u8 seq:u16")),
     Message("JOINTS", 0x86, False, _f("tick:u32 joint_first:u8 count:u8"),
             _f("q:i32 q_des:i32 effort:i16")),
     Message("FAULT", 0x87, False, _f("code:u8 joint:u8 state:u8 tick:u32 detail:i32")),
     Message("PIL_RESULT", 0x88, False, _f("seq:u16 cycles:u16 count:u8"), _f("output:i32")),
+    # free piece slots, sent unsolicited when the control tick frees one; seq: the last
+    # sequence number accepted, which the credits count after
+    Message("CREDITS", 0x89, False, _f("seq:u16 credits:u8 state:u8")),
 )
 
 BY_NAME: dict[str, Message] = {m.name: m for m in MESSAGES}

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from armloop.codegen import intref
 from armloop.codegen.firmware_build import load_board, queue_depth
 from armloop.codegen.pieces_fixed import FixedPiece, evaluate_ticks, quantize_trajectory
-from armloop.codegen.protocol import protocol_hash_bytes
+from armloop.codegen.protocol import CONSTANTS_BY_NAME, protocol_hash_bytes
 from armloop.codegen.quantize import quantize
 from armloop.host.link.framing import FrameDecoder, Header, encode_frame, frame_body
 from armloop.host.link.messages import (
@@ -33,6 +33,7 @@ from armloop.host.link.messages import (
     BoardHeartbeat,
     BoardKind,
     ClearFault,
+    Credits,
     EStop,
     Fault,
     FaultCode,
@@ -43,6 +44,7 @@ from armloop.host.link.messages import (
     Message,
     Nak,
     NakReason,
+    PieceMessage,
     PilResult,
     PilStep,
     Start,
@@ -62,6 +64,7 @@ from tests.support import SEED_ARM
 SEED = load_model(SEED_ARM)
 CPR = SEED.joints[0].encoder.counts / (2 * math.pi)
 RATE = SEED.control.rate_hz
+CREDITS_REPEAT_MS = CONSTANTS_BY_NAME["CREDITS_REPEAT_MS"]
 
 def seed_move(delta_deg: float = 90.0) -> list[FixedPiece]:
     """The seed's shoulder move from rest at 0 (trapezoid: quadratic and linear pieces)."""
@@ -89,16 +92,18 @@ class Link:
         self.dec = FrameDecoder()
         self.seq = 0
         self.inbox: list[Message] = []
+        self.written = 0  # bytes written to the port
 
     def write(self, data: bytes) -> None:
         self.ser.write(data)
+        self.written += len(data)
 
     def send(self, msg: Message, seq: int | None = None) -> int:
         """Send ``msg``; sequenced messages get the next sequence number unless given."""
         if seq is None and msg.SEQUENCED:
             self.seq += 1
             seq = self.seq
-        self.ser.write(msg.encode(seq=seq or 0))
+        self.write(msg.encode(seq=seq or 0))
         return seq or 0
 
     def pump(self, seconds: float = 0.0) -> None:
@@ -212,7 +217,7 @@ def test_banner_matches_the_model(board):
     b, link, _ = board
     banner = link.hello(session=0x5A5A)
     check_banner(banner, SEED, "seed_arm.toml")  # version, hash, joints, rate
-    assert banner.version == PROTOCOL_VERSION == 2
+    assert banner.version == PROTOCOL_VERSION == 3
     assert banner.protocol_hash == protocol_hash_bytes()  # the table the host speaks
     assert banner.session == 0x5A5A
     assert banner.boot_id == 0xB007 == b.info["boot_id"]
@@ -377,6 +382,89 @@ def test_a_full_queue_naks_and_does_not_consume(board):
     seq = link.send(extra)
     nak = link.expect(Nak)
     assert (nak.expected, nak.reason, nak.credits) == (seq, NakReason.QUEUE_FULL, 0)
+
+
+def _credit_rule(state, queue_used, depth, last_from, told):
+    """The board's CREDITS rule, tick by tick (docs/protocol.md, "Credits"): after tick k
+    (state, committed slots) the poll reports when a slot freed since the host was last
+    told, or again every LINK_CREDITS_REPEAT_TICKS while slots stay free in RUN and the
+    queued move has not reached its LAST piece (committed from tick ``last_from`` on).
+    ``told``: tick -> credits of the other frames that carried them (ACKs). The ticks
+    with a report and their credits."""
+    repeat = math.ceil(RATE * CREDITS_REPEAT_MS / 1000)
+    c_told, at, out = told[min(told)], min(told), []
+    for k in range(min(told), len(state)):
+        if k in told:
+            c_told, at = told[k], k
+        c = depth - int(queue_used[k])
+        c_told = min(c_told, c)
+        if c and (c > c_told or (state[k] == State.RUN and k < last_from
+                                 and k - at >= repeat)):
+            out.append((k, c))
+            c_told, at = c, k
+    return out
+
+
+@pytest.mark.native
+def test_the_board_reports_each_freed_slot_unsolicited(tmp_path):
+    """Step by step: the board sends CREDITS in the poll after the tick that frees a slot,
+    naming the last frame it accepted, repeats it every 20 ms while the slot stays free and
+    the move goes on, stops repeating once the LAST piece is queued, and STATUS counts the
+    credits after the same sequence number; every report as the rule above says."""
+    from armloop.hil.targets.native_board import NativeBoard, read_record
+
+    rec = tmp_path / "ticks.bin"
+    with NativeBoard(SEED, step=True, record=rec) as b:
+        link = Link(b.port)
+        try:
+            b.run_ticks(2)
+            depth = link.hello().queue_depth
+            b.run_ticks(1)
+            told = {}
+
+            def hold_piece(k, last=False):  # holds at 0: each continues the one before
+                seq = link.send(PieceMessage(10 * k, 10, 0, 0, ((0,), (0,)), last))
+                ack = link.expect(Ack, where=lambda a: a.seq == seq)
+                told[b.run_ticks(0)] = ack.credits
+                return ack
+
+            for k in range(depth):
+                assert hold_piece(k).credits == depth - 1 - k
+            start = link.send(Start())
+            assert link.expect(Ack, where=lambda a: a.seq == start).status == AckStatus.OK
+            reports = []
+
+            def run(n):
+                for _ in range(n):
+                    tick = b.run_ticks(1, link.written)
+                    link.pump(0.004)
+                    reports.extend((tick, m) for m in link.replies((Credits,)))
+                    link.send(HostHeartbeat(tick))  # the board's clock is its ticks here
+
+            run(25)  # two pieces end: two slots free, repeated meanwhile
+            assert [m.seq for _, m in reports] == [start] * len(reports)
+            k = depth
+            assert hold_piece(k).credits == 1
+            last_from = b.run_ticks(0) + 1
+            assert hold_piece(k + 1, last=True).credits == 0
+            run(30)
+            seq = link.send(TelemetryRate(0, 1))
+            told[b.run_ticks(0)] = link.expect(Ack, where=lambda a: a.seq == seq).credits
+            run(1)
+            s = link.expect(Status)
+            assert (s.seq, s.credits) == (seq, depth - s.queue_used)
+        finally:
+            link.close()
+    r = read_record(rec, SEED.n)
+    by_tick = {int(t): i for i, t in enumerate(r["tick"])}
+    got = [(t, m.credits) for t, m in reports]
+    assert all(m.state == r["state"][by_tick[t]] for t, m in reports)
+    want = _credit_rule(r["state"][:max(by_tick) + 1], r["queue_used"], depth,
+                        last_from, told)
+    # the record's index is its tick - 1 (the first tick is tick 1)
+    want = [(k + 1, c) for k, c in want if k + 1 <= got[-1][0]]
+    assert got == want
+    assert len(got) >= 6  # freed slots and repeats both exercised
 
 
 _SEQ_STEPS = st.lists(st.sampled_from([0, 0, 0, 1, 2, 3, -1, -2, -40000]), min_size=1,

@@ -28,6 +28,7 @@ from armloop.host.link.messages import (
     Banner,
     BoardHeartbeat,
     ClearFault,
+    Credits,
     EStop,
     Fault,
     HandshakeError,
@@ -114,7 +115,7 @@ def test_every_type_is_registered_once():
     (Limp(), 4), (ClearFault(), 1), (TelemetryRate(), 4),
     (Banner(1, 0, 0, bytes(16), 1, 200000, 2, 8, 58, 1, 1), 43),
     (Ack(1, 2), 5), (Nak(1, 1, 0), 4), (BoardHeartbeat(0, 0, 0), 9),
-    (Status(0, 0, 0, 0, 0), 31), (Fault(1, 0, 4, 0), 11),
+    (Status(0, 0, 0, 0, 0), 33), (Fault(1, 0, 4, 0), 11), (Credits(0, 0), 4),
     (Joints(0, 0, ((0, 0, 0),) * 5), 56), (PilStep((0,) * 14), 57),
     (PilResult(0, 0, (0,) * 13), 57),
 ])
@@ -246,7 +247,7 @@ def test_check_banner(seed_model):
     assert model_hash_prefix(seed_model).hex() == seed_model.model_hash()[:32]
     assert rate_mhz(seed_model.control.rate_hz) == 200000
     cases = [
-        (dict(version=1), "protocol v1, this host v2: rebuild and flash the firmware with "
+        (dict(version=1), "protocol v1, this host v3: rebuild and flash the firmware with "
                           "this armloop: `armloop flash ARM.toml`"),
         (dict(protocol_hash=bytes(8)), "built for link protocol 0000000000000000, this host "
                                        f"speaks {protocol_hash()}.*`armloop flash ARM.toml`"),
@@ -263,7 +264,7 @@ def test_banner_of_another_protocol_version_is_refused_with_the_fix(seed_model):
     # a v1 board's 35-byte BANNER: no protocol hash, another layout
     old = struct.pack("<HHI16sHIBBBBB", 1, 9, 3, model_hash_prefix(seed_model), 1,
                       rate_mhz(seed_model.control.rate_hz), seed_model.n, 8, MAX_PAYLOAD, 1, 2)
-    with pytest.raises(HandshakeError, match="protocol v1, this host v2: rebuild and flash "
+    with pytest.raises(HandshakeError, match="protocol v1, this host v3: rebuild and flash "
                                              "the firmware with this armloop"):
         decode_message(_frame(int(MsgType.BANNER), old))
 
@@ -298,9 +299,11 @@ def test_link_budget():
     assert seed["duration_s"] == pytest.approx(2.0708, abs=1e-4)
     assert seed["host_to_board_bytes_per_s"] == pytest.approx(182 / 2.0708 + 12 / 0.05, rel=1e-4)
     # board to host: a 13-byte ACK per frame, JOINTS (2 joints: 6 + 2*10 payload + 8)
-    # every 20 ms, STATUS (31 + 8, the homed bits included) every 100 ms
+    # every 20 ms, STATUS (33 + 8, the homed bits and the sequence number its credits
+    # count after included) every 100 ms, and a CREDITS (4 + 8) per piece, as its slot frees
+    assert seed["credits_bytes_per_s"] == pytest.approx(3 * 12 / 2.0708, rel=1e-4)
     assert seed["board_to_host_bytes_per_s"] == pytest.approx(
-        3 * 13 / 2.0708 + 34 / 0.02 + 39 / 0.1, rel=1e-4)
+        3 * 13 / 2.0708 + 34 / 0.02 + 41 / 0.1 + 3 * 12 / 2.0708, rel=1e-4)
     six = [c for c in b["cases"] if c["joints"] == 6]
     assert len(six) == 3 and b["joint_space_within_limit"]
     for c in six:

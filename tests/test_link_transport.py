@@ -19,6 +19,7 @@ from armloop.host.link.messages import (
     WINDOW,
     Ack,
     AckStatus,
+    Credits,
     Nak,
     NakReason,
     PieceMessage,
@@ -247,18 +248,58 @@ def test_credits_limit_the_pieces_sent():
     assert t.free_slots() == 0  # that slot is taken by piece 3, in flight
 
 
-def test_status_counts_credits_only_while_running_with_nothing_in_flight():
+def test_reports_count_credits_after_the_sequence_they_name():
+    """STATUS and CREDITS count, while frames are in flight, from the frame they name on:
+    the slots opened by later frames are taken off, and a lost ACK holds nothing up."""
     t = Transport()
     t.reset(credits=2)
-    status = Status(tick=1, state=State.RUN, fault=0, queue_used=0, credits=7)
-    t.queue(piece(0), opens_slot=True)
+    for k in range(2):
+        t.queue(piece(k), opens_slot=True)
     t.transmit(0.0)
-    assert t.receive(status, 0.001) == [] and t.credits == 2  # piece 1 may predate it
-    t.receive(Ack(1, 1), 0.002)
-    t.receive(status, 0.003)
-    assert t.credits == 7
-    t.receive(replace(status, state=State.HOLD, credits=3), 0.004)
-    assert t.credits == 7  # in HOLD the ACKs' credits are exact
+    status = Status(tick=1, state=State.RUN, fault=0, queue_used=0, credits=2, seq=0)
+    assert t.receive(status, 0.001) == []  # before either piece: both may have reached it
+    assert t.credits == 2 and t.free_slots() == 0
+    t.receive(replace(status, credits=1, seq=1), 0.002)  # after piece 1 (its ACK lost)
+    assert t.credits == 1 and t.free_slots() == 0  # piece 2 still takes the other
+    t.receive(Credits(seq=2, credits=1), 0.003)  # the tick freed a slot after piece 2
+    assert t.free_slots() == 1 and t.can_send(True) and t.stats.credit_reports == 1
+    assert acked_ns(t.receive(Ack(1, 0), 0.004)) == [1]  # a late count of an older frame:
+    assert t.credits == 1 and t.free_slots() == 1  # the credits stay the newer report's
+    t.receive(Credits(seq=7, credits=4), 0.005)  # names a frame never sent: not ours
+    assert t.credits == 1 and t.stats.bad_messages == 1
+    t.queue(piece(2), opens_slot=True)
+    assert seqs(t.transmit(0.006)) == [(3, False)]
+    assert t.free_slots() == 0
+
+
+def test_a_report_without_a_frame_sent_a_round_trip_ago_resends_it_at_once():
+    t = fast_transport()  # SRTT 1 ms, RTTVAR 0.5 ms: a frame is lost once out 4 ms
+    t.queue(piece(0), opens_slot=True)
+    t.queue(piece(1), opens_slot=True)
+    assert seqs(t.transmit(1.0)) == [(2, False), (3, False)]
+    t.receive(Credits(seq=1, credits=4), 1.002)  # too early: the frames may be on their way
+    assert t.transmit(1.002) == [] and t.stats.report_retransmits == 0
+    t.rto.backoff()
+    t.receive(Credits(seq=1, credits=4), 1.005)  # 5 ms later still without frame 2
+    assert seqs(t.transmit(1.005)) == [(2, True), (3, True)]  # go back N, long before the RTO
+    assert t.stats.report_retransmits == 1 and t.rto.backoffs == 0
+    t.receive(Status(tick=9, state=State.RUN, fault=0, queue_used=1, credits=3, seq=2),
+              1.006)  # frame 3 was resent 1 ms ago: not yet
+    assert t.transmit(1.006) == [] and t.stats.report_retransmits == 1
+
+
+def test_the_cap_bounds_the_backoff_but_never_goes_below_the_floor():
+    r = RtoEstimator()
+    for _ in range(50):
+        r.sample(0.0005)
+    r.cap = 0.06
+    for _ in range(5):
+        r.backoff()
+    assert r.rto == 0.06 and r.backoffs == 2  # 25, 50, then the cap
+    r.cap = 0.01
+    assert r.rto == RTO_MIN_S  # a queue about to run dry still waits the floor
+    r.cap = None
+    assert r.rto == 0.1  # the backoffs taken, uncapped again
 
 
 def test_queue_full_nak_retries_the_refused_piece_after_the_probe_period():

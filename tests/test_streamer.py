@@ -27,6 +27,7 @@ from armloop.host.link.messages import (
     Banner,
     BoardHeartbeat,
     ClearFault,
+    Credits,
     Fault,
     FaultCode,
     Hello,
@@ -45,6 +46,9 @@ from armloop.host.link.messages import (
 )
 from armloop.host.model.arm import ArmModel
 from tests.support import raw_pty
+
+#: The round trip the streamability check assumes for the double (s): a pty and its thread.
+PTY_ROUND_TRIP_S = 0.002
 
 
 @dataclass
@@ -161,7 +165,8 @@ class BoardDouble(threading.Thread):
                 last_joints = now
             if now - last_status >= 0.1:
                 self._send(Status(self.tick, int(self.state), int(self.fault),
-                                  len(self.queue), self.credits() + self.k.credit_lie))
+                                  len(self.queue), self.credits() + self.k.credit_lie,
+                                  seq=(self.expected - 1) % 65536))
                 last_status = last_tx = now
             if now - last_tx >= 0.1:
                 self._send(BoardHeartbeat(self.boot_id, self.tick, int(self.state)))
@@ -188,6 +193,9 @@ class BoardDouble(threading.Thread):
                 self.state = State.HOLD
             elif not self.queue:
                 self._latch(FaultCode.UNDERRUN)
+            else:  # the slot is free: say so, as the firmware does
+                self._send(Credits((self.expected - 1) % 65536, self.credits(),
+                                   int(self.state)))
         if (self.k.fault_after is not None and self._started_seq is not None
                 and self.state == State.RUN):
             self._latch(self.k.fault_code)
@@ -376,7 +384,7 @@ def test_handshake_and_banner(seed_model):
 
 
 @pytest.mark.parametrize("override, words", [
-    ({"version": 1}, ["protocol v1", "this host v2", "rebuild and flash the firmware",
+    ({"version": 1}, ["protocol v1", "this host v3", "rebuild and flash the firmware",
                       "`armloop flash ARM.toml`"]),
     ({"protocol_hash": bytes(8)}, ["built for link protocol 0000000000000000",
                                    "rebuild and flash the firmware", "`armloop flash ARM.toml`"]),
@@ -410,7 +418,7 @@ class OldFirmwareDouble(BoardDouble):
 
 def test_handshake_refuses_a_board_of_the_old_protocol_with_the_fix(seed_model):
     with OldFirmwareDouble(seed_model) as board:
-        with pytest.raises(HandshakeError, match="protocol v1, this host v2: rebuild and flash "
+        with pytest.raises(HandshakeError, match="protocol v1, this host v3: rebuild and flash "
                                                  "the firmware with this armloop: `armloop "
                                                  "flash ARM.toml`"):
             connect(board, seed_model, handshake_timeout=2.0)
@@ -438,7 +446,8 @@ def run_stream(model, pieces, knobs=None, **board_kw):
     with board:
         link = connect(board, model, telemetry=TelemetryLog.for_model(model))
         try:
-            result = stream_move(link, pieces, timeout=20.0)
+            # the double answers over a pty at once, not through a USB adapter's latency
+            result = stream_move(link, pieces, timeout=20.0, round_trip=PTY_ROUND_TRIP_S)
         finally:
             link.close()
     return board, link, result

@@ -57,7 +57,6 @@ HEARTBEAT_PERIOD_S = 0.05  # host; ten chances per 500 ms link timeout
 LINK_TIMEOUT_S = P.CONSTANTS_BY_NAME["LINK_TIMEOUT_MS"] / 1000
 HELLO_PERIOD_S = 0.25
 HANDSHAKE_TIMEOUT_S = 3.0
-START_LEAD_S = 0.25
 ESTOP_REPEAT = 3
 JOINTS_PERIOD_S = P.CONSTANTS_BY_NAME["JOINTS_PERIOD_MS"] / 1000  # default telemetry periods
 STATUS_PERIOD_S = P.CONSTANTS_BY_NAME["STATUS_PERIOD_MS"] / 1000
@@ -292,6 +291,19 @@ class Status(_Fixed):
     rx_dups: int = 0
     rx_bad_message: int = 0
     homed: int = 0  # bit j: joint j's pose is known
+    seq: int = 0  # the last sequence number accepted: ``credits`` count after it
+
+
+@dataclass(frozen=True)
+class Credits(_Fixed):
+    """Free piece slots, sent when the board's tick frees one (and repeated while slots
+    stay free in RUN); ``credits`` count after sequence number ``seq``, the last the
+    board accepted."""
+
+    TYPE = MsgType.CREDITS
+    seq: int
+    credits: int
+    state: int = State.RUN
 
 
 @dataclass(frozen=True)
@@ -463,7 +475,7 @@ MESSAGES: dict[int, type[Message]] = {
     int(cls.TYPE): cls
     for cls in (Hello, HostHeartbeat, EStop, PieceMessage, Start, Stop, Limp, ClearFault, Home,
                 TelemetryRate, PilStep, Banner, Ack, Nak, BoardHeartbeat, Status, Joints,
-                Fault, PilResult)
+                Fault, PilResult, Credits)
 }
 
 
@@ -588,8 +600,9 @@ def _case(name: str, pp: Any, n: int, counts_per_rad: float, rate_hz: float,
     ack = wire_size(Ack(0, 0))
     joints = sum(wire_size(m) for m in _joints_frames(n)) / JOINTS_PERIOD_S
     status = wire_size(Status(0, 0, 0, 0, 0)) / STATUS_PERIOD_S
+    credits = len(fixed) * wire_size(Credits(0, 0)) / duration  # one per slot freed
     down = piece_bytes / duration + hb
-    up = len(frames) * ack / duration + joints + status
+    up = len(frames) * ack / duration + joints + status + credits
     return {
         "name": name,
         "joints": n,
@@ -600,6 +613,7 @@ def _case(name: str, pp: Any, n: int, counts_per_rad: float, rate_hz: float,
         "piece_bytes": piece_bytes,
         "host_to_board_bytes_per_s": down,
         "board_to_host_bytes_per_s": up,
+        "credits_bytes_per_s": credits,
         "host_to_board_utilisation": down / capacity,
         "board_to_host_utilisation": up / capacity,
         "fixed_pieces": fixed,
@@ -626,8 +640,8 @@ def link_budget(baud: int = BAUD, limit: float = 0.30) -> dict[str, Any]:
     10 rad/s³, 16-bit encoders) at 1 kHz with each joint-space profile. Each move is
     quantized to the firmware's pieces and packed into PIECE frames. Host → board:
     pieces + a HEARTBEAT every 100 ms; board → host: an ACK per PIECE frame, JOINTS
-    every 20 ms, STATUS every 100 ms. Utilisation is per direction (full duplex) of
-    ``baud / 10`` bytes/s; ``within_limit`` compares the joint-space cases with
+    every 20 ms, STATUS every 100 ms, a CREDITS per piece. Utilisation is per direction
+    (full duplex) of ``baud / 10`` bytes/s; ``within_limit`` compares the joint-space cases with
     ``limit``. Also measures the host's encode cost per 6-joint piece (µs).
     """
 
@@ -671,14 +685,16 @@ def link_budget(baud: int = BAUD, limit: float = 0.30) -> dict[str, Any]:
 
 def budget_table(budget: dict[str, Any]) -> str:
     """The budget as a Markdown table (bytes/s and % of one direction of the link)."""
-    rows = ["| case | pieces | frames | motion s | host→board B/s (%) | board→host B/s (%) |",
-            "|---|---:|---:|---:|---:|---:|"]
+    rows = ["| case | pieces | frames | motion s | host→board B/s (%) | board→host B/s (%) "
+            "| of it CREDITS B/s |",
+            "|---|---:|---:|---:|---:|---:|---:|"]
     for c in budget["cases"]:
         rows.append(
             f"| {c['name']} | {c['pieces']} | {c['frames']} | {c['duration_s']:.3f} | "
             f"{c['host_to_board_bytes_per_s']:.0f} ({100 * c['host_to_board_utilisation']:.1f}"
             f" %) | {c['board_to_host_bytes_per_s']:.0f} "
-            f"({100 * c['board_to_host_utilisation']:.1f} %) |")
+            f"({100 * c['board_to_host_utilisation']:.1f} %) | "
+            f"{c['credits_bytes_per_s']:.0f} |")
     rows.append("")
     rows.append(f"Link: {budget['baud']} baud = {budget['bytes_per_s']:.0f} bytes/s each way; "
                 f"limit {100 * budget['limit']:.0f} %. Host encode cost "

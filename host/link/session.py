@@ -53,6 +53,7 @@ from armloop.host.link.messages import (
     Banner,
     BoardHeartbeat,
     ClearFault,
+    Credits,
     EStop,
     Fault,
     FaultCode,
@@ -345,7 +346,10 @@ class BoardLink:
             self.status_count += 1
             self.reports += 1
             self.state, self.tick, self.fault = msg.state, msg.tick, msg.fault
-            self.transport.receive(msg, self.clock())  # credits, while the board runs
+            self.transport.receive(msg, self.clock())  # credits; a frame shown lost
+        elif isinstance(msg, Credits):
+            self.state = msg.state
+            self.transport.receive(msg, self.clock())
         elif isinstance(msg, Fault):
             self.faults.append(msg)
             self.state, self.fault = msg.state, msg.code

@@ -1,8 +1,11 @@
 """The move streamer: a move's fixed-point pieces onto the board, until it holds the end.
 
-:func:`stream_move` keeps the board's queue filled by its credits (``PIECE`` frames
-through the session's window), sends ``START`` once enough of the move is queued, and
-waits until the board holds the end, reporting progress through a callback.
+:func:`stream_move` first checks that the move can be streamed without an underrun on a
+clean line (:mod:`armloop.host.link.streamability`), keeps the board's queue filled by its
+credits (``PIECE`` frames through the session's window; the board reports a freed slot
+itself), sends ``START`` once the queue is full or holds the whole move, caps the
+retransmission backoff at what the queued run time allows, and waits until the board
+holds the end, reporting progress through a callback.
 Interrupted (``interrupts``, counted by the caller's Ctrl-C handler) it stops the
 move with ``STOP`` and waits for the board to come to rest; a second interrupt sends
 ``ESTOP`` (:func:`stop_on_interrupt`). :func:`fixed_pieces` turns a planned trajectory
@@ -30,8 +33,8 @@ from armloop.host.link.errors import (
     code_name,
 )
 from armloop.host.link.messages import (
+    BAUD,
     ESTOP_REPEAT,
-    START_LEAD_S,
     AckStatus,
     FaultCode,
     PieceMessage,
@@ -41,7 +44,8 @@ from armloop.host.link.messages import (
     piece_messages,
 )
 from armloop.host.link.session import POLL_S, BoardLink
-from armloop.host.link.transport import CREDIT_PROBE_S, Outstanding
+from armloop.host.link.streamability import WORST_ROUND_TRIP_S, check_streamable
+from armloop.host.link.transport import Outstanding
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
@@ -63,6 +67,9 @@ REST_TIMEOUT_S = 5.0
 ESTOP_CONFIRM_S = 1.0
 #: States in which the board does not move.
 AT_REST = (State.HOLD, State.FAULT, State.LIMP)
+#: While the move runs, the retransmission timeout is capped at the queued run time
+#: divided by this: a lost frame gets this many tries before the queue runs dry.
+TRIES_IN_QUEUE = 4
 
 
 @dataclass
@@ -168,11 +175,16 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                 on_progress: ProgressCallback | None = None,
                 timeout: float | None = None, check_pose: bool = True,
                 interrupts: Callable[[], int] | None = None,
-                on_notice: Callable[[str], None] | None = None) -> StreamResult:
+                on_notice: Callable[[str], None] | None = None,
+                round_trip: float = WORST_ROUND_TRIP_S) -> StreamResult:
     """Stream a move's fixed-point pieces and wait until the board holds its end.
 
+    A move that cannot be streamed without an underrun on a clean line (a worst-case
+    round trip of ``round_trip`` s, the port's baud rate, the board's queue depth) is
+    refused first (:class:`~armloop.host.link.streamability.UnstreamableMoveError`).
     Piece frames are sent while the window and the board's credits allow; ``START`` goes
-    out when the queue holds the whole move or at least 250 ms of it. Returns when the
+    out when the queue is full or holds the whole move: the queue's run time is all the
+    time a burst of losses can take. Returns when the
     board is back in HOLD after the move's ticks; raises on a fault, a refusal, a reset
     or a lost link (after a best-effort STOP where the link still works).
     ``on_progress`` (:data:`ProgressCallback`) is called after every poll of the link.
@@ -207,6 +219,7 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
 
     if link.model is not None:  # what the board would refuse, named before anything moves
         require_within(link.model, pieces)
+    check_streamable(pieces, link.banner.queue_depth, rate, _baud(link), round_trip)
     link.check_fault()
     if check_pose:
         check_start(link, pieces)
@@ -218,8 +231,6 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
     seen_run = False
     done_ticks = 0
     deadline = link.clock() + timeout
-    lead = min(total_ticks, math.ceil(START_LEAD_S * rate))
-    last_probe = -math.inf
     several = len(frames) > len(pieces)
     try:
         while True:
@@ -234,17 +245,11 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                     f" (joints from {m.joint_first})" if several else "")
                 frame_of_n[link.send_sequenced(m, label, opens_slot=opens)] = next_frame
                 next_frame += 1
-            if (next_frame < len(frames) and link.in_flight == 0
-                    and link.clock() - last_probe >= CREDIT_PROBE_S):
-                # Queue full and nothing in flight: only an ACK tells when a slot frees
-                # (STATUS comes every 100 ms). TELEMETRY_RATE with the same periods is
-                # the one sequenced frame without an effect: its ACK carries the credits.
-                link.send_sequenced(link.telemetry_rate(), "TELEMETRY_RATE (credit probe)")
-                last_probe = link.clock()
+            # Before START the board consumes nothing: the ACKs' credits are exact, and
+            # the queue is full once every frame sent is ACKed and none is left.
             queue_full = (next_frame < len(frames) and link.in_flight == 0
                           and not link.can_send(True) and acked["pieces"] > 0)
-            if start_n is None and (acked["ticks"] >= lead or acked["pieces"] == len(pieces)
-                                    or queue_full):
+            if start_n is None and (acked["pieces"] == len(pieces) or queue_full):
                 if link.can_send(False):
                     start_n = link.send_sequenced(Start(), "START")
             link.poll(POLL_S)
@@ -261,6 +266,10 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                     seen_run = True
             if start_tick is not None and link.tick is not None:
                 done_ticks = (link.tick - start_tick) % (1 << 32)
+                # The pieces the host knows queued, less the ticks run (the report's tick
+                # is a little old, the ACKs may lag: the estimate errs short).
+                queued_s = max(acked["ticks"] - done_ticks, 0) / rate
+                link.rto.cap = queued_s / TRIES_IN_QUEUE
             if on_progress is not None:
                 on_progress(acked["pieces"], len(pieces), done_ticks, total_ticks,
                             link.state_name())
@@ -282,8 +291,15 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
         raise
     finally:
         link.on_acked = None
+        link.rto.cap = None
     return StreamResult(len(pieces), len(frames), total_ticks, done_ticks,
                         link.stats.as_dict(link.decoder), link.state_name())
+
+
+def _baud(link: BoardLink) -> int:
+    """The port's baud rate (pyserial's ``baudrate``; the protocol's default otherwise)."""
+    baud = getattr(link.port, "baudrate", None)
+    return int(baud) if isinstance(baud, (int, float)) and baud > 0 else BAUD
 
 
 def fixed_pieces(model: ArmModel, pp: Any) -> list[FixedPiece]:

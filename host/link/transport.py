@@ -3,8 +3,12 @@
 :class:`Transport` keeps the host's side of the board's sequence check: a window of 8
 unacknowledged frames with cumulative ACKs, go-back-N from the gap on a ``NAK``, an
 adaptive retransmission timeout (:class:`RtoEstimator`, Jacobson/Karels with Karn's
-rule, at least 25 ms) and the board's piece-slot credits. It reads no port and no
-clock: it is given the board's ``ACK``/``NAK``/``STATUS`` messages and the time (s),
+rule, at least 25 ms, its backoff capped by what the caller says the board's queue can
+wait) and the board's piece-slot credits, taken from every frame that carries them
+(``ACK``, ``NAK``, ``STATUS``, ``CREDITS``), each counted after the sequence number it
+names. A ``STATUS`` or ``CREDITS`` that shows the board still waiting for a frame sent a
+round trip ago resends it at once (go-back-N from it). It reads no port and no
+clock: it is given the board's messages and the time (s),
 and returns the encoded frames to write (:meth:`Transport.transmit`,
 :meth:`Transport.service`) and what happened (:data:`Event`). The board session
 (:mod:`armloop.host.link.session`) does the I/O and turns events into errors.
@@ -26,6 +30,7 @@ from armloop.host.link.messages import (
     WINDOW,
     Ack,
     AckStatus,
+    Credits,
     Message,
     MsgType,
     Nak,
@@ -34,9 +39,13 @@ from armloop.host.link.messages import (
     Status,
 )
 
-#: While the board's queue is full, a frame it refused is retried this often (s); the
-#: streamer asks for credits as often.
+#: While the board's queue is full, a frame it refused is retried this often (s).
 CREDIT_PROBE_S = 0.02
+#: A report (STATUS, CREDITS) naming a sequence number older than a frame in flight shows
+#: the frame lost once the frame has been out this long: a round trip (SRTT) and a margin
+#: for its spread (4·RTTVAR, as the RTO), at least this floor (s) — the board's poll of
+#: its receive ring and the host's read of the report, which no RTT sample includes.
+REPORT_LOSS_FLOOR_S = 0.004
 
 
 @dataclass
@@ -45,7 +54,11 @@ class RtoEstimator:
 
     :meth:`sample` takes one round-trip time of a frame sent only once (Karn);
     :meth:`backoff` doubles the timeout after a timeout, up to ``ceiling``, until the
-    next sample. ``rto`` = clamp(SRTT + 4·RTTVAR, floor, ceiling) · 2**backoffs.
+    next sample. ``rto`` = clamp(SRTT + 4·RTTVAR, floor, ceiling) · 2**backoffs, at most
+    ``cap`` (None: no cap; never below ``floor``): the streamer caps the backoff at a
+    quarter of the time the board's queue can still run, so a frame gets several tries
+    before the queue runs dry — the line is a dedicated cable, so a loss is noise, not
+    congestion, and waiting longer only empties the queue.
     """
 
     floor: float = RTO_MIN_S
@@ -55,16 +68,23 @@ class RtoEstimator:
     rttvar: float = 0.0
     backoffs: int = 0
     samples: int = 0
+    cap: float | None = None
+
+    @property
+    def limit(self) -> float:
+        """The largest timeout allowed now: ``ceiling``, or ``cap`` if lower (>= floor)."""
+        return self.ceiling if self.cap is None else max(self.floor, min(self.cap,
+                                                                         self.ceiling))
 
     @property
     def base(self) -> float:
         if self.srtt is None:
-            return min(max(self.initial, self.floor), self.ceiling)
-        return min(max(self.srtt + 4.0 * self.rttvar, self.floor), self.ceiling)
+            return min(max(self.initial, self.floor), self.limit)
+        return min(max(self.srtt + 4.0 * self.rttvar, self.floor), self.limit)
 
     @property
     def rto(self) -> float:
-        return min(self.base * (2.0 ** self.backoffs), self.ceiling)
+        return min(self.base * (2.0 ** self.backoffs), self.limit)
 
     def sample(self, r: float) -> None:
         r = max(float(r), 0.0)
@@ -77,8 +97,16 @@ class RtoEstimator:
         self.backoffs = 0
 
     def backoff(self) -> None:
-        if self.base * (2.0 ** self.backoffs) < self.ceiling:
+        if self.base * (2.0 ** self.backoffs) < self.limit:
             self.backoffs += 1
+
+    def loss_age(self) -> float:
+        """How long a frame must have been out for a report without it to show it lost (s):
+        SRTT + 4·RTTVAR, at least :data:`REPORT_LOSS_FLOOR_S`; the initial RTO before any
+        sample."""
+        if self.srtt is None:
+            return self.initial
+        return max(self.srtt + 4.0 * self.rttvar, REPORT_LOSS_FLOOR_S)
 
 
 @dataclass
@@ -90,6 +118,8 @@ class LinkStats:
     sequenced_sent: int = 0
     retransmissions: int = 0
     timeouts: int = 0
+    report_retransmits: int = 0  # go-back-N started by a STATUS/CREDITS without the frame
+    credit_reports: int = 0  # CREDITS frames received
     naks: dict[str, int] = field(default_factory=dict)
     acks: int = 0
     duplicate_acks: int = 0
@@ -284,19 +314,43 @@ class Transport:
     # -- receiving ------------------------------------------------------------------------
 
     def receive(self, msg: Message, now: float) -> list[Event]:
-        """Take a board message received at ``now``: ``ACK`` and ``NAK`` move the window,
-        ``STATUS`` may count credits; any other message is not the transport's."""
+        """Take a board message received at ``now``: ``ACK`` and ``NAK`` move the window;
+        ``STATUS`` and ``CREDITS`` count credits and may show a frame lost; any other
+        message is not the transport's."""
         if isinstance(msg, Ack):
             return self._on_ack(msg, now)
         if isinstance(msg, Nak):
             return self._on_nak(msg, now)
-        if isinstance(msg, Status):
-            # Pieces are consumed only while the board runs; otherwise the ACKs' credits
-            # are exact. A STATUS may predate frames in flight, so only when none are.
-            if msg.state in (State.RUN, State.STOPPING) and not any(
-                    e.in_board for e in self._window):
-                self.credits, self._credits_n = msg.credits, self._acked_n
+        if isinstance(msg, (Status, Credits)):
+            if isinstance(msg, Credits):
+                self.stats.credit_reports += 1
+            self._on_report(msg.seq, msg.credits, now)
         return []
+
+    def _take_credits(self, n: int, credits: int) -> None:
+        """Credits counted after sequence ``n`` (unwrapped): newer than the last count, or
+        as new (the board's later report after the same frame: slots only free)."""
+        if n >= self._credits_n:
+            self.credits, self._credits_n = credits, n
+
+    def _on_report(self, seq: int, credits: int, now: float) -> None:
+        """A report (not an ACK: only the ACK carries a frame's status): the board had
+        accepted every frame up to ``seq`` and had ``credits`` free slots after them."""
+        n = self._unwrap(seq)
+        if n >= self._next_n:
+            self.stats.bad_messages += 1  # names a frame never sent: not ours
+            return
+        self._take_credits(n, credits)
+        sent = [e for e in self._window if e.n > n and e.sent and not e.pending]
+        if sent and sent[0].n == n + 1 and now - sent[0].last_sent >= self.rto.loss_age():
+            # The board reported after this frame should have reached it, without it: it
+            # was lost on the way (or is being checked, which a resend leaves alone).
+            # Go back N from it now; a loss the board shows is noise, not a slow link.
+            self.stats.report_retransmits += 1
+            self.rto.backoffs = 0
+            for e in self._window:
+                if e.n > n and e.sent:
+                    e.pending = True
 
     def _unwrap(self, seq: int) -> int:
         ref = self._acked_n
@@ -308,8 +362,8 @@ class Transport:
     def _on_ack(self, msg: Ack, now: float) -> list[Event]:
         self.stats.acks += 1
         n = self._unwrap(msg.seq)
-        if n >= self._credits_n:
-            self.credits, self._credits_n = msg.credits, n
+        if n < self._next_n:
+            self._take_credits(n, msg.credits)
         if n <= self._acked_n:
             self.stats.duplicate_acks += 1
             return []
@@ -340,8 +394,8 @@ class Transport:
             return [NoSession()]
         e_n = self._unwrap(msg.expected)
         credits = 0 if msg.reason == NakReason.QUEUE_FULL else msg.credits
-        if e_n - 1 >= self._credits_n:
-            self.credits, self._credits_n = credits, e_n - 1
+        if e_n - 1 < self._next_n:
+            self._take_credits(e_n - 1, credits)
         events: list[Event] = []
         if e_n - 1 > self._acked_n and e_n - 1 < self._next_n:
             # A NAK implies everything before `expected` was accepted.

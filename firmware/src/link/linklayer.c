@@ -86,6 +86,10 @@ static uint16_t joints_period = (uint16_t)LINK_JOINTS_PERIOD_DEFAULT;
 static uint16_t status_period = (uint16_t)LINK_STATUS_PERIOD_DEFAULT;
 static uint32_t joints_at, status_at, seen_tick;
 static uint8_t reported_fault;
+/* credits: the count the host was last told (in any frame that carries it), and the tick
+ * of that frame */
+static uint8_t credits_told;
+static uint32_t credits_told_at;
 static uint16_t n_gaps, n_dups, n_bad_message, n_underruns;
 
 #if LINK_PIL_SUPPORTED
@@ -145,6 +149,24 @@ static uint8_t credits(void)
     return (uint8_t)(asm_next != 0 && free > 0 ? free - 1u : free);
 }
 
+static uint32_t tick_now(void)
+{
+    uint32_t t;
+#if defined(__AVR__)
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t = rt_tick_count; }
+#else
+    t = rt_tick_count;
+#endif
+    return t;
+}
+
+/* A frame carrying credits c went out. */
+static void told(uint8_t c)
+{
+    credits_told = c;
+    credits_told_at = tick_now();
+}
+
 static uint8_t state_now(void)
 {
     rt_get_status(&st);
@@ -153,19 +175,25 @@ static uint8_t state_now(void)
 
 static void send_ack(uint16_t seq, uint8_t status)
 {
+    uint8_t c = credits();
     put16(msg + LINK_ACK_AT_SEQ, seq);
-    msg[LINK_ACK_AT_CREDITS] = credits();
+    msg[LINK_ACK_AT_CREDITS] = c;
     msg[LINK_ACK_AT_STATUS] = status;
     msg[LINK_ACK_AT_STATE] = state_now();
-    send(LINK_MSG_ACK, msg, LINK_ACK_SIZE);
+    if (send(LINK_MSG_ACK, msg, LINK_ACK_SIZE)) {
+        told(c);
+    }
 }
 
 static void send_nak(uint16_t want, uint8_t reason)
 {
+    uint8_t c = credits();
     put16(msg + LINK_NAK_AT_EXPECTED, want);
     msg[LINK_NAK_AT_REASON] = reason;
-    msg[LINK_NAK_AT_CREDITS] = credits();
-    send(LINK_MSG_NAK, msg, LINK_NAK_SIZE);
+    msg[LINK_NAK_AT_CREDITS] = c;
+    if (send(LINK_MSG_NAK, msg, LINK_NAK_SIZE)) {
+        told(c);
+    }
 }
 
 static uint8_t send_banner(void)
@@ -189,7 +217,11 @@ static uint8_t send_banner(void)
     for (i = 0; i < LINK_PROTOCOL_HASH_BYTES; i++) {
         msg[LINK_BANNER_AT_PROTOCOL_HASH + i] = LINK_HASH_BYTE(&protocol_hash[i]);
     }
-    return send(LINK_MSG_BANNER, msg, LINK_BANNER_SIZE);
+    if (!send(LINK_MSG_BANNER, msg, LINK_BANNER_SIZE)) {
+        return 0;
+    }
+    told(RT_QUEUE_DEPTH); /* the host takes the queue depth as its credits */
+    return 1;
 }
 
 /* Commanded torque as +-32767 of the joint's limit (main loop: division allowed). */
@@ -247,11 +279,12 @@ static uint8_t send_joints(void)
 static uint8_t send_status(void)
 {
     const uint32_t *c = dec.counts;
+    uint8_t cr = credits();
     put32(msg + LINK_STATUS_AT_TICK, st.tick);
     msg[LINK_STATUS_AT_STATE] = st.state;
     msg[LINK_STATUS_AT_FAULT] = st.fault;
     msg[LINK_STATUS_AT_QUEUE_USED] = st.queue_used;
-    msg[LINK_STATUS_AT_CREDITS] = credits();
+    msg[LINK_STATUS_AT_CREDITS] = cr;
     put16(msg + LINK_STATUS_AT_OVERRUNS, st.overruns);
     put16(msg + LINK_STATUS_AT_ISR_WORST_CYCLES,
           (uint16_t)(st.isr_cycles_worst > 0xFFFFu ? 0xFFFFu : st.isr_cycles_worst));
@@ -265,7 +298,37 @@ static uint8_t send_status(void)
     put16(msg + LINK_STATUS_AT_RX_DUPS, n_dups);
     put16(msg + LINK_STATUS_AT_RX_BAD_MESSAGE, n_bad_message);
     msg[LINK_STATUS_AT_HOMED] = st.homed;
-    return send(LINK_MSG_STATUS, msg, LINK_STATUS_SIZE);
+    put16(msg + LINK_STATUS_AT_SEQ, (uint16_t)(expected - 1u));
+    if (!send(LINK_MSG_STATUS, msg, LINK_STATUS_SIZE)) {
+        return 0;
+    }
+    told(cr);
+    return 1;
+}
+
+/* CREDITS: the free slots counted after the last frame accepted, sent when the tick has
+ * freed a slot since the host was last told, and again every LINK_CREDITS_REPEAT_TICKS
+ * while slots stay free in RUN and the queued move has not reached its LAST piece (the
+ * first report may be lost; the host has pieces to send). 12 bytes on the wire. */
+static void report_credits(uint32_t tick)
+{
+    uint8_t c = credits();
+    if (c < credits_told) {
+        credits_told = c; /* the host's own frames took the slots: it knows */
+    }
+    if (!session_open || hello_pending || c == 0) {
+        return;
+    }
+    if (c > credits_told ||
+        (st.state == RT_STATE_RUN && have_prev &&
+         (uint32_t)(tick - credits_told_at) >= LINK_CREDITS_REPEAT_TICKS)) {
+        put16(msg + LINK_CREDITS_AT_SEQ, (uint16_t)(expected - 1u));
+        msg[LINK_CREDITS_AT_CREDITS] = c;
+        msg[LINK_CREDITS_AT_STATE] = st.state;
+        if (send(LINK_MSG_CREDITS, msg, LINK_CREDITS_SIZE)) {
+            told(c);
+        }
+    }
 }
 
 static uint8_t send_fault(void)
@@ -715,6 +778,7 @@ static void reports(void)
             }
         }
     }
+    report_credits(tick);
     if (joints_period != 0 && (uint32_t)(tick - joints_at) >= joints_period && send_joints()) {
         joints_at = tick;
     }
@@ -753,12 +817,7 @@ void rt_link_poll(void)
         }
     }
     {
-        uint32_t tick;
-#if defined(__AVR__)
-        ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { tick = rt_tick_count; }
-#else
-        tick = rt_tick_count;
-#endif
+        uint32_t tick = tick_now();
         if (tick != seen_tick) {
             seen_tick = tick;
             reports();

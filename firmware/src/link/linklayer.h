@@ -38,6 +38,7 @@
 #define LINK_TIMEOUT_TICKS LINK_TICKS_OF_MS(LINK_TIMEOUT_MS)
 #define LINK_JOINTS_PERIOD_DEFAULT LINK_TICKS_OF_MS(LINK_JOINTS_PERIOD_MS)
 #define LINK_STATUS_PERIOD_DEFAULT LINK_TICKS_OF_MS(LINK_STATUS_PERIOD_MS)
+#define LINK_CREDITS_REPEAT_TICKS LINK_TICKS_OF_MS(LINK_CREDITS_REPEAT_MS)
 
 /* Processor in the loop (PIL_STEP): inputs q_meas[n], q_des[n], qd_des[n], qdd_des[n]
  * (the armloop_inputs_t fields in order) and one control word: bits 0-7 mode, bits
