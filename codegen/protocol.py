@@ -171,7 +171,7 @@ CONSTANTS: tuple[Constant, ...] = (
     Constant("STATUS_PERIOD_MS", "LINK_STATUS_PERIOD_MS", 100),
     # a CREDITS report is repeated this often while slots stay free in RUN (the first
     # one may be lost) and the queued move has not reached its LAST piece
-    Constant("CREDITS_REPEAT_MS", "LINK_CREDITS_REPEAT_MS", 20),
+    Constant("CREDITS_REPEAT_MS", "LINK_CREDITS_REPEAT_MS", 10),
 )
 
 # ----------------------------------------------------------------------------- codes

@@ -1,11 +1,13 @@
 """The fault-injection proxy, and the link under faults against the real native board.
 
 Unit part: the per-byte fault model (rates, fixed seed, order kept under delays) and the
-proxy's forwarding and cable pull over pty pairs. End to end: with 1 % of bytes
-corrupted and 1 % dropped in both directions every piece arrives once, in order (the
-executed setpoints equal the fault-free run, which equals the integer reference), and
-with the cable pulled mid-move the board decelerates and holds while the host exits
-non-zero with a clear message.
+proxy's forwarding and cable pull over pty pairs. End to end, on the real-time native
+board: with 1 % of bytes corrupted and 1 % dropped in both directions, S-curves, task
+lines and ten-waypoint moves of the seed arm and of a generated arm, far longer than the
+board's queue, complete and execute the fault-free run's setpoints tick for tick (which
+equal the integer reference); beyond the error rate the link keeps up with, the board
+stops and holds; with the cable pulled mid-move the board decelerates and holds while the
+host exits non-zero with a clear message.
 """
 
 from __future__ import annotations
@@ -111,67 +113,64 @@ def seed_model():
     return model
 
 
-def _seed_pieces(model):
-    from armloop.host.link.streamer import fixed_pieces
+#: The cable of the noisy-line tests: 1 % of the bytes dropped and 1 % corrupted, each
+#: way (a 66-byte PIECE frame and its 13-byte ACK both arrive with p ~ 0.2).
+NOISY = Faults(drop=0.01, corrupt=0.01)
+
+
+def _noisy_moves():
+    """(arm, move name, trajectory): the seed's S-curve 0,0 -> 90,30 deg, its task line and
+    ten waypoints; a generated arm's moves from its limits (2 joints at 1 kHz, a
+    potentiometer among them, a 4-slot queue on the Uno)."""
+    from armloop.hil.lossy_stream import arm_moves
+    from armloop.hil.moves import task_line
+    from armloop.host.model.arm import load_model
     from armloop.host.model.trajectory.planner import plan_move
+    from tests.support import SEED_ARM, generated_arm
 
-    mv = plan_move(model, np.zeros(2), np.radians([90.0, 0.0]), profile="trapezoid")
-    return fixed_pieces(model, mv.trajectory)
+    seed = load_model(SEED_ARM)
+    gen = generated_arm(4)
+    gen_moves = arm_moves(gen)
+    return [
+        ("seed", "scurve", seed,
+         plan_move(seed, np.zeros(2), np.radians([90.0, 30.0]), "scurve").trajectory),
+        ("seed", "task-line", seed, task_line(seed)),
+        ("seed", "waypoints", seed, arm_moves(seed)["waypoints"]),
+        *((gen.name, name, gen, gen_moves[name]) for name in ("scurve", "task-line",
+                                                               "waypoints")),
+    ]
 
 
-def _run_q8(record, n):
-    rec = native_board.read_record(record, n)
-    run = np.flatnonzero(rec["state"] == State.RUN)
-    assert run.size and np.all(np.diff(run) == 1)
-    return rec["q_des"][run[0]:run[-1] + 2].astype(np.int64)
-
-
-def _stream(model, pieces, record, faults: Faults | None, seed=11):
-    from armloop.host.link.session import BoardLink
-    from armloop.host.link.streamer import stream_move
-
-    with native_board.NativeBoard(model, fast=True, record=record) as board:
-        if faults is None:
-            link = BoardLink.open(board.port, model, "seed_arm.toml")
-            try:
-                link.prepare()
-                return stream_move(link, pieces, timeout=60.0), None
-            finally:
-                link.close()
-        with FaultProxy(board.port, to_board=faults, to_host=faults, seed=seed) as proxy:
-            # Most frames are hit at these rates (a round trip survives with p ~ 0.2):
-            # the protocol's defaults (60 retries, 250 ms RTO ceiling, 50 ms host
-            # heartbeats) are sized for it; only the handshake gets a longer window.
-            link = BoardLink.open(proxy.port, model, "seed_arm.toml", handshake_timeout=20.0)
-            try:
-                link.prepare(timeout=5.0)
-                result = stream_move(link, pieces, timeout=120.0)
-            finally:
-                link.close()
-            return result, proxy.counts
+_NOISY = _noisy_moves()
 
 
 @pytest.mark.native
-def test_lossy_link_delivers_every_piece_once_in_order(seed_model, tmp_path):
-    from armloop.codegen.pieces_fixed import evaluate_ticks
+@pytest.mark.parametrize(("model", "trajectory"), [(m, t) for _, _, m, t in _NOISY],
+                         ids=[f"{a}-{n}" for a, n, _, _ in _NOISY])
+def test_noisy_line_streams_moves_longer_than_the_queue(model, trajectory):
+    """Through 1 % dropped and 1 % corrupted bytes each way, a move of more pieces than the
+    queue holds completes (exit 0, the board back in HOLD) and the board executes exactly
+    the setpoints of the clean run, which are the integer reference's, tick for tick."""
+    from armloop.codegen.firmware_build import load_board, queue_depth
+    from armloop.hil.lossy_stream import stream_run
+    from armloop.host.link.streamer import fixed_pieces
 
-    pieces = _seed_pieces(seed_model)
-    clean, _ = _stream(seed_model, pieces, tmp_path / "clean.bin", None)
-    lossy, counts = _stream(seed_model, pieces, tmp_path / "lossy.bin",
-                            Faults(drop=0.01, corrupt=0.01))
-    for d in ("to_board", "to_host"):
-        assert counts[d].dropped > 0 and counts[d].corrupted > 0
-    a = _run_q8(tmp_path / "clean.bin", 2)
-    b = _run_q8(tmp_path / "lossy.bin", 2)
-    assert np.array_equal(a, b)  # the executed trajectory equals the fault-free run
-    assert np.array_equal(b, (evaluate_ticks(pieces) >> 32).astype(np.int64))
-    assert lossy.final_state == "HOLD"
+    assert len(fixed_pieces(model, trajectory)) > 2 * queue_depth(model, load_board("uno"))
+    clean = stream_run(model, trajectory)
+    assert clean.ok, clean.error
+    assert clean.exact  # 0 LSB from the pieces' integer reference
     # The clean run's line loses nothing; a retransmission there can only be an ACK later
     # than the timeout on a busy machine (wall-clock timing, not the link): at most a
     # window's worth per timeout, never a NAK or a corrupted frame.
     st = clean.stats
     assert st["naks"] == {} and st["bad_messages"] == 0 and st["board_frames_lost"] == 0
-    assert st["retransmissions"] <= WINDOW * st["timeouts"]
+    assert st["retransmissions"] <= WINDOW * st["timeouts"] and st["copies_sent"] == 0
+    noisy = stream_run(model, trajectory, NOISY, seed=11)
+    for d in ("to_board", "to_host"):
+        assert noisy.faults[d]["dropped"] > 0 and noisy.faults[d]["corrupted"] > 0
+    assert noisy.ok, noisy.error
+    assert np.array_equal(noisy.setpoints, clean.setpoints)  # tick for tick
+    assert noisy.stats["retransmissions"] > 0 and noisy.stats["credit_reports"] > 0
 
 
 @pytest.mark.native

@@ -34,6 +34,7 @@ from armloop.host.link.errors import (
 )
 from armloop.host.link.messages import (
     BAUD,
+    BITS_PER_BYTE,
     ESTOP_REPEAT,
     AckStatus,
     FaultCode,
@@ -45,7 +46,7 @@ from armloop.host.link.messages import (
 )
 from armloop.host.link.session import POLL_S, BoardLink
 from armloop.host.link.streamability import WORST_ROUND_TRIP_S, check_streamable
-from armloop.host.link.transport import Outstanding
+from armloop.host.link.transport import MAX_COPIES, Outstanding
 from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
@@ -70,6 +71,9 @@ AT_REST = (State.HOLD, State.FAULT, State.LIMP)
 #: While the move runs, the retransmission timeout is capped at the queued run time
 #: divided by this: a lost frame gets this many tries before the queue runs dry.
 TRIES_IN_QUEUE = 4
+#: On a lossy line frames go out in copies (Transport.copies), at most as many as keep
+#: the move's PIECE frames within this share of the host→board bytes.
+COPIES_LINE_SHARE = 0.5
 
 
 @dataclass
@@ -224,6 +228,9 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
     if check_pose:
         check_start(link, pieces)
     link.on_acked = on_acked
+    move_bytes_s = sum(len(m.encode()) for _, m in frames) / (total_ticks / rate)
+    link.transport.max_copies = max(1, min(MAX_COPIES, int(
+        COPIES_LINE_SHARE * _baud(link) / BITS_PER_BYTE / move_bytes_s)))
     next_frame = 0
     start_n: int | None = None
     start_tick: int | None = None
@@ -281,6 +288,11 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                 raise LinkError(f"the move did not end within {timeout:.1f} s (board state "
                                 f"{link.state_name()}, {acked['pieces']}/{len(pieces)} "
                                 f"pieces queued)")
+    except MoveRefusedError as exc:
+        if exc.status == AckStatus.DISCONTINUOUS and seen_run:
+            _fault_behind_refusal(link)  # a stop flushed the queue: the fault is the news
+        link.stop()
+        raise
     except LinkError as exc:
         if not isinstance(exc, (LinkLostError, BoardResetError, BoardFaultError,
                                 MoveInterruptedError)):
@@ -292,8 +304,22 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
     finally:
         link.on_acked = None
         link.rto.cap = None
+        link.transport.max_copies = MAX_COPIES
     return StreamResult(len(pieces), len(frames), total_ticks, done_ticks,
                         link.stats.as_dict(link.decoder), link.state_name())
+
+
+def _fault_behind_refusal(link: BoardLink, wait: float = 0.5) -> None:
+    """A piece refused DISCONTINUOUS while the move ran: the board refuses the pieces of a
+    move it stopped (an underrun, a fault) as not continuing anything. Raise that fault
+    (:class:`BoardFaultError`) if the board reports one within ``wait`` s."""
+    try:
+        link.wait_for(lambda: bool(link.faults or link.fault), wait)
+        link.check_fault()
+    except BoardFaultError:
+        raise
+    except LinkError:
+        return
 
 
 def _baud(link: BoardLink) -> int:

@@ -16,6 +16,7 @@ and returns the encoded frames to write (:meth:`Transport.transmit`,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,6 +47,16 @@ CREDIT_PROBE_S = 0.02
 #: for its spread (4·RTTVAR, as the RTO), at least this floor (s) — the board's poll of
 #: its receive ring and the host's read of the report, which no RTT sample includes.
 REPORT_LOSS_FLOOR_S = 0.004
+#: Above this fraction of bad frames at the board, sequenced frames go out in copies.
+LOSS_FOR_COPIES = 0.05
+#: The copies make a frame lost in all of them at most this likely ...
+COPIES_MISS = 0.1
+#: ... within this many copies (a 66-byte frame at 1 % + 1 % byte faults is lost with
+#: p ~ 0.74: four copies arrive with p ~ 0.7, at four times the bytes; the streamer
+#: lowers the bound to what half the line carries for the move, ``max_copies``).
+MAX_COPIES = 4
+#: The loss estimate follows the board's counters over about this many frames.
+LOSS_WINDOW_FRAMES = 50
 
 
 @dataclass
@@ -118,6 +129,7 @@ class LinkStats:
     sequenced_sent: int = 0
     retransmissions: int = 0
     timeouts: int = 0
+    copies_sent: int = 0  # extra copies of sequenced frames on a lossy line
     report_retransmits: int = 0  # go-back-N started by a STATUS/CREDITS without the frame
     credit_reports: int = 0  # CREDITS frames received
     naks: dict[str, int] = field(default_factory=dict)
@@ -209,12 +221,16 @@ class Transport:
         self._next_n = 1
         self._acked_n = 0
         self._window: list[Outstanding] = []
+        self.line_loss = 0.0  # fraction of the host's frames the board received bad
+        self.max_copies = MAX_COPIES
+        self._rx_counts: tuple[int, tuple[int, ...]] | None = None
 
     def reset(self, credits: int) -> None:
         """Start a new session: sequence 1 next, nothing in flight, ``credits`` free slots."""
         self._next_n, self._acked_n, self._credits_n = 1, 0, 0
         self.credits = credits
         self._window.clear()
+        self._rx_counts = None  # the line's loss estimate stays: the same cable
 
     # -- the window -----------------------------------------------------------------------
 
@@ -272,7 +288,10 @@ class Transport:
                 break  # no room on the board for a new slot yet: keep the order
             e.refused = False
             flags = FLAG_RETX if e.sent else 0
-            out.append(e.msg.encode(seq=e.n % SEQ_MOD, flags=flags))
+            frame = e.msg.encode(seq=e.n % SEQ_MOD, flags=flags)
+            copies = self.copies()
+            out += [frame] * copies
+            self.stats.copies_sent += copies - 1
             if e.sent:
                 self.stats.retransmissions += 1
             else:
@@ -283,6 +302,33 @@ class Transport:
             e.pending = False
             e.in_board = True
         return out
+
+    def copies(self) -> int:
+        """Copies of each sequenced frame sent back to back: 1 on a clean line; on a lossy
+        one (the board's counters show more than :data:`LOSS_FOR_COPIES` of the frames
+        it received bad) as many as make a frame lost with every copy less likely than
+        :data:`COPIES_MISS`, at most ``max_copies``. The board takes the first copy
+        that arrives and answers the others as duplicates."""
+        p = self.line_loss
+        if p < LOSS_FOR_COPIES:
+            return 1
+        return min(self.max_copies, max(1, math.ceil(math.log(COPIES_MISS) / math.log(p))))
+
+    def _on_line_counts(self, st: Status) -> None:
+        """The board's receive counters in a STATUS: the fraction of frames it received
+        bad since the last STATUS, folded into :attr:`line_loss` (EWMA over about
+        :data:`LOSS_WINDOW_FRAMES` frames)."""
+        ok = st.rx_ok
+        bad = (st.rx_bad_cobs, st.rx_bad_crc, st.rx_too_long, st.rx_too_short)
+        if self._rx_counts is not None:
+            d_ok = (ok - self._rx_counts[0]) % SEQ_MOD
+            d_bad = sum((b - b0) % SEQ_MOD for b, b0 in zip(bad, self._rx_counts[1],
+                                                              strict=True))
+            n = d_ok + d_bad
+            if n:
+                w = min(1.0, n / LOSS_WINDOW_FRAMES)
+                self.line_loss += w * (d_bad / n - self.line_loss)
+        self._rx_counts = (ok, bad)
 
     def check_timeouts(self, now: float) -> list[Event]:
         """Go back N if the oldest frame sent has waited an RTO by ``now``: it and the
@@ -324,6 +370,8 @@ class Transport:
         if isinstance(msg, (Status, Credits)):
             if isinstance(msg, Credits):
                 self.stats.credit_reports += 1
+            else:
+                self._on_line_counts(msg)
             self._on_report(msg.seq, msg.credits, now)
         return []
 

@@ -1,0 +1,64 @@
+"""The byte-error sweep of docs/protocol.md ("How much noise"), not a test: run it as
+
+    .venv/bin/python -m tests.lossy_sweep [--rates 0.5,1,2,3,5] [--seeds 3]
+
+Each move of the seed arm (its S-curve 0,0 -> 90,30 deg, its task line, ten waypoints)
+and of ``generated_arm(4)`` (2 joints at 1 kHz, a 4-slot queue) streams to a real-time
+native board through the fault proxy at each rate (dropped and corrupted, each way);
+one JSON line per run, then the passed/total table.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from armloop.hil.lossy_stream import arm_moves, stream_run, summary
+from armloop.hil.moves import task_line
+from armloop.host.link.faults import Faults
+from armloop.host.model.arm import load_model
+from armloop.host.model.trajectory.planner import plan_move
+from tests.support import SEED_ARM, generated_arm
+
+
+def moves():
+    seed = load_model(SEED_ARM)
+    gen = generated_arm(4)
+    g = arm_moves(gen)
+    return [(seed, "scurve", plan_move(seed, np.zeros(2), np.radians([90.0, 30.0]),
+                                       "scurve").trajectory),
+            (seed, "task-line", task_line(seed)),
+            (seed, "waypoints", arm_moves(seed)["waypoints"]),
+            *((gen, k, g[k]) for k in ("scurve", "task-line", "waypoints"))]
+
+
+def main() -> None:
+    import json
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rates", default="0.5,1,2,3,5")
+    ap.add_argument("--seeds", type=int, default=3)
+    args = ap.parse_args()
+    rows = []
+    for model, name, traj in moves():
+        for rate in (float(x) for x in args.rates.split(",")):
+            for seed in range(1, args.seeds + 1):
+                r = stream_run(model, traj, Faults(drop=rate / 100, corrupt=rate / 100), seed)
+                row = {"arm": model.name, "move": name, "rate_percent": rate, "seed": seed,
+                       "ok": r.ok, "exact": r.exact, "error": r.error,
+                       "retransmissions": r.stats.get("retransmissions"),
+                       "copies_sent": r.stats.get("copies_sent"),
+                       "report_retransmits": r.stats.get("report_retransmits"),
+                       "timeouts": r.stats.get("timeouts"),
+                       "credits_bytes_per_s": round(r.credits_bytes_per_s(), 1),
+                       "seconds": round(r.seconds, 2),
+                       "board_state": r.state, "board_fault": r.fault,
+                       "held_still": r.held_still}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    print(summary(rows))
+
+
+if __name__ == "__main__":
+    main()
