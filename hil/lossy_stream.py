@@ -93,6 +93,7 @@ class StreamRun:
     state: int | None = None
     fault: int | None = None
     held_still: bool | None = None
+    torque: np.ndarray | None = None  # the last tick's commanded torque (torque Q)
 
     @property
     def ok(self) -> bool:
@@ -109,24 +110,27 @@ class StreamRun:
             self.seconds, 1e-9)
 
 
-def _executed(record: Path, n: int) -> tuple[np.ndarray | None, int | None, int | None,
-                                            bool | None]:
+def _executed(record: Path, n: int) -> dict[str, Any]:
+    """The RUN ticks' setpoints (and the final one), the last state, fault and torque, and
+    whether the last 20 ticks held one setpoint."""
     rec = native_board.read_record(record, n)
     if not rec.size:
-        return None, None, None, None
-    state, fault = int(rec["state"][-1]), int(rec["fault"][-1])
+        return {}
     tail = rec["q_des"][-20:]
-    still = bool(np.all(tail == tail[-1]))
+    out = {"state": int(rec["state"][-1]), "fault": int(rec["fault"][-1]),
+           "held_still": bool(np.all(tail == tail[-1])), "torque": rec["torque"][-1].copy()}
     run = np.flatnonzero(rec["state"] == State.RUN)
-    if not run.size or np.any(np.diff(run) != 1):
-        return None, state, fault, still
-    return rec["q_des"][run[0]:run[-1] + 2].astype(np.int64), state, fault, still
+    if run.size and np.all(np.diff(run) == 1):
+        out["setpoints"] = rec["q_des"][run[0]:run[-1] + 2].astype(np.int64)
+    return out
 
 
 def stream_run(model: ArmModel, trajectory: PiecewisePolynomial, faults: Faults | None = None,
-               seed: int = 1, timeout: float = 60.0) -> StreamRun:
+               seed: int = 1, timeout: float = 60.0, worse: Faults | None = None,
+               worse_after_start_s: float = 0.0) -> StreamRun:
     """Stream ``trajectory`` to a fresh real-time native board of ``model``, through a
-    fault proxy with ``faults`` both ways (fixed ``seed``) or directly (None)."""
+    fault proxy with ``faults`` both ways (fixed ``seed``) or directly (None); ``worse``
+    faults take over ``worse_after_start_s`` after the START went through."""
     pieces = fixed_pieces(model, trajectory)
     reference = (evaluate_ticks(pieces) >> 32).astype(np.int64)
     with tempfile.TemporaryDirectory() as tmp:
@@ -134,7 +138,8 @@ def stream_run(model: ArmModel, trajectory: PiecewisePolynomial, faults: Faults 
         error, stats, counts = None, {}, {}
         t0 = time.monotonic()
         with native_board.NativeBoard(model, record=record) as board:
-            proxy = (FaultProxy(board.port, to_board=faults, to_host=faults, seed=seed).start()
+            proxy = (FaultProxy(board.port, to_board=faults, to_host=faults, seed=seed,
+                                worse=worse, worse_after_start_s=worse_after_start_s).start()
                      if faults is not None else None)
             try:
                 port = proxy.port if proxy is not None else board.port
@@ -158,29 +163,29 @@ def stream_run(model: ArmModel, trajectory: PiecewisePolynomial, faults: Faults 
                 if proxy is not None:
                     counts = {d: dict(c.__dict__) for d, c in proxy.counts.items()}
                     proxy.close()
-        setpoints, state, fault, still = _executed(record, model.n)
-    return StreamRun(error, setpoints, reference, stats, counts, seconds, state, fault, still)
+        ex = _executed(record, model.n)
+    return StreamRun(error, ex.get("setpoints"), reference, stats, counts, seconds,
+                     ex.get("state"), ex.get("fault"), ex.get("held_still"), ex.get("torque"))
 
 
 # ----------------------------------------------------------------------------- the sweep
 
 
-def sweep(model: ArmModel, rates: list[float], seeds: int, moves: list[str] | None = None,
-          out=sys.stdout) -> list[dict[str, Any]]:
-    """Each move at each byte error rate (dropped and corrupted, both ways), ``seeds``
-    runs each; one JSON line per run on ``out``; the rows."""
-    all_moves = arm_moves(model)
+def sweep(cases: list[tuple[ArmModel, str, PiecewisePolynomial]], rates: list[float],
+          seeds: int, out=sys.stdout) -> list[dict[str, Any]]:
+    """Each (arm, move name, trajectory) at each byte error rate in % (dropped and
+    corrupted, both ways), ``seeds`` runs each; one JSON line per run on ``out``; the
+    rows."""
     rows = []
-    for name in moves or list(all_moves):
-        if name not in all_moves:
-            continue
+    for model, name, trajectory in cases:
         for rate in rates:
             for seed in range(1, seeds + 1):
                 f = Faults(drop=rate / 100, corrupt=rate / 100) if rate else None
-                r = stream_run(model, all_moves[name], f, seed)
+                r = stream_run(model, trajectory, f, seed)
                 row = {"arm": model.name, "move": name, "rate_percent": rate, "seed": seed,
                        "ok": r.ok, "exact": r.exact, "error": r.error,
                        "retransmissions": r.stats.get("retransmissions"),
+                       "copies_sent": r.stats.get("copies_sent"),
                        "report_retransmits": r.stats.get("report_retransmits"),
                        "timeouts": r.stats.get("timeouts"),
                        "credits_bytes_per_s": round(r.credits_bytes_per_s(), 1),
@@ -222,8 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         model = load_model(args.arm)
-        rows = sweep(model, [float(x) for x in args.rates.split(",")], args.seeds,
-                     args.moves.split(","))
+        moves = arm_moves(model)
+        cases = [(model, k, moves[k]) for k in args.moves.split(",") if k in moves]
+        rows = sweep(cases, [float(x) for x in args.rates.split(",")], args.seeds)
     except ArmloopError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

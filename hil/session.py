@@ -46,7 +46,7 @@ from armloop.hil.prediction import RAM_WATCH, RecordedDriver, TickInputs, predic
 from armloop.hil.simavr_rig import EMULATED_LINK_TIMEOUT_S
 from armloop.hil.wiring import Wiring
 from armloop.host.link.errors import LinkError
-from armloop.host.link.faults import FaultProxy
+from armloop.host.link.faults import FaultProxy, Faults
 from armloop.host.link.messages import Start, State, piece_messages
 from armloop.host.link.session import BoardLink
 from armloop.host.link.streamer import fixed_pieces, stream_move
@@ -79,13 +79,17 @@ class StreamMove:
     LAST, wait for HOLD), ``partial`` (only the pieces starting before ``fraction`` of the
     move, none with LAST, then START: the queue runs dry, fault UNDERRUN) or ``pull`` (as
     full, through a :class:`armloop.host.link.faults.FaultProxy` whose cable is pulled
-    ``pull_after_s`` wall seconds after the START went through: fault LINK_LOSS)."""
+    ``pull_after_s`` wall seconds after the START went through: fault LINK_LOSS).
+    ``noise``: the session's link goes through a fault proxy with these byte faults in
+    both directions (RNG seed ``noise_seed``); the first move's noise is the session's."""
 
     name: str
     trajectory: PiecewisePolynomial
     kind: str = "full"
     fraction: float = 1.0
     pull_after_s: float = 0.8
+    noise: Faults | None = None
+    noise_seed: int = 1
 
     def pieces(self, model: ArmModel) -> list[FixedPiece]:
 
@@ -303,7 +307,12 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     try:
         _wait_ticks(loop, round(BOOT_S * rate), 30.0)
         port = rig.pty
-        if any(m.kind == "pull" for m in moves):
+        noise = next((m for m in moves if m.noise is not None), None)
+        if noise is not None:
+            proxy = FaultProxy(rig.pty, to_board=noise.noise, to_host=noise.noise,
+                               seed=noise.noise_seed).start()
+            port = proxy.port
+        elif any(m.kind == "pull" for m in moves):
             proxy = FaultProxy(rig.pty).start()
             port = proxy.port
         say(f"handshake on {rig.pty}")

@@ -14,9 +14,8 @@ import argparse
 
 import numpy as np
 
-from armloop.hil.lossy_stream import arm_moves, stream_run, summary
+from armloop.hil.lossy_stream import arm_moves, summary, sweep
 from armloop.hil.moves import task_line
-from armloop.host.link.faults import Faults
 from armloop.host.model.arm import load_model
 from armloop.host.model.trajectory.planner import plan_move
 from tests.support import SEED_ARM, generated_arm
@@ -34,29 +33,11 @@ def moves():
 
 
 def main() -> None:
-    import json
-
     ap = argparse.ArgumentParser()
     ap.add_argument("--rates", default="0.5,1,2,3,5")
     ap.add_argument("--seeds", type=int, default=3)
     args = ap.parse_args()
-    rows = []
-    for model, name, traj in moves():
-        for rate in (float(x) for x in args.rates.split(",")):
-            for seed in range(1, args.seeds + 1):
-                r = stream_run(model, traj, Faults(drop=rate / 100, corrupt=rate / 100), seed)
-                row = {"arm": model.name, "move": name, "rate_percent": rate, "seed": seed,
-                       "ok": r.ok, "exact": r.exact, "error": r.error,
-                       "retransmissions": r.stats.get("retransmissions"),
-                       "copies_sent": r.stats.get("copies_sent"),
-                       "report_retransmits": r.stats.get("report_retransmits"),
-                       "timeouts": r.stats.get("timeouts"),
-                       "credits_bytes_per_s": round(r.credits_bytes_per_s(), 1),
-                       "seconds": round(r.seconds, 2),
-                       "board_state": r.state, "board_fault": r.fault,
-                       "held_still": r.held_still}
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+    rows = sweep(moves(), [float(x) for x in args.rates.split(",")], args.seeds)
     print(summary(rows))
 
 

@@ -123,3 +123,37 @@ def test_link_pulled_mid_move_decelerates_and_holds():
     assert np.all(held == held[0]) and held[0] / 256 < 1024 - 20
     assert abs(int(e.tick_counts[-1][0]) - held[0] / 256) <= 8
     assert e.tick_duty[-1][0] > 0  # gravity feedforward on the loaded shoulder
+
+
+@pytest.mark.simavr
+def test_noisy_line_streams_the_seed_scurve_on_the_emulated_uno():
+    """The seed's S-curve 0,0 -> 90,30 deg (more pieces than the queue holds) through 1 %
+    dropped and 1 % corrupted bytes each way to the product firmware on the emulated Uno:
+    the move completes, and the board's every tick equals the prediction from the pieces
+    sent, whose setpoints are the pieces' integer reference."""
+    from armloop.codegen.firmware_build import load_board, queue_depth
+    from armloop.codegen.pieces_fixed import evaluate_ticks
+    from armloop.hil.session import StreamMove, predict_session, run_session
+    from armloop.host.link.faults import Faults
+    from armloop.host.link.streamer import fixed_pieces
+    from armloop.host.model.trajectory.planner import plan_move
+
+    traj = plan_move(SEED, np.zeros(2), np.radians([90.0, 30.0]), "scurve").trajectory
+    pieces = fixed_pieces(SEED, traj)
+    assert len(pieces) > queue_depth(SEED, load_board("uno"))
+    noise = Faults(drop=0.01, corrupt=0.01)
+    s = run_session(SEED, [StreamMove("noisy-scurve", traj, noise=noise, noise_seed=5)],
+                    settle_s=0.5)
+    out = s.moves[0]
+    assert out.error is None, out.error
+    assert out.result["final_state"] == "HOLD"
+    assert out.result["stats"]["retransmissions"] > 0  # the noise was there
+    p, drv = predict_session(s)
+    e = s.emulated
+    assert drv.mismatches == [] and len(s.start_ticks) == 1
+    assert np.array_equal(e.tick_duty, p.tick_duty)  # 0 LSB, every tick
+    k0 = s.start_ticks[0]
+    ref = (evaluate_ticks(pieces) >> 32).astype(np.int64)
+    got = np.asarray(p.tick_setpoint_q8[k0:k0 + len(ref)], dtype=np.int64)
+    assert np.array_equal(got, ref)
+    assert e.status["state"] == HOLD and e.status["fault"] == 0

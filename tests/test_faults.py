@@ -210,3 +210,27 @@ def test_pulled_cable_mid_move(seed_model, tmp_path, capsys):
     v = np.diff(q)
     moving = np.flatnonzero(v != 0)
     assert abs(v[moving[-1]]) < 0.5 * np.max(np.abs(v))
+
+
+@pytest.mark.native
+def test_beyond_the_noise_the_link_keeps_up_with_the_board_stops_and_holds():
+    """The cable gets far worse (10 % + 10 % of the bytes each way: nothing gets through)
+    half a second into the seed's S-curve: the board runs the setpoints it has, then stops
+    on its own (UNDERRUN, or LINK_LOSS when not a frame arrives for 500 ms), decelerating,
+    and holds the pose with gravity feed-forward; the host exits with a clear error."""
+    from armloop.hil.lossy_stream import stream_run
+    from armloop.host.model.arm import load_model
+    from armloop.host.model.trajectory.planner import plan_move
+    from tests.support import SEED_ARM
+
+    seed = load_model(SEED_ARM)
+    traj = plan_move(seed, np.zeros(2), np.radians([90.0, 30.0]), "scurve").trajectory
+    r = stream_run(seed, traj, NOISY, seed=3, worse=Faults(drop=0.1, corrupt=0.1),
+                   worse_after_start_s=0.5)
+    assert not r.ok
+    assert ("UNDERRUN" in r.error or "link is lost" in r.error) and "Traceback" not in r.error
+    assert r.state == State.FAULT and r.fault in (FaultCode.UNDERRUN, FaultCode.LINK_LOSS)
+    assert r.held_still and r.torque[0] != 0  # holds, the shoulder against gravity
+    # what it ran before the stop is the move's own setpoints, tick for tick
+    ran = r.setpoints[:-1]
+    assert 0 < len(ran) < len(r.reference) and np.array_equal(ran, r.reference[:len(ran)])

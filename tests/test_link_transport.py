@@ -31,6 +31,7 @@ from armloop.host.link.messages import (
 )
 from armloop.host.link.transport import (
     CREDIT_PROBE_S,
+    LOSS_FOR_COPIES,
     Acked,
     GaveUp,
     NoSession,
@@ -312,3 +313,29 @@ def test_queue_full_nak_retries_the_refused_piece_after_the_probe_period():
     assert t.free_slots() == 0 and t.stats.naks == {"QUEUE_FULL": 1}
     assert t.transmit(0.010) == []  # no credit: wait
     assert seqs(t.transmit(CREDIT_PROBE_S + 0.001)) == [(2, True)]  # probe the board
+
+
+def test_a_lossy_line_sends_copies_and_a_clean_one_does_not():
+    """The board's receive counters in STATUS give the share of bad frames; above 5 % each
+    sequenced frame goes out in copies back to back, as many as make losing them all
+    less likely than 10 %, at most max_copies; a clean line brings it back to one."""
+    t = Transport()
+    t.reset(credits=4)
+
+    def status(ok, bad_crc, seq=0):
+        return Status(tick=1, state=State.HOLD, fault=0, queue_used=0, credits=4,
+                      rx_ok=ok, rx_bad_crc=bad_crc, seq=seq)
+
+    t.receive(status(65530, 10), 0.0)  # the first counts: a reference only
+    assert t.line_loss == 0.0 and t.copies() == 1
+    t.receive(status(4, 30), 0.1)  # 10 good (wrapping), 20 bad frames since
+    assert t.line_loss == pytest.approx(20 / 30 * 30 / 50)  # EWMA weight 30 of 50 frames
+    assert t.copies() == 3  # 0.4 ** 2 > 0.1 >= 0.4 ** 3
+    t.queue(piece(0), opens_slot=True)
+    assert seqs(t.transmit(0.2)) == [(1, False)] * 3
+    assert t.stats.copies_sent == 2 and t.stats.sequenced_sent == 1
+    t.max_copies = 2  # the streamer's bound: half the line for the move
+    t.queue(piece(1), opens_slot=True)
+    assert seqs(t.transmit(0.3)) == [(2, False)] * 2
+    t.receive(status(104, 30), 0.4)  # 100 frames, none bad
+    assert t.line_loss < LOSS_FOR_COPIES and t.copies() == 1

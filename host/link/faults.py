@@ -7,7 +7,9 @@ with a fixed-seed RNG, each byte may be dropped, corrupted (XOR with a random no
 value), duplicated, or delayed (the stream stalls behind it for ``delay_s``, so order
 is kept, as on a real line whose adapter buffers). :meth:`FaultProxy.pull_cable` —
 or ``cut_at_s`` after the start, or ``cut_after_start_s`` after the host's first
-``START`` frame went through — stops all forwarding for good, as pulling the cable.
+``START`` frame went through — stops all forwarding for good, as pulling the cable;
+``worse`` faults replace both directions' ``worse_after_start_s`` after that ``START``
+(a cable that gets worse mid-move).
 
 Rates are probabilities per byte; the counters (:attr:`FaultProxy.counts`) say what
 was done to each direction.
@@ -131,6 +133,8 @@ class FaultProxy:
     seed: int = 1
     cut_at_s: float | None = None
     cut_after_start_s: float | None = None
+    worse: Faults | None = None
+    worse_after_start_s: float = 0.0
 
     def __post_init__(self) -> None:
         self._down = _Direction(self.to_board, self.seed * 2 + 1)
@@ -188,7 +192,7 @@ class FaultProxy:
         self.close()
 
     def _watch_start(self, data: bytes, now: float) -> None:
-        if self.cut_after_start_s is None or self._start_seen is not None:
+        if (self.cut_after_start_s is None and self.worse is None) or self._start_seen is not None:
             return
         for frame in self._watch.feed(data):
             if frame.header.type == MsgType.START:
@@ -209,6 +213,9 @@ class FaultProxy:
             if (self._start_seen is not None and self.cut_after_start_s is not None
                     and now - self._start_seen >= self.cut_after_start_s):
                 self.pull_cable()
+            if (self._start_seen is not None and self.worse is not None
+                    and now - self._start_seen >= self.worse_after_start_s):
+                self._down.f = self._up.f = self.worse
             for src, dst, d in pairs:
                 if src in r:
                     try:

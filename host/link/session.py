@@ -429,6 +429,13 @@ class BoardLink:
                      f"the board holds")
         elif ev.status == AckStatus.BAD_STATE:
             text += f" in state {code_name(State, ev.state)}"
+        elif ev.status == AckStatus.DISCONTINUOUS and ev.state in (State.STOPPING,
+                                                                    State.FAULT):
+            fault = f" (fault {code_name(FaultCode, self.fault)})" if self.fault else ""
+            return (f"{text}: the board had stopped the move before the piece came (state "
+                    f"{code_name(State, ev.state)}{fault}), most often an UNDERRUN: the "
+                    f"pieces did not arrive in time; it holds the pose with gravity "
+                    f"feed-forward")
         elif ev.status in ENVELOPE_WHAT:
             text += (f": the piece {ENVELOPE_WHAT[ev.status]} (the board's motion envelope, "
                      "docs/safety.md)")

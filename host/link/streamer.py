@@ -309,7 +309,7 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                         link.stats.as_dict(link.decoder), link.state_name())
 
 
-def _fault_behind_refusal(link: BoardLink, wait: float = 0.5) -> None:
+def _fault_behind_refusal(link: BoardLink, wait: float = 1.0) -> None:
     """A piece refused DISCONTINUOUS while the move ran: the board refuses the pieces of a
     move it stopped (an underrun, a fault) as not continuing anything. Raise that fault
     (:class:`BoardFaultError`) if the board reports one within ``wait`` s."""
