@@ -473,6 +473,22 @@ def test_credits_bound_the_pieces_in_flight(seed_model):
     assert "QUEUE_FULL" not in link.stats.naks
 
 
+def test_lost_acks_hold_nothing_up(seed_model):
+    """Every piece's first ACK is lost: the board's CREDITS and STATUS, counted after the
+    frame they name, keep the pieces going (no credit probe exists any more); only the
+    retransmissions' duplicate ACKs end the frames' timeouts."""
+    pieces = many_pieces(seed_model)
+    n = len(piece_frames(pieces))
+    board, link, result = run_stream(seed_model, pieces, Knobs(lose_ack=set(range(1, n + 1))),
+                                     queue_depth=2, speed=4.0)
+    assert board.pieces_received == piece_frames(pieces)
+    assert board.executed == [p.start_tick for p in pieces]
+    kinds = [t for _, t in board.accepted]  # no probe: pieces and the START only
+    assert kinds.count(MsgType.PIECE) == n and kinds.count(MsgType.START) == 1 == len(
+        kinds) - n
+    assert link.stats.credit_reports > 0 and result.final_state == "HOLD"
+
+
 def test_queue_full_is_repaired(seed_model):
     """A STATUS with one credit too many makes the host open a slot the board lacks."""
     pieces = many_pieces(seed_model)
