@@ -489,6 +489,24 @@ def test_lost_acks_hold_nothing_up(seed_model):
     assert link.stats.credit_reports > 0 and result.final_state == "HOLD"
 
 
+def test_an_unstreamable_move_is_refused_before_anything_is_sent(seed_model):
+    """Eight waypoints of the seed arm on a 2-slot queue: a 4-tick piece (20 ms at 200 Hz)
+    is all the time the next piece's slot is free, and a USB adapter's round trip and the
+    frames take longer: refused before the first PIECE, nothing on the board."""
+    from armloop.host.link.streamability import UnstreamableMoveError
+
+    with BoardDouble(seed_model, queue_depth=2) as board:
+        link = connect(board, seed_model)
+        try:
+            with pytest.raises(UnstreamableMoveError, match="with a 2-slot queue the slot "
+                               "for piece .* frees only 4 ticks .*Fix: plan the move"):
+                stream_move(link, many_pieces(seed_model), timeout=20.0)
+            link.poll(0.05)
+        finally:
+            link.close()
+    assert board.accepted == [] and board.rx_seen == []
+
+
 def test_queue_full_is_repaired(seed_model):
     """A STATUS with one credit too many makes the host open a slot the board lacks."""
     pieces = many_pieces(seed_model)
