@@ -266,8 +266,8 @@ def test_reports_count_credits_after_the_sequence_they_name():
     assert t.free_slots() == 1 and t.can_send(True) and t.stats.credit_reports == 1
     assert acked_ns(t.receive(Ack(1, 0), 0.004)) == [1]  # a late count of an older frame:
     assert t.credits == 1 and t.free_slots() == 1  # the credits stay the newer report's
-    t.receive(Credits(seq=7, credits=4), 0.005)  # names a frame never sent: not ours
-    assert t.credits == 1 and t.stats.bad_messages == 1
+    t.receive(Credits(seq=7, credits=4), 0.005)  # names a frame never sent: from before
+    assert t.credits == 1  # this session (the handshake reads it), not a count of it
     t.queue(piece(2), opens_slot=True)
     assert seqs(t.transmit(0.006)) == [(3, False)]
     assert t.free_slots() == 0

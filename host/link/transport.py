@@ -386,8 +386,7 @@ class Transport:
         accepted every frame up to ``seq`` and had ``credits`` free slots after them."""
         n = self._unwrap(seq)
         if n >= self._next_n:
-            self.stats.bad_messages += 1  # names a frame never sent: not ours
-            return
+            return  # names a frame never sent: a report from before this session
         self._take_credits(n, credits)
         sent = [e for e in self._window if e.n > n and e.sent and not e.pending]
         if sent and sent[0].n == n + 1 and now - sent[0].last_sent >= self.rto.loss_age():
