@@ -27,6 +27,7 @@ from armloop.host.link.messages import (
     Banner,
     BoardHeartbeat,
     ClearFault,
+    Credits,
     Fault,
     FaultCode,
     Hello,
@@ -45,6 +46,9 @@ from armloop.host.link.messages import (
 )
 from armloop.host.model.arm import ArmModel
 from tests.support import raw_pty
+
+#: The round trip the streamability check assumes for the double (s): a pty and its thread.
+PTY_ROUND_TRIP_S = 0.002
 
 
 @dataclass
@@ -161,7 +165,8 @@ class BoardDouble(threading.Thread):
                 last_joints = now
             if now - last_status >= 0.1:
                 self._send(Status(self.tick, int(self.state), int(self.fault),
-                                  len(self.queue), self.credits() + self.k.credit_lie))
+                                  len(self.queue), self.credits() + self.k.credit_lie,
+                                  seq=(self.expected - 1) % 65536))
                 last_status = last_tx = now
             if now - last_tx >= 0.1:
                 self._send(BoardHeartbeat(self.boot_id, self.tick, int(self.state)))
@@ -188,6 +193,9 @@ class BoardDouble(threading.Thread):
                 self.state = State.HOLD
             elif not self.queue:
                 self._latch(FaultCode.UNDERRUN)
+            else:  # the slot is free: say so, as the firmware does
+                self._send(Credits((self.expected - 1) % 65536, self.credits(),
+                                   int(self.state)))
         if (self.k.fault_after is not None and self._started_seq is not None
                 and self.state == State.RUN):
             self._latch(self.k.fault_code)
@@ -376,7 +384,7 @@ def test_handshake_and_banner(seed_model):
 
 
 @pytest.mark.parametrize("override, words", [
-    ({"version": 1}, ["protocol v1", "this host v2", "rebuild and flash the firmware",
+    ({"version": 1}, ["protocol v1", "this host v3", "rebuild and flash the firmware",
                       "`armloop flash ARM.toml`"]),
     ({"protocol_hash": bytes(8)}, ["built for link protocol 0000000000000000",
                                    "rebuild and flash the firmware", "`armloop flash ARM.toml`"]),
@@ -410,7 +418,7 @@ class OldFirmwareDouble(BoardDouble):
 
 def test_handshake_refuses_a_board_of_the_old_protocol_with_the_fix(seed_model):
     with OldFirmwareDouble(seed_model) as board:
-        with pytest.raises(HandshakeError, match="protocol v1, this host v2: rebuild and flash "
+        with pytest.raises(HandshakeError, match="protocol v1, this host v3: rebuild and flash "
                                                  "the firmware with this armloop: `armloop "
                                                  "flash ARM.toml`"):
             connect(board, seed_model, handshake_timeout=2.0)
@@ -438,7 +446,8 @@ def run_stream(model, pieces, knobs=None, **board_kw):
     with board:
         link = connect(board, model, telemetry=TelemetryLog.for_model(model))
         try:
-            result = stream_move(link, pieces, timeout=20.0)
+            # the double answers over a pty at once, not through a USB adapter's latency
+            result = stream_move(link, pieces, timeout=20.0, round_trip=PTY_ROUND_TRIP_S)
         finally:
             link.close()
     return board, link, result
@@ -462,6 +471,40 @@ def test_credits_bound_the_pieces_in_flight(seed_model):
     assert board.pieces_received == piece_frames(pieces)
     assert board.executed == [p.start_tick for p in pieces]
     assert "QUEUE_FULL" not in link.stats.naks
+
+
+def test_lost_acks_hold_nothing_up(seed_model):
+    """Every piece's first ACK is lost: the board's CREDITS and STATUS, counted after the
+    frame they name, keep the pieces going (no credit probe exists any more); only the
+    retransmissions' duplicate ACKs end the frames' timeouts."""
+    pieces = many_pieces(seed_model)
+    n = len(piece_frames(pieces))
+    board, link, result = run_stream(seed_model, pieces, Knobs(lose_ack=set(range(1, n + 1))),
+                                     queue_depth=2, speed=4.0)
+    assert board.pieces_received == piece_frames(pieces)
+    assert board.executed == [p.start_tick for p in pieces]
+    kinds = [t for _, t in board.accepted]  # no probe: pieces and the START only
+    assert kinds.count(MsgType.PIECE) == n and kinds.count(MsgType.START) == 1 == len(
+        kinds) - n
+    assert link.stats.credit_reports > 0 and result.final_state == "HOLD"
+
+
+def test_an_unstreamable_move_is_refused_before_anything_is_sent(seed_model):
+    """Eight waypoints of the seed arm on a 2-slot queue: a 4-tick piece (20 ms at 200 Hz)
+    is all the time the next piece's slot is free, and a USB adapter's round trip and the
+    frames take longer: refused before the first PIECE, nothing on the board."""
+    from armloop.host.link.streamability import UnstreamableMoveError
+
+    with BoardDouble(seed_model, queue_depth=2) as board:
+        link = connect(board, seed_model)
+        try:
+            with pytest.raises(UnstreamableMoveError, match="with a 2-slot queue the slot "
+                               "for piece .* frees only 4 ticks .*Fix: plan the move"):
+                stream_move(link, many_pieces(seed_model), timeout=20.0)
+            link.poll(0.05)
+        finally:
+            link.close()
+    assert board.accepted == [] and board.rx_seen == []
 
 
 def test_queue_full_is_repaired(seed_model):

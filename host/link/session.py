@@ -53,6 +53,7 @@ from armloop.host.link.messages import (
     Banner,
     BoardHeartbeat,
     ClearFault,
+    Credits,
     EStop,
     Fault,
     FaultCode,
@@ -345,7 +346,10 @@ class BoardLink:
             self.status_count += 1
             self.reports += 1
             self.state, self.tick, self.fault = msg.state, msg.tick, msg.fault
-            self.transport.receive(msg, self.clock())  # credits, while the board runs
+            self.transport.receive(msg, self.clock())  # credits; a frame shown lost
+        elif isinstance(msg, Credits):
+            self.state = msg.state
+            self.transport.receive(msg, self.clock())
         elif isinstance(msg, Fault):
             self.faults.append(msg)
             self.state, self.fault = msg.state, msg.code
@@ -425,6 +429,13 @@ class BoardLink:
                      f"the board holds")
         elif ev.status == AckStatus.BAD_STATE:
             text += f" in state {code_name(State, ev.state)}"
+        elif ev.status == AckStatus.DISCONTINUOUS and ev.state in (State.STOPPING,
+                                                                    State.FAULT):
+            fault = f" (fault {code_name(FaultCode, self.fault)})" if self.fault else ""
+            return (f"{text}: the board had stopped the move before the piece came (state "
+                    f"{code_name(State, ev.state)}{fault}), most often an UNDERRUN: the "
+                    f"pieces did not arrive in time; it holds the pose with gravity "
+                    f"feed-forward")
         elif ev.status in ENVELOPE_WHAT:
             text += (f": the piece {ENVELOPE_WHAT[ev.status]} (the board's motion envelope, "
                      "docs/safety.md)")

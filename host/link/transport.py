@@ -3,8 +3,12 @@
 :class:`Transport` keeps the host's side of the board's sequence check: a window of 8
 unacknowledged frames with cumulative ACKs, go-back-N from the gap on a ``NAK``, an
 adaptive retransmission timeout (:class:`RtoEstimator`, Jacobson/Karels with Karn's
-rule, at least 25 ms) and the board's piece-slot credits. It reads no port and no
-clock: it is given the board's ``ACK``/``NAK``/``STATUS`` messages and the time (s),
+rule, at least 25 ms, its backoff capped by what the caller says the board's queue can
+wait) and the board's piece-slot credits, taken from every frame that carries them
+(``ACK``, ``NAK``, ``STATUS``, ``CREDITS``), each counted after the sequence number it
+names. A ``STATUS`` or ``CREDITS`` that shows the board still waiting for a frame sent a
+round trip ago resends it at once (go-back-N from it). It reads no port and no
+clock: it is given the board's messages and the time (s),
 and returns the encoded frames to write (:meth:`Transport.transmit`,
 :meth:`Transport.service`) and what happened (:data:`Event`). The board session
 (:mod:`armloop.host.link.session`) does the I/O and turns events into errors.
@@ -12,6 +16,7 @@ and returns the encoded frames to write (:meth:`Transport.transmit`,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +31,7 @@ from armloop.host.link.messages import (
     WINDOW,
     Ack,
     AckStatus,
+    Credits,
     Message,
     MsgType,
     Nak,
@@ -34,9 +40,23 @@ from armloop.host.link.messages import (
     Status,
 )
 
-#: While the board's queue is full, a frame it refused is retried this often (s); the
-#: streamer asks for credits as often.
+#: While the board's queue is full, a frame it refused is retried this often (s).
 CREDIT_PROBE_S = 0.02
+#: A report (STATUS, CREDITS) naming a sequence number older than a frame in flight shows
+#: the frame lost once the frame has been out this long: a round trip (SRTT) and a margin
+#: for its spread (4·RTTVAR, as the RTO), at least this floor (s) — the board's poll of
+#: its receive ring and the host's read of the report, which no RTT sample includes.
+REPORT_LOSS_FLOOR_S = 0.004
+#: Above this fraction of bad frames at the board, sequenced frames go out in copies.
+LOSS_FOR_COPIES = 0.05
+#: The copies make a frame lost in all of them at most this likely ...
+COPIES_MISS = 0.1
+#: ... within this many copies (a 66-byte frame at 1 % + 1 % byte faults is lost with
+#: p ~ 0.74: four copies arrive with p ~ 0.7, at four times the bytes; the streamer
+#: lowers the bound to what half the line carries for the move, ``max_copies``).
+MAX_COPIES = 4
+#: The loss estimate follows the board's counters over about this many frames.
+LOSS_WINDOW_FRAMES = 50
 
 
 @dataclass
@@ -45,7 +65,11 @@ class RtoEstimator:
 
     :meth:`sample` takes one round-trip time of a frame sent only once (Karn);
     :meth:`backoff` doubles the timeout after a timeout, up to ``ceiling``, until the
-    next sample. ``rto`` = clamp(SRTT + 4·RTTVAR, floor, ceiling) · 2**backoffs.
+    next sample. ``rto`` = clamp(SRTT + 4·RTTVAR, floor, ceiling) · 2**backoffs, at most
+    ``cap`` (None: no cap; never below ``floor``): the streamer caps the backoff at a
+    quarter of the time the board's queue can still run, so a frame gets several tries
+    before the queue runs dry — the line is a dedicated cable, so a loss is noise, not
+    congestion, and waiting longer only empties the queue.
     """
 
     floor: float = RTO_MIN_S
@@ -55,16 +79,23 @@ class RtoEstimator:
     rttvar: float = 0.0
     backoffs: int = 0
     samples: int = 0
+    cap: float | None = None
+
+    @property
+    def limit(self) -> float:
+        """The largest timeout allowed now: ``ceiling``, or ``cap`` if lower (>= floor)."""
+        return self.ceiling if self.cap is None else max(self.floor, min(self.cap,
+                                                                         self.ceiling))
 
     @property
     def base(self) -> float:
         if self.srtt is None:
-            return min(max(self.initial, self.floor), self.ceiling)
-        return min(max(self.srtt + 4.0 * self.rttvar, self.floor), self.ceiling)
+            return min(max(self.initial, self.floor), self.limit)
+        return min(max(self.srtt + 4.0 * self.rttvar, self.floor), self.limit)
 
     @property
     def rto(self) -> float:
-        return min(self.base * (2.0 ** self.backoffs), self.ceiling)
+        return min(self.base * (2.0 ** self.backoffs), self.limit)
 
     def sample(self, r: float) -> None:
         r = max(float(r), 0.0)
@@ -77,8 +108,16 @@ class RtoEstimator:
         self.backoffs = 0
 
     def backoff(self) -> None:
-        if self.base * (2.0 ** self.backoffs) < self.ceiling:
+        if self.base * (2.0 ** self.backoffs) < self.limit:
             self.backoffs += 1
+
+    def loss_age(self) -> float:
+        """How long a frame must have been out for a report without it to show it lost (s):
+        SRTT + 4·RTTVAR, at least :data:`REPORT_LOSS_FLOOR_S`; the initial RTO before any
+        sample."""
+        if self.srtt is None:
+            return self.initial
+        return max(self.srtt + 4.0 * self.rttvar, REPORT_LOSS_FLOOR_S)
 
 
 @dataclass
@@ -90,6 +129,9 @@ class LinkStats:
     sequenced_sent: int = 0
     retransmissions: int = 0
     timeouts: int = 0
+    copies_sent: int = 0  # extra copies of sequenced frames on a lossy line
+    report_retransmits: int = 0  # go-back-N started by a STATUS/CREDITS without the frame
+    credit_reports: int = 0  # CREDITS frames received
     naks: dict[str, int] = field(default_factory=dict)
     acks: int = 0
     duplicate_acks: int = 0
@@ -179,12 +221,16 @@ class Transport:
         self._next_n = 1
         self._acked_n = 0
         self._window: list[Outstanding] = []
+        self.line_loss = 0.0  # fraction of the host's frames the board received bad
+        self.max_copies = MAX_COPIES
+        self._rx_counts: tuple[int, tuple[int, ...]] | None = None
 
     def reset(self, credits: int) -> None:
         """Start a new session: sequence 1 next, nothing in flight, ``credits`` free slots."""
         self._next_n, self._acked_n, self._credits_n = 1, 0, 0
         self.credits = credits
         self._window.clear()
+        self._rx_counts = None  # the line's loss estimate stays: the same cable
 
     # -- the window -----------------------------------------------------------------------
 
@@ -242,7 +288,10 @@ class Transport:
                 break  # no room on the board for a new slot yet: keep the order
             e.refused = False
             flags = FLAG_RETX if e.sent else 0
-            out.append(e.msg.encode(seq=e.n % SEQ_MOD, flags=flags))
+            frame = e.msg.encode(seq=e.n % SEQ_MOD, flags=flags)
+            copies = self.copies()
+            out += [frame] * copies
+            self.stats.copies_sent += copies - 1
             if e.sent:
                 self.stats.retransmissions += 1
             else:
@@ -253,6 +302,33 @@ class Transport:
             e.pending = False
             e.in_board = True
         return out
+
+    def copies(self) -> int:
+        """Copies of each sequenced frame sent back to back: 1 on a clean line; on a lossy
+        one (the board's counters show more than :data:`LOSS_FOR_COPIES` of the frames
+        it received bad) as many as make a frame lost with every copy less likely than
+        :data:`COPIES_MISS`, at most ``max_copies``. The board takes the first copy
+        that arrives and answers the others as duplicates."""
+        p = self.line_loss
+        if p < LOSS_FOR_COPIES:
+            return 1
+        return min(self.max_copies, max(1, math.ceil(math.log(COPIES_MISS) / math.log(p))))
+
+    def _on_line_counts(self, st: Status) -> None:
+        """The board's receive counters in a STATUS: the fraction of frames it received
+        bad since the last STATUS, folded into :attr:`line_loss` (EWMA over about
+        :data:`LOSS_WINDOW_FRAMES` frames)."""
+        ok = st.rx_ok
+        bad = (st.rx_bad_cobs, st.rx_bad_crc, st.rx_too_long, st.rx_too_short)
+        if self._rx_counts is not None:
+            d_ok = (ok - self._rx_counts[0]) % SEQ_MOD
+            d_bad = sum((b - b0) % SEQ_MOD for b, b0 in zip(bad, self._rx_counts[1],
+                                                              strict=True))
+            n = d_ok + d_bad
+            if n:
+                w = min(1.0, n / LOSS_WINDOW_FRAMES)
+                self.line_loss += w * (d_bad / n - self.line_loss)
+        self._rx_counts = (ok, bad)
 
     def check_timeouts(self, now: float) -> list[Event]:
         """Go back N if the oldest frame sent has waited an RTO by ``now``: it and the
@@ -284,19 +360,44 @@ class Transport:
     # -- receiving ------------------------------------------------------------------------
 
     def receive(self, msg: Message, now: float) -> list[Event]:
-        """Take a board message received at ``now``: ``ACK`` and ``NAK`` move the window,
-        ``STATUS`` may count credits; any other message is not the transport's."""
+        """Take a board message received at ``now``: ``ACK`` and ``NAK`` move the window;
+        ``STATUS`` and ``CREDITS`` count credits and may show a frame lost; any other
+        message is not the transport's."""
         if isinstance(msg, Ack):
             return self._on_ack(msg, now)
         if isinstance(msg, Nak):
             return self._on_nak(msg, now)
-        if isinstance(msg, Status):
-            # Pieces are consumed only while the board runs; otherwise the ACKs' credits
-            # are exact. A STATUS may predate frames in flight, so only when none are.
-            if msg.state in (State.RUN, State.STOPPING) and not any(
-                    e.in_board for e in self._window):
-                self.credits, self._credits_n = msg.credits, self._acked_n
+        if isinstance(msg, (Status, Credits)):
+            if isinstance(msg, Credits):
+                self.stats.credit_reports += 1
+            else:
+                self._on_line_counts(msg)
+            self._on_report(msg.seq, msg.credits, now)
         return []
+
+    def _take_credits(self, n: int, credits: int) -> None:
+        """Credits counted after sequence ``n`` (unwrapped): newer than the last count, or
+        as new (the board's later report after the same frame: slots only free)."""
+        if n >= self._credits_n:
+            self.credits, self._credits_n = credits, n
+
+    def _on_report(self, seq: int, credits: int, now: float) -> None:
+        """A report (not an ACK: only the ACK carries a frame's status): the board had
+        accepted every frame up to ``seq`` and had ``credits`` free slots after them."""
+        n = self._unwrap(seq)
+        if n >= self._next_n:
+            return  # names a frame never sent: a report from before this session
+        self._take_credits(n, credits)
+        sent = [e for e in self._window if e.n > n and e.sent and not e.pending]
+        if sent and sent[0].n == n + 1 and now - sent[0].last_sent >= self.rto.loss_age():
+            # The board reported after this frame should have reached it, without it: it
+            # was lost on the way (or is being checked, which a resend leaves alone).
+            # Go back N from it now; a loss the board shows is noise, not a slow link.
+            self.stats.report_retransmits += 1
+            self.rto.backoffs = 0
+            for e in self._window:
+                if e.n > n and e.sent:
+                    e.pending = True
 
     def _unwrap(self, seq: int) -> int:
         ref = self._acked_n
@@ -308,8 +409,8 @@ class Transport:
     def _on_ack(self, msg: Ack, now: float) -> list[Event]:
         self.stats.acks += 1
         n = self._unwrap(msg.seq)
-        if n >= self._credits_n:
-            self.credits, self._credits_n = msg.credits, n
+        if n < self._next_n:
+            self._take_credits(n, msg.credits)
         if n <= self._acked_n:
             self.stats.duplicate_acks += 1
             return []
@@ -340,8 +441,8 @@ class Transport:
             return [NoSession()]
         e_n = self._unwrap(msg.expected)
         credits = 0 if msg.reason == NakReason.QUEUE_FULL else msg.credits
-        if e_n - 1 >= self._credits_n:
-            self.credits, self._credits_n = credits, e_n - 1
+        if e_n - 1 < self._next_n:
+            self._take_credits(e_n - 1, credits)
         events: list[Event] = []
         if e_n - 1 > self._acked_n and e_n - 1 < self._next_n:
             # A NAK implies everything before `expected` was accepted.
