@@ -50,7 +50,7 @@ import numpy as np
 
 from armloop.codegen.firmware_build import build_firmware
 from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
-from armloop.codegen.pieces_fixed import FixedPiece, fd_widths, quantize_trajectory
+from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.quantize import quantize
 from armloop.codegen.runtime_ref import (
     FAULT,
@@ -70,6 +70,7 @@ from armloop.hil.runtime_sim import build_probe, parse_probe
 from armloop.hil.session import StreamMove, predict_session, run_session
 from armloop.hil.simavr_rig import F_CPU
 from armloop.hil.wiring import Wiring, runaway_bound, tracking_stop_bound
+from armloop.host.link.streamer import fixed_pieces
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.closed_loop import Block
 from armloop.host.model.errors import ArmloopError
@@ -236,11 +237,10 @@ def compare(emulated: CosimResult, predicted: CosimResult) -> dict[str, Any]:
 
 def _pieces(model: ArmModel, traj: PiecewisePolynomial, truncate: float | None
             ) -> list[FixedPiece]:
-    cpr = model.joints[0].encoder.counts / (2 * math.pi)
     if any(j.encoder.counts != model.joints[0].encoder.counts for j in model.joints):
         raise ArmloopError("moves on the emulated board need the same encoder resolution "
                            "on every joint (one counts-per-rad for the pieces)")
-    pieces = quantize_trajectory(traj, cpr, model.control.rate_hz, widths=fd_widths(model))
+    pieces = fixed_pieces(model, traj)  # no piece shorter than the board's queue needs
     if truncate is not None:
         total = sum(p.ticks for p in pieces)
         pieces = [p for p in pieces if p.start_tick < truncate * total]

@@ -93,14 +93,23 @@ def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
     return model_from_dict(data, f"generated_arm({seed})")
 
 
-#: Uno wiring for the first two joints of any arm: (quadrature A, B, potentiometer, PWM, dir)
-UNO_JOINT_PINS = ((2, 4, "A2", 5, 7), ("A0", "A1", "A3", 6, 8))
+#: Uno wiring for the first three joints of any arm: (quadrature A, B, potentiometer, PWM,
+#: dir); the third on Timer2's OC2B (D3)
+UNO_JOINT_PINS = ((2, 4, "A2", 5, 7), ("A0", "A1", "A3", 6, 8), (12, 13, "A4", 3, 11))
+
+
+def six_arm_first_joints(n: int) -> ArmModel:
+    """The six-joint example arm cut to its first ``n`` joints (a model of its own)."""
+    data = tomllib.loads(SIX_ARM.read_text())
+    data["joint"] = data["joint"][:n]
+    return model_from_dict(data, f"six_joint_arm.toml (first {n} joints)")
 
 
 def on_uno_pins(model: ArmModel) -> ArmModel:
-    """``model`` (at most two joints) wired to the Uno's pins as the seed arm is: quadrature
-    joints on D2/D4 and A0/A1, potentiometers on A2 and A3, PWM on D5 and D6 (Timer0),
-    direction on D7 and D8 (the generated arms come without ``[joint.pins]``)."""
+    """``model`` (at most three joints) wired to the Uno's pins as the seed arm is: quadrature
+    joints on D2/D4 and A0/A1 (the third on D12/D13), potentiometers on A2, A3 (A4), PWM on
+    D5 and D6 (Timer0; the third D3, Timer2), direction on D7 and D8 (D11) (the generated
+    arms come without ``[joint.pins]``)."""
     if model.n > len(UNO_JOINT_PINS):
         raise ValueError(f"{model.n} joints: the test wiring covers {len(UNO_JOINT_PINS)}")
     joints = []

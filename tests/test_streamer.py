@@ -283,6 +283,7 @@ class BoardDouble(threading.Thread):
 # ----------------------------------------------------------------------------- tests
 
 from armloop.codegen.pieces_fixed import quantize_trajectory  # noqa: E402
+from armloop.codegen.streaming import min_piece_ticks  # noqa: E402
 from armloop.host.link.errors import (  # noqa: E402
     BoardFaultError,
     BoardResetError,
@@ -293,7 +294,7 @@ from armloop.host.link.errors import (  # noqa: E402
 )
 from armloop.host.link.messages import RTO_MIN_S, HandshakeError, MsgType  # noqa: E402
 from armloop.host.link.session import BoardLink  # noqa: E402
-from armloop.host.link.streamer import stream_move  # noqa: E402
+from armloop.host.link.streamer import fixed_pieces, stream_move  # noqa: E402
 from armloop.host.link.telemetry import TelemetryLog  # noqa: E402
 from armloop.host.link.transport import RtoEstimator  # noqa: E402
 from armloop.host.model.errors import ArmloopError  # noqa: E402
@@ -309,12 +310,13 @@ def seed_pieces(model):
 
 
 def many_pieces(model):
-    """Eight waypoints: 21 pieces (more than the double's queue holds)."""
+    """Eight waypoints: more pieces than the double's queue of 2 holds, each long enough
+    for a queue of 2 slots (the streamer refuses shorter ones before START)."""
     poses = np.radians([[0, 0], [20, 10], [0, 30], [30, 0], [10, 10], [40, 20], [0, 0],
                         [15, -15]])
     wp = plan_waypoints_for_model(model, poses)
-    return quantize_trajectory(wp.trajectory, model.joints[0].encoder.counts / (2 * np.pi),
-                               model.control.rate_hz)
+    return fixed_pieces(model, wp.trajectory,
+                        min_piece_ticks(2, model.control.rate_hz, model.n))
 
 
 def piece_frames(pieces):

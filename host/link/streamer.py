@@ -16,10 +16,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NoReturn
 
-import numpy as np
-
 from armloop.codegen.envelope import require_within
-from armloop.codegen.pieces_fixed import fd_widths, quantize_trajectory, setpoint_q8
+from armloop.codegen.pieces_fixed import setpoint_q8
+from armloop.codegen.streaming import (
+    StreamingError,
+    board_pieces,
+    min_piece_ticks,
+    refill_time,
+    short_pieces,
+)
 from armloop.host.link.errors import (
     BoardFaultError,
     BoardResetError,
@@ -43,7 +48,6 @@ from armloop.host.link.messages import (
 from armloop.host.link.session import POLL_S, BoardLink
 from armloop.host.link.transport import CREDIT_PROBE_S, Outstanding
 from armloop.host.model.errors import ArmloopError
-from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 
 if TYPE_CHECKING:
     from armloop.codegen.pieces_fixed import FixedPiece
@@ -164,6 +168,50 @@ def stop_on_interrupt(link: BoardLink, interrupts: Callable[[], int],
         f"{fault} and holds {link.held_pose_text()}")
 
 
+def check_piece_lengths(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> None:
+    """Refuse a move with a piece shorter than a ``depth``-slot queue needs at ``rate_hz``
+    (``armloop.codegen.streaming.min_piece_ticks``): the queue would run dry under it.
+    A move that fits the queue whole needs no refill."""
+    if len(pieces) <= depth:
+        return
+    n = len(pieces[0].diffs)
+    try:
+        need = min_piece_ticks(depth, rate_hz, n)
+    except StreamingError as exc:
+        raise MoveRefusedError(f"the move has {len(pieces)} pieces but {exc}; build for a "
+                               "board with more RAM or fewer joints") from None
+    bad = short_pieces(pieces, need)
+    if bad:
+        p = pieces[bad[0]]
+        raise MoveRefusedError(
+            f"piece {bad[0] + 1}/{len(pieces)} lasts {p.ticks} ticks, shorter than the "
+            f"{need} ticks a queue of {depth} slots at {rate_hz:g} Hz needs to be refilled "
+            f"in time ({refill_time(n, rate_hz).total(need) * 1e3:.0f} ms worst case): the "
+            "queue would run dry; make the pieces with armloop.host.link.streamer."
+            "fixed_pieces (it merges short pieces)")
+
+
+def underrun_cause(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> str:
+    """Why a queue runs dry, and what to do: said with an UNDERRUN fault."""
+    n = len(pieces[0].diffs)
+    shortest = min(p.ticks for p in pieces)
+    try:
+        need = min_piece_ticks(depth, rate_hz, n)
+        refill = f"{refill_time(n, rate_hz).total(need) * 1e3:.0f} ms"
+    except StreamingError:
+        need, refill = None, "longer than any piece"
+    cause = (f"The board's queue ran dry: it has {depth} slot{'s' if depth != 1 else ''} "
+             f"and the shortest piece lasts {shortest} ticks ({shortest / rate_hz * 1e3:.0f} "
+             f"ms at {rate_hz:g} Hz), while refilling a slot can take up to {refill}")
+    if need is not None and shortest >= need:
+        return (f"{cause}; the pieces are long enough for a clean line, so the line or the "
+                "host was slower than that (a lossy cable, a USB adapter with a long "
+                "latency timer, a busy host): check the cable and rerun")
+    return (f"{cause}. Fix: stream pieces made by armloop (they are merged to at least "
+            f"{need} ticks), or get a deeper queue: fewer joints, a lower control rate, or a "
+            "board with more RAM (the Mega)")
+
+
 def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                 on_progress: ProgressCallback | None = None,
                 timeout: float | None = None, check_pose: bool = True,
@@ -207,6 +255,7 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
 
     if link.model is not None:  # what the board would refuse, named before anything moves
         require_within(link.model, pieces)
+    check_piece_lengths(pieces, link.banner.queue_depth, rate)
     link.check_fault()
     if check_pose:
         check_start(link, pieces)
@@ -276,6 +325,9 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
         if not isinstance(exc, (LinkLostError, BoardResetError, BoardFaultError,
                                 MoveInterruptedError)):
             link.stop()
+        if isinstance(exc, BoardFaultError) and exc.code == FaultCode.UNDERRUN:
+            raise BoardFaultError(f"{exc}. {underrun_cause(pieces, link.banner.queue_depth, rate)}",
+                                  exc.code) from None
         raise
     except KeyboardInterrupt:
         link.stop()
@@ -286,20 +338,15 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                         link.stats.as_dict(link.decoder), link.state_name())
 
 
-def fixed_pieces(model: ArmModel, pp: Any) -> list[FixedPiece]:
-    """A trajectory (rad, s) as the firmware's fixed-point pieces, in each joint's counts.
+def fixed_pieces(model: ArmModel, pp: Any, min_ticks: int | None = None) -> list[FixedPiece]:
+    """A trajectory (rad, s) as the firmware's fixed-point pieces, in each joint's counts,
+    none shorter than the board's queue needs.
 
-    ``quantize_trajectory`` takes one counts-per-rad; joints with other encoders are
-    scaled to it first (the coefficients change by the ratio of their counts, a power
-    of two for binary encoders, so exactly). A piece whose differences leave the widths
-    the firmware keeps of them is refused (``armloop.codegen.pieces_fixed.check_fd_widths``).
+    ``armloop.codegen.streaming.board_pieces``: sliver pieces merged into quintic pieces
+    within half a count of the plan (or the move re-timed), the minimum ``min_ticks``
+    defaulting to the Uno's (the shallowest queue, so it suits every board); joints with
+    other encoders scaled to the first one's counts (exactly: a power of two for binary
+    encoders); a piece whose differences leave the widths the firmware keeps of them is
+    refused (``armloop.codegen.pieces_fixed.check_fd_widths``).
     """
-    counts = np.array([j.encoder.counts for j in model.joints], dtype=float)
-    if pp.pieces[0].coeffs.shape[0] != model.n:
-        raise ArmloopError(f"the trajectory has {pp.pieces[0].coeffs.shape[0]} joints, the "
-                           f"model {model.n}")
-    cpr0 = counts[0] / (2 * math.pi)
-    if np.any(counts != counts[0]):
-        ratio = (counts / counts[0])[:, None]
-        pp = PiecewisePolynomial([FloatPiece(p.duration, p.coeffs * ratio) for p in pp.pieces])
-    return quantize_trajectory(pp, cpr0, model.control.rate_hz, widths=fd_widths(model))
+    return board_pieces(model, pp, min_ticks)[0]

@@ -13,6 +13,7 @@ from armloop.codegen.firmware_build import (
     load_board,
     publish_firmware,
 )
+from armloop.codegen.streaming import streaming_figures
 from armloop.codegen.toolchain import ToolMissing, build_dir
 from armloop.hil.runtime_sim import measure_model
 from armloop.host.app.commands._common import (
@@ -21,6 +22,7 @@ from armloop.host.app.commands._common import (
     add_subcommand,
     model_from_args,
     print_json,
+    warn,
 )
 from armloop.host.model.errors import ArmloopError
 
@@ -68,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
                                             "indirect_calls": isr["indirect"],
                                             "allocators": isr["allocators"],
                                             "reachable": len(isr["reachable"])}}
+    streaming = streaming_figures(model, board)
+    report["streaming"] = streaming.as_dict()
     problems = []
     if isr["forbidden"] or isr["indirect"]:
         problems.append("the control tick reaches " + ", ".join(
@@ -92,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
         print_json(report)
     else:
         _print(report)
+    if streaming.warning():
+        warn(streaming.warning())
     if problems:
         raise ArmloopError("; ".join(problems) + f" (nothing written to {out})")
     return 0
@@ -103,7 +109,13 @@ def _print(r: dict[str, Any]) -> None:
     print(f"  flash {r['flash_bytes']:>7} / {r['flash_budget']} bytes ({r['flash_share']:.1%})")
     print(f"  RAM   {r['ram_bytes']:>7} / {r['ram_budget']} bytes ({r['ram_share']:.1%}; "
           "static, the stack reserve excluded)")
-    print(f"  piece queue: {r['queue_depth']} slots")
+    st = r["streaming"]
+    if st["min_piece_ticks"] is None:
+        print(f"  piece queue: {r['queue_depth']} slots; {st['problem']}")
+    else:
+        print(f"  piece queue: {r['queue_depth']} slots of {st['slot_bytes']} bytes; shortest "
+              f"piece streamed {st['min_piece_ticks']} ticks ({st['min_piece_ms']:.0f} ms; a "
+              f"slot refills within {st['refill_ms']:.0f} ms)")
     c = r["isr_check"]
     ok = not (c["forbidden"] or c["indirect_calls"] or c["allocators"])
     print(f"  control tick: {c['reachable']} routines reachable, "

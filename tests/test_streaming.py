@@ -1,0 +1,265 @@
+"""The shortest piece a board's queue can take, and pieces merged to at least that long.
+
+``armloop.codegen.streaming`` derives the minimum from the queue depth, the rate and the
+link's worst refill time; ``armloop.host.model.trajectory.merge`` merges sliver pieces
+into quintics within half a count of the plan (or re-times the move). Property tests
+over generated arms and every profile, then streams of a 3-joint Uno arm on the native
+board in real time (the board's ticks at the arm's rate, the host on a pty): 0 underruns.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, seed, settings
+from hypothesis import strategies as st
+
+from armloop.codegen import streaming as S
+from armloop.codegen.firmware_build import load_board, queue_depth
+from armloop.codegen.pieces_fixed import evaluate_ticks
+from armloop.hil.targets import native_board
+from armloop.host.link import session, transport
+from armloop.host.link.errors import MoveRefusedError
+from armloop.host.link.session import BoardLink
+from armloop.host.link.streamer import check_piece_lengths, fixed_pieces, stream_move
+from armloop.host.model.errors import PlanningError
+from armloop.host.model.trajectory.merge import (
+    merge_short_pieces,
+    quintic_hermite,
+    stretch_trajectory,
+)
+from armloop.host.model.trajectory.pieces import polyval_derivs
+from armloop.host.model.trajectory.planner import plan_move
+from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model
+from tests.support import generated_arm, on_uno_pins, six_arm_first_joints
+
+SIX3 = on_uno_pins(six_arm_first_joints(3))
+#: The S-curve that ran the 2-slot queue dry on the emulated Uno in 8 of 8 runs.
+SCURVE_TO = np.array([1.5, -1.0, 0.8])
+
+
+# ----------------------------------------------------------------------------- the figure
+
+
+@seed(1212)
+@settings(max_examples=200, deadline=None)
+@given(depth=st.integers(2, 16), rate=st.sampled_from([100.0, 200.0, 250.0, 500.0, 1000.0]),
+       n=st.integers(1, 6))
+def test_min_piece_ticks_is_the_smallest_that_outlasts_a_refill(depth, rate, n):
+    try:
+        need = S.min_piece_ticks(depth, rate, n)
+    except S.StreamingError:
+        rt = S.refill_time(n, rate)
+        assert (depth - 1) / rate <= rt.board_per_tick  # checked slower than it runs
+        return
+    rt = S.refill_time(n, rate)
+    assert (depth - 1) * need / rate >= rt.total(need)
+    if need > 1:
+        assert (depth - 1) * (need - 1) / rate < rt.total(need - 1)
+
+
+def test_refill_time_parts_are_the_stated_figures():
+    rt = S.refill_time(3, 1000.0)
+    byte = 10 / 250000
+    # probe (12 bytes on the wire) and its ACK (13) after up to one probe period
+    assert rt.credit_notice == pytest.approx(0.020 + 2 * 0.016 + 25 * byte)
+    # three degree-5 PIECE frames of one joint each: 4 + 10 + 48 + 2 + 2 bytes
+    assert S.piece_frame_bytes(3) == 3 * 66
+    assert S.piece_frame_bytes(6, 2) == 3 * 66  # two joints a frame
+    assert rt.down == pytest.approx(0.016 + 198 * byte)
+    assert rt.board_fixed == pytest.approx(0.001)
+    assert rt.board_per_tick == pytest.approx(3 * 1000 / (16e6 * 0.6))
+    # the host's own periods are the ones the figure assumes
+    assert S.HOST_POLL_S == session.POLL_S and S.CREDIT_PROBE_S == transport.CREDIT_PROBE_S
+
+
+def test_one_slot_cannot_be_refilled_in_time():
+    with pytest.raises(S.StreamingError, match="1 slot cannot be refilled"):
+        S.min_piece_ticks(1, 200.0, 2)
+
+
+def test_figures_of_the_example_and_generated_arms():
+    # the 2-slot Uno queue of three joints at 1 kHz: a piece must outlast a whole refill
+    f = S.streaming_figures(SIX3, "uno")
+    assert (f.queue_depth, f.slot_bytes) == (2, 154)
+    assert f.min_piece_ticks == S.min_piece_ticks(2, 1000.0, 3) == 117
+    assert f.warning() is not None and "154 bytes" in f.warning() and "Mega" in f.warning()
+    m = S.streaming_figures(SIX3, "mega")
+    assert m.queue_depth == 8 and m.min_piece_ticks == 12 and m.warning() is None
+    for s in range(5):
+        arm = generated_arm(s, 3)
+        for b in ("uno", "mega"):
+            fig = S.streaming_figures(arm, b)
+            assert fig.queue_depth == queue_depth(arm, load_board(b))
+            assert fig.min_piece_ticks == S.min_piece_ticks(fig.queue_depth,
+                                                            arm.control.rate_hz, 3)
+
+
+@pytest.mark.avr
+def test_envelope_check_cost_is_within_the_bound():
+    from armloop.hil.envelope_check import avr_check_cycles
+
+    for arm in (six_arm_first_joints(3), generated_arm(4, 2)):
+        got = avr_check_cycles(arm)["cycles_per_joint_state"]
+        assert got <= S.ENVELOPE_CYCLES_PER_JOINT_STATE
+
+
+# ----------------------------------------------------------------------------- the merge
+
+
+def test_quintic_hermite_meets_both_ends():
+    rng = np.random.default_rng(3)
+    start, end = rng.normal(size=(3, 4)), rng.normal(size=(3, 4))
+    c = quintic_hermite(0.37, start, end)
+    for o in range(3):
+        assert np.allclose(polyval_derivs(c, np.array([0.0]), o)[:, 0], start[o])
+        assert np.allclose(polyval_derivs(c, np.array([0.37]), o)[:, 0], end[o])
+
+
+def _check_merged(model, plan, pieces, merged, min_ticks):
+    """Every piece >= min_ticks; the merged trajectory within tolerance of the (re-timed)
+    plan and within the limits; the fixed pieces equal the merged trajectory's ticks."""
+    rate = model.control.rate_hz
+    assert len(pieces) == 1 or min(p.ticks for p in pieces) >= min_ticks
+    ref = stretch_trajectory(plan, merged.stretch) if merged.stretch != 1 else plan
+    tr = merged.trajectory
+    assert tr.duration == pytest.approx(ref.duration, rel=1e-12, abs=1e-12)
+    t = np.linspace(0.0, tr.duration, max(200, int(tr.duration * rate * 4)))
+    a, b = tr.sample(t), ref.sample(t)
+    tol = S.merge_tolerance(model)
+    # the merge checks 97 points per span: between them a smooth error can grow by a few
+    # per cent of its peak at most
+    assert np.all(np.max(np.abs(a.q - b.q), axis=0) <= 1.05 * tol)
+    slack = 1 + 1e-6
+    for got, lim, plan_peak in ((a.qd, model.v_max, b.qd), (a.qdd, model.a_max, b.qdd)):
+        assert np.all(np.max(np.abs(got), axis=0)
+                      <= np.maximum(lim, np.max(np.abs(plan_peak), axis=0)) * slack)
+    # the integer pieces are the merged trajectory's, to the quantizer's budget (counts of
+    # the first joint's encoder, to which fixed_pieces scales every joint)
+    cpr0 = model.joints[0].encoder.counts / (2 * math.pi)
+    scale = np.array([j.encoder.counts for j in model.joints]) / model.joints[0].encoder.counts
+    ticks = np.arange(sum(p.ticks for p in pieces)) / rate
+    q_int = evaluate_ticks(pieces) / 2.0**40
+    assert np.max(np.abs(q_int - tr.sample(ticks).q * scale * cpr0)) <= 1 / 16
+
+
+@seed(4242)
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(arm_seed=st.integers(0, 10_000), joints=st.integers(1, 3),
+       profile=st.sampled_from(["trapezoid", "scurve", "quintic"]),
+       frac=st.lists(st.floats(0.05, 0.95), min_size=3, max_size=3))
+def test_merged_pieces_are_long_enough_and_close_to_the_plan(arm_seed, joints, profile, frac):
+    model = generated_arm(arm_seed, joints)
+    lo = np.array([j.limits.q_min for j in model.joints])
+    hi = np.array([j.limits.q_max for j in model.joints])
+    q1 = np.clip(lo + (hi - lo) * np.array(frac[:joints]), lo, hi) * 0.9
+    plan = plan_move(model, np.zeros(joints), q1, profile=profile).trajectory
+    need = S.streaming_figures(model, "uno").min_piece_ticks
+    try:
+        pieces, merged = S.board_pieces(model, plan)
+    except PlanningError as exc:  # refused with the reason, never a short piece
+        assert "pieces of at least" in str(exc)
+        return
+    _check_merged(model, plan, pieces, merged, need)
+
+
+@pytest.mark.parametrize("profile", ["trapezoid", "scurve", "quintic"])
+def test_six3_scurve_and_friends_merge(profile):
+    plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile=profile).trajectory
+    pieces, merged = S.board_pieces(SIX3, plan)
+    _check_merged(SIX3, plan, pieces, merged, 117)
+    if profile == "quintic":  # one long piece per error budget: nothing to merge
+        assert merged.stretch == 1 and merged.merged == 0
+
+
+def test_waypoints_and_task_line_merge():
+    rng = np.random.default_rng(10)
+    lo = np.array([j.limits.q_min for j in SIX3.joints]) * 0.8
+    hi = np.array([j.limits.q_max for j in SIX3.joints]) * 0.8
+    poses = np.vstack([np.zeros(3), lo + (hi - lo) * rng.random((9, 3))])
+    for prof in ("trapezoid", "scurve"):
+        plan = plan_waypoints_for_model(SIX3, poses, profile=prof).trajectory
+        pieces, merged = S.board_pieces(SIX3, plan)
+        _check_merged(SIX3, plan, pieces, merged, 117)
+    line = plan_move(SIX3, np.zeros(3), np.array([0.5, -0.5, 0.3]), space="task").trajectory
+    assert min(p.duration for p in line.pieces) < 0.01  # knots a few ms apart
+    pieces, merged = S.board_pieces(SIX3, line)
+    _check_merged(SIX3, line, pieces, merged, 117)
+
+
+def test_a_merge_that_cannot_fit_is_refused_with_the_reason():
+    plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
+    with pytest.raises(PlanningError, match="cannot be made of pieces of at least"):
+        merge_short_pieces(plan, 0.117, np.full(3, 1e-9), SIX3.v_max, SIX3.a_max, SIX3.j_max)
+
+
+def test_short_pieces_are_refused_before_start():
+    from armloop.codegen.pieces_fixed import quantize_trajectory
+
+    plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
+    raw = quantize_trajectory(plan, 4096 / (2 * math.pi), 1000.0)  # the planner's slivers
+    with pytest.raises(MoveRefusedError, match="shorter than the 117 ticks a queue of 2"):
+        check_piece_lengths(raw, 2, 1000.0)
+    check_piece_lengths(raw, len(raw), 1000.0)  # fits the queue whole: no refill
+
+
+# ----------------------------------------------------------------------------- streams
+
+
+def _stream(model, pp, runs=1):
+    """Stream ``pp`` on a real-time native board ``runs`` times: every run ends in HOLD with
+    no fault, and the board counts 0 underruns."""
+    pieces = fixed_pieces(model, pp)
+    for _ in range(runs):
+        with native_board.NativeBoard(model) as board:
+            link = BoardLink.open(board.port, model, "arm.toml")
+            try:
+                link.prepare()
+                result = stream_move(link, pieces, timeout=60.0)
+                link.poll(0.25)
+                assert result.final_state == "HOLD"
+                assert link.last_status is not None and link.last_status.underruns == 0
+                assert not link.fault
+            finally:
+                link.close()
+    return pieces
+
+
+@pytest.mark.native
+def test_six3_scurve_streams_without_underrun_repeatedly():
+    plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
+    _stream(SIX3, plan, runs=3)
+
+
+@pytest.mark.native
+@pytest.mark.parametrize("model", [SIX3, on_uno_pins(generated_arm(8, 3))],
+                         ids=["six_joint_arm-first-3", "generated-8"])
+def test_three_joint_uno_streams_waypoints_planned_csv_and_task_line(model, tmp_path):
+    from armloop.host.app.commands.plan import write_csv
+    from armloop.host.app.commands.stream import load_waypoints, refit_planned
+
+    assert S.streaming_figures(model, "uno").queue_depth == 2
+    lo = np.array([j.limits.q_min for j in model.joints])
+    hi = np.array([j.limits.q_max for j in model.joints])
+    rng = np.random.default_rng(12)
+    poses = np.vstack([np.zeros(3), lo * 0.1 + (hi - lo) * 0.8 * rng.random((9, 3))])
+    poses = np.clip(poses, lo * 0.9, hi * 0.9)
+    wp = tmp_path / "poses.toml"
+    wp.write_text("poses = [" + ", ".join("[" + ", ".join(f"{x:.6f}" for x in q) + "]"
+                                         for q in poses) + "]\n")
+    waypoints = plan_waypoints_for_model(model, load_waypoints(wp, model)[0],
+                                         profile="scurve").trajectory
+    target = np.clip(np.array([0.6, -0.5, 0.4]), lo * 0.9, hi * 0.9)
+    csv_path = tmp_path / "move.csv"
+    write_csv(model, plan_move(model, np.zeros(3), target, profile="scurve"),
+              model.control.rate_hz, str(csv_path))
+    planned = refit_planned(csv_path, model)
+    moves = [waypoints, planned]
+    try:
+        moves.append(plan_move(model, np.zeros(3), target, space="task").trajectory)
+    except PlanningError as exc:  # a generated arm's tip may not reach the line
+        assert "reach" in str(exc) or "limit" in str(exc)
+    for pp in moves:
+        _stream(model, pp)
