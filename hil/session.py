@@ -306,14 +306,16 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
         if any(m.kind == "pull" for m in moves):
             proxy = FaultProxy(rig.pty).start()
             port = proxy.port
+        # made before the handshake: merging and checking a move's pieces takes a moment
+        # the host could not spend silent on an open link (the board's 500 ms watchdog)
+        move_pieces = [mv.pieces(model) for mv in moves]
         say(f"handshake on {rig.pty}")
         link = BoardLink.open(port, model, model.name, handshake_timeout=HANDSHAKE_S,
                               telemetry=tlog, link_timeout=HOST_LINK_TIMEOUT_S)
         banner = dict(link.banner.__dict__) if link.banner is not None else {}
         link.prepare(timeout=PREPARE_S)
         lost = False
-        for mv in moves:
-            pieces = mv.pieces(model)
+        for mv, pieces in zip(moves, move_pieces, strict=True):
             say(f"streaming {mv.name} ({len(pieces)} pieces, {mv.kind})")
             out = MoveOutcome(mv.name, mv.kind, len(pieces))
             t0 = time.perf_counter()

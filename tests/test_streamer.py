@@ -316,7 +316,7 @@ def many_pieces(model):
                         [15, -15]])
     wp = plan_waypoints_for_model(model, poses)
     return fixed_pieces(model, wp.trajectory,
-                        min_piece_ticks(2, model.control.rate_hz, model.n))
+                        min_piece_ticks(2, model.control.rate_hz, model.n), depth=2)
 
 
 def piece_frames(pieces):

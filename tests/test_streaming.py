@@ -2,13 +2,14 @@
 
 ``armloop.codegen.streaming`` derives the minimum from the queue depth, the rate and the
 link's worst refill time; ``armloop.host.model.trajectory.merge`` merges sliver pieces
-into quintics within half a count of the plan (or re-times the move). Property tests
+into quintics within one count of the plan (or re-times the move). Property tests
 over generated arms and every profile, then streams of a 3-joint Uno arm on the native
 board in real time (the board's ticks at the arm's rate, the host on a pty): 0 underruns.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -24,6 +25,7 @@ from armloop.host.link import session, transport
 from armloop.host.link.errors import MoveRefusedError
 from armloop.host.link.session import BoardLink
 from armloop.host.link.streamer import check_piece_lengths, fixed_pieces, stream_move
+from armloop.host.model.arm import load_model
 from armloop.host.model.errors import PlanningError
 from armloop.host.model.trajectory.merge import (
     merge_short_pieces,
@@ -33,7 +35,7 @@ from armloop.host.model.trajectory.merge import (
 from armloop.host.model.trajectory.pieces import polyval_derivs
 from armloop.host.model.trajectory.planner import plan_move
 from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model
-from tests.support import generated_arm, on_uno_pins, six_arm_first_joints
+from tests.support import SIX_ARM, generated_arm, on_uno_pins, six_arm_first_joints
 
 SIX3 = on_uno_pins(six_arm_first_joints(3))
 #: The S-curve that ran the 2-slot queue dry on the emulated Uno in 8 of 8 runs.
@@ -52,12 +54,14 @@ def test_min_piece_ticks_is_the_smallest_that_outlasts_a_refill(depth, rate, n):
         need = S.min_piece_ticks(depth, rate, n)
     except S.StreamingError:
         rt = S.refill_time(n, rate)
-        assert (depth - 1) / rate <= rt.board_per_tick  # checked slower than it runs
+        assert (depth - 1) / rate <= 2 * rt.board_per_tick  # checked slower than half
         return
     rt = S.refill_time(n, rate)
-    assert (depth - 1) * need / rate >= rt.total(need)
+    # behind pieces of `need` ticks a piece of twice that is checked in time
+    assert (depth - 1) * need / rate >= rt.total(2 * need)
+    assert S.longest_next_piece(rt, (depth - 1) * need, rate) >= 2 * need
     if need > 1:
-        assert (depth - 1) * (need - 1) / rate < rt.total(need - 1)
+        assert (depth - 1) * (need - 1) / rate < rt.total(2 * (need - 1))
 
 
 def test_refill_time_parts_are_the_stated_figures():
@@ -84,10 +88,13 @@ def test_figures_of_the_example_and_generated_arms():
     # the 2-slot Uno queue of three joints at 1 kHz: a piece must outlast a whole refill
     f = S.streaming_figures(SIX3, "uno")
     assert (f.queue_depth, f.slot_bytes) == (2, 154)
-    assert f.min_piece_ticks == S.min_piece_ticks(2, 1000.0, 3) == 117
+    assert f.min_piece_ticks == S.min_piece_ticks(2, 1000.0, 3) == 214
     assert f.warning() is not None and "154 bytes" in f.warning() and "Mega" in f.warning()
     m = S.streaming_figures(SIX3, "mega")
-    assert m.queue_depth == 8 and m.min_piece_ticks == 12 and m.warning() is None
+    assert m.queue_depth == 8 and m.min_piece_ticks == 13 and m.warning() is None
+    six = S.streaming_figures(load_model(SIX_ARM), "uno")  # two slots of six joints
+    assert six.min_piece_ticks is None and "slower than half" in six.problem
+    assert "Mega" in six.warning()
     for s in range(5):
         arm = generated_arm(s, 3)
         for b in ("uno", "mega"):
@@ -119,10 +126,13 @@ def test_quintic_hermite_meets_both_ends():
 
 
 def _check_merged(model, plan, pieces, merged, min_ticks):
-    """Every piece >= min_ticks; the merged trajectory within tolerance of the (re-timed)
-    plan and within the limits; the fixed pieces equal the merged trajectory's ticks."""
+    """Every piece >= min_ticks and refilled in time behind the ones before it; the merged
+    trajectory within tolerance of the (re-timed) plan and within the limits; the fixed
+    pieces equal the merged trajectory's ticks."""
     rate = model.control.rate_hz
     assert len(pieces) == 1 or min(p.ticks for p in pieces) >= min_ticks
+    depth = S.streaming_figures(model, "uno").queue_depth
+    assert S.refill_shortfalls(pieces, depth, rate) == []
     ref = stretch_trajectory(plan, merged.stretch) if merged.stretch != 1 else plan
     tr = merged.trajectory
     assert tr.duration == pytest.approx(ref.duration, rel=1e-12, abs=1e-12)
@@ -169,7 +179,7 @@ def test_merged_pieces_are_long_enough_and_close_to_the_plan(arm_seed, joints, p
 def test_six3_scurve_and_friends_merge(profile):
     plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile=profile).trajectory
     pieces, merged = S.board_pieces(SIX3, plan)
-    _check_merged(SIX3, plan, pieces, merged, 117)
+    _check_merged(SIX3, plan, pieces, merged, 214)
     if profile == "quintic":  # one long piece per error budget: nothing to merge
         assert merged.stretch == 1 and merged.merged == 0
 
@@ -182,17 +192,17 @@ def test_waypoints_and_task_line_merge():
     for prof in ("trapezoid", "scurve"):
         plan = plan_waypoints_for_model(SIX3, poses, profile=prof).trajectory
         pieces, merged = S.board_pieces(SIX3, plan)
-        _check_merged(SIX3, plan, pieces, merged, 117)
+        _check_merged(SIX3, plan, pieces, merged, 214)
     line = plan_move(SIX3, np.zeros(3), np.array([0.5, -0.5, 0.3]), space="task").trajectory
     assert min(p.duration for p in line.pieces) < 0.01  # knots a few ms apart
     pieces, merged = S.board_pieces(SIX3, line)
-    _check_merged(SIX3, line, pieces, merged, 117)
+    _check_merged(SIX3, line, pieces, merged, 214)
 
 
 def test_a_merge_that_cannot_fit_is_refused_with_the_reason():
     plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
     with pytest.raises(PlanningError, match="cannot be made of pieces of at least"):
-        merge_short_pieces(plan, 0.117, np.full(3, 1e-9), SIX3.v_max, SIX3.a_max, SIX3.j_max)
+        merge_short_pieces(plan, 0.214, np.full(3, 1e-9), SIX3.v_max, SIX3.a_max, SIX3.j_max)
 
 
 def test_short_pieces_are_refused_before_start():
@@ -200,9 +210,37 @@ def test_short_pieces_are_refused_before_start():
 
     plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
     raw = quantize_trajectory(plan, 4096 / (2 * math.pi), 1000.0)  # the planner's slivers
-    with pytest.raises(MoveRefusedError, match="shorter than the 117 ticks a queue of 2"):
+    with pytest.raises(MoveRefusedError, match="shorter than the 214 ticks a queue of 2"):
         check_piece_lengths(raw, 2, 1000.0)
     check_piece_lengths(raw, len(raw), 1000.0)  # fits the queue whole: no refill
+    # long enough, but a long curved piece behind a short one: its check takes too long
+    pieces, _ = S.board_pieces(SIX3, plan)
+    check_piece_lengths(pieces, 2, 1000.0)
+    long_behind_short = [pieces[0], pieces[1], dataclasses.replace(pieces[2], ticks=2000)]
+    assert long_behind_short[2].degree >= 2
+    with pytest.raises(MoveRefusedError, match="longer to check than the pieces queued"):
+        check_piece_lengths(long_behind_short, 2, 1000.0)
+
+
+def test_long_curved_pieces_are_split_into_growing_parts():
+    from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
+
+    rng = np.random.default_rng(5)
+    pp = PiecewisePolynomial([FloatPiece(0.215, rng.normal(size=(3, 4))),
+                              FloatPiece(3.0, rng.normal(size=(3, 4)) * 1e-3),
+                              FloatPiece(5.0, np.array([[1.0, 0.1], [0, 0], [0, 0]]))])
+    out = S.split_for_refill(pp, 2, 1000.0, 3, 214)
+    ticks = [p.duration * 1000 for p in out.pieces]
+    rt = S.refill_time(3, 1000.0)
+    assert ticks[-1] == 5000  # constant velocity: checked at its ends only, kept whole
+    assert len(ticks) > 4 and min(ticks) >= 214
+    for a, b in zip(ticks[:-2], ticks[1:-1], strict=True):
+        # a span of x ticks' duration holds between floor(x) and x + 1 tick instants
+        assert b + 1 <= S.longest_next_piece(rt, math.floor(a), 1000.0)
+    assert ticks[2] > ticks[1]  # the parts grow
+    t = np.linspace(0, pp.duration, 5001)
+    assert np.allclose(out.sample(t).q, pp.sample(t).q, rtol=0, atol=1e-12)  # exact
+
 
 
 # ----------------------------------------------------------------------------- streams
@@ -234,8 +272,8 @@ def test_six3_scurve_streams_without_underrun_repeatedly():
 
 
 @pytest.mark.native
-@pytest.mark.parametrize("model", [SIX3, on_uno_pins(generated_arm(8, 3))],
-                         ids=["six_joint_arm-first-3", "generated-8"])
+@pytest.mark.parametrize("model", [SIX3, on_uno_pins(generated_arm(13, 3))],
+                         ids=["six_joint_arm-first-3", "generated-13"])
 def test_three_joint_uno_streams_waypoints_planned_csv_and_task_line(model, tmp_path):
     from armloop.host.app.commands.plan import write_csv
     from armloop.host.app.commands.stream import load_waypoints, refit_planned

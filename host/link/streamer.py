@@ -22,6 +22,7 @@ from armloop.codegen.streaming import (
     StreamingError,
     board_pieces,
     min_piece_ticks,
+    refill_shortfalls,
     refill_time,
     short_pieces,
 )
@@ -170,7 +171,8 @@ def stop_on_interrupt(link: BoardLink, interrupts: Callable[[], int],
 
 def check_piece_lengths(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> None:
     """Refuse a move with a piece shorter than a ``depth``-slot queue needs at ``rate_hz``
-    (``armloop.codegen.streaming.min_piece_ticks``): the queue would run dry under it.
+    (``armloop.codegen.streaming.min_piece_ticks``), or one the board cannot check while
+    the pieces queued ahead of it run (``refill_shortfalls``): the queue would run dry.
     A move that fits the queue whole needs no refill."""
     if len(pieces) <= depth:
         return
@@ -181,14 +183,22 @@ def check_piece_lengths(pieces: Sequence[FixedPiece], depth: int, rate_hz: float
         raise MoveRefusedError(f"the move has {len(pieces)} pieces but {exc}; build for a "
                                "board with more RAM or fewer joints") from None
     bad = short_pieces(pieces, need)
+    fix = ("make the pieces with armloop.host.link.streamer.fixed_pieces (it merges short "
+           "pieces and splits long ones)")
     if bad:
         p = pieces[bad[0]]
         raise MoveRefusedError(
             f"piece {bad[0] + 1}/{len(pieces)} lasts {p.ticks} ticks, shorter than the "
             f"{need} ticks a queue of {depth} slots at {rate_hz:g} Hz needs to be refilled "
             f"in time ({refill_time(n, rate_hz).total(need) * 1e3:.0f} ms worst case): the "
-            "queue would run dry; make the pieces with armloop.host.link.streamer."
-            "fixed_pieces (it merges short pieces)")
+            f"queue would run dry; {fix}")
+    late = refill_shortfalls(pieces, depth, rate_hz)
+    if late:
+        p = pieces[late[0]]
+        raise MoveRefusedError(
+            f"piece {late[0] + 1}/{len(pieces)} ({p.ticks} ticks) takes the board longer to "
+            f"check than the pieces queued ahead of it run: the queue of {depth} slots would "
+            f"run dry; {fix}")
 
 
 def underrun_cause(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> str:
@@ -203,7 +213,8 @@ def underrun_cause(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> 
     cause = (f"The board's queue ran dry: it has {depth} slot{'s' if depth != 1 else ''} "
              f"and the shortest piece lasts {shortest} ticks ({shortest / rate_hz * 1e3:.0f} "
              f"ms at {rate_hz:g} Hz), while refilling a slot can take up to {refill}")
-    if need is not None and shortest >= need:
+    if need is not None and not (short_pieces(pieces, need)
+                                 or refill_shortfalls(pieces, depth, rate_hz)):
         return (f"{cause}; the pieces are long enough for a clean line, so the line or the "
                 "host was slower than that (a lossy cable, a USB adapter with a long "
                 "latency timer, a busy host): check the cable and rerun")
@@ -338,15 +349,18 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                         link.stats.as_dict(link.decoder), link.state_name())
 
 
-def fixed_pieces(model: ArmModel, pp: Any, min_ticks: int | None = None) -> list[FixedPiece]:
+def fixed_pieces(model: ArmModel, pp: Any, min_ticks: int | None = None,
+                 depth: int | None = None) -> list[FixedPiece]:
     """A trajectory (rad, s) as the firmware's fixed-point pieces, in each joint's counts,
     none shorter than the board's queue needs.
 
     ``armloop.codegen.streaming.board_pieces``: sliver pieces merged into quintic pieces
-    within half a count of the plan (or the move re-timed), the minimum ``min_ticks``
-    defaulting to the Uno's (the shallowest queue, so it suits every board); joints with
-    other encoders scaled to the first one's counts (exactly: a power of two for binary
+    within one count of the plan (or the move re-timed), the minimum ``min_ticks`` and
+    the queue ``depth`` defaulting to the smallest board's on which the queue can be
+    refilled (``armloop.codegen.streaming.default_figures``: the Uno's for most arms, so
+    the pieces suit every board); long curved pieces split so each is refilled in time;
+    joints with other encoders scaled to the first one's counts (exactly: a power of two for binary
     encoders); a piece whose differences leave the widths the firmware keeps of them is
     refused (``armloop.codegen.pieces_fixed.check_fd_widths``).
     """
-    return board_pieces(model, pp, min_ticks)[0]
+    return board_pieces(model, pp, min_ticks, depth=depth)[0]

@@ -7,23 +7,26 @@ changes phase, so an S-curve's jerk phase, a sync break or a task-space knot can
 piece of a few ticks. :func:`merge_short_pieces` rewrites such a trajectory so that every
 piece lasts at least ``min_duration``:
 
-* a piece already long enough is kept exactly (a long piece may be split, exactly: a
-  split is a shift of its polynomial);
+* a piece already long enough is kept exactly (the part of a piece a merged span leaves
+  is a shift of its polynomial, exact);
 * a run of short pieces, with as much of the next piece as makes the span long enough,
-  becomes one **quintic Hermite** piece matching the trajectory's position, velocity and
-  acceleration at both ends of the span (so the pieces around it continue exactly as
-  before, C² where the plan was). Within the span it deviates from the plan; it is kept
-  only if the deviation of every joint stays within ``tolerance`` (rad) and its
-  velocity, acceleration and jerk within the joint's limits (or the plan's own peak over
-  the span where the plan itself exceeds a limit, as a task-space line's cubic Hermite
-  knots do in jerk). A span that fails grows to the next break, up to
-  :data:`MAX_SPAN_FACTOR` times the minimum;
+  becomes one **quintic** piece matching the trajectory's position and velocity at both
+  ends of the span, and its acceleration where the plan's is continuous there (a quintic
+  Hermite piece; where the plan's acceleration steps, as a trapezoid's or a task-space
+  line's does, that end's acceleration is fitted by least squares to the plan's
+  positions instead), so the pieces around it continue exactly as before. Within the
+  span it deviates from the plan; it is kept only if the deviation of every joint stays
+  within ``tolerance`` (rad) and its velocity, acceleration and jerk within the joint's
+  limits (or the plan's own peak over the span where the plan itself exceeds a limit;
+  no jerk bound where the plan's acceleration steps). A span that fails grows to the
+  next break, up to :data:`MAX_SPAN_FACTOR` times the minimum;
 * a span at the end of the move that is too short is merged with the piece before it.
 
-If no such span exists the whole move is **re-timed**: slowed by a factor ``s``
-(``q(t/s)``: velocity /s, acceleration /s², jerk /s³, so every limit still holds) from
-:data:`STRETCHES`, and merged again; beyond the last a :class:`PlanningError` names the
-span and the fix.
+If no such span exists (or the caller's ``accept`` check refuses the result) the whole
+move is **re-timed**: slowed by a factor ``s`` (``q(t/s)``: velocity /s, acceleration
+/s², jerk /s³, so every limit still holds), the first of :data:`STRETCHES` that merges,
+refined by bisection towards the last that did not; beyond the last a
+:class:`PlanningError` names the span and the fix.
 """
 
 from __future__ import annotations
@@ -46,6 +49,8 @@ from armloop.host.model.trajectory.pieces import (
 MAX_SPAN_FACTOR = 4.0
 #: Time-scale factors tried, in order, when no merge fits (1: the plan as it is).
 STRETCHES = (1.0, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3, 1.4, 1.5, 1.75, 2.0, 2.5, 3.0, 4.0)
+#: Bisection steps between the last stretch that failed and the first that merged.
+BISECTIONS = 4
 #: Points per span at which the merged piece is compared with the plan (besides the
 #: plan's own breaks inside the span, where its derivatives jump).
 CHECK_POINTS = 97
@@ -158,22 +163,30 @@ class _Plan:
         plan's position, velocity, acceleration and jerk there, each (n, m)."""
         inner = self.breaks[(self.breaks > t0) & (self.breaks < t1)]
         grid = np.linspace(t0, t1, CHECK_POINTS)
-        rows: list[list[np.ndarray]] = [[], [], [], []]
-        times = []
-        for t, right in [(t, True) for t in grid[:-1]] + [(t1, False)] + \
-                [(b, s) for b in inner for s in (False, True)]:
-            st = self.state(t, right, 4)
+        # from the right at the grid (t1 from the left) and from both sides at the breaks
+        times = np.concatenate([grid[:-1], [t1], inner, inner])
+        right = np.concatenate([np.ones(CHECK_POINTS - 1, bool), [False],
+                                np.zeros(inner.size, bool), np.ones(inner.size, bool)])
+        last = len(self.pp.pieces) - 1
+        idx = np.where(right, np.searchsorted(self.breaks, times, side="right"),
+                       np.searchsorted(self.breaks, times, side="left")) - 1
+        idx = np.clip(idx, 0, last)
+        n = self.pp.n_joints
+        out = [np.empty((n, times.size)) for _ in range(4)]
+        for i in np.unique(idx):
+            sel = idx == i
+            tau = times[sel] - self.breaks[i]
             for o in range(4):
-                rows[o].append(st[o])
-            times.append(t)
-        return np.array(times), [np.array(r).T for r in rows]
+                out[o][:, sel] = polyval_derivs(self.pp.pieces[i].coeffs, tau, o)
+        return times, out
 
 
 def _fits(plan: _Plan, t0: float, t1: float, coeffs: np.ndarray, tol: np.ndarray,
-          limits: np.ndarray) -> tuple[bool, np.ndarray]:
-    """Whether the quintic over [t0, t1] stays within ``tol`` of the plan and within the
-    limits (3, n: v, a, j) or the plan's own peaks; and its deviation per joint."""
-    t, plan_vals = plan.samples(t0, t1)
+          limits: np.ndarray, t: np.ndarray, plan_vals: list[np.ndarray]
+          ) -> tuple[bool, np.ndarray]:
+    """Whether the quintic over [t0, t1] stays within ``tol`` of the plan (``plan_vals``
+    at times ``t``: :meth:`_Plan.samples`) and within the limits (3, n: v, a, j) or the
+    plan's own peaks; and its deviation per joint."""
     tau = t - t0
     inner = plan.breaks[(plan.breaks > t0) & (plan.breaks < t1)]
     # where the plan's acceleration steps it has no jerk bound of its own to keep
@@ -219,11 +232,10 @@ def _merge(pp: PiecewisePolynomial, min_duration: float, tol: np.ndarray,
             if nb - t1 < min_duration:  # leave no sliver of the piece it reaches into
                 t1 = nb if end - nb >= min_duration or nb >= end else end
         while True:
-            ts, _ = plan.samples(t0, t1)
+            ts, vals = plan.samples(t0, t1)
             coeffs = fit_quintic(t1 - t0, plan.state(t0, True), plan.state(t1, False),
-                                 ts - t0, np.array([plan.state(x, True, 1)[0] for x in ts]).T,
-                                 plan.accel_jumps(t0), plan.accel_jumps(t1))
-            ok, d = _fits(plan, t0, t1, coeffs, tol, limits)
+                                 ts - t0, vals[0], plan.accel_jumps(t0), plan.accel_jumps(t1))
+            ok, d = _fits(plan, t0, t1, coeffs, tol, limits, ts, vals)
             if ok:
                 break
             if t1 >= end or t1 - t0 >= MAX_SPAN_FACTOR * min_duration:
@@ -260,16 +272,30 @@ def merge_short_pieces(pp: PiecewisePolynomial, min_duration: float, tolerance: 
                        for x in (v_max, a_max, j_max)])
     if pp.duration <= 0.0 or all(p.duration >= min_duration for p in pp.pieces):
         return MergeResult(pp, 1.0, 0, np.zeros(pp.n_joints))
-    reason = ""
-    for s in STRETCHES:
+    def attempt(s: float) -> MergeResult | str:
         got = _merge(stretch_trajectory(pp, s) if s != 1.0 else pp, min_duration, tol, limits)
-        if not isinstance(got, str):
-            traj, merged, dev = got
-            reason = accept(traj) if accept is not None else None
-            if reason is None:
-                return MergeResult(traj, s, merged, dev)
-        else:
-            reason = got
+        if isinstance(got, str):
+            return got
+        traj, merged, dev = got
+        reason = accept(traj) if accept is not None else None
+        return MergeResult(traj, s, merged, dev) if reason is None else reason
+
+    reason = ""
+    failed = None
+    for s in STRETCHES:
+        got = attempt(s)
+        if isinstance(got, MergeResult):
+            best = got
+            lo = failed
+            for _ in range(BISECTIONS if lo is not None else 0):  # the least slow-down
+                mid = 0.5 * (lo + best.stretch)
+                trial = attempt(mid)
+                if isinstance(trial, MergeResult):
+                    best = trial
+                else:
+                    lo = mid
+            return best
+        reason, failed = got, s
     raise PlanningError(
         f"the move cannot be made of pieces of at least {min_duration * 1e3:.1f} ms (what "
         f"the board's queue needs), even {STRETCHES[-1]:g} times slower: {reason}; plan a "
