@@ -296,7 +296,10 @@ def merge_for_board(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int,
         return split_for_refill(traj, depth, rate, model.n, min_ticks)
 
     def accept(traj: PiecewisePolynomial) -> str | None:
-        pieces = _quantized(model, split(traj))
+        try:
+            pieces = _quantized(model, split(traj))
+        except PlanningError as exc:  # a merged piece beyond the differences' widths
+            return str(exc)
         refusal = check_pieces(model, pieces)
         if refusal is not None:
             return f"the board would refuse it: {refusal.describe()}"
@@ -364,6 +367,9 @@ def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None
             min_ticks = min_piece_ticks(depth, model.control.rate_hz, model.n)
         except StreamingError as exc:
             raise StreamingError(f"{exc}: {fig.warning()}") from None
+    whole = _quantized(model, pp)
+    if len(whole) <= depth:  # the queue takes the whole move before START: no refill
+        return whole, MergeResult(pp, 1.0, 0, np.zeros(model.n))
     merged = merge_for_board(model, pp, min_ticks, depth)
     pieces = _quantized(model, merged.trajectory)
     bad = short_pieces(pieces, min_ticks)

@@ -130,8 +130,9 @@ def _check_merged(model, plan, pieces, merged, min_ticks):
     trajectory within tolerance of the (re-timed) plan and within the limits; the fixed
     pieces equal the merged trajectory's ticks."""
     rate = model.control.rate_hz
-    assert len(pieces) == 1 or min(p.ticks for p in pieces) >= min_ticks
-    depth = S.streaming_figures(model, "uno").queue_depth
+    depth = S.default_figures(model).queue_depth
+    # a move that fits the queue whole is streamed as planned
+    assert len(pieces) <= depth or min(p.ticks for p in pieces) >= min_ticks
     assert S.refill_shortfalls(pieces, depth, rate) == []
     ref = stretch_trajectory(plan, merged.stretch) if merged.stretch != 1 else plan
     tr = merged.trajectory
@@ -166,7 +167,7 @@ def test_merged_pieces_are_long_enough_and_close_to_the_plan(arm_seed, joints, p
     hi = np.array([j.limits.q_max for j in model.joints])
     q1 = np.clip(lo + (hi - lo) * np.array(frac[:joints]), lo, hi) * 0.9
     plan = plan_move(model, np.zeros(joints), q1, profile=profile).trajectory
-    need = S.streaming_figures(model, "uno").min_piece_ticks
+    need = S.default_figures(model).min_piece_ticks
     try:
         pieces, merged = S.board_pieces(model, plan)
     except PlanningError as exc:  # refused with the reason, never a short piece

@@ -48,7 +48,8 @@ from armloop.host.model.trajectory.pieces import (
 #: re-timed instead.
 MAX_SPAN_FACTOR = 4.0
 #: Time-scale factors tried, in order, when no merge fits (1: the plan as it is).
-STRETCHES = (1.0, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3, 1.4, 1.5, 1.75, 2.0, 2.5, 3.0, 4.0)
+STRETCHES = (1.0, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3, 1.4, 1.5, 1.75, 2.0, 2.5, 3.0, 4.0, 6.0, 8.0,
+             12.0, 16.0)
 #: Bisection steps between the last stretch that failed and the first that merged.
 BISECTIONS = 4
 #: Points per span at which the merged piece is compared with the plan (besides the
