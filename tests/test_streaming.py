@@ -302,3 +302,18 @@ def test_three_joint_uno_streams_waypoints_planned_csv_and_task_line(model, tmp_
         assert "reach" in str(exc) or "limit" in str(exc)
     for pp in moves:
         _stream(model, pp)
+
+
+@pytest.mark.simavr
+def test_six3_scurve_streams_on_the_emulated_uno():
+    """The product firmware on the emulated Uno, the plant at its pins, the host over the
+    UART pty: the S-curve that ran the 2-slot queue dry in 8 of 8 runs ends in HOLD with
+    no fault (about 15 s)."""
+    from armloop.hil.session import StreamMove, run_session
+
+    plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
+    s = run_session(SIX3, [StreamMove("scurve", plan)], settle_s=0.3)
+    mv = s.moves[0]
+    assert mv.error is None, mv.error
+    assert mv.result["final_state"] == "HOLD"
+    assert s.emulated.status["fault"] == 0 and s.emulated.status["state"] == "HOLD"

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from armloop.codegen.streaming import board_pieces, default_figures
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
     Ranged,
@@ -42,7 +43,7 @@ from armloop.host.app.interrupts import InterruptCounter
 from armloop.host.app.progress import Progress
 from armloop.host.link.homing import require_pose_known
 from armloop.host.link.session import BoardLink
-from armloop.host.link.streamer import fixed_pieces, stream_move
+from armloop.host.link.streamer import stream_move
 from armloop.host.link.telemetry import TelemetryLog
 from armloop.host.model.arm import ArmModel
 from armloop.host.model.errors import ArmloopError
@@ -348,7 +349,13 @@ def run(args: argparse.Namespace) -> int:
 
     model = model_from_args(args)
     pp, what = trajectory_from_args(args, model)
-    pieces = fixed_pieces(model, pp)
+    pieces, merged = board_pieces(model, pp)
+    if merged.stretch != 1.0 and not args.json:
+        warn(f"the move is re-timed {merged.stretch:.3g} times slower ({pp.duration:.3f} -> "
+             f"{merged.trajectory.duration:.3f} s): its pieces could not otherwise all last "
+             f"the {default_figures(model).min_piece_ticks} ticks the board's queue needs "
+             "to be refilled in time (docs/firmware.md, queue depth and the shortest piece)")
+    pp = merged.trajectory
     log = TelemetryLog.for_model(model)
     name = Path(args.model).name
     with board_port(args.port) as port:
