@@ -431,7 +431,8 @@ def compare(emulated: CosimResult, predicted: CosimResult) -> dict[str, Any]:
 
 def _pieces(model: ArmModel, traj: PiecewisePolynomial, truncate: float | None
             ) -> list[FixedPiece]:
-    """The move as the host streams it (each joint in its own counts), cut at ``truncate``."""
+    """The move as the host streams it (each joint in its own counts, no piece shorter
+    than the board's queue needs), cut at ``truncate``."""
     pieces = fixed_pieces(model, traj)
     if truncate is not None:
         total = sum(p.ticks for p in pieces)
