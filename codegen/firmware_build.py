@@ -78,6 +78,18 @@ PIECE_BYTES = 49  # pieces_fd_t: six uint64 differences and the degree
 QUEUE_RAM_SHARE = 0.30
 QUEUE_MAX_DEPTH = 16
 LIMIT_MARGIN_DEG = 2.0  # measured position beyond a limit by more than this: fault
+#: The product firmware's worst control tick, measured on simavr (ATmega328P, ``armloop
+#: bench --only avr``, docs/firmware.md): one joint, and each joint more; and the UART
+#: interrupts that nest in a streaming tick (7,083 - 5,819 cycles: six joints streaming at
+#: 1 kHz on the ATmega2560, docs/firmware.md).
+TICK_CYCLES_ONE_JOINT = 1513
+TICK_CYCLES_PER_JOINT = 1381
+NESTED_UART_CYCLES = 1264
+#: The share of the control period beyond which ``armloop build`` refuses the rate: the
+#: main loop serves the link and checks the queued pieces in what the tick leaves.
+TICK_SHARE_REFUSED = 0.80
+#: The share the tick is meant to stay within (a warning beyond it, not a refusal).
+TICK_SHARE_TARGET = 0.40
 #: Routines that must never run in the control tick: float arithmetic and division.
 FORBIDDEN_IN_ISR = re.compile(
     r"^(__(u?divmod|u?div|u?mod)\w*|__fp\w*|__\w+sf\d?\w*|__\w*sf[23]|"
@@ -289,6 +301,37 @@ def queue_depth(model: ArmModel, board: Board) -> int:
     while depth * 2 <= QUEUE_MAX_DEPTH and depth * 2 * slot <= QUEUE_RAM_SHARE * board.ram:
         depth *= 2
     return depth
+
+
+def tick_cycles_estimate(joints: int) -> int:
+    """Cycles: the worst streaming tick of ``joints`` joints, nested UART interrupts
+    included, from the measured figures above."""
+    return TICK_CYCLES_ONE_JOINT + TICK_CYCLES_PER_JOINT * (joints - 1) + NESTED_UART_CYCLES
+
+
+def cpu_budget(model: ArmModel, board: Board, measured_worst: int | None = None) -> dict:
+    """The tick's share of the control period on ``board``: from ``measured_worst`` (the
+    tick on simavr, without the link's interrupts, which are added) when given, else from
+    :func:`tick_cycles_estimate`. :class:`BudgetError` beyond :data:`TICK_SHARE_REFUSED`,
+    naming the highest rate that fits and the fix."""
+    period = board.f_cpu / model.control.rate_hz
+    source = "measured on simavr" if measured_worst is not None else "estimated"
+    cycles = (measured_worst + NESTED_UART_CYCLES if measured_worst is not None
+              else tick_cycles_estimate(model.n))
+    share = cycles / period
+    out = {"tick_cycles": cycles, "period_cycles": round(period), "share": share,
+           "source": source, "target_share": TICK_SHARE_TARGET}
+    if share > TICK_SHARE_REFUSED:
+        best = board.f_cpu * TICK_SHARE_REFUSED / cycles
+        raise BudgetError(
+            f"control.rate_hz = {model.control.rate_hz:g}: the control tick of {model.n} "
+            f"joint{'s' * (model.n > 1)} on the {board.name} takes about {cycles} cycles "
+            f"({source}, the link's interrupts included), {share:.0%} of the "
+            f"{round(period)}-cycle period, more than the {TICK_SHARE_REFUSED:.0%} the "
+            f"main loop leaves room for; lower control.rate_hz to {best:.0f} Hz or less "
+            f"(at most {board.f_cpu * TICK_SHARE_TARGET / cycles:.0f} Hz keeps it within "
+            f"{TICK_SHARE_TARGET:.0%}), or drive fewer joints from this board")
+    return out
 
 
 def _ocr(pwm: str) -> str:

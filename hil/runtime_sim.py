@@ -262,8 +262,10 @@ def measure_isr(joints: int, rate_hz: float = 1000.0, degree: int = 5,
 
 
 def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
-                  stages: bool = False, stop: bool = False) -> dict[str, Any]:
-    """Run a rest-to-rest move of every joint through the model's Uno firmware on simavr.
+                  stages: bool = False, stop: bool = False, board: str = "uno"
+                  ) -> dict[str, Any]:
+    """Run a rest-to-rest move of every joint through the model's firmware for ``board``
+    (an ATmega328P board: ``uno`` or ``nano``) on simavr.
 
     ``worst_cycles``: simavr's span of the Timer1 vector, first instruction to
     ``reti``, over every tick of the run (boot, hold, the move, hold again);
@@ -285,7 +287,7 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
     total = sum(p.ticks for p in move)
     ticks = total + 40
     model = without_arm(model)  # the rig runs it with no arm at the pins
-    fw = build_probe(model, ticks, move)
+    fw = build_probe(model, ticks, move, board=board)
     spans, tick_report, rec = run_probe_on_rig(fw, model.n, ticks / rate_hz + 1.0)
     span = spans.get(SPAN_TICK)
     if span is None:
@@ -320,14 +322,15 @@ def measure_model(model: ArmModel, degree: int = 5, duration: float = 1.0,
     }
     if stop:
         # the probe starts the move at tick 1 or 2: halfway is well inside it
-        sfw = build_probe(model, ticks, move, defines={"PROBE_STOP_AT": total // 2})
+        sfw = build_probe(model, ticks, move, board=board,
+                          defines={"PROBE_STOP_AT": total // 2})
         sspans, _, srec = run_probe_on_rig(sfw, model.n, ticks / rate_hz + 1.0)
         out["stop_worst_cycles"] = sspans[SPAN_TICK].max
         out["stop_cpu_share"] = round(sspans[SPAN_TICK].max / tick_cycles, 4)
         out["stop_final_state"] = srec.status.state
         out["stop_overruns"] = srec.status.overruns
     if stages:
-        pfw = build_probe(model, ticks, move, defines={"RT_PROFILE": 1})
+        pfw = build_probe(model, ticks, move, board=board, defines={"RT_PROFILE": 1})
         pspans, _, _ = run_probe_on_rig(pfw, model.n, ticks / rate_hz + 1.0)
         out["stages"] = {name: {"worst": pspans[i].max, "mean": round(pspans[i].mean, 1)}
                          for i, name in STAGES.items() if i in pspans}

@@ -20,6 +20,7 @@ from armloop.codegen.toolchain import SIMAVR_INCLUDE
 from armloop.hil.rig_build import OPTIBOOT_DIR
 from armloop.host.link.resets import STATE_ENV
 from armloop.host.model.arm import ArmModel, load_model
+from tests import generated_tier
 from tests.support import SEED_ARM
 
 pytest_plugins = ["pytester"]
@@ -102,3 +103,22 @@ def board_state(tmp_path_factory, monkeypatch) -> Path:
     path = tmp_path_factory.mktemp("boards") / "boards.json"
     monkeypatch.setenv(STATE_ENV, str(path))
     return path
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
+    """The generator tier's pass/refuse table, when it ran: printed, and written to
+    ``.pytest_cache/generated-arms.md``."""
+    runs = sorted(generated_tier.RESULTS, key=lambda r: r.seed)
+    if not runs:
+        return
+    counts = {k: sum(r.result == k for r in runs) for k in ("pass", "refused", "xfail", "FAIL")}
+    lines = [f"generated arms: {len(runs)} ("
+             + ", ".join(f"{v} {k}" for k, v in counts.items()) + ")",
+             generated_tier.TABLE_HEADER, *(r.row() for r in runs)]
+    path = config.rootpath / ".pytest_cache" / "generated-arms.md"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    terminalreporter.write_sep("=", "generator tier")
+    for line in lines:
+        terminalreporter.write_line(line)
+    terminalreporter.write_line(f"(written to {path})")

@@ -4,10 +4,8 @@ mutations, a raw pty pair, and `armloop stream` in a subprocess against a native
 from __future__ import annotations
 
 import copy
-import dataclasses
 import os
 import queue
-import random
 import subprocess
 import sys
 import threading
@@ -18,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from armloop.codegen.arm_generator import unwired_arm, with_board_pins
 from armloop.hil.targets import native_board
 from armloop.host.link.messages import State
-from armloop.host.model.arm import ArmModel, Pins, model_from_dict
+from armloop.host.model.arm import ArmModel, model_from_dict
 from armloop.host.model.resources import example, examples_dir
 
 EXAMPLES = examples_dir()
@@ -62,53 +61,14 @@ def raw_pty() -> tuple[int, int, str]:
 
 
 def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
-    """A seeded arm unlike the examples: 1-4 joints (or ``joints``), mixed encoders
-    (quadrature of 10-16 bits homed at rest at 0°, 10-bit potentiometers), asymmetric
-    limits, rates from 100 Hz to 1 kHz, limits, masses and gains spread over decades."""
-    rng = random.Random(seed)
-    n = joints or rng.randint(1, 4)
-    out = []
-    for i in range(n):
-        lo = -rng.uniform(20.0, 170.0)
-        hi = rng.uniform(20.0, 170.0)
-        quad = rng.random() < 0.75
-        torque = rng.uniform(0.5, 30.0)
-        out.append({
-            "name": f"j{i}",
-            "link": {"length": rng.uniform(0.05, 0.5), "mass": rng.uniform(0.02, 2.0)},
-            "limits": {"position_min_deg": lo, "position_max_deg": hi,
-                       "v_max": rng.uniform(0.2, 6.0), "a_max": rng.uniform(0.5, 40.0),
-                       "j_max": rng.uniform(5.0, 400.0)},
-            "drive": {"inertia": rng.uniform(0.002, 0.3), "viscous": rng.uniform(0.0, 0.5),
-                      "torque_limit": torque},
-            "encoder": ({"kind": "quadrature", "bits": rng.randint(10, 16)} if quad
-                        else {"kind": "potentiometer", "bits": 10}),
-            "gains": {"kp": rng.uniform(2.0, 200.0), "ki": rng.uniform(0.0, 20.0),
-                      "kd": rng.uniform(0.0, 5.0), "i_limit": torque / 2},
-        })
-        if quad:  # the user's statement that the joint powers up at rest at 0°
-            out[-1]["homing"] = {"method": "rest"}
-    data = {"name": f"generated-{seed}", "tip": {"gripper_mass": rng.uniform(0.0, 0.3)},
-            "control": {"rate_hz": rng.choice([100.0, 200.0, 500.0, 1000.0])}, "joint": out}
-    return model_from_dict(data, f"generated_arm({seed})")
-
-
-#: Uno wiring for the first two joints of any arm: (quadrature A, B, potentiometer, PWM, dir)
-UNO_JOINT_PINS = ((2, 4, "A2", 5, 7), ("A0", "A1", "A3", 6, 8))
+    """The product's seeded arm (``armloop.codegen.arm_generator.unwired_arm``), no pins."""
+    return unwired_arm(seed, joints)
 
 
 def on_uno_pins(model: ArmModel) -> ArmModel:
-    """``model`` (at most two joints) wired to the Uno's pins as the seed arm is: quadrature
-    joints on D2/D4 and A0/A1, potentiometers on A2 and A3, PWM on D5 and D6 (Timer0),
-    direction on D7 and D8 (the generated arms come without ``[joint.pins]``)."""
-    if model.n > len(UNO_JOINT_PINS):
-        raise ValueError(f"{model.n} joints: the test wiring covers {len(UNO_JOINT_PINS)}")
-    joints = []
-    for j, (a, b, pot, pwm, dr) in zip(model.joints, UNO_JOINT_PINS, strict=False):
-        pins = (Pins(analog=pot, pwm=pwm, dir=dr) if j.encoder.kind == "potentiometer"
-                else Pins(encoder_a=a, encoder_b=b, pwm=pwm, dir=dr))
-        joints.append(dataclasses.replace(j, pins=pins))
-    return dataclasses.replace(model, joints=tuple(joints))
+    """``model`` (at most four joints) wired to the Uno's pins by the product's wiring
+    (``armloop.codegen.arm_generator.with_board_pins``)."""
+    return with_board_pins(model, "uno")
 
 
 class StreamProcess:

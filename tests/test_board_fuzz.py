@@ -64,6 +64,7 @@ from armloop.hil.fuzz import (
 )
 from armloop.host.link.messages import AckStatus, ClearFault, FaultCode, Start, State
 from armloop.host.model.arm import ArmModel, load_model
+from armloop.host.model.dynamics import gravity_torque, mass_matrix
 from armloop.host.model.trajectory.planner import plan_move
 from tests.support import SEED_ARM, generated_arm
 
@@ -72,13 +73,13 @@ SEED = load_model(SEED_ARM)
 
 
 def native_arms() -> list[ArmModel]:
-    """The seed arm and two generated ones unlike it: four joints at 500 Hz with a
-    potentiometer and a two-slot queue; three joints at 500 Hz, a 10-bit potentiometer
-    and encoders of 10 and 15 bits. The larger run adds more, among them arms whose drive
-    cannot hold them everywhere (their drive watch may then latch on its own)."""
-    arms = [SEED, generated_arm(0), generated_arm(30)]
+    """The seed arm and two generated ones unlike it: four joints at 500 Hz with two
+    potentiometers and a two-slot queue; three joints at 500 Hz, a 12-bit potentiometer
+    and encoders of 8 and 10 bits. The larger run adds more, among them an arm whose
+    drive cannot hold it everywhere (its drive watch may then latch on its own)."""
+    arms = [SEED, generated_arm(0), generated_arm(13)]
     if FUZZ_N > 1:
-        arms += [generated_arm(s) for s in (5, 1, 2, 3, 8, 9)]
+        arms += [generated_arm(s) for s in (5, 1, 2, 3, 8, 9)] + [weak_arm()]
     return arms
 
 
@@ -131,9 +132,32 @@ def test_a_seed_is_a_run():
 
 def simavr_arms() -> list[ArmModel]:
     """The seed arm; the larger run adds generated arms that can follow their setpoints
-    (``fit_joints``: a drive that brakes at a_max, a stable loop at the rate): one at 100 Hz
-    whose braking slack is 2.8°, two-joint ones at 500 Hz and 1 kHz."""
-    return [SEED] + ([generated_arm(s) for s in (32, 18, 3)] if FUZZ_N > 1 else [])
+    (``fit_joints``: a drive that brakes at a_max, a stable loop at the rate): one joint at
+    100 Hz, two joints at 400 Hz and at 1 kHz."""
+    return [SEED] + ([generated_arm(s) for s in (31, 1, 18)] if FUZZ_N > 1 else [])
+
+
+def weak_arm() -> ArmModel:
+    """A generated two-joint arm whose shoulder's torque limit is 1/1.2 of what braking
+    at a_max needs at the straight horizontal pose, gravity against it and its drag at
+    v_max (the generator sizes every drive to brake)."""
+    m = generated_arm(1, 2)
+    j = m.joints[0]
+    zero = np.zeros(m.n)
+    need = float((np.abs(mass_matrix(m, zero)) @ m.a_max + np.abs(gravity_torque(m, zero)))[0]
+                 + j.drive.viscous * j.limits.v_max)
+    weak = dataclasses.replace(j, drive=dataclasses.replace(j.drive, torque_limit=need / 1.2),
+                               gains=dataclasses.replace(j.gains, i_limit=min(
+                                   j.gains.i_limit, need / 1.2)))
+    return dataclasses.replace(m, joints=(weak, *m.joints[1:]))
+
+
+def unstable_arm() -> ArmModel:
+    """A generated one-joint arm at 100 Hz with its Kp raised 30-fold: unstable there."""
+    m = generated_arm(4, 1)
+    j = m.joints[0]
+    return dataclasses.replace(m, joints=(dataclasses.replace(
+        j, gains=dataclasses.replace(j.gains, kp=30 * j.gains.kp)),))
 
 
 @pytest.mark.simavr
@@ -316,20 +340,21 @@ def test_a_board_outside_tighter_limits_is_caught(tmp_path):
 
 
 def test_an_arm_that_cannot_follow_is_told_apart():
-    """The arm's margin holds for an arm that can follow: the seed arm can; a generated arm
-    whose shoulder needs 1.2 times its torque limit to brake at a_max cannot, nor one whose
-    loop is unstable at its 100 Hz."""
+    """The arm's margin holds for an arm that can follow: the seed arm and generated arms
+    can; a generated arm whose shoulder needs 1.2 times its torque limit to brake at a_max
+    cannot, nor one whose loop is unstable at its 100 Hz."""
     assert fuzz.fit_joints(SEED) == (True, True) == Bounds.of(SEED).fit
-    assert fuzz.braking_drives(generated_arm(1)) == (False, True)
-    assert fuzz.fit_joints(generated_arm(19)) == (False,)
-    assert fuzz.braking_drives(generated_arm(19)) == (True,)
+    assert all(all(fuzz.fit_joints(generated_arm(s))) for s in range(8))
+    assert fuzz.braking_drives(weak_arm()) == (False, True)
+    assert fuzz.fit_joints(unstable_arm()) == (False,)
+    assert fuzz.braking_drives(unstable_arm()) == (True,)
     b = Bounds.of(SEED, "physical")
     assert b.margin_q8 == tuple(256 + s + e for s, e in zip(b.slack8, b.error_q8, strict=True))
     assert Bounds.of(SEED, "ideal").margin_q8 == (256, 256)
 
 
 def test_generated_arms_get_uno_wiring():
-    arm = fuzz.wired(generated_arm(5))
+    arm = fuzz.wired(generated_arm(15))
     assert all(j.pins is not None and j.pins.pwm is not None for j in arm.joints)
     assert arm.joints[0].pins.analog == "A2"  # a potentiometer: an analog input
 

@@ -7,20 +7,25 @@ import json
 
 import pytest
 
+from armloop.codegen.arm_generator import generated_arm_dict
 from armloop.codegen.firmware_build import (
+    NESTED_UART_CYCLES,
     BoardError,
     BudgetError,
     PinConflict,
     board_names,
     build_firmware,
+    cpu_budget,
     load_board,
     queue_depth,
     render_runtime_header,
     resolve_pins,
+    tick_cycles_estimate,
 )
 from armloop.host.app.cli import main
 from armloop.host.model.arm import Pins, load_model, model_from_dict
 from armloop.host.model.errors import ModelError
+from armloop.host.model.generator import toml_text
 from tests.support import SEED_ARM
 
 
@@ -188,3 +193,34 @@ def test_cli_build(tmp_path, capsys):
     assert "no pin-change interrupt" in capsys.readouterr().err
     assert main(["build", "examples/seed_arm.toml", "--board", "due"]) == 2
     assert "unknown board 'due'" in capsys.readouterr().err
+
+
+def test_a_rate_the_tick_cannot_keep_is_refused_before_compiling(tmp_path, capsys):
+    """Six joints at 2 kHz: the tick (estimated from the measured figures, the link's
+    interrupts included) takes more than 80 % of the period; `armloop build` refuses it
+    with the highest rate that fits, and writes nothing."""
+    data, _ = generated_arm_dict(3, joints=6, board="mega")
+    data["control"]["rate_hz"] = 2000.0
+    arm = tmp_path / "arm.toml"
+    arm.write_text(toml_text(data))
+    out = tmp_path / "fw"
+    rc = main(["build", str(arm), "--board", "mega", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    cycles = tick_cycles_estimate(6)
+    assert (f"the control tick of 6 joints on the mega takes about {cycles} cycles" in err
+            and f"lower control.rate_hz to {16e6 * 0.8 / cycles:.0f} Hz or less" in err), err
+    assert not out.exists()
+
+
+def test_the_cpu_budget_counts_the_link_on_a_measured_tick():
+    board = load_board("uno")
+    m = model_from_dict(dict(generated_arm_dict(5, joints=2, board="uno")[0],
+                             control={"rate_hz": 1000.0}), "t")
+    b = cpu_budget(m, board, measured_worst=3000)
+    assert b["tick_cycles"] == 3000 + NESTED_UART_CYCLES and b["period_cycles"] == 16000
+    assert b["source"] == "measured on simavr"
+    # one cycle over 80 % of the period: refused
+    with pytest.raises(BudgetError, match="more than the 80% the main loop leaves room for"):
+        cpu_budget(m, board, measured_worst=int(0.8 * 16000) - NESTED_UART_CYCLES + 1)
+    assert cpu_budget(m, board, measured_worst=int(0.8 * 16000) - NESTED_UART_CYCLES)

@@ -108,9 +108,9 @@ def test_the_estop_input_at_the_pins_latches_at_once(reaction):
         assert em.tick_duty[1:, 0].any()  # holding against gravity
 
 
-@pytest.mark.parametrize("seed", [3, 9])
+@pytest.mark.parametrize("seed", [15, 9])
 def test_generated_arms_home_on_a_hard_stop_within_one_count(seed):
-    """One-joint generated arms (13-bit encoders at 200 Hz, unlike the seed's) wired to the
+    """One-joint generated arms (13- and 15-bit encoders at 200 Hz, unlike the seed's) wired to the
     Uno: a hard stop 2° inside the lower limit, power-up 5° above it."""
     import dataclasses
 

@@ -31,10 +31,10 @@ from armloop.host.model.errors import ArmloopError
 from tests.support import SEED_ARM, generated_arm, on_uno_pins
 
 SEED = load_model(SEED_ARM)
-#: a 10-bit potentiometer joint at 200 Hz: its stop ends before the stuck time runs out
-GEN = on_uno_pins(generated_arm(1, 1))
+#: a 9-bit potentiometer joint at 200 Hz
+GEN = on_uno_pins(generated_arm(5, 1))
 #: a 10-bit potentiometer joint at 1 kHz: a runaway slower than a count a tick at first
-GEN_FAST = on_uno_pins(generated_arm(23, 1))
+GEN_FAST = on_uno_pins(generated_arm(29, 1))
 ARMS = {"seed": SEED, "gen1": GEN, "gen23": GEN_FAST}
 
 

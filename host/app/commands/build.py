@@ -10,6 +10,7 @@ from typing import Any
 from armloop.codegen.firmware_build import (
     build_firmware,
     check_isr_code,
+    cpu_budget,
     load_board,
     publish_firmware,
 )
@@ -37,7 +38,10 @@ def register(sub) -> None:
         "for float and division routines, and on the Uno and Nano the firmware runs a move "
         "on the emulated ATmega328P (simavr) to measure the tick's worst cycles. Pins that "
         "clash with the UART, Timer1 (the control timer) or each other are refused, naming "
-        "them. Boards: firmware/boards/*.toml; wiring: docs/wiring.md.",
+        "them. A control rate at which the tick (measured, or estimated from measured "
+        "figures, the link's interrupts included) would take more than 80 % of the period "
+        "is refused, naming the highest rate that fits. Boards: firmware/boards/*.toml; "
+        "wiring: docs/wiring.md.",
         example="armloop build examples/seed_arm.toml --board uno --out build/seed-uno",
     )
     add_model_argument(p)
@@ -60,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else build_dir() / f"firmware-{model.name}-{board.name}"
     # Built in the build cache and copied into --out only once every check has passed: a
     # build that fails (over budget, a forbidden routine in the tick) leaves --out as it was.
+    cpu_budget(model, board)  # a rate the estimate already refuses: before compiling
     fw = build_firmware(model, board)
     isr = check_isr_code(fw.elf)
     report: dict[str, Any] = {"model": model.name, "model_hash": model.model_hash(),
@@ -77,12 +82,14 @@ def run(args: argparse.Namespace) -> int:
     if args.measure and board.mcu == "atmega328p":
 
         try:
-            report["isr"] = measure_model(model)
+            report["isr"] = measure_model(model, board=board.name)
         except ToolMissing as exc:
             report["isr"] = {"skipped": str(exc)}
     elif args.measure:
         report["isr"] = {"skipped": f"the simavr rig emulates the ATmega328P, not the "
                                     f"{board.mcu}"}
+    measured = report.get("isr", {}).get("worst_cycles")
+    report["cpu"] = cpu_budget(model, board, measured)  # BudgetError beyond the limit
     if not problems:
         fw = publish_firmware(fw, out)
         report.update(elf=str(fw.elf), hex=str(fw.hex))
@@ -108,6 +115,11 @@ def _print(r: dict[str, Any]) -> None:
     ok = not (c["forbidden"] or c["indirect_calls"] or c["allocators"])
     print(f"  control tick: {c['reachable']} routines reachable, "
           + ("no float, no division, no allocation" if ok else "PROBLEM (see below)"))
+    cpu = r["cpu"]
+    print(f"  CPU: the tick {cpu['source']} at {cpu['tick_cycles']} cycles with the link's "
+          f"interrupts, {cpu['share']:.1%} of the {cpu['period_cycles']}-cycle period"
+          + (f" (above the {cpu['target_share']:.0%} target)"
+             if cpu["share"] > cpu["target_share"] else ""))
     isr = r.get("isr")
     if isr and "skipped" not in isr:
         print(f"  control tick on simavr: worst {isr['worst_cycles']} cycles "
