@@ -44,13 +44,19 @@ KNOWN: tuple[tuple[str, str, str], ...] = (
      "Nano-A6/A7-wired arms wait for `hil --board`"),
     ("stream", r"UNDERRUN", "stream underruns: queue depth and minimum piece length not yet "
      "derived from the model"),
-    ("stream", r"DISCONTINUOUS", "the board refuses a piece of a long stream as "
-     "discontinuous, at a different piece each run, though the host's pre-flight "
-     "(check_pieces) accepts the same pieces"),
-    ("stream", r"but the board holds", "a trapezoid's fixed-point pieces end up to a count "
-     "short of its end pose (its last tick falls before the end): the next move from that "
-     "pose is refused"),
-    ("simavr", r"emulates the ATmega328P|atmega2560", "the simavr rig emulates the Uno only"),
+    ("stream", r"DISCONTINUOUS", "the queue (2 slots) ran dry while a piece was checked: "
+     "the board drops it as an orphan and answers DISCONTINUOUS, an underrun the message "
+     "does not name"),
+    ("stream", r"but the board holds", "a trapezoid's last tick falls before its end: its "
+     "pieces end up to ~2 counts from the end pose (fine encoders, low rates), and the "
+     "next move from that pose is refused"),
+    ("stream", r"fault TRACKING", "board_native's ideal plant reads back the previous "
+     "tick's setpoint: one tick of v_max is more than the tracking bound torque_limit/(2 kp) "
+     "of a fast joint with a fine encoder (the model tracks it within a few counts)"),
+    ("simavr", r"emulates the ATmega328P|atmega2560|the uno has no pin",
+     "the simavr rig is the Uno: Mega and Nano A6/A7 pins wait for `hil --board`"),
+    ("simavr", r"same encoder resolution on every joint", "the emulated board's moves need "
+     "one encoder resolution on every joint"),
     ("simavr", r"is outside its limits|outside the limits", "scenario moves are the seed "
      "arm's, not derived from the arm"),
     ("simavr", r"FAIL", "scenario thresholds and windows are the seed arm's"),
@@ -85,9 +91,10 @@ class ArmRun:
             self.result, self.reason = result, f"{stage}: {reason}"
 
     def row(self) -> str:
+        why = self.reason or "; ".join(self.notes)
         return (f"| {self.seed} | {self.joints} | {self.board} | {self.rate_hz:g} | "
                 f"{self.encoders} | {self.stage} | {self.result} | "
-                f"{self.reason.replace('|', '/')[:160]} |")
+                f"{why.replace('|', '/')[:200]} |")
 
 
 TABLE_HEADER = ("| seed | joints | board | rate Hz | encoders | stage reached | result | reason |\n"

@@ -26,6 +26,11 @@ ARMS = int(os.environ.get("ARMLOOP_GENERATED", "30"))
 SIMAVR_ARMS = int(os.environ.get("ARMLOOP_GENERATED_SIMAVR", "5"))
 #: The sample's first seed: seeds are consecutive from here.
 FIRST_SEED = 1000
+#: The boards whose chip the simavr rig emulates (the ATmega328P); a Mega-wired arm's
+#: simavr and demo stages are skipped, and its row says so, until the rig runs the
+#: ATmega2560.
+SIMAVR_BOARDS = ("uno", "nano")
+MEGA_SKIP = "simavr and demo skipped: the rig emulates the ATmega328P, not the Mega's chip"
 
 
 def _simavr_seeds() -> set[int]:
@@ -34,7 +39,7 @@ def _simavr_seeds() -> set[int]:
     out = []
     for s in range(FIRST_SEED, FIRST_SEED + ARMS):
         _, board = generated_arm_dict(s)
-        if board in ("uno", "nano") and len(out) < SIMAVR_ARMS:
+        if board in SIMAVR_BOARDS and len(out) < SIMAVR_ARMS:
             out.append(s)
     return set(out)
 
@@ -53,6 +58,8 @@ def test_generated_arm_through_the_pipeline(seed, tmp_path, request):
     t0 = time.monotonic()
     run = generated_tier.run_arm(seed, tmp_path, simavr=simavr)
     run.seconds = time.monotonic() - t0
+    if run.board not in SIMAVR_BOARDS:
+        run.notes.append(MEGA_SKIP)
     generated_tier.RESULTS.append(run)
     if run.result == "FAIL":
         pytest.fail(f"seed {seed} at {run.stage}: {run.reason}", pytrace=False)

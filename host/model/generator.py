@@ -11,7 +11,7 @@ loads) from a seed; the same seed gives the same arm on every machine. What it d
 * a drive whose torque limit brakes the joint at ``a_max`` everywhere, gravity against
   it (1.3-2.5 × the worst case over the limits), reflected inertia 0.002-0.1 kg·m²,
   viscous friction 0-0.3 N·m·s/rad, and on about a third of the joints a DC gearmotor
-  whose stall torque covers the torque limit;
+  that gives 1.2 × the torque limit at ``v_max``, its back-EMF included;
 * encoders: quadrature of 8-16 bits (about three joints in four; homed ``rest`` at 0°)
   or a potentiometer of 8-12 bits;
 * a control rate from :data:`RATES_HZ`, 100 Hz up to ``max_rate_hz``;
@@ -48,6 +48,8 @@ MAX_REACH_M = 1.0
 #: The derivative gain's bound: one encoder count per tick gives at most this share of
 #: the torque limit.
 KD_COUNT_SHARE = 0.25
+#: A gearmotor gives this share more than the drive's torque limit at ``v_max``.
+MOTOR_MARGIN = 1.2
 _POSES = 100  # random poses (besides the limits' corners) for the drives' worst case
 
 
@@ -123,12 +125,22 @@ def _size_drives(data: dict, rng: random.Random) -> None:
         limit = (need[j] + drag) * rng.uniform(1.3, 2.5)
         jd["drive"]["torque_limit"] = limit
         if rng.random() < 0.35:
-            volts = rng.choice([6.0, 12.0, 24.0])
-            kt = rng.uniform(0.005, 0.05)
-            ohm = rng.uniform(1.0, 10.0)
-            gear = max(1.0, math.ceil(limit * rng.uniform(1.1, 2.0) * ohm / (kt * volts)))
-            jd["motor"] = {"supply_voltage": volts, "torque_constant": kt,
-                           "winding_resistance": ohm, "gear_ratio": float(gear)}
+            jd["motor"] = _motor(limit, jd["limits"]["v_max"], rng)
+
+
+def _motor(torque: float, speed: float, rng: random.Random) -> dict:
+    """A DC gearmotor that still gives ``MOTOR_MARGIN`` × ``torque`` (N·m) at ``speed``
+    (rad/s), its back-EMF against the supply: the torque at the joint is
+    g·kt·(V − g·kt·ω)/R, at most V²/(4Rω) over the gear ratios g."""
+    volts = rng.choice([6.0, 12.0, 24.0])
+    kt = rng.uniform(0.005, 0.05)
+    need = MOTOR_MARGIN * torque
+    ohm = min(rng.uniform(1.0, 10.0), volts**2 / (4 * speed * need) / 1.2)
+    # the smaller root of g·kt·V − g²·kt²·ω = need·R: the least gear that gives the torque
+    a, b, c = kt**2 * speed, -kt * volts, need * ohm
+    gear = math.ceil((-b - math.sqrt(b * b - 4 * a * c)) / (2 * a))
+    return {"supply_voltage": volts, "torque_constant": kt, "winding_resistance": ohm,
+            "gear_ratio": float(max(1, gear))}
 
 
 def _design_gains(data: dict, rng: random.Random) -> None:
