@@ -115,9 +115,11 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
     lines = [f"generated arms: {len(runs)} ("
              + ", ".join(f"{v} {k}" for k, v in counts.items()) + ")",
              generated_tier.TABLE_HEADER, *(r.row() for r in runs)]
+    details = ["", "Every stage that did not pass, and the notes, per arm:", ""] + [
+        f"- {r.seed}: {note}" for r in runs for note in r.notes]
     path = config.rootpath / ".pytest_cache" / "generated-arms.md"
     path.parent.mkdir(exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text("\n".join(lines + details) + "\n")
     terminalreporter.write_sep("=", "generator tier")
     for line in lines:
         terminalreporter.write_line(line)

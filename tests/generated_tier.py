@@ -64,6 +64,10 @@ KNOWN: tuple[tuple[str, str, str], ...] = (
      "joints (traceback on a one-joint arm)"),
     ("demo", r"is outside its limits|outside the limits|could not broadcast|UNDERRUN",
      "demo's moves are the seed arm's"),
+    ("demo", r"fault ENCODER", "a fine quadrature encoder at speed gives edges faster than "
+     "the board decodes them (a missed edge latches ENCODER); `build` does not refuse it"),
+    ("demo", r"fault RUNAWAY", "demo's seed-arm move on the emulated board latches RUNAWAY "
+     "(open, seen on a 4-joint arm at 100 Hz)"),
 )
 
 

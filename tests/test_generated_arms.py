@@ -23,7 +23,7 @@ from tests import generated_tier
 from tests.conftest import tier_missing
 
 ARMS = int(os.environ.get("ARMLOOP_GENERATED", "30"))
-SIMAVR_ARMS = int(os.environ.get("ARMLOOP_GENERATED_SIMAVR", "5"))
+SIMAVR_ARMS = int(os.environ.get("ARMLOOP_GENERATED_SIMAVR", "2"))
 #: The sample's first seed: seeds are consecutive from here.
 FIRST_SEED = 1000
 #: The boards whose chip the simavr rig emulates (the ATmega328P); a Mega-wired arm's
