@@ -4,7 +4,6 @@ mutations, a raw pty pair, and `armloop stream` in a subprocess against a native
 from __future__ import annotations
 
 import copy
-import dataclasses
 import os
 import queue
 import random
@@ -18,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from armloop.codegen.arm_generator import unwired_arm, with_board_pins
 from armloop.hil.targets import native_board
 from armloop.host.link.messages import State
-from armloop.host.model.arm import ArmModel, Pins, model_from_dict
+from armloop.host.model.arm import ArmModel, model_from_dict
 from armloop.host.model.resources import example, examples_dir
 
 EXAMPLES = examples_dir()
@@ -62,14 +62,15 @@ def raw_pty() -> tuple[int, int, str]:
 
 
 def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
-    """A seeded arm unlike the examples: 1-4 joints (or ``joints``), mixed encoders
-    (quadrature of 10-16 bits homed at rest at 0°, 10-bit potentiometers), asymmetric
-    limits, rates from 100 Hz to 1 kHz, limits, masses and gains spread over decades."""
-    return model_from_dict(generated_arm_data(seed, joints), f"generated_arm({seed})")
+    """The product's seeded arm (``armloop.codegen.arm_generator.unwired_arm``), no pins."""
+    return unwired_arm(seed, joints)
 
 
 def generated_arm_data(seed: int, joints: int | None = None) -> dict:
-    """:func:`generated_arm`'s description as the plain dict a TOML file holds."""
+    """The arms the scenario tests picked their seeds from, as the plain dict a TOML file
+    holds (quadrature of 10-16 bits homed at rest at 0°, 10-bit potentiometers, 1-4 joints,
+    100 Hz to 1 kHz, gains spread over decades). New tests take :func:`generated_arm`, the
+    product's generator."""
     rng = random.Random(seed)
     n = joints or rng.randint(1, 4)
     out = []
@@ -111,18 +112,9 @@ def six_arm_first_joints(n: int) -> ArmModel:
 
 
 def on_uno_pins(model: ArmModel) -> ArmModel:
-    """``model`` (at most three joints) wired to the Uno's pins as the seed arm is: quadrature
-    joints on D2/D4 and A0/A1 (the third on D12/D13), potentiometers on A2, A3 (A4), PWM on
-    D5 and D6 (Timer0; the third D3, Timer2), direction on D7 and D8 (D11) (the generated
-    arms come without ``[joint.pins]``)."""
-    if model.n > len(UNO_JOINT_PINS):
-        raise ValueError(f"{model.n} joints: the test wiring covers {len(UNO_JOINT_PINS)}")
-    joints = []
-    for j, (a, b, pot, pwm, dr) in zip(model.joints, UNO_JOINT_PINS, strict=False):
-        pins = (Pins(analog=pot, pwm=pwm, dir=dr) if j.encoder.kind == "potentiometer"
-                else Pins(encoder_a=a, encoder_b=b, pwm=pwm, dir=dr))
-        joints.append(dataclasses.replace(j, pins=pins))
-    return dataclasses.replace(model, joints=tuple(joints))
+    """``model`` (at most four joints) wired to the Uno's pins by the product's wiring
+    (``armloop.codegen.arm_generator.with_board_pins``)."""
+    return with_board_pins(model, "uno")
 
 
 class StreamProcess:
