@@ -13,16 +13,37 @@ static uint8_t spare_x;
 static volatile uint8_t head; /* written by the producer only */
 static volatile uint8_t tail; /* written by the consumer only */
 
+#define RT_INDEX_SPAN ((uint8_t)(2u * RT_QUEUE_DEPTH))
+
+/* The index after i (modulo twice the depth). */
+static inline uint8_t next_index(uint8_t i)
+{
+    i = (uint8_t)(i + 1u);
+    return i == RT_INDEX_SPAN ? 0u : i;
+}
+
+/* Committed slots from tail t to head h. */
+static inline uint8_t span(uint8_t h, uint8_t t)
+{
+    return h >= t ? (uint8_t)(h - t) : (uint8_t)(h + RT_INDEX_SPAN - t);
+}
+
+/* The ring position of index i. */
+static inline uint8_t position(uint8_t i)
+{
+    return i >= RT_QUEUE_DEPTH ? (uint8_t)(i - RT_QUEUE_DEPTH) : i;
+}
+
 static inline rt_slot_t *at(uint8_t i)
 {
-    uint8_t k = (uint8_t)(i & (RT_QUEUE_DEPTH - 1));
+    uint8_t k = position(i);
     return &slots[(uint8_t)(place[k] ^ k)];
 }
 
 rt_slot_t *rt_queue_back(void)
 {
     uint8_t h = head;
-    if ((uint8_t)(h - tail) >= RT_QUEUE_DEPTH) {
+    if (span(h, tail) >= RT_QUEUE_DEPTH) {
         return 0;
     }
     RT_BARRIER(); /* which slot the position holds is read after the tail that frees it */
@@ -32,21 +53,21 @@ rt_slot_t *rt_queue_back(void)
 void rt_queue_commit(void)
 {
     uint8_t h = head;
-    if ((uint8_t)(h - tail) >= RT_QUEUE_DEPTH) {
+    if (span(h, tail) >= RT_QUEUE_DEPTH) {
         return; /* nothing was handed out */
     }
     RT_BARRIER(); /* the slot's contents are stored before the index that publishes them */
-    head = (uint8_t)(h + 1u);
+    head = next_index(h);
 }
 
 uint8_t rt_queue_used(void)
 {
-    return (uint8_t)(head - tail);
+    return span(head, tail);
 }
 
 uint8_t rt_queue_free(void)
 {
-    return (uint8_t)(RT_QUEUE_DEPTH - (uint8_t)(head - tail));
+    return (uint8_t)(RT_QUEUE_DEPTH - span(head, tail));
 }
 
 rt_slot_t *rt_queue_front(void)
@@ -62,11 +83,11 @@ rt_slot_t *rt_queue_front(void)
 rt_slot_t *rt_queue_next(void)
 {
     uint8_t t = tail;
-    if ((uint8_t)(head - t) < 2u) {
+    if (span(head, t) < 2u) {
         return 0;
     }
     RT_BARRIER();
-    return at((uint8_t)(t + 1u));
+    return at(next_index(t));
 }
 
 void rt_queue_pop(void)
@@ -74,18 +95,18 @@ void rt_queue_pop(void)
     uint8_t t = tail;
     if (head != t) {
         RT_BARRIER(); /* done with the slot before it is handed back */
-        tail = (uint8_t)(t + 1u);
+        tail = next_index(t);
     }
 }
 
 rt_slot_t *rt_queue_advance(void)
 {
     uint8_t t = tail;
-    if ((uint8_t)(head - t) < 2u) {
+    if (span(head, t) < 2u) {
         return 0;
     }
     RT_BARRIER(); /* done with the front slot before it is handed back */
-    t = (uint8_t)(t + 1u);
+    t = next_index(t);
     tail = t;
     return at(t);
 }
@@ -107,7 +128,7 @@ rt_slot_t *rt_queue_keep_front(void)
     if (head == t) {
         return 0;
     }
-    k = (uint8_t)(t & (RT_QUEUE_DEPTH - 1));
+    k = position(t);
     s = (uint8_t)(spare_x ^ RT_QUEUE_DEPTH); /* the spare takes the front's place */
     spare_x = (uint8_t)(place[k] ^ k ^ RT_QUEUE_DEPTH);
     place[k] = (uint8_t)(s ^ k);

@@ -7,9 +7,10 @@
  * Atomic-update rule: head is written only by the producer and tail only by the
  * consumer; each is one byte, so every read and write of it is atomic on the AVR,
  * and each side publishes its index only after its slot writes are complete (the
- * index is volatile and a compiler barrier orders the stores). The indices count
- * freely modulo 256 and RT_QUEUE_DEPTH is a power of two dividing 256, so
- * used = head - tail (uint8) and the slot is index & (depth - 1): no division.
+ * index is volatile and a compiler barrier orders the stores). The indices run modulo
+ * twice the depth (0 .. 2*RT_QUEUE_DEPTH - 1), so a full ring (head - tail = depth) and
+ * an empty one (head = tail) differ for any depth, a power of two or not: used and the
+ * ring position come from one comparison and one subtraction each, no division.
  * The ISR never waits: an empty queue is an underrun, handled by safety.
  *
  * Spare: one slot more than the ring, outside it. A stop keeps the running (front) slot
@@ -26,8 +27,8 @@
 #include "armloop_runtime.h"
 #include "pieces.h"
 
-#if (RT_QUEUE_DEPTH & (RT_QUEUE_DEPTH - 1)) != 0 || RT_QUEUE_DEPTH < 1 || RT_QUEUE_DEPTH > 128
-#error "RT_QUEUE_DEPTH must be a power of two between 1 and 128"
+#if RT_QUEUE_DEPTH < 1 || RT_QUEUE_DEPTH > 127
+#error "RT_QUEUE_DEPTH must be between 1 and 127 (the indices run to twice it in a byte)"
 #endif
 
 /* RT_PIECE_LAST: armloop_protocol.h */
