@@ -80,9 +80,9 @@ FIRMWARE_FLAGS = ("-Os", "-flto", "-Wall", "-Wextra", "-Werror", "-std=c11",
                   "-ffunction-sections", "-fdata-sections", "-Wl,--gc-sections")
 SLOT_OVERHEAD = 7  # bytes of a queue slot besides its pieces: start_tick, ticks, flags
 PIECE_BYTES = 49  # pieces_fd_t: six uint64 differences and the degree
-# Of the board's RAM, at most, for the piece queue: the link layer's rings and buffers
-# (~520 bytes on the Uno) and the stack need the rest.
-QUEUE_RAM_SHARE = 0.30
+#: Bytes of RAM each slot of the ring adds besides the slot: its ``place`` byte (queue.c).
+SLOT_INDEX_BYTES = 1
+#: The deepest queue built: past it more slots only add latency to a STOP's flush.
 QUEUE_MAX_DEPTH = 16
 LIMIT_MARGIN_DEG = 2.0  # measured position beyond a limit by more than this: fault
 #: The product firmware's worst control tick, measured on simavr (ATmega328P, ``armloop
@@ -320,13 +320,55 @@ def _resolve_joint(i: int, j: Joint, board: Board, used: dict[int, str]) -> Join
 # ----------------------------------------------------------------------------- runtime header
 
 
+def slot_bytes(n_joints: int) -> int:
+    """Bytes of RAM of one queue slot (``rt_slot_t``) of ``n_joints`` joints."""
+    return n_joints * PIECE_BYTES + SLOT_OVERHEAD
+
+
+def slot_ram(n_joints: int) -> int:
+    """Bytes of RAM one more slot of the ring costs: the slot and its index byte."""
+    return slot_bytes(n_joints) + SLOT_INDEX_BYTES
+
+
+@dataclass(frozen=True)
+class QueueRam:
+    """How the queue depth was chosen (bytes): the static RAM of the firmware built with
+    one slot (avr-size), what each further slot adds, the board's budget for static RAM
+    (its RAM less the stack reserve), and the depth: the most slots that fit it."""
+
+    board: str
+    one_slot_ram: int
+    per_slot: int
+    ram_budget: int
+    depth: int
+
+    @property
+    def ram(self) -> int:
+        """Static RAM of the firmware with :attr:`depth` slots."""
+        return self.one_slot_ram + (self.depth - 1) * self.per_slot
+
+
+_QUEUE_RAM: dict[tuple[str, str], QueueRam] = {}
+
+
+def queue_ram(model: ArmModel, board: Board) -> QueueRam:
+    """The queue depth of ``model`` on ``board`` and the RAM behind it: the firmware is
+    built with one slot (the build cache keeps it) and measured with avr-size; the depth
+    is the most slots (up to :data:`QUEUE_MAX_DEPTH`) whose RAM, with the rest of the
+    firmware's, stays within the board's budget, and at least 1 (a firmware that does
+    not fit with one slot is refused by :func:`build_firmware`)."""
+    key = (model.model_hash(), board.name)
+    if key not in _QUEUE_RAM:
+        one = _compile(model, board, 1, "queue-ram")[3]
+        per = slot_ram(model.n)
+        depth = max(1, min(QUEUE_MAX_DEPTH, 1 + (board.ram_budget - one) // per))
+        _QUEUE_RAM[key] = QueueRam(board.name, one, per, board.ram_budget, depth)
+    return _QUEUE_RAM[key]
+
+
 def queue_depth(model: ArmModel, board: Board) -> int:
-    """Piece slots: the largest power of two whose slots fit the queue's share of RAM."""
-    slot = model.n * PIECE_BYTES + SLOT_OVERHEAD
-    depth = 1
-    while depth * 2 <= QUEUE_MAX_DEPTH and depth * 2 * slot <= QUEUE_RAM_SHARE * board.ram:
-        depth *= 2
-    return depth
+    """Piece slots of ``model`` on ``board``: :func:`queue_ram`'s depth."""
+    return queue_ram(model, board).depth
 
 
 #: Bytes of the transmit ring (firmware/src/link/uart.h) and what the main loop keeps free
@@ -427,8 +469,9 @@ def _ocr(pwm: str) -> str:
     return f"OCR{timer}{ch}" if timer in (0, 2) else f"OCR{timer}{ch}L"
 
 
-def render_runtime_header(model: ArmModel, board: Board) -> str:
-    """``armloop_runtime.h``: every board- and model-specific constant of the runtime."""
+def render_runtime_header(model: ArmModel, board: Board, depth: int | None = None) -> str:
+    """``armloop_runtime.h``: every board- and model-specific constant of the runtime;
+    the queue of ``depth`` slots (default :func:`queue_depth`)."""
     wiring = resolve_pins(model, board)
     f = quantize(model)
     rate = model.control.rate_hz
@@ -441,7 +484,7 @@ def render_runtime_header(model: ArmModel, board: Board) -> str:
         "#define ARMLOOP_RUNTIME_CONFIG_H",
         "",
         f'#define RT_BOARD_NAME "{board.name}"',
-        f"#define RT_QUEUE_DEPTH {queue_depth(model, board)}",
+        f"#define RT_QUEUE_DEPTH {queue_depth(model, board) if depth is None else depth}",
         "",
     ]
     # sensors: every joint gets a quadrature slot unless it is a wired potentiometer
@@ -641,10 +684,12 @@ class FirmwareBuild:
         }
 
 
-def generated_files(model: ArmModel, board: Board) -> dict[str, str]:
-    """Every generated file for this model and board: name -> text."""
+def generated_files(model: ArmModel, board: Board, depth: int | None = None
+                    ) -> dict[str, str]:
+    """Every generated file for this model and board (a queue of ``depth`` slots, default
+    :func:`queue_depth`): name -> text."""
     files = render(model)
-    files["armloop_runtime.h"] = render_runtime_header(model, board)
+    files["armloop_runtime.h"] = render_runtime_header(model, board, depth)
     files[PROTOCOL_HEADER] = render_protocol_header()
     return files
 
@@ -678,10 +723,32 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
     """
     if isinstance(board, str):
         board = load_board(board)
+    folder, cached, flash, ram = _compile(model, board, None, name, extra_sources,
+                                          extra_flags, extra_files, link)
+    problems = []
+    if flash > board.flash:
+        problems.append(f"flash {flash} bytes > {board.flash} available")
+    if ram > board.ram_budget:
+        problems.append(f"static RAM {ram} bytes > {board.ram_budget} ({board.ram} less "
+                        f"{board.stack_reserve} kept for the stack)")
+    if problems:
+        raise BudgetError(f"the firmware for '{model.name}' does not fit the {board.name}: "
+                          + "; ".join(problems) + " (fewer joints, or a bigger board: "
+                          + ", ".join(board_names()) + ")")
+    fw = FirmwareBuild(board.name, folder / f"{name}.elf", folder / f"{name}.hex", flash, ram,
+                       board.flash, board.ram_budget, queue_depth(model, board), folder, cached)
+    return fw if out_dir is None else publish_firmware(fw, Path(out_dir))
+
+
+def _compile(model: ArmModel, board: Board, depth: int | None, name: str,
+             extra_sources: Sequence[Path] = (), extra_flags: Sequence[str] = (),
+             extra_files: dict[str, str] | None = None, link: bool = True
+             ) -> tuple[Path, bool, int, int]:
+    """Compile in the build cache: (folder, cached, flash bytes, static RAM bytes)."""
     gcc = require("avr-gcc", "install gcc-avr and avr-libc")
     objcopy = require("avr-objcopy", "install binutils-avr")
     size = require("avr-size", "install binutils-avr")
-    files = generated_files(model, board) | (extra_files or {})
+    files = generated_files(model, board, depth) | (extra_files or {})
     srcs = static_sources(link) + [Path(p) for p in extra_sources if Path(p) not in LINK_SOURCES]
     flags = [f"-mmcu={board.mcu}", f"-DF_CPU={board.f_cpu}UL", *FIRMWARE_FLAGS,
              *(link_flags(model, board) if link else []), *extra_flags]
@@ -702,19 +769,7 @@ def build_firmware(model: ArmModel, board: Board | str, out_dir: str | Path | No
     sections = parse_size((folder / "size.txt").read_text())
     flash = sections.get(".text", 0) + sections.get(".data", 0)
     ram = sections.get(".data", 0) + sections.get(".bss", 0) + sections.get(".noinit", 0)
-    problems = []
-    if flash > board.flash:
-        problems.append(f"flash {flash} bytes > {board.flash} available")
-    if ram > board.ram_budget:
-        problems.append(f"static RAM {ram} bytes > {board.ram_budget} ({board.ram} less "
-                        f"{board.stack_reserve} kept for the stack)")
-    if problems:
-        raise BudgetError(f"the firmware for '{model.name}' does not fit the {board.name}: "
-                          + "; ".join(problems) + " (fewer joints, or a bigger board: "
-                          + ", ".join(board_names()) + ")")
-    fw = FirmwareBuild(board.name, folder / f"{name}.elf", folder / f"{name}.hex", flash, ram,
-                       board.flash, board.ram_budget, queue_depth(model, board), folder, cached)
-    return fw if out_dir is None else publish_firmware(fw, Path(out_dir))
+    return folder, cached, flash, ram
 
 
 def publish_firmware(fw: FirmwareBuild, out: str | Path) -> FirmwareBuild:

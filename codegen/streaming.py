@@ -1,43 +1,53 @@
-"""How short a piece the board can take: queue depth, the link's refill time, the minimum.
+"""How short a piece the board can take, and whether a move's pieces keep its queue fed.
 
 The board runs the piece at the front of its queue of ``D`` slots; the slot frees when
 the next piece begins. From then the host has until the queued pieces run out to refill
 it: the ``D - 1`` pieces queued behind the freed slot (the one just begun among them).
 The refill of a piece of ``M`` ticks takes ``T_refill(M)`` at worst (:func:`refill_time`):
 
-* **credit notice** -- the host learns of the free slot from the ACK of a credit probe it
-  sends every :data:`CREDIT_PROBE_S` while its pieces wait for credits: up to one probe
-  period, then the probe's round trip (:data:`USB_LATENCY_S` each way, the frames' time
-  on the wire);
-* **host** -- one poll period of the streamer (:data:`HOST_POLL_S`);
-* **down** -- the piece's PIECE frames (one joint per frame at degree 5, 66 bytes each)
-  at the baud rate, plus :data:`USB_LATENCY_S`;
+* **credit notice** -- the tick that frees the slot makes the main loop send ``CREDITS``
+  (firmware/src/link/linklayer.c), which may wait behind one telemetry report (``JOINTS``
+  frames and a ``STATUS``) in the board's transmit ring: those bytes at the baud rate,
+  then up to :data:`ADAPTER_LATENCY_S` in the USB serial adapter;
+* **host** -- the streamer reads its port every :data:`HOST_POLL_S`;
+* **down** -- the next USB frame (:data:`USB_FRAME_S`), then the piece's ``PIECE`` frames
+  at the baud rate;
 * **board** -- the main loop may be behind one control tick, then checks the piece's
   motion envelope over every state of every joint (``(M + 1)·n`` states, at most
   :data:`ENVELOPE_CYCLES_PER_JOINT_STATE` cycles each, measured on the emulated Uno) with
   what the control tick leaves of the CPU (at least ``1 -`` :data:`TICK_CPU_SHARE`); a
   piece of degree 0 or 1 is checked at its first and last states only.
 
-The check grows with the length of the piece being refilled, so a long piece behind
-short ones can run the queue dry as surely as a sliver: a curved piece may be at most as
-long as the pieces queued ahead of it can cover, ``T_refill(M) <= (their ticks) / f``
-(:func:`longest_next_piece`); :func:`refill_shortfalls` checks a whole sequence. Every
-piece lasts at least ``L`` ticks, with
+The latencies sum to :data:`WORST_ROUND_TRIP_S`, the one round trip of a clean line.
 
-    (D - 1) · L / f  >=  T_refill(2·L)
+:func:`streamability` is the whole check of a move: it steps through the pieces with
+those times, the host's wire and the board's check each busy with one piece at a time,
+and gives every piece's slack before the tick that needs it. The planner accepts a
+merged move only if it passes (:func:`merge_for_board`), and the streamer refuses a move
+that does not before START (``armloop.host.link.streamability.check_streamable``): one
+simulation, so every move armloop makes is one the streamer takes.
 
-so that behind pieces of ``L`` ticks a piece of ``2·L`` can be checked: any longer curved
+What the planner aims for is the rule that makes moves pass it. Every piece lasts at
+least ``L`` ticks, with
+
+    (D - 1) · L / f  >=  T_refill(2·L)     and     L / f  >=  T_busy(L)
+
+(``T_busy(M)``: the longer of a piece's time on the wire and the board's check of it; a
+piece that keeps neither busy longer than it runs lets neither fall behind), so that
+behind pieces of ``L`` ticks a piece of ``2·L`` is refilled in time: any longer curved
 piece then splits, exactly, into parts of at least ``L`` that grow from one to the next
-(:func:`split_for_refill`). :func:`min_piece_ticks` is the smallest such ``L``; none
-exists when ``D = 1`` or when the board checks a piece slower than half its running
-time. Degree 5 is assumed for the frames (the most bytes), so one minimum holds for
-every move of a model on a board.
+(:func:`split_for_refill`), a curved piece at most as long as the pieces queued ahead of
+it cover (:func:`longest_next_piece`). :func:`min_piece_ticks` is the smallest such
+``L``; none exists when ``D = 1`` or when the board checks a piece slower than half its
+running time (or than its own). Degree 5 is assumed for the frames (the most bytes), so
+one minimum holds for every move of a model on a board.
 
-:func:`queue_depth` (the slots that fit the queue's share of RAM) lives with the build,
-``armloop.codegen.firmware_build``; :func:`streaming_figures` puts the two together for
-``armloop build`` and the docs, and :func:`board_pieces` is what every streamed move goes
-through: the trajectory merged so that no piece is shorter than the minimum
-(``armloop.host.model.trajectory.merge``), long curved pieces split, quantized, checked.
+:func:`queue_depth` (the most slots the firmware's measured RAM leaves room for) lives
+with the build, ``armloop.codegen.firmware_build``; :func:`streaming_figures` puts the
+two together for ``armloop build`` and the docs, and :func:`board_pieces` is what every
+streamed move goes through: the trajectory merged so that no piece is shorter than the
+minimum (``armloop.host.model.trajectory.merge``), long curved pieces split, quantized,
+checked.
 """
 
 from __future__ import annotations
@@ -52,12 +62,14 @@ from armloop.codegen import protocol as P
 from armloop.codegen.envelope import check_pieces
 from armloop.codegen.firmware_build import (
     PIECE_BYTES,
-    QUEUE_RAM_SHARE,
+    SLOT_INDEX_BYTES,
     SLOT_OVERHEAD,
     Board,
+    PinConflict,
     board_names,
     load_board,
-    queue_depth,
+    queue_ram,
+    wired_board,
 )
 from armloop.codegen.pieces_fixed import (
     MAX_DEGREE,
@@ -75,21 +87,25 @@ from armloop.host.model.trajectory.pieces import (
     shift_polynomial,
 )
 
-#: A USB-serial adapter holds received bytes up to its latency timer (FTDI and CH340
-#: default: 16 ms) before it sends them on; counted in each direction.
-USB_LATENCY_S = 0.016
-#: The streamer's poll period (``armloop.host.link.session.POLL_S``).
+#: A USB serial adapter holds a short board->host frame up to its latency timer (FTDI
+#: and CH340 default: 16 ms) before it sends it on.
+ADAPTER_LATENCY_S = 0.016
+#: A host->board frame waits for the next USB full-speed frame (s).
+USB_FRAME_S = 0.001
+#: The streamer's read period (s): ``armloop.host.link.session.POLL_S`` is this.
 HOST_POLL_S = 0.002
-#: The host's credit probe period while its pieces wait for a free slot
-#: (``armloop.host.link.transport.CREDIT_PROBE_S``).
-CREDIT_PROBE_S = 0.02
+#: The round trip a clean line may take besides the frames' time on the wire (s).
+WORST_ROUND_TRIP_S = ADAPTER_LATENCY_S + USB_FRAME_S + HOST_POLL_S
+BAUD = P.CONSTANTS_BY_NAME["BAUD"]
 BITS_PER_BYTE = 10  # 8N1
 #: Bytes a frame adds on the wire besides its payload: header, CRC, COBS code, delimiter.
 FRAME_OVERHEAD = P.HEADER_SIZE + P.CRC_SIZE + 2
 #: Cycles of the board's envelope check per joint and state of a piece, an upper bound:
 #: ``armloop.hil.envelope_check.avr_check_cycles`` measures 822 on the first three joints
-#: of six_joint_arm and 636 on the seed arm (the probe's own copying included).
-ENVELOPE_CYCLES_PER_JOINT_STATE = 1000
+#: of six_joint_arm, 641 on the seed arm, 1,006 on generated_arm(1, 3) and 1,306 on
+#: generated_arm(4, 2) (the probe's own copying included: a per-piece cost that short
+#: moves, 2,258 joint-states there, spread over few states).
+ENVELOPE_CYCLES_PER_JOINT_STATE = 1400
 #: The share of the CPU the control tick (nested interrupts included) may take: the
 #: budget every build is held to (docs/firmware.md); the main loop has the rest.
 TICK_CPU_SHARE = 0.40
@@ -112,39 +128,63 @@ class RefillTime:
     down: float
     board_fixed: float
     board_per_tick: float  # s of envelope check per tick of piece
+    wire: float  # of ``down``: the PIECE frames' time on the wire
 
     def total(self, ticks: int) -> float:
         return (self.credit_notice + self.host + self.down + self.board_fixed
                 + self.board_per_tick * (ticks + 1))
 
+    def busy(self, ticks: int) -> float:
+        """The longest a piece of ``ticks`` keeps one of the wire or the check busy."""
+        return max(self.wire, self.board_fixed + self.board_per_tick * (ticks + 1))
+
+
+def frame_bytes(name: str, items: int = 0) -> int:
+    """Bytes on the wire of one frame of message ``name`` with ``items`` items."""
+    m = P.message(name)
+    return FRAME_OVERHEAD + m.size + m.item_size * items
+
 
 def piece_frame_bytes(n_joints: int, degree: int = MAX_DEGREE) -> int:
     """Bytes on the wire of one piece's PIECE frames (joints packed as the host does)."""
-    per = (P.MAX_PAYLOAD - P.message("PIECE").size) // (8 * (degree + 1))
+    per = P.message("PIECE").max_items // (degree + 1)
     frames = math.ceil(n_joints / per)
-    return sum(FRAME_OVERHEAD + P.message("PIECE").size
-               + 8 * (degree + 1) * min(per, n_joints - k * per) for k in range(frames))
+    return sum(frame_bytes("PIECE", (degree + 1) * min(per, n_joints - k * per))
+               for k in range(frames))
 
 
-def refill_time(n_joints: int, rate_hz: float, baud: int = P.CONSTANTS_BY_NAME["BAUD"]
+def credits_report_bytes(n_joints: int) -> int:
+    """Bytes on the wire up to the end of a ``CREDITS`` frame: the frame and one
+    telemetry report ahead of it (``JOINTS`` frames for every joint, a ``STATUS``)."""
+    per = P.message("JOINTS").max_items
+    joints = sum(frame_bytes("JOINTS", min(per, n_joints - k))
+                 for k in range(0, n_joints, per))
+    return joints + frame_bytes("STATUS") + frame_bytes("CREDITS")
+
+
+def refill_time(n_joints: int, rate_hz: float, baud: int = BAUD,
+                degree: int = MAX_DEGREE, round_trip_s: float = WORST_ROUND_TRIP_S
                 ) -> RefillTime:
-    """Worst time from a slot freeing to the next piece committed in it (module docstring)."""
+    """Worst time from a slot freeing to the next piece committed in it (module docstring);
+    ``round_trip_s`` splits as :data:`WORST_ROUND_TRIP_S` does (adapter, USB frame, poll)."""
     byte_s = BITS_PER_BYTE / baud
-    probe = FRAME_OVERHEAD + P.message("TELEMETRY_RATE").size
-    ack = FRAME_OVERHEAD + P.message("ACK").size
-    notice = CREDIT_PROBE_S + 2 * USB_LATENCY_S + (probe + ack) * byte_s
-    down = USB_LATENCY_S + piece_frame_bytes(n_joints) * byte_s
+    scale = round_trip_s / WORST_ROUND_TRIP_S
+    notice = ADAPTER_LATENCY_S * scale + credits_report_bytes(n_joints) * byte_s
+    wire = piece_frame_bytes(n_joints, degree) * byte_s
     check = (n_joints * ENVELOPE_CYCLES_PER_JOINT_STATE
              / (F_CPU * (1.0 - TICK_CPU_SHARE)))
-    return RefillTime(notice, HOST_POLL_S, down, 1.0 / rate_hz, check)
+    return RefillTime(notice, HOST_POLL_S * scale, USB_FRAME_S * scale + wire,
+                      1.0 / rate_hz, check, wire)
 
 
 def min_piece_ticks(depth: int, rate_hz: float, n_joints: int) -> int:
     """The shortest piece (ticks) that keeps a ``depth``-slot queue from running dry.
 
-    The smallest L with ``(depth - 1)·L / rate >= T_refill(2·L)``: behind pieces of L
-    ticks the board can check a piece of 2·L, so any longer piece splits into parts the
-    queue covers (:func:`split_for_refill`). :class:`StreamingError` when there is none.
+    The smallest L with ``(depth - 1)·L / rate >= T_refill(2·L)`` and ``L / rate >=
+    T_busy(L)``: behind pieces of L ticks the board can check a piece of 2·L, so any
+    longer piece splits into parts the queue covers (:func:`split_for_refill`), and the
+    wire and the check keep up with pieces of L and more. :class:`StreamingError` when
+    there is none.
     """
     rt = refill_time(n_joints, rate_hz)
     if depth < 2:
@@ -156,7 +196,15 @@ def min_piece_ticks(depth: int, rate_hz: float, n_joints: int) -> int:
         raise StreamingError(
             f"the board checks a piece of {n_joints} joints slower than half its running "
             f"time at {rate_hz:g} Hz with {depth} slots")
-    return max(1, math.ceil(rt.total(0) / per_tick))
+    if 1 / rate_hz <= rt.board_per_tick:
+        raise StreamingError(
+            f"the board checks a piece of {n_joints} joints slower than it runs at "
+            f"{rate_hz:g} Hz")
+    refill = math.ceil(rt.total(0) / per_tick)
+    wire = math.ceil(rt.wire * rate_hz)
+    check = math.ceil((rt.board_fixed + rt.board_per_tick)
+                      / (1 / rate_hz - rt.board_per_tick))
+    return max(1, refill, wire, check)
 
 
 def refill_seconds(rt: RefillTime, ticks: int, curved: bool) -> float:
@@ -171,18 +219,78 @@ def longest_next_piece(rt: RefillTime, ahead_ticks: int, rate_hz: float) -> int:
     return math.floor((ahead_ticks / rate_hz - rt.total(0)) / rt.board_per_tick)
 
 
-def refill_shortfalls(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> list[int]:
-    """Indices of the pieces whose refill may outlast the pieces queued ahead of them
-    (the ``depth - 1`` before each, the first ``depth`` loaded before the START)."""
-    if len(pieces) <= depth:
-        return []
-    rt = refill_time(len(pieces[0].diffs), rate_hz)
-    bad = []
+@dataclass(frozen=True)
+class Streamability:
+    """:func:`streamability`'s figures: ``slack_s[i]`` is how long before the tick that
+    needs it piece *i* is committed on the board (s; None for the pieces queued before
+    START), ``worst`` the piece of the least slack (None: the whole move fits the queue)."""
+
+    pieces: int
+    depth: int
+    rate_hz: float
+    baud: int
+    round_trip_s: float
+    slack_s: tuple[float | None, ...]
+    worst: int | None
+
+    @property
+    def ok(self) -> bool:
+        return self.worst is None or (self.slack_s[self.worst] or 0.0) >= 0.0
+
+    @property
+    def min_slack_s(self) -> float | None:
+        return None if self.worst is None else self.slack_s[self.worst]
+
+    @property
+    def late(self) -> list[int]:
+        """The pieces committed after the tick that needs them."""
+        return [i for i, s in enumerate(self.slack_s) if s is not None and s < 0.0]
+
+
+def streamability(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
+                  baud: int = BAUD, round_trip_s: float = WORST_ROUND_TRIP_S
+                  ) -> Streamability:
+    """Step the stream of ``pieces`` on a clean line with :func:`refill_time`'s parts;
+    time 0 is the tick START runs the move at, with the first ``depth`` pieces queued
+    (the streamer starts only with the queue full or holding the whole move). The slot of
+    piece *i* frees at the end of piece *i* - ``depth``; its frames go out after the
+    credit notice, once the wire is done with piece *i* - 1; its check starts once they
+    are in and the check of piece *i* - 1 is done, and must end by the end of piece
+    *i* - 1."""
+    if depth < 1:
+        raise ArmloopError(f"a queue of {depth} slots holds no piece")
+    n_joints = len(pieces[0].diffs) if pieces else 0
+    ends = []  # run tick of each piece's last output
+    total = 0
+    for p in pieces:
+        total += p.ticks
+        ends.append(total - 1)
+    slack: list[float | None] = [None] * min(depth, len(pieces))
+    wire_free = check_free = 0.0
+    worst: int | None = None
+    times = {}
     for i in range(depth, len(pieces)):
-        ahead = sum(p.ticks for p in pieces[i - depth + 1:i])
-        if refill_seconds(rt, pieces[i].ticks, pieces[i].degree >= 2) > ahead / rate_hz:
-            bad.append(i)
-    return bad
+        p = pieces[i]
+        if p.degree not in times:
+            times[p.degree] = refill_time(n_joints, rate_hz, baud, p.degree, round_trip_s)
+        rt = times[p.degree]
+        freed = ends[i - depth] / rate_hz
+        sent = max(freed + rt.credit_notice + rt.host, wire_free)
+        wire_free = sent + rt.wire
+        arrived = sent + rt.down
+        committed = (max(arrived, check_free) + refill_seconds(rt, p.ticks, p.degree >= 2)
+                     - (rt.credit_notice + rt.host + rt.down))
+        check_free = committed
+        slack.append(ends[i - 1] / rate_hz - committed)
+        if worst is None or slack[-1] < slack[worst]:  # type: ignore[operator]
+            worst = i
+    return Streamability(len(pieces), depth, rate_hz, baud, round_trip_s, tuple(slack), worst)
+
+
+def refill_shortfalls(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
+                      baud: int = BAUD) -> list[int]:
+    """Indices of the pieces :func:`streamability` finds committed too late."""
+    return streamability(pieces, depth, rate_hz, baud).late
 
 
 def split_for_refill(pp: PiecewisePolynomial, depth: int, rate_hz: float, n_joints: int,
@@ -224,7 +332,9 @@ class StreamingFigures:
     rate_hz: float
     slot_bytes: int
     queue_depth: int
-    queue_ram: int  # bytes of the slots (the spare included)
+    queue_ram: int  # bytes of the slots (the spare and the ring's index bytes included)
+    firmware_ram: int  # static RAM of the whole firmware with this queue (avr-size)
+    ram_budget: int  # the board's RAM less its stack reserve
     min_piece_ticks: int | None  # None: no piece is long enough (see ``problem``)
     refill_ms: float | None
     problem: str | None
@@ -250,7 +360,8 @@ class StreamingFigures:
         cause = (f"the piece queue has {self.queue_depth} slot"
                  f"{'s' if self.queue_depth != 1 else ''}: a slot takes {self.slot_bytes} "
                  f"bytes of RAM ({self.n_joints} joints x {PIECE_BYTES} + {SLOT_OVERHEAD}) and "
-                 f"the queue {QUEUE_RAM_SHARE:.0%} of the {self.board}'s RAM")
+                 f"the firmware with them {self.firmware_ram} of the {self.ram_budget} bytes "
+                 f"the {self.board} leaves besides its stack")
         if self.problem:
             effect = self.problem
         else:
@@ -265,7 +376,8 @@ class StreamingFigures:
 def streaming_figures(model: ArmModel, board: Board | str) -> StreamingFigures:
     """Queue depth and minimum piece length of ``model`` on ``board``."""
     b = load_board(board) if isinstance(board, str) else board
-    depth = queue_depth(model, b)
+    qr = queue_ram(model, b)
+    depth = qr.depth
     slot = model.n * PIECE_BYTES + SLOT_OVERHEAD
     rate = model.control.rate_hz
     ticks, problem, refill = None, None, None
@@ -274,8 +386,9 @@ def streaming_figures(model: ArmModel, board: Board | str) -> StreamingFigures:
         refill = refill_time(model.n, rate).total(ticks) * 1e3
     except StreamingError as exc:
         problem = str(exc)
-    return StreamingFigures(b.name, model.n, rate, slot, depth, slot * (depth + 1), ticks,
-                            refill, problem)
+    return StreamingFigures(b.name, model.n, rate, slot, depth,
+                            slot * (depth + 1) + depth * SLOT_INDEX_BYTES,
+                            qr.ram, qr.ram_budget, ticks, refill, problem)
 
 
 def merge_tolerance(model: ArmModel) -> np.ndarray:
@@ -341,13 +454,22 @@ def short_pieces(pieces: Sequence[FixedPiece], min_ticks: int) -> list[int]:
 
 
 def default_figures(model: ArmModel) -> StreamingFigures:
-    """The figures pieces are made for when the board is not known yet: the board with the
-    least RAM (the shallowest queue, so its pieces suit every board) on which the queue
-    can be refilled at all; the Uno's if none can."""
-    figs = sorted((streaming_figures(model, b) for b in board_names()),
-                  key=lambda f: (load_board(f.board).ram, f.board != "uno"))
-    return next((f for f in figs if f.problem is None),
-                next(f for f in figs if f.board == "uno"))
+    """The figures pieces are made for when the board is not known yet: those of the board
+    the arm's pins are wired for (``armloop.codegen.firmware_build.wired_board``); if its
+    queue cannot be refilled, the first other board the pins wire to whose queue can."""
+    wired = streaming_figures(model, wired_board(model))
+    if wired.problem is None:
+        return wired
+    for b in board_names():
+        if b == wired.board:
+            continue
+        try:
+            fig = streaming_figures(model, b)
+        except PinConflict:
+            continue
+        if fig.problem is None:
+            return fig
+    return wired
 
 
 def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None = None,
@@ -388,24 +510,29 @@ def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None
 
 
 __all__ = [
-    "CREDIT_PROBE_S",
+    "ADAPTER_LATENCY_S",
     "ENVELOPE_CYCLES_PER_JOINT_STATE",
     "HOST_POLL_S",
     "MERGE_TOLERANCE_COUNTS",
     "RefillTime",
     "StreamingError",
+    "Streamability",
     "StreamingFigures",
-    "USB_LATENCY_S",
+    "USB_FRAME_S",
+    "WORST_ROUND_TRIP_S",
     "board_pieces",
     "default_figures",
     "longest_next_piece",
     "merge_for_board",
     "merge_tolerance",
     "min_piece_ticks",
+    "credits_report_bytes",
+    "frame_bytes",
     "piece_frame_bytes",
     "refill_shortfalls",
     "refill_time",
     "short_pieces",
     "split_for_refill",
+    "streamability",
     "streaming_figures",
 ]

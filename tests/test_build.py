@@ -10,6 +10,7 @@ import pytest
 from armloop.codegen.arm_generator import generated_arm_dict
 from armloop.codegen.firmware_build import (
     NESTED_UART_CYCLES,
+    QUEUE_MAX_DEPTH,
     BoardError,
     BudgetError,
     PinConflict,
@@ -18,8 +19,10 @@ from armloop.codegen.firmware_build import (
     cpu_budget,
     load_board,
     queue_depth,
+    queue_ram,
     render_runtime_header,
     resolve_pins,
+    slot_ram,
     tick_cycles_estimate,
 )
 from armloop.host.app.cli import main
@@ -136,12 +139,25 @@ def test_runtime_header(seed):
         True] * 5
 
 
-def test_queue_depth_follows_the_ram():
+@pytest.mark.avr
+def test_queue_depth_is_the_most_slots_the_measured_ram_leaves():
+    """The depth comes from the firmware's static RAM (avr-size of a one-slot build) and
+    the board's stack reserve: the build with that depth fits, one slot more would not
+    (below the cap), and the prediction is the built firmware's RAM to the byte."""
     from armloop.hil.runtime_sim import bench_model
 
     uno, mega = load_board("uno"), load_board("mega")
-    assert [queue_depth(bench_model(n), uno) for n in (1, 2, 4, 6)] == [8, 4, 2, 2]
-    assert queue_depth(bench_model(6), mega) == 8
+    assert [queue_depth(bench_model(n), uno) for n in (1, 2, 3, 4)] == [15, 7, 3, 2]
+    assert queue_depth(bench_model(6), mega) == QUEUE_MAX_DEPTH
+    for n, board in ((3, uno), (4, uno), (2, mega)):
+        model = bench_model(n)
+        q = queue_ram(model, board)
+        fw = build_firmware(model, board)
+        assert fw.queue_depth == q.depth and fw.ram == q.ram <= board.ram_budget
+        assert q.per_slot == slot_ram(n) == n * 49 + 8
+        assert q.depth == QUEUE_MAX_DEPTH or q.ram + q.per_slot > board.ram_budget
+    # six joints leave no room on the Uno even for one slot: the build refuses (below)
+    assert queue_ram(bench_model(6), uno).one_slot_ram > uno.ram_budget
 
 
 @pytest.mark.avr
@@ -163,8 +179,8 @@ def test_build_mega_and_six_joints_refused_on_an_uno():
              ("A8", "A9", 7, 26), ("A10", "A11", 44, 27)]
     mega = _wired(m, *(Pins(encoder_a=a, encoder_b=b, pwm=p, dir=d) for a, b, p, d in wires))
     fw = build_firmware(mega, "mega")
-    assert fw.ram <= fw.ram_budget and fw.queue_depth == 8
-    # With the link layer, six joints' state and two piece slots no longer fit the Uno's
+    assert fw.ram <= fw.ram_budget and fw.queue_depth == QUEUE_MAX_DEPTH
+    # With the link layer, six joints' state and one piece slot no longer fit the Uno's
     # RAM (and it has only four PWM pins): refused with a message that names the fix.
     with pytest.raises(BudgetError, match="does not fit the uno: static RAM .* bigger board"):
         build_firmware(m, "uno")

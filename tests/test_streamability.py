@@ -1,12 +1,20 @@
-"""The pre-start streamability check (host/link/streamability.py): a move the queue and a
-clean line cannot keep fed is refused, with the piece, its length, the queue depth and
-the fix; the figures are checked by hand on a small case."""
+"""The pre-start streamability check (host/link/streamability.py, the simulation of
+codegen/streaming.py): a move the queue and a clean line cannot keep fed is refused, with
+the piece, its length, the queue depth and the fix; the figures are checked by hand on a
+small case, with the frames' sizes from the link's own messages."""
 
 from __future__ import annotations
 
 import pytest
 
 from armloop.codegen.pieces_fixed import FixedPiece
+from armloop.codegen.streaming import (
+    ENVELOPE_CYCLES_PER_JOINT_STATE,
+    TICK_CPU_SHARE,
+    WORST_ROUND_TRIP_S,
+    streamability,
+)
+from armloop.host.link import session
 from armloop.host.link.messages import (
     BITS_PER_BYTE,
     Credits,
@@ -15,12 +23,7 @@ from armloop.host.link.messages import (
     piece_messages,
     wire_size,
 )
-from armloop.host.link.streamability import (
-    WORST_ROUND_TRIP_S,
-    UnstreamableMoveError,
-    check_streamable,
-    streamability,
-)
+from armloop.host.link.streamability import UnstreamableMoveError, check_streamable
 
 
 def hold(k: int, ticks: int) -> FixedPiece:
@@ -29,7 +32,9 @@ def hold(k: int, ticks: int) -> FixedPiece:
 
 
 def test_the_round_trip_is_a_usb_adapters():
+    # the adapter's latency timer, the next USB frame, the streamer's own poll period
     assert WORST_ROUND_TRIP_S == pytest.approx(0.016 + 0.001 + 0.002)
+    assert session.POLL_S == 0.002
 
 
 def test_a_move_the_queue_holds_needs_nothing_from_the_link():
@@ -40,16 +45,18 @@ def test_a_move_the_queue_holds_needs_nothing_from_the_link():
 def test_slack_by_hand():
     """Depth 2 at 200 Hz: piece 2's slot frees at the tick that ends piece 0 (tick 9) and
     piece 2 is needed by the tick that ends piece 1 (tick 9 + n1): it gets n1 ticks for the
-    CREDITS (behind a JOINTS and a STATUS), the round trip and its own frame."""
+    CREDITS (behind a JOINTS and a STATUS), the round trip, its own frame and the board's
+    check (one tick behind, then its two joints at its first and last states: degree 0)."""
     pieces = [hold(0, 10), hold(10, 8), hold(18, 10)]
     byte_s = BITS_PER_BYTE / 250000
     report = (wire_size(Joints(0, 0, ((0, 0, 0),) * 2)) + wire_size(Status(0, 0, 0, 0, 0))
               + wire_size(Credits(0, 0))) * byte_s
     frame = sum(wire_size(m) for m in piece_messages(pieces[2], last=True)) * byte_s
+    check = 1 / 200 + 2 * 2 * ENVELOPE_CYCLES_PER_JOINT_STATE / (16e6 * (1 - TICK_CPU_SHARE))
     s = streamability(pieces, depth=2, rate_hz=200.0)
-    want = 17 / 200 - (9 / 200 + report + WORST_ROUND_TRIP_S + frame)
+    want = 17 / 200 - (9 / 200 + report + WORST_ROUND_TRIP_S + frame + check)
     assert s.worst == 2 and s.slack_s[2] == pytest.approx(want)
-    assert s.ok  # 40 ms cover about 30 ms
+    assert s.ok  # 40 ms cover about 35 ms
 
 
 def test_a_sliver_on_a_two_slot_queue_is_refused_with_the_piece_and_the_fix():
@@ -60,7 +67,8 @@ def test_a_sliver_on_a_two_slot_queue_is_refused_with_the_piece_and_the_fix():
     assert "with a 2-slot queue the slot for piece 3 of 3 frees only 4 ticks (4.0 ms at " \
            "1000 Hz, piece 2) before the board needs it" in text
     assert "19 ms round trip" in text and "250000 baud" in text and "short by" in text
-    assert "Fix: plan the move with longer pieces" in text
+    assert "Fix: stream pieces of at least " in text and "fixed_pieces" in text
+    assert "plan the move with longer pieces" in text
     # the same pieces with a deeper queue: the slot is free for two pieces' time
     assert check_streamable(pieces + [hold(84, 40)], depth=3, rate_hz=1000.0).ok
 

@@ -1,9 +1,11 @@
 """The shortest piece a board's queue can take, and pieces merged to at least that long.
 
-``armloop.codegen.streaming`` derives the minimum from the queue depth, the rate and the
-link's worst refill time; ``armloop.host.model.trajectory.merge`` merges sliver pieces
-into quintics within one count of the plan (or re-times the move). Property tests
-over generated arms and every profile, then streams of a 3-joint Uno arm on the native
+``armloop.codegen.streaming`` derives the minimum from the queue depth (the most slots
+the firmware's measured RAM leaves room for), the rate and the link's worst refill time
+(the board's CREDITS after the tick that frees a slot, a USB adapter's round trip);
+``armloop.host.model.trajectory.merge`` merges sliver pieces into quintics within one
+count of the plan (or re-times the move). Property tests over generated arms and every
+profile, then streams of a 3-joint Uno arm on the native
 board in real time (the board's ticks at the arm's rate, the host on a pty): 0 underruns.
 """
 
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -18,13 +21,14 @@ from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 
 from armloop.codegen import streaming as S
+from armloop.codegen.arm_generator import with_board_pins
 from armloop.codegen.firmware_build import load_board, queue_depth
 from armloop.codegen.pieces_fixed import evaluate_ticks
 from armloop.hil.targets import native_board
-from armloop.host.link import session, transport
-from armloop.host.link.errors import MoveRefusedError
+from armloop.host.link.messages import Credits, Joints, Status, piece_messages, wire_size
 from armloop.host.link.session import BoardLink
-from armloop.host.link.streamer import check_piece_lengths, fixed_pieces, stream_move
+from armloop.host.link.streamability import UnstreamableMoveError, check_streamable
+from armloop.host.link.streamer import fixed_pieces, stream_move
 from armloop.host.model.arm import load_model
 from armloop.host.model.errors import PlanningError
 from armloop.host.model.trajectory.merge import (
@@ -57,26 +61,36 @@ def test_min_piece_ticks_is_the_smallest_that_outlasts_a_refill(depth, rate, n):
         assert (depth - 1) / rate <= 2 * rt.board_per_tick  # checked slower than half
         return
     rt = S.refill_time(n, rate)
-    # behind pieces of `need` ticks a piece of twice that is checked in time
+    # behind pieces of `need` ticks a piece of twice that is checked in time, and neither
+    # the wire nor the check is busy longer than a piece of `need` runs
     assert (depth - 1) * need / rate >= rt.total(2 * need)
+    assert need / rate >= rt.busy(need)
     assert S.longest_next_piece(rt, (depth - 1) * need, rate) >= 2 * need
     if need > 1:
-        assert (depth - 1) * (need - 1) / rate < rt.total(2 * (need - 1))
+        assert ((depth - 1) * (need - 1) / rate < rt.total(2 * (need - 1))
+                or (need - 1) / rate < rt.busy(need - 1))
 
 
 def test_refill_time_parts_are_the_stated_figures():
     rt = S.refill_time(3, 1000.0)
     byte = 10 / 250000
-    # probe (12 bytes on the wire) and its ACK (13) after up to one probe period
-    assert rt.credit_notice == pytest.approx(0.020 + 2 * 0.016 + 25 * byte)
+    # the board's CREDITS behind one telemetry report (three joints' JOINTS and a STATUS),
+    # then the adapter's latency timer; sizes from the link's own frames
+    report = (wire_size(Joints(0, 0, ((0, 0, 0),) * 3)) + wire_size(Status(0, 0, 0, 0, 0))
+              + wire_size(Credits(0, 0)))
+    assert S.credits_report_bytes(3) == report
+    assert rt.credit_notice == pytest.approx(0.016 + report * byte)
+    assert rt.host == pytest.approx(0.002)
     # three degree-5 PIECE frames of one joint each: 4 + 10 + 48 + 2 + 2 bytes
-    assert S.piece_frame_bytes(3) == 3 * 66
+    piece = S.FixedPiece(0, 10, 5, tuple((0,) * 6 for _ in range(3)))
+    assert S.piece_frame_bytes(3) == 3 * 66 == sum(map(wire_size, piece_messages(piece)))
     assert S.piece_frame_bytes(6, 2) == 3 * 66  # two joints a frame
-    assert rt.down == pytest.approx(0.016 + 198 * byte)
+    assert rt.down == pytest.approx(0.001 + 198 * byte) and rt.wire == pytest.approx(198 * byte)
     assert rt.board_fixed == pytest.approx(0.001)
-    assert rt.board_per_tick == pytest.approx(3 * 1000 / (16e6 * 0.6))
-    # the host's own periods are the ones the figure assumes
-    assert S.HOST_POLL_S == session.POLL_S and S.CREDIT_PROBE_S == transport.CREDIT_PROBE_S
+    assert rt.board_per_tick == pytest.approx(3 * 1400 / (16e6 * 0.6))
+    # no probe period: the latencies are the one round trip the link check counts
+    assert rt.credit_notice + rt.host + rt.down - (report + 198) * byte == pytest.approx(
+        S.WORST_ROUND_TRIP_S)
 
 
 def test_one_slot_cannot_be_refilled_in_time():
@@ -85,20 +99,23 @@ def test_one_slot_cannot_be_refilled_in_time():
 
 
 def test_figures_of_the_example_and_generated_arms():
-    # the 2-slot Uno queue of three joints at 1 kHz: a piece must outlast a whole refill
+    # three joints on the Uno: three slots fit the RAM the firmware leaves (avr-size)
     f = S.streaming_figures(SIX3, "uno")
-    assert (f.queue_depth, f.slot_bytes) == (2, 154)
-    assert f.min_piece_ticks == S.min_piece_ticks(2, 1000.0, 3) == 214
-    assert f.warning() is not None and "154 bytes" in f.warning() and "Mega" in f.warning()
-    m = S.streaming_figures(SIX3, "mega")
-    assert m.queue_depth == 8 and m.min_piece_ticks == 13 and m.warning() is None
-    six = S.streaming_figures(load_model(SIX_ARM), "uno")  # two slots of six joints
-    assert six.min_piece_ticks is None and "slower than half" in six.problem
-    assert "Mega" in six.warning()
+    assert (f.queue_depth, f.slot_bytes) == (3, 154)
+    assert f.firmware_ram <= f.ram_budget == 1664 and f.firmware_ram + 155 > f.ram_budget
+    assert f.min_piece_ticks == S.min_piece_ticks(3, 1000.0, 3) == 29
+    assert f.warning() is None
+    m = S.streaming_figures(with_board_pins(six_arm_first_joints(3), "mega"), "mega")
+    assert m.queue_depth == 16 and m.min_piece_ticks == 8 and m.warning() is None
+    six = S.streaming_figures(load_model(SIX_ARM), "mega")
+    assert six.queue_depth == 16 and six.min_piece_ticks == 16 and six.problem is None
     for s in range(5):
         arm = generated_arm(s, 3)
         for b in ("uno", "mega"):
-            fig = S.streaming_figures(arm, b)
+            try:
+                fig = S.streaming_figures(arm, b)
+            except S.PinConflict:  # wired for the other board
+                continue
             assert fig.queue_depth == queue_depth(arm, load_board(b))
             assert fig.min_piece_ticks == S.min_piece_ticks(fig.queue_depth,
                                                             arm.control.rate_hz, 3)
@@ -180,7 +197,7 @@ def test_merged_pieces_are_long_enough_and_close_to_the_plan(arm_seed, joints, p
 def test_six3_scurve_and_friends_merge(profile):
     plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile=profile).trajectory
     pieces, merged = S.board_pieces(SIX3, plan)
-    _check_merged(SIX3, plan, pieces, merged, 214)
+    _check_merged(SIX3, plan, pieces, merged, 29)
     if profile == "quintic":  # one long piece per error budget: nothing to merge
         assert merged.stretch == 1 and merged.merged == 0
 
@@ -193,11 +210,11 @@ def test_waypoints_and_task_line_merge():
     for prof in ("trapezoid", "scurve"):
         plan = plan_waypoints_for_model(SIX3, poses, profile=prof).trajectory
         pieces, merged = S.board_pieces(SIX3, plan)
-        _check_merged(SIX3, plan, pieces, merged, 214)
+        _check_merged(SIX3, plan, pieces, merged, 29)
     line = plan_move(SIX3, np.zeros(3), np.array([0.5, -0.5, 0.3]), space="task").trajectory
     assert min(p.duration for p in line.pieces) < 0.01  # knots a few ms apart
     pieces, merged = S.board_pieces(SIX3, line)
-    _check_merged(SIX3, line, pieces, merged, 214)
+    _check_merged(SIX3, line, pieces, merged, 29)
 
 
 def test_a_merge_that_cannot_fit_is_refused_with_the_reason():
@@ -211,16 +228,16 @@ def test_short_pieces_are_refused_before_start():
 
     plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
     raw = quantize_trajectory(plan, 4096 / (2 * math.pi), 1000.0)  # the planner's slivers
-    with pytest.raises(MoveRefusedError, match="shorter than the 214 ticks a queue of 2"):
-        check_piece_lengths(raw, 2, 1000.0)
-    check_piece_lengths(raw, len(raw), 1000.0)  # fits the queue whole: no refill
-    # long enough, but a long curved piece behind a short one: its check takes too long
+    with pytest.raises(UnstreamableMoveError, match="stream pieces of at least 29 ticks"):
+        check_streamable(raw, 3, 1000.0)
+    check_streamable(raw, len(raw), 1000.0)  # fits the queue whole: no refill
+    # long enough, but a long curved piece behind short ones: its check takes too long
     pieces, _ = S.board_pieces(SIX3, plan)
-    check_piece_lengths(pieces, 2, 1000.0)
-    long_behind_short = [pieces[0], pieces[1], dataclasses.replace(pieces[2], ticks=2000)]
-    assert long_behind_short[2].degree >= 2
-    with pytest.raises(MoveRefusedError, match="longer to check than the pieces queued"):
-        check_piece_lengths(long_behind_short, 2, 1000.0)
+    check_streamable(pieces, 3, 1000.0)
+    long_behind_short = [*pieces[:3], dataclasses.replace(pieces[3], ticks=2000)]
+    assert long_behind_short[3].degree >= 2
+    with pytest.raises(UnstreamableMoveError, match="board's check of it"):
+        check_streamable(long_behind_short, 3, 1000.0)
 
 
 def test_long_curved_pieces_are_split_into_growing_parts():
@@ -279,7 +296,7 @@ def test_three_joint_uno_streams_waypoints_planned_csv_and_task_line(model, tmp_
     from armloop.host.app.commands.plan import write_csv
     from armloop.host.app.commands.stream import load_waypoints, refit_planned
 
-    assert S.streaming_figures(model, "uno").queue_depth == 2
+    assert S.streaming_figures(model, "uno").queue_depth == 3
     lo = np.array([j.limits.q_min for j in model.joints])
     hi = np.array([j.limits.q_max for j in model.joints])
     rng = np.random.default_rng(12)
@@ -296,24 +313,31 @@ def test_three_joint_uno_streams_waypoints_planned_csv_and_task_line(model, tmp_
               model.control.rate_hz, str(csv_path))
     planned = refit_planned(csv_path, model)
     moves = [waypoints, planned]
-    try:
-        moves.append(plan_move(model, np.zeros(3), target, space="task").trajectory)
-    except PlanningError as exc:  # a generated arm's tip may not reach the line
-        assert "reach" in str(exc) or "limit" in str(exc)
+    for goal in (target, np.clip(np.array([0.5, -0.5, 0.3]), lo * 0.9, hi * 0.9)):
+        try:
+            moves.append(plan_move(model, np.zeros(3), goal, space="task").trajectory)
+            break
+        except PlanningError as exc:  # the tip may not reach the line within the limits
+            assert "reach" in str(exc) or "limit" in str(exc)
+    # six_joint_arm's first joints reach the second line: every kind of move streams
+    assert model is not SIX3 or len(moves) == 3
     for pp in moves:
         _stream(model, pp)
 
 
 @pytest.mark.simavr
 def test_six3_scurve_streams_on_the_emulated_uno():
-    """The product firmware on the emulated Uno, the plant at its pins, the host over the
-    UART pty: the S-curve that ran the 2-slot queue dry in 8 of 8 runs ends in HOLD with
-    no fault (about 15 s)."""
+    """The product firmware on the emulated Uno (a 3-slot queue), the plant at its pins,
+    the host over the UART pty: the S-curve that ran the 2-slot queue dry in 8 of 8 runs
+    ends in HOLD with no fault (an underrun latches UNDERRUN), run after run: two runs
+    (about 15 s each), ``ARMLOOP_STREAM_RUNS`` more."""
     from armloop.hil.session import StreamMove, run_session
 
     plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
-    s = run_session(SIX3, [StreamMove("scurve", plan)], settle_s=0.3)
-    mv = s.moves[0]
-    assert mv.error is None, mv.error
-    assert mv.result["final_state"] == "HOLD"
-    assert s.emulated.status["fault"] == 0 and s.emulated.status["state"] == "HOLD"
+    for _ in range(int(os.environ.get("ARMLOOP_STREAM_RUNS", "2"))):
+        s = run_session(SIX3, [StreamMove("scurve", plan)], settle_s=0.3)
+        mv = s.moves[0]
+        assert s.firmware["queue_depth"] == 3
+        assert mv.error is None, mv.error
+        assert mv.result["final_state"] == "HOLD"
+        assert s.emulated.status["fault"] == 0 and s.emulated.status["state"] == "HOLD"

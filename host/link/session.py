@@ -26,6 +26,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
 from armloop.codegen.envelope import WHAT as ENVELOPE_WHAT
+from armloop.codegen.streaming import HOST_POLL_S
 from armloop.host.link.errors import (
     BoardFaultError,
     BoardResetError,
@@ -86,8 +87,9 @@ from armloop.host.link.transport import (
 if TYPE_CHECKING:
     from armloop.host.model.arm import ArmModel
 
-#: Polling granularity of the session loop (s): the serial read timeout.
-POLL_S = 0.002
+#: Polling granularity of the session loop (s): the serial read timeout, the poll period
+#: the streaming figures count on.
+POLL_S = HOST_POLL_S
 
 
 class SerialLike(Protocol):

@@ -22,12 +22,12 @@ from typing import TYPE_CHECKING, Any, NoReturn
 from armloop.codegen.envelope import require_within
 from armloop.codegen.pieces_fixed import setpoint_q8
 from armloop.codegen.streaming import (
+    WORST_ROUND_TRIP_S,
     StreamingError,
     board_pieces,
     min_piece_ticks,
-    refill_shortfalls,
     refill_time,
-    short_pieces,
+    streamability,
 )
 from armloop.host.link.errors import (
     BoardFaultError,
@@ -51,7 +51,7 @@ from armloop.host.link.messages import (
     piece_messages,
 )
 from armloop.host.link.session import POLL_S, BoardLink
-from armloop.host.link.streamability import WORST_ROUND_TRIP_S, check_streamable
+from armloop.host.link.streamability import check_streamable
 from armloop.host.link.transport import MAX_COPIES, Outstanding
 from armloop.host.model.errors import ArmloopError
 
@@ -180,39 +180,8 @@ def stop_on_interrupt(link: BoardLink, interrupts: Callable[[], int],
         f"{fault} and holds {link.held_pose_text()}")
 
 
-def check_piece_lengths(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> None:
-    """Refuse a move with a piece shorter than a ``depth``-slot queue needs at ``rate_hz``
-    (``armloop.codegen.streaming.min_piece_ticks``), or one the board cannot check while
-    the pieces queued ahead of it run (``refill_shortfalls``): the queue would run dry.
-    A move that fits the queue whole needs no refill."""
-    if len(pieces) <= depth:
-        return
-    n = len(pieces[0].diffs)
-    try:
-        need = min_piece_ticks(depth, rate_hz, n)
-    except StreamingError as exc:
-        raise MoveRefusedError(f"the move has {len(pieces)} pieces but {exc}; build for a "
-                               "board with more RAM or fewer joints") from None
-    bad = short_pieces(pieces, need)
-    fix = ("make the pieces with armloop.host.link.streamer.fixed_pieces (it merges short "
-           "pieces and splits long ones)")
-    if bad:
-        p = pieces[bad[0]]
-        raise MoveRefusedError(
-            f"piece {bad[0] + 1}/{len(pieces)} lasts {p.ticks} ticks, shorter than the "
-            f"{need} ticks a queue of {depth} slots at {rate_hz:g} Hz needs to be refilled "
-            f"in time ({refill_time(n, rate_hz).total(need) * 1e3:.0f} ms worst case): the "
-            f"queue would run dry; {fix}")
-    late = refill_shortfalls(pieces, depth, rate_hz)
-    if late:
-        p = pieces[late[0]]
-        raise MoveRefusedError(
-            f"piece {late[0] + 1}/{len(pieces)} ({p.ticks} ticks) takes the board longer to "
-            f"check than the pieces queued ahead of it run: the queue of {depth} slots would "
-            f"run dry; {fix}")
-
-
-def underrun_cause(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> str:
+def underrun_cause(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
+                   baud: int = BAUD) -> str:
     """Why a queue runs dry, and what to do: said with an UNDERRUN fault."""
     n = len(pieces[0].diffs)
     shortest = min(p.ticks for p in pieces)
@@ -224,8 +193,7 @@ def underrun_cause(pieces: Sequence[FixedPiece], depth: int, rate_hz: float) -> 
     cause = (f"The board's queue ran dry: it has {depth} slot{'s' if depth != 1 else ''} "
              f"and the shortest piece lasts {shortest} ticks ({shortest / rate_hz * 1e3:.0f} "
              f"ms at {rate_hz:g} Hz), while refilling a slot can take up to {refill}")
-    if need is not None and not (short_pieces(pieces, need)
-                                 or refill_shortfalls(pieces, depth, rate_hz)):
+    if streamability(pieces, depth, rate_hz, baud).ok:
         return (f"{cause}; the pieces are long enough for a clean line, so the line or the "
                 "host was slower than that (a lossy cable, a USB adapter with a long "
                 "latency timer, a busy host): check the cable and rerun")
@@ -282,7 +250,6 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
 
     if link.model is not None:  # what the board would refuse, named before anything moves
         require_within(link.model, pieces)
-    check_piece_lengths(pieces, link.banner.queue_depth, rate)
     check_streamable(pieces, link.banner.queue_depth, rate, _baud(link), round_trip)
     link.check_fault()
     if check_pose:
@@ -358,8 +325,8 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                                 MoveInterruptedError)):
             link.stop()
         if isinstance(exc, BoardFaultError) and exc.code == FaultCode.UNDERRUN:
-            raise BoardFaultError(f"{exc}. {underrun_cause(pieces, link.banner.queue_depth, rate)}",
-                                  exc.code) from None
+            cause = underrun_cause(pieces, link.banner.queue_depth, rate, _baud(link))
+            raise BoardFaultError(f"{exc}. {cause}", exc.code) from None
         raise
     except KeyboardInterrupt:
         link.stop()
@@ -398,11 +365,10 @@ def fixed_pieces(model: ArmModel, pp: Any, min_ticks: int | None = None,
 
     ``armloop.codegen.streaming.board_pieces``: sliver pieces merged into quintic pieces
     within one count of the plan (or the move re-timed), the minimum ``min_ticks`` and
-    the queue ``depth`` defaulting to the smallest board's on which the queue can be
-    refilled (``armloop.codegen.streaming.default_figures``: the Uno's for most arms, so
-    the pieces suit every board); long curved pieces split so each is refilled in time;
-    joints with other encoders scaled to the first one's counts (exactly: a power of two for binary
-    encoders); a piece whose differences leave the widths the firmware keeps of them is
-    refused (``armloop.codegen.pieces_fixed.check_fd_widths``).
+    the queue ``depth`` defaulting to those of the board the arm is wired for
+    (``armloop.codegen.streaming.default_figures``); long curved pieces split so each is
+    refilled in time; joints with other encoders scaled to the first one's counts
+    (exactly: a power of two for binary encoders); a piece whose differences leave the
+    widths the firmware keeps of them is refused (``armloop.codegen.pieces_fixed.check_fd_widths``).
     """
     return board_pieces(model, pp, min_ticks, depth=depth)[0]

@@ -122,7 +122,8 @@ def _print(r: dict[str, Any]) -> None:
     if st["min_piece_ticks"] is None:
         print(f"  piece queue: {r['queue_depth']} slots; {st['problem']}")
     else:
-        print(f"  piece queue: {r['queue_depth']} slots of {st['slot_bytes']} bytes; shortest "
+        print(f"  piece queue: {r['queue_depth']} slots of {st['slot_bytes']} bytes (the most "
+              f"the firmware's RAM leaves within {st['ram_budget']} bytes); shortest "
               f"piece streamed {st['min_piece_ticks']} ticks ({st['min_piece_ms']:.0f} ms; a "
               f"slot refills within {st['refill_ms']:.0f} ms)")
     c = r["isr_check"]
