@@ -10,6 +10,7 @@ ticks; nothing is evaluated.
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import threading
@@ -492,17 +493,27 @@ def test_lost_acks_hold_nothing_up(seed_model):
 
 
 def test_an_unstreamable_move_is_refused_before_anything_is_sent(seed_model):
-    """Eight waypoints of the seed arm on a 2-slot queue: a 4-tick piece (20 ms at 200 Hz)
-    is all the time the next piece's slot is free, and a USB adapter's round trip and the
-    frames take longer: refused before the first PIECE, nothing on the board."""
+    """Eight waypoints of the seed arm on a 2-slot queue, quantized as planned (slivers of
+    a few ticks, not merged for the queue): a sliver is all the time the next piece's slot
+    is free, and a USB adapter's round trip, the frames and the board's check take
+    longer: refused before the first PIECE, nothing on the board. (The same move made by
+    fixed_pieces for 2 slots passes the same check: many_pieces streams below.)"""
+    from armloop.codegen.pieces_fixed import quantize_trajectory
     from armloop.host.link.streamability import UnstreamableMoveError
 
+    poses = np.radians([[0, 0], [20, 10], [0, 30], [30, 0], [10, 10], [40, 20], [0, 0],
+                        [15, -15]])
+    wp = plan_waypoints_for_model(seed_model, poses).trajectory
+    raw = quantize_trajectory(wp, seed_model.joints[0].encoder.counts / (2 * math.pi),
+                              seed_model.control.rate_hz)
+    assert min(p.ticks for p in raw) < min_piece_ticks(2, seed_model.control.rate_hz, 2)
     with BoardDouble(seed_model, queue_depth=2) as board:
         link = connect(board, seed_model)
         try:
             with pytest.raises(UnstreamableMoveError, match="with a 2-slot queue the slot "
-                               "for piece .* frees only 4 ticks .*Fix: plan the move"):
-                stream_move(link, many_pieces(seed_model), timeout=20.0)
+                               r"for piece .* frees only \d+ ticks .*Fix: stream pieces of "
+                               "at least"):
+                stream_move(link, raw, timeout=20.0)
             link.poll(0.05)
         finally:
             link.close()
