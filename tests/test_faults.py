@@ -155,7 +155,9 @@ def test_noisy_line_streams_moves_longer_than_the_queue(model, trajectory):
     from armloop.hil.lossy_stream import stream_run
     from armloop.host.link.streamer import fixed_pieces
 
-    assert len(fixed_pieces(model, trajectory)) > 2 * queue_depth(model, load_board("uno"))
+    # more pieces than the queue holds: the rest are refilled over the noisy line while the
+    # move runs (the S-curves: 11 and 9 pieces, 4 and 2 of them refilled, on 7 slots)
+    assert len(fixed_pieces(model, trajectory)) > queue_depth(model, load_board("uno"))
     clean = stream_run(model, trajectory)
     assert clean.ok, clean.error
     assert clean.exact  # 0 LSB from the pieces' integer reference
