@@ -341,11 +341,11 @@ HOLD_RAM_SHARE = 0.06
 HELD_FRAME_BYTES = 5 + MAX_PAYLOAD  # type, flags, length, seq and the payload
 LINK_WINDOW = 8  # the host's sequenced frames in flight (docs/protocol.md)
 LINK_BAUD = CONSTANTS_BY_NAME["BAUD"]
-ENV_STATES_DEFAULT = 16  # firmware/src/runtime/envelope.h
-#: A piece-check state's worst cycles on the AVR with the control tick's share on top
-#: (a state near a limit does the stop-distance test's 64-bit products): 59,000 cycles
-#: measured for one poll of 16 states, six joints at 1 kHz on the ATmega2560.
-ENV_STATE_WORST_CYCLES = 3700
+#: Joint-states the piece check runs per rt_env_run call on the AVR (envelope.h): one, so
+#: the link layer's check_poll (linklayer.c) can serve the receive ring after every state:
+#: a state near a position limit costs thousands of cycles, five of them (the former
+#: budget on the Mega) outlasted the 128-byte ring at 250000 baud and dropped bytes.
+ENV_STATES_PER_CALL = 1
 
 
 def uart_rx_size(model: ArmModel, board: Board) -> int:
@@ -373,22 +373,11 @@ def hold_frames(board: Board) -> int:
     return min(LINK_WINDOW - 1, int(HOLD_RAM_SHARE * board.ram) // HELD_FRAME_BYTES)
 
 
-def env_states_per_poll(model: ArmModel, board: Board) -> int:
-    """Joint-states the piece check runs per poll of the main loop (envelope.h): on boards
-    with the frame hold, as many as keep one poll within a quarter of the time the receive
-    ring takes to fill at the link's baud rate, at :data:`ENV_STATE_WORST_CYCLES` a state;
-    elsewhere the runtime's default (16)."""
-    if hold_frames(board) == 0:
-        return ENV_STATES_DEFAULT
-    fill = uart_rx_size(model, board) * 10 * board.f_cpu / LINK_BAUD
-    return max(1, min(ENV_STATES_DEFAULT, int(fill / 4 / ENV_STATE_WORST_CYCLES)))
-
-
 def link_flags(model: ArmModel, board: Board) -> list[str]:
     """The link layer's build settings for the model on the board (``-D`` flags)."""
     return [f"-DUART_RX_SIZE={uart_rx_size(model, board)}u",
             f"-DLINK_HOLD_FRAMES={hold_frames(board)}",
-            f"-DRT_ENV_STATES_PER_RUN={env_states_per_poll(model, board)}u"]
+            f"-DRT_ENV_STATES_PER_RUN={ENV_STATES_PER_CALL}u"]
 
 
 def tick_cycles_estimate(joints: int) -> int:

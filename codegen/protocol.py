@@ -19,7 +19,7 @@ import json
 import struct
 from dataclasses import asdict, dataclass
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 #: Bytes of :func:`protocol_hash` carried in the BANNER.
 PROTOCOL_HASH_BYTES = 8
 
@@ -183,7 +183,8 @@ CODES: tuple[Codes, ...] = (
     Codes("AckStatus", "LINK_ACK_",
           (("OK", 0), ("BAD_MESSAGE", 1), ("BAD_STATE", 2), ("BAD_PIECE", 3),
            ("DISCONTINUOUS", 4), ("NOT_AT_START", 5), ("BAD_CONFIRM", 6), ("LIMIT", 7),
-           ("SPEED", 8), ("ACCEL", 9), ("UNHOMED", 10), ("NO_HOMING", 11))),
+           ("SPEED", 8), ("ACCEL", 9), ("UNHOMED", 10), ("NO_HOMING", 11),
+           ("CHECKING", 12))),
     Codes("NakReason", "LINK_NAK_", (("GAP", 1), ("QUEUE_FULL", 2), ("NO_SESSION", 3))),
     Codes("FaultCode", "RT_FAULT_",
           (("NONE", 0), ("UNDERRUN", 1), ("LINK_LOSS", 2), ("OVERRUN", 3),

@@ -217,7 +217,7 @@ def test_banner_matches_the_model(board):
     b, link, _ = board
     banner = link.hello(session=0x5A5A)
     check_banner(banner, SEED, "seed_arm.toml")  # version, hash, joints, rate
-    assert banner.version == PROTOCOL_VERSION == 3
+    assert banner.version == PROTOCOL_VERSION == 4
     assert banner.protocol_hash == protocol_hash_bytes()  # the table the host speaks
     assert banner.session == 0x5A5A
     assert banner.boot_id == 0xB007 == b.info["boot_id"]

@@ -247,7 +247,7 @@ def test_check_banner(seed_model):
     assert model_hash_prefix(seed_model).hex() == seed_model.model_hash()[:32]
     assert rate_mhz(seed_model.control.rate_hz) == 200000
     cases = [
-        (dict(version=1), "protocol v1, this host v3: rebuild and flash the firmware with "
+        (dict(version=1), "protocol v1, this host v4: rebuild and flash the firmware with "
                           "this armloop: `armloop flash ARM.toml`"),
         (dict(protocol_hash=bytes(8)), "built for link protocol 0000000000000000, this host "
                                        f"speaks {protocol_hash()}.*`armloop flash ARM.toml`"),
@@ -264,7 +264,7 @@ def test_banner_of_another_protocol_version_is_refused_with_the_fix(seed_model):
     # a v1 board's 35-byte BANNER: no protocol hash, another layout
     old = struct.pack("<HHI16sHIBBBBB", 1, 9, 3, model_hash_prefix(seed_model), 1,
                       rate_mhz(seed_model.control.rate_hz), seed_model.n, 8, MAX_PAYLOAD, 1, 2)
-    with pytest.raises(HandshakeError, match="protocol v1, this host v3: rebuild and flash "
+    with pytest.raises(HandshakeError, match="protocol v1, this host v4: rebuild and flash "
                                              "the firmware with this armloop"):
         decode_message(_frame(int(MsgType.BANNER), old))
 

@@ -56,7 +56,7 @@ def test_protocol_hash_is_of_the_table():
     assert h == P.protocol_hash()  # deterministic
     assert P.message("BANNER").fields[-1] == P.Field("protocol_hash", "bytes",
                                                      P.PROTOCOL_HASH_BYTES)
-    assert P.CONSTANTS_BY_NAME["PROTOCOL_VERSION"] == P.PROTOCOL_VERSION == 3
+    assert P.CONSTANTS_BY_NAME["PROTOCOL_VERSION"] == P.PROTOCOL_VERSION == 4
 
 
 def test_header_declares_every_entry():

@@ -386,7 +386,7 @@ def test_handshake_and_banner(seed_model):
 
 
 @pytest.mark.parametrize("override, words", [
-    ({"version": 1}, ["protocol v1", "this host v3", "rebuild and flash the firmware",
+    ({"version": 1}, ["protocol v1", "this host v4", "rebuild and flash the firmware",
                       "`armloop flash ARM.toml`"]),
     ({"protocol_hash": bytes(8)}, ["built for link protocol 0000000000000000",
                                    "rebuild and flash the firmware", "`armloop flash ARM.toml`"]),
@@ -420,7 +420,7 @@ class OldFirmwareDouble(BoardDouble):
 
 def test_handshake_refuses_a_board_of_the_old_protocol_with_the_fix(seed_model):
     with OldFirmwareDouble(seed_model) as board:
-        with pytest.raises(HandshakeError, match="protocol v1, this host v3: rebuild and flash "
+        with pytest.raises(HandshakeError, match="protocol v1, this host v4: rebuild and flash "
                                                  "the firmware with this armloop: `armloop "
                                                  "flash ARM.toml`"):
             connect(board, seed_model, handshake_timeout=2.0)

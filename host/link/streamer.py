@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from armloop.codegen.envelope import require_within
+from armloop.codegen.firmware_build import hold_frames, load_board, wired_board
 from armloop.codegen.pieces_fixed import setpoint_q8
 from armloop.codegen.streaming import (
     StreamingError,
@@ -43,6 +44,7 @@ from armloop.host.link.messages import (
     BITS_PER_BYTE,
     ESTOP_REPEAT,
     AckStatus,
+    BoardKind,
     FaultCode,
     PieceMessage,
     Start,
@@ -288,6 +290,7 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
     if check_pose:
         check_start(link, pieces)
     link.on_acked = on_acked
+    link.transport.hold_behind_piece = board_hold_frames(link)
     move_bytes_s = sum(len(m.encode()) for _, m in frames) / (total_ticks / rate)
     link.transport.max_copies = max(1, min(MAX_COPIES, int(
         COPIES_LINE_SHARE * _baud(link) / BITS_PER_BYTE / move_bytes_s)))
@@ -349,8 +352,17 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
                                 f"{link.state_name()}, {acked['pieces']}/{len(pieces)} "
                                 f"pieces queued)")
     except MoveRefusedError as exc:
-        if exc.status == AckStatus.DISCONTINUOUS and seen_run:
-            _fault_behind_refusal(link)  # a stop flushed the queue: the fault is the news
+        if exc.status == AckStatus.DISCONTINUOUS and start_n is not None:
+            # a stop flushed the queue while the piece was on its way or under the board's
+            # check (an underrun most often): the fault is the news, with its cause
+            try:
+                _fault_behind_refusal(link)
+            except BoardFaultError as fault:
+                if fault.code == FaultCode.UNDERRUN:
+                    raise BoardFaultError(
+                        f"{fault}. {underrun_cause(pieces, link.banner.queue_depth, rate)}",
+                        fault.code) from None
+                raise
         link.stop()
         raise
     except LinkError as exc:
@@ -366,6 +378,7 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
         raise
     finally:
         link.on_acked = None
+        link.transport.hold_behind_piece = None
         link.rto.cap = None
         link.transport.max_copies = MAX_COPIES
     return StreamResult(len(pieces), len(frames), total_ticks, done_ticks,
@@ -383,6 +396,18 @@ def _fault_behind_refusal(link: BoardLink, wait: float = 1.0) -> None:
         raise
     except LinkError:
         return
+
+
+def board_hold_frames(link: BoardLink) -> int | None:
+    """Sequenced frames the board keeps while it checks a PIECE frame (its frame hold,
+    ``armloop.codegen.firmware_build.hold_frames`` of the board the model is wired for),
+    or None when no frame waits for a check: the native board checks a piece in the poll
+    that took it. Without a model, none (the host waits for each piece frame's ACK)."""
+    if link.banner is not None and link.banner.board == BoardKind.NATIVE:
+        return None
+    if link.model is None:
+        return 0
+    return hold_frames(load_board(wired_board(link.model)))
 
 
 def _baud(link: BoardLink) -> int:

@@ -57,6 +57,11 @@ COPIES_MISS = 0.1
 MAX_COPIES = 4
 #: The loss estimate follows the board's counters over about this many frames.
 LOSS_WINDOW_FRAMES = 50
+#: A frame the board reported under its envelope check (ACK status CHECKING) is resent
+#: only after this long without its ACK (s): the board's link timeout. Its ACK follows the
+#: check, which may take a few hundred ms of a busy board's main loop; a report naming it
+#: as accepted resends it at once (its ACK was lost).
+CHECK_RTO_S = 0.5
 
 
 @dataclass
@@ -132,6 +137,7 @@ class LinkStats:
     copies_sent: int = 0  # extra copies of sequenced frames on a lossy line
     report_retransmits: int = 0  # go-back-N started by a STATUS/CREDITS without the frame
     credit_reports: int = 0  # CREDITS frames received
+    checking_acks: int = 0  # ACK(CHECKING): a frame under the board's envelope check
     naks: dict[str, int] = field(default_factory=dict)
     acks: int = 0
     duplicate_acks: int = 0
@@ -168,6 +174,7 @@ class Outstanding:
     pending: bool = True  # (re)transmission due
     in_board: bool = False  # may have reached the board's sequence check
     refused: bool = False  # answered NAK(QUEUE_FULL): retried every CREDIT_PROBE_S
+    checking: bool = False  # the board reported it under its envelope check (ACK CHECKING)
 
 
 @dataclass(frozen=True)
@@ -224,6 +231,10 @@ class Transport:
         self.line_loss = 0.0  # fraction of the host's frames the board received bad
         self.max_copies = MAX_COPIES
         self._rx_counts: tuple[int, tuple[int, ...]] | None = None
+        self._progress_at = 0.0  # the last ACK that moved the window or reported a check
+        #: Frames the board keeps behind a PIECE frame under its check (its frame hold);
+        #: None: no limit (a board whose check ends in the poll that took the frame).
+        self.hold_behind_piece: int | None = None
 
     def reset(self, credits: int) -> None:
         """Start a new session: sequence 1 next, nothing in flight, ``credits`` free slots."""
@@ -258,6 +269,13 @@ class Transport:
         """Whether a new sequenced frame (one that opens a piece slot or not) may go now."""
         if len(self._window) >= WINDOW:
             return False
+        if self.hold_behind_piece is not None:
+            # a frame that arrives while the board checks a piece, and finds its hold full,
+            # is dropped: never more behind an unanswered PIECE than the hold takes
+            first = next((k for k, e in enumerate(self._window)
+                          if e.msg.TYPE == MsgType.PIECE), None)
+            if first is not None and len(self._window) - 1 - first >= self.hold_behind_piece:
+                return False
         waiting = sum(1 for e in self._window if e.opens_slot and not e.in_board)
         return not opens_slot or self.free_slots() - waiting >= 1
 
@@ -338,7 +356,10 @@ class Transport:
         if not sent:
             return []
         oldest = sent[0]
-        if now - oldest.last_sent < self.rto.rto:
+        # The timer restarts with each ACK that moves the window (RFC 6298, 5.3): a frame
+        # the board kept behind one it checked is answered only after that check.
+        since = now - max(oldest.last_sent, self._progress_at)
+        if since < (CHECK_RTO_S if oldest.checking else self.rto.rto):
             return []
         oldest.timeouts += 1
         self.stats.timeouts += 1
@@ -388,8 +409,17 @@ class Transport:
         if n >= self._next_n:
             return  # names a frame never sent: a report from before this session
         self._take_credits(n, credits)
+        lost_ack = [e for e in self._window if e.n <= n and e.checking and not e.pending]
+        if lost_ack:
+            # The board accepted a frame it was checking, and its ACK has not come: lost.
+            # Sent again, the frame is answered as a duplicate with its status.
+            self.stats.report_retransmits += 1
+            for e in lost_ack:
+                e.pending = True
+            return
         sent = [e for e in self._window if e.n > n and e.sent and not e.pending]
-        if sent and sent[0].n == n + 1 and now - sent[0].last_sent >= self.rto.loss_age():
+        if (sent and sent[0].n == n + 1 and not sent[0].checking
+                and now - sent[0].last_sent >= self.rto.loss_age()):
             # The board reported after this frame should have reached it, without it: it
             # was lost on the way (or is being checked, which a resend leaves alone).
             # Go back N from it now; a loss the board shows is noise, not a slow link.
@@ -406,8 +436,36 @@ class Transport:
             d -= SEQ_MOD
         return ref + d
 
+    def _on_checking(self, msg: Ack, now: float) -> list[Event]:
+        """ACK(seq, CHECKING): every frame before ``seq`` accepted, ``seq`` arrived and is
+        under the board's envelope check (its own ACK follows the check); credits count
+        after ``seq`` − 1. The round trip of a frame sent once is sampled here, not at
+        the ACK that follows the check."""
+        n = self._unwrap(msg.seq)
+        if n >= self._next_n or n <= self._acked_n:
+            return []  # never sent, or answered already
+        events: list[Event] = []
+        if n - 1 > self._acked_n:
+            events = self._on_ack(Ack((n - 1) % SEQ_MOD, msg.credits, AckStatus.OK,
+                                      msg.state), now)
+            self.stats.acks -= 1
+        else:
+            self._take_credits(n - 1, msg.credits)
+        e = next((e for e in self._window if e.n == n), None)
+        if e is not None and not e.checking:
+            e.checking = True
+            if e.sent == 1:
+                r = now - e.first_sent
+                self.rto.sample(r)
+                self.stats.rtt_samples.append(r)
+        self._progress_at = now
+        return events
+
     def _on_ack(self, msg: Ack, now: float) -> list[Event]:
         self.stats.acks += 1
+        if msg.status == AckStatus.CHECKING:
+            self.stats.checking_acks += 1
+            return self._on_checking(msg, now)
         n = self._unwrap(msg.seq)
         if n < self._next_n:
             self._take_credits(n, msg.credits)
@@ -421,7 +479,8 @@ class Transport:
         self._window = [e for e in self._window if e.n > n]
         self._acked_n = n
         newest = acked[-1]
-        if newest.n == n and newest.sent == 1:  # Karn: only frames sent once
+        self._progress_at = now
+        if newest.n == n and newest.sent == 1 and not newest.checking:  # Karn
             r = now - newest.first_sent
             self.rto.sample(r)
             self.stats.rtt_samples.append(r)

@@ -78,6 +78,7 @@ static uint32_t prev_end;      /* its start_tick + ticks */
 /* the envelope check of a PIECE frame in progress (frame `expected`, its joints
  * chk_first .. + chk_count): its ACK waits for the result */
 static uint8_t checking;
+static uint8_t chk_told;       /* ACK(CHECKING) sent for it */
 static uint8_t chk_first, chk_count;
 static uint8_t chk_dropped;    /* a later frame was dropped during the check */
 
@@ -647,15 +648,30 @@ static void answer(uint16_t seq, uint8_t status)
     send_ack(seq, status);
 }
 
-/* A piece check in progress: run a bounded part of it; answer its frame when it ends. */
+/* A piece check in progress: run it until it ends, a byte waits in the receive ring or
+ * the control tick advances (the reports of the new tick are due); answer its frame when
+ * it ends. rt_env_run checks RT_ENV_STATES_PER_RUN states a call (one on the AVR: a state
+ * near a limit costs thousands of cycles), so the receiver is served within one state
+ * whatever the states cost: no byte waits longer than a state, and the ring never fills
+ * during a check. */
 static void check_poll(void)
 {
     uint8_t status;
+    uint32_t tick;
     if (!checking || uart_tx_free() < ANSWER_ROOM) {
         return;
     }
-    status = rt_env_run();
+    tick = tick_now();
+    do {
+        status = rt_env_run();
+    } while (status == RT_ENV_BUSY && uart_rx_waiting() == 0 && tick_now() == tick);
     if (status == RT_ENV_BUSY) {
+        if (!chk_told) {
+            /* the check outlasts this poll: the host learns the frame arrived, so its
+             * retransmission timer does not run out while the board checks */
+            chk_told = 1;
+            send_ack(expected, LINK_ACK_CHECKING);
+        }
         return;
     }
     checking = 0;
@@ -725,7 +741,10 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
     if (d == 0) {
         uint8_t status;
         if (checking) {
-            return; /* the frame being checked, sent again: its ACK follows the check */
+            /* the frame being checked, sent again (the ACK(CHECKING) was lost): its ACK
+             * follows the check */
+            send_ack(expected, LINK_ACK_CHECKING);
+            return;
         }
         if (!flags_ok) {
             n_bad_message++;
@@ -738,6 +757,7 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
             }
             if (status == PIECE_CHECKING) {
                 checking = 1; /* consumed; answered when the check ends (check_poll) */
+                chk_told = 0;
                 return;
             }
             if (status == LINK_ACK_BAD_MESSAGE) {

@@ -139,6 +139,11 @@ uint8_t uart_getc(uint8_t *byte)
     return 1;
 }
 
+uint8_t uart_rx_waiting(void)
+{
+    return (uint8_t)(rx_head - rx_tail);
+}
+
 uint8_t uart_tx_free(void)
 {
     return (uint8_t)(UART_TX_SIZE - (uint8_t)(tx_head - tx_tail));

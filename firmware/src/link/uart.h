@@ -47,6 +47,8 @@ extern volatile uint8_t uart_rx_dropped;
 void uart_init(void);
 /* Take the oldest received byte: 1 and *byte, or 0 when none is waiting. */
 uint8_t uart_getc(uint8_t *byte);
+/* Bytes waiting in the receive ring. */
+uint8_t uart_rx_waiting(void);
 /* Free bytes in the transmit ring. */
 uint8_t uart_tx_free(void);
 /* Queue all n bytes for sending (1), or none of them when they do not fit (0). */
