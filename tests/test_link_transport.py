@@ -339,3 +339,20 @@ def test_a_lossy_line_sends_copies_and_a_clean_one_does_not():
     assert seqs(t.transmit(0.3)) == [(2, False)] * 2
     t.receive(status(104, 30), 0.4)  # 100 frames, none bad
     assert t.line_loss < LOSS_FOR_COPIES and t.copies() == 1
+
+
+def test_a_frame_under_the_boards_check_is_not_resent():
+    """ACK(CHECKING) for frame 1: frames before it accepted, no timeout while it is checked
+    (CHECK_RTO_S, not the RTO), and the final ACK after the check takes no RTT sample."""
+    from armloop.host.link.messages import Ack, AckStatus, State, TelemetryRate
+    from armloop.host.link.transport import CHECK_RTO_S, Transport
+
+    t = Transport(credits=4)
+    n = t.queue(TelemetryRate(1, 1))
+    assert t.transmit(0.0)
+    assert t.receive(Ack(n, 4, AckStatus.CHECKING, State.HOLD), 0.002) == []
+    assert t.window[0].checking and t.rto.samples == 1
+    t.check_timeouts(0.9 * CHECK_RTO_S)
+    assert t.stats.timeouts == 0 and t.transmit(0.9 * CHECK_RTO_S) == []
+    events = t.receive(Ack(n, 4, AckStatus.OK, State.HOLD), 0.3)
+    assert len(events) == 1 and t.in_flight == 0 and t.rto.samples == 1
