@@ -389,13 +389,19 @@ def _fault_behind_refusal(link: BoardLink, wait: float = 1.0) -> None:
     """A piece refused DISCONTINUOUS while the move ran: the board refuses the pieces of a
     move it stopped (an underrun, a fault) as not continuing anything. Raise that fault
     (:class:`BoardFaultError`) if the board reports one within ``wait`` s."""
-    try:
-        link.wait_for(lambda: bool(link.faults or link.fault), wait)
-        link.check_fault()
-    except BoardFaultError:
-        raise
-    except LinkError:
-        return
+    deadline = link.clock() + wait
+    while True:
+        try:
+            link.wait_for(lambda: bool(link.faults or link.fault),
+                          max(0.0, deadline - link.clock()))
+            break
+        except MoveRefusedError:
+            continue  # the stopped move's later frames, refused alike
+        except BoardFaultError:
+            raise
+        except LinkError:
+            return
+    link.check_fault()
 
 
 def board_hold_frames(link: BoardLink) -> int | None:
