@@ -63,6 +63,9 @@ class Knobs:
     credit_lie: int = 0  # credits in STATUS above the truth (a stale report)
     silent_after: int | None = None  # stop sending anything after this seq
     boot_fault: int = 0  # fault latched at boot (state FAULT)
+    # the queue runs dry while the first PIECE after START is checked: that piece and the
+    # later ones refused DISCONTINUOUS (the firmware's orphan), the FAULT report after them
+    orphan_after_start: bool = False
 
 
 class BoardDouble(threading.Thread):
@@ -256,6 +259,14 @@ class BoardDouble(threading.Thread):
 
     def _process(self, msg) -> int | None:
         if isinstance(msg, PieceMessage):
+            if self.k.orphan_after_start and self._started_seq is not None:
+                if self.state != State.FAULT:
+                    self.state, self.fault = State.FAULT, FaultCode.UNDERRUN
+                    self.queue.clear()
+                    self.running = None
+                    self._send(Fault(FaultCode.UNDERRUN, 0xFF, int(self.state), self.tick, 0),
+                               delay=0.03)
+                return AckStatus.DISCONTINUOUS
             if msg.joint_first == 0:
                 if self.credits() < 1:
                     return None
@@ -621,6 +632,17 @@ def test_fault_report_fails_the_move(seed_model):
         run_stream(seed_model, seed_pieces(seed_model), Knobs(fault_after=0))
     assert exc.value.code == FaultCode.TRACKING
     assert exc.value.exit_code != 0
+
+
+def test_an_underrun_during_a_piece_check_is_reported_as_the_underrun(seed_model):
+    """The board's queue ran dry while a piece was checked: it refuses the piece
+    DISCONTINUOUS before its FAULT report arrives. The host names the underrun and its
+    cause, not the refusal."""
+    with pytest.raises(BoardFaultError, match="fault UNDERRUN") as exc:
+        run_stream(seed_model, many_pieces(seed_model), Knobs(orphan_after_start=True),
+                   queue_depth=2)
+    assert exc.value.code == FaultCode.UNDERRUN
+    assert "queue ran dry" in str(exc.value) and "DISCONTINUOUS" not in str(exc.value)
 
 
 def test_silent_board_is_a_lost_link(seed_model):
