@@ -35,8 +35,11 @@
 /* Wire bytes of a frame with a payload of n bytes (COBS adds one, then the delimiter). */
 #define WIRE_OF(n) (LINK_MIN_FRAME + (n) + 2u)
 #define ACK_WIRE WIRE_OF(LINK_ACK_SIZE) /* an ACK frame on the wire */
-/* Room the answers to one received frame may need: PIL_RESULT + ACK. */
+/* Room the answers to one received frame may need: PIL_RESULT + ACK for a PIL_STEP; an
+ * ACK and a NAK for any other (a check's end: its ACK and the NAK(GAP) of a frame the
+ * hold had no room for). */
 #define ANSWER_ROOM (LINK_MAX_WIRE + ACK_WIRE)
+#define SHORT_ANSWER_ROOM (ACK_WIRE + WIRE_OF(LINK_NAK_SIZE))
 /* Poll results of the piece handler: the frame is not consumed (NAK QUEUE_FULL); the
  * frame's joints are being checked (its ACK follows when the check ends). */
 #define PIECE_NO_SLOT 0xFFu
@@ -101,6 +104,9 @@ static held_frame_t held[LINK_HOLD_FRAMES];
 static uint8_t held_first;
 #endif
 static uint8_t held_count;
+/* A decoded frame waits in the decoder for room in the transmit ring for its answers (no
+ * byte is read meanwhile: the next one would overwrite it). */
+static uint8_t rx_pending;
 
 /* reports */
 static uint16_t joints_period = (uint16_t)LINK_JOINTS_PERIOD_DEFAULT;
@@ -658,7 +664,7 @@ static void check_poll(void)
 {
     uint8_t status;
     uint32_t tick;
-    if (!checking || uart_tx_free() < ANSWER_ROOM) {
+    if (!checking || uart_tx_free() < SHORT_ANSWER_ROOM) {
         return;
     }
     tick = tick_now();
@@ -711,11 +717,17 @@ static uint8_t hold_frame(const link_frame_t *f, uint16_t d)
 
 static void on_sequenced(const link_frame_t *f, uint8_t flags_ok);
 
+/* Transmit-ring room the answers to frame f need. */
+static uint8_t answer_room(const link_frame_t *f)
+{
+    return f->type == LINK_MSG_PIL_STEP ? ANSWER_ROOM : SHORT_ANSWER_ROOM;
+}
+
 /* The held frames in order, once no check runs and the answers have room. */
 static void hold_poll(void)
 {
 #if LINK_HOLD_FRAMES > 0
-    while (held_count && !checking && uart_tx_free() >= ANSWER_ROOM) {
+    while (held_count && !checking) {
         const held_frame_t *h = &held[held_first];
         link_frame_t f;
         f.type = h->type;
@@ -723,6 +735,9 @@ static void hold_poll(void)
         f.seq = h->seq;
         f.payload = h->payload;
         f.payload_len = h->len;
+        if (uart_tx_free() < answer_room(&f)) {
+            return;
+        }
         held_first = (uint8_t)(held_first + 1u == LINK_HOLD_FRAMES ? 0u : held_first + 1u);
         held_count--;
         on_sequenced(&f, (f.flags & (uint8_t)~LINK_FLAG_RETX) == 0);
@@ -893,14 +908,26 @@ void rt_link_poll(void)
     uint32_t now;
     check_poll();
     hold_poll();
-    while (!hello_pending && uart_tx_free() >= ANSWER_ROOM && uart_getc(&b)) {
-        if (link_decoder_feed(&dec, b) == LINK_OK) {
-            link_frame_t f;
-            link_decoder_frame(&dec, &f);
-            on_frame(&f);
-            check_poll(); /* a piece just loaded: its first part now, before more bytes */
-            hold_poll();
+    for (;;) {
+        link_frame_t f;
+        if (!rx_pending) {
+            if (hello_pending || uart_tx_free() < SHORT_ANSWER_ROOM || !uart_getc(&b)) {
+                break;
+            }
+            if (link_decoder_feed(&dec, b) != LINK_OK) {
+                continue;
+            }
         }
+        /* a frame: answered once the transmit ring has room for its answers, the bytes
+         * after it staying in the receive ring meanwhile */
+        link_decoder_frame(&dec, &f);
+        rx_pending = uart_tx_free() < answer_room(&f);
+        if (rx_pending) {
+            break;
+        }
+        on_frame(&f);
+        check_poll(); /* a piece just loaded: its first part now, before more bytes */
+        hold_poll();
     }
     if (hello_pending) {
         rt_get_status(&st);
