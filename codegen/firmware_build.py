@@ -330,8 +330,8 @@ def queue_depth(model: ArmModel, board: Board) -> int:
 
 
 #: Bytes of the transmit ring (firmware/src/link/uart.h) and what the main loop keeps free
-#: in it before it reads another byte: the answers to one frame (the largest frame and an
-#: ACK; linklayer.c ANSWER_ROOM).
+#: in it before it takes a frame: the answers to that frame, at most a PIL_STEP's (the
+#: largest frame and an ACK; linklayer.c ANSWER_ROOM; other frames need 25 bytes).
 UART_TX_BYTES = 128
 ANSWER_ROOM_BYTES = MAX_WIRE + MIN_FRAME + 5 + 2  # + the ACK's 5-byte payload, COBS, 0x00
 #: Boards with at least this much RAM get the larger receive ring and the frame hold.

@@ -88,8 +88,8 @@ def _no_frame_lost(r):
     """The link's figures of a stream on a clean line: no NAK, no retransmission, no byte
     dropped by the receive ring, no board frame lost."""
     link = r["link"]
-    assert link["naks"] == {} and link["retransmissions"] == 0 and link["timeouts"] == 0, r
-    assert r["ring_drops"] == 0 and link["board_frames_lost"] == 0, r
+    assert link["naks"] == {} and link["retransmissions"] == 0 and link["timeouts"] == 0, link
+    assert r["ring_drops"] == 0 and link["board_frames_lost"] == 0, (r["ring_drops"], link)
 
 
 @pytest.mark.simavr
@@ -102,9 +102,7 @@ def test_six_joints_at_1khz_on_the_mega_lose_no_frame():
     from armloop.hil.product_bench import stream_on_rig
 
     r = stream_on_rig(load_model(SIX_ARM), "mega", profile="scurve")
-    link = r["link"]
-    assert link["naks"] == {} and link["retransmissions"] == 0 and link["timeouts"] == 0, r
-    assert r["ring_drops"] == 0, r
+    _no_frame_lost(r)
     # The board's envelope check of six cubic joints runs slower than the move (every
     # state of every joint, thousands of cycles each beside a 1 kHz tick of ~9,000): the
     # queue may run dry, which must then be reported as the underrun it is.

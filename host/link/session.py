@@ -34,7 +34,7 @@ from armloop.host.link.errors import (
     MoveRefusedError,
     code_name,
 )
-from armloop.host.link.framing import FrameDecoder, ProtocolError
+from armloop.host.link.framing import Frame, FrameDecoder, ProtocolError
 from armloop.host.link.messages import (
     BAUD,
     ESTOP_REPEAT,
@@ -132,6 +132,7 @@ class BoardLink:
         self.heartbeat_period = heartbeat_period
         self.rng = rng or random.Random()
         self.decoder = FrameDecoder()
+        self._unhandled: list[Frame] = []  # frames read but not handled yet (poll)
         self.transport = Transport(retry_limit, rto)
         self.stats = self.transport.stats
         self.banner: Banner | None = None
@@ -234,7 +235,12 @@ class BoardLink:
         session alive (retransmissions, heartbeat, link watchdog); the messages read."""
         data = self._read_available(timeout)
         out: list[Message] = []
-        for frame in self.decoder.feed(data):
+        # Frames read together are handled one by one; one whose handling raises (a
+        # refusal, a fault) leaves the frames after it for the next poll, not lost.
+        frames = self._unhandled + self.decoder.feed(data)
+        self._unhandled = []
+        for k, frame in enumerate(frames):
+            self._unhandled = frames[k + 1:]
             try:
                 msg = decode_message(frame)
             except ProtocolError:
@@ -249,6 +255,7 @@ class BoardLink:
                 self._board_tx = frame.header.seq
             self._handle(msg)
             out.append(msg)
+        self._unhandled = []
         self._service()
         return out
 

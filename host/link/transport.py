@@ -419,7 +419,7 @@ class Transport:
             return
         sent = [e for e in self._window if e.n > n and e.sent and not e.pending]
         if (sent and sent[0].n == n + 1 and not sent[0].checking
-                and now - sent[0].last_sent >= self.rto.loss_age()):
+                and now - max(sent[0].last_sent, self._progress_at) >= self.rto.loss_age()):
             # The board reported after this frame should have reached it, without it: it
             # was lost on the way (or is being checked, which a resend leaves alone).
             # Go back N from it now; a loss the board shows is noise, not a slow link.

@@ -741,6 +741,7 @@ static void hold_poll(void)
         held_first = (uint8_t)(held_first + 1u == LINK_HOLD_FRAMES ? 0u : held_first + 1u);
         held_count--;
         on_sequenced(&f, (f.flags & (uint8_t)~LINK_FLAG_RETX) == 0);
+        check_poll(); /* a held piece now checked: its ACK(CHECKING) before any report */
     }
 #endif
 }
