@@ -232,6 +232,9 @@ class Transport:
         self.max_copies = MAX_COPIES
         self._rx_counts: tuple[int, tuple[int, ...]] | None = None
         self._progress_at = 0.0  # the last ACK that moved the window or reported a check
+        # the newest report's seq and time, judged at the next transmit: after every
+        # frame read with it (an ACK right behind it shows its frame arrived)
+        self._report: tuple[int, float] | None = None
         #: Frames the board keeps behind a PIECE frame under its check (its frame hold);
         #: None: no limit (a board whose check ends in the poll that took the frame).
         self.hold_behind_piece: int | None = None
@@ -242,6 +245,7 @@ class Transport:
         self.credits = credits
         self._window.clear()
         self._rx_counts = None  # the line's loss estimate stays: the same cable
+        self._report = None
 
     # -- the window -----------------------------------------------------------------------
 
@@ -297,6 +301,7 @@ class Transport:
         """The frames due at time ``now`` (first sends and retransmissions, in sequence
         order), marked sent. A frame that opens a piece slot waits for a credit, and
         the frames after it wait with it."""
+        self._judge_report()
         out: list[bytes] = []
         for e in self._window:
             if not e.pending:
@@ -409,6 +414,14 @@ class Transport:
         if n >= self._next_n:
             return  # names a frame never sent: a report from before this session
         self._take_credits(n, credits)
+        self._report = (n, now)
+
+    def _judge_report(self) -> None:
+        """The newest report, after the frames read with it: resend a frame it shows lost."""
+        if self._report is None:
+            return
+        n, now = self._report
+        self._report = None
         lost_ack = [e for e in self._window if e.n <= n and e.checking and not e.pending]
         if lost_ack:
             # The board accepted a frame it was checking, and its ACK has not come: lost.
