@@ -64,6 +64,9 @@ class Knobs:
     credit_lie: int = 0  # credits in STATUS above the truth (a stale report)
     silent_after: int | None = None  # stop sending anything after this seq
     boot_fault: int = 0  # fault latched at boot (state FAULT)
+    # the queue runs dry while the first PIECE after START is checked: that piece and the
+    # later ones refused DISCONTINUOUS (the firmware's orphan), the FAULT report after them
+    orphan_after_start: bool = False
 
 
 class BoardDouble(threading.Thread):
@@ -257,6 +260,14 @@ class BoardDouble(threading.Thread):
 
     def _process(self, msg) -> int | None:
         if isinstance(msg, PieceMessage):
+            if self.k.orphan_after_start and self._started_seq is not None:
+                if self.state != State.FAULT:
+                    self.state, self.fault = State.FAULT, FaultCode.UNDERRUN
+                    self.queue.clear()
+                    self.running = None
+                    self._send(Fault(FaultCode.UNDERRUN, 0xFF, int(self.state), self.tick, 0),
+                               delay=0.03)
+                return AckStatus.DISCONTINUOUS
             if msg.joint_first == 0:
                 if self.credits() < 1:
                     return None
@@ -387,7 +398,7 @@ def test_handshake_and_banner(seed_model):
 
 
 @pytest.mark.parametrize("override, words", [
-    ({"version": 1}, ["protocol v1", "this host v3", "rebuild and flash the firmware",
+    ({"version": 1}, ["protocol v1", "this host v4", "rebuild and flash the firmware",
                       "`armloop flash ARM.toml`"]),
     ({"protocol_hash": bytes(8)}, ["built for link protocol 0000000000000000",
                                    "rebuild and flash the firmware", "`armloop flash ARM.toml`"]),
@@ -421,7 +432,7 @@ class OldFirmwareDouble(BoardDouble):
 
 def test_handshake_refuses_a_board_of_the_old_protocol_with_the_fix(seed_model):
     with OldFirmwareDouble(seed_model) as board:
-        with pytest.raises(HandshakeError, match="protocol v1, this host v3: rebuild and flash "
+        with pytest.raises(HandshakeError, match="protocol v1, this host v4: rebuild and flash "
                                                  "the firmware with this armloop: `armloop "
                                                  "flash ARM.toml`"):
             connect(board, seed_model, handshake_timeout=2.0)
@@ -632,6 +643,17 @@ def test_fault_report_fails_the_move(seed_model):
         run_stream(seed_model, seed_pieces(seed_model), Knobs(fault_after=0))
     assert exc.value.code == FaultCode.TRACKING
     assert exc.value.exit_code != 0
+
+
+def test_an_underrun_during_a_piece_check_is_reported_as_the_underrun(seed_model):
+    """The board's queue ran dry while a piece was checked: it refuses the piece
+    DISCONTINUOUS before its FAULT report arrives. The host names the underrun and its
+    cause, not the refusal."""
+    with pytest.raises(BoardFaultError, match="fault UNDERRUN") as exc:
+        run_stream(seed_model, many_pieces(seed_model), Knobs(orphan_after_start=True),
+                   queue_depth=2)
+    assert exc.value.code == FaultCode.UNDERRUN
+    assert "queue ran dry" in str(exc.value) and "DISCONTINUOUS" not in str(exc.value)
 
 
 def test_silent_board_is_a_lost_link(seed_model):

@@ -35,8 +35,11 @@
 /* Wire bytes of a frame with a payload of n bytes (COBS adds one, then the delimiter). */
 #define WIRE_OF(n) (LINK_MIN_FRAME + (n) + 2u)
 #define ACK_WIRE WIRE_OF(LINK_ACK_SIZE) /* an ACK frame on the wire */
-/* Room the answers to one received frame may need: PIL_RESULT + ACK. */
+/* Room the answers to one received frame may need: PIL_RESULT + ACK for a PIL_STEP; an
+ * ACK and a NAK for any other (a check's end: its ACK and the NAK(GAP) of a frame the
+ * hold had no room for). */
 #define ANSWER_ROOM (LINK_MAX_WIRE + ACK_WIRE)
+#define SHORT_ANSWER_ROOM (ACK_WIRE + WIRE_OF(LINK_NAK_SIZE))
 /* Poll results of the piece handler: the frame is not consumed (NAK QUEUE_FULL); the
  * frame's joints are being checked (its ACK follows when the check ends). */
 #define PIECE_NO_SLOT 0xFFu
@@ -78,6 +81,7 @@ static uint32_t prev_end;      /* its start_tick + ticks */
 /* the envelope check of a PIECE frame in progress (frame `expected`, its joints
  * chk_first .. + chk_count): its ACK waits for the result */
 static uint8_t checking;
+static uint8_t chk_told;       /* ACK(CHECKING) sent for it */
 static uint8_t chk_first, chk_count;
 static uint8_t chk_dropped;    /* a later frame was dropped during the check */
 
@@ -100,6 +104,9 @@ static held_frame_t held[LINK_HOLD_FRAMES];
 static uint8_t held_first;
 #endif
 static uint8_t held_count;
+/* A decoded frame waits in the decoder for room in the transmit ring for its answers (no
+ * byte is read meanwhile: the next one would overwrite it). */
+static uint8_t rx_pending;
 
 /* reports */
 static uint16_t joints_period = (uint16_t)LINK_JOINTS_PERIOD_DEFAULT;
@@ -647,15 +654,30 @@ static void answer(uint16_t seq, uint8_t status)
     send_ack(seq, status);
 }
 
-/* A piece check in progress: run a bounded part of it; answer its frame when it ends. */
+/* A piece check in progress: run it until it ends, a byte waits in the receive ring or
+ * the control tick advances (the reports of the new tick are due); answer its frame when
+ * it ends. rt_env_run checks RT_ENV_STATES_PER_RUN states a call (one on the AVR: a state
+ * near a limit costs thousands of cycles), so the receiver is served within one state
+ * whatever the states cost: no byte waits longer than a state, and the ring never fills
+ * during a check. */
 static void check_poll(void)
 {
     uint8_t status;
-    if (!checking || uart_tx_free() < ANSWER_ROOM) {
+    uint32_t tick;
+    if (!checking || uart_tx_free() < SHORT_ANSWER_ROOM) {
         return;
     }
-    status = rt_env_run();
+    tick = tick_now();
+    do {
+        status = rt_env_run();
+    } while (status == RT_ENV_BUSY && uart_rx_waiting() == 0 && tick_now() == tick);
     if (status == RT_ENV_BUSY) {
+        if (!chk_told) {
+            /* the check outlasts this poll: the host learns the frame arrived, so its
+             * retransmission timer does not run out while the board checks */
+            chk_told = 1;
+            send_ack(expected, LINK_ACK_CHECKING);
+        }
         return;
     }
     checking = 0;
@@ -695,11 +717,17 @@ static uint8_t hold_frame(const link_frame_t *f, uint16_t d)
 
 static void on_sequenced(const link_frame_t *f, uint8_t flags_ok);
 
+/* Transmit-ring room the answers to frame f need. */
+static uint8_t answer_room(const link_frame_t *f)
+{
+    return f->type == LINK_MSG_PIL_STEP ? ANSWER_ROOM : SHORT_ANSWER_ROOM;
+}
+
 /* The held frames in order, once no check runs and the answers have room. */
 static void hold_poll(void)
 {
 #if LINK_HOLD_FRAMES > 0
-    while (held_count && !checking && uart_tx_free() >= ANSWER_ROOM) {
+    while (held_count && !checking) {
         const held_frame_t *h = &held[held_first];
         link_frame_t f;
         f.type = h->type;
@@ -707,9 +735,13 @@ static void hold_poll(void)
         f.seq = h->seq;
         f.payload = h->payload;
         f.payload_len = h->len;
+        if (uart_tx_free() < answer_room(&f)) {
+            return;
+        }
         held_first = (uint8_t)(held_first + 1u == LINK_HOLD_FRAMES ? 0u : held_first + 1u);
         held_count--;
         on_sequenced(&f, (f.flags & (uint8_t)~LINK_FLAG_RETX) == 0);
+        check_poll(); /* a held piece now checked: its ACK(CHECKING) before any report */
     }
 #endif
 }
@@ -725,7 +757,10 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
     if (d == 0) {
         uint8_t status;
         if (checking) {
-            return; /* the frame being checked, sent again: its ACK follows the check */
+            /* the frame being checked, sent again (the ACK(CHECKING) was lost): its ACK
+             * follows the check */
+            send_ack(expected, LINK_ACK_CHECKING);
+            return;
         }
         if (!flags_ok) {
             n_bad_message++;
@@ -738,6 +773,7 @@ static void on_sequenced(const link_frame_t *f, uint8_t flags_ok)
             }
             if (status == PIECE_CHECKING) {
                 checking = 1; /* consumed; answered when the check ends (check_poll) */
+                chk_told = 0;
                 return;
             }
             if (status == LINK_ACK_BAD_MESSAGE) {
@@ -873,14 +909,26 @@ void rt_link_poll(void)
     uint32_t now;
     check_poll();
     hold_poll();
-    while (!hello_pending && uart_tx_free() >= ANSWER_ROOM && uart_getc(&b)) {
-        if (link_decoder_feed(&dec, b) == LINK_OK) {
-            link_frame_t f;
-            link_decoder_frame(&dec, &f);
-            on_frame(&f);
-            check_poll(); /* a piece just loaded: its first part now, before more bytes */
-            hold_poll();
+    for (;;) {
+        link_frame_t f;
+        if (!rx_pending) {
+            if (hello_pending || uart_tx_free() < SHORT_ANSWER_ROOM || !uart_getc(&b)) {
+                break;
+            }
+            if (link_decoder_feed(&dec, b) != LINK_OK) {
+                continue;
+            }
         }
+        /* a frame: answered once the transmit ring has room for its answers, the bytes
+         * after it staying in the receive ring meanwhile */
+        link_decoder_frame(&dec, &f);
+        rx_pending = uart_tx_free() < answer_room(&f);
+        if (rx_pending) {
+            break;
+        }
+        on_frame(&f);
+        check_poll(); /* a piece just loaded: its first part now, before more bytes */
+        hold_poll();
     }
     if (hello_pending) {
         rt_get_status(&st);
