@@ -136,7 +136,11 @@ class BoardLink:
         self.stats = self.transport.stats
         self.banner: Banner | None = None
         self.session = 0
-        self.state: int | None = None
+        #: how many times the reported state changed; each joint's JOINTS row is stamped
+        #: with it (:meth:`joints_since_state`)
+        self.state_changes = 0
+        self._state: int | None = None
+        self._joints_epoch: dict[int, int] = {}
         self.fault: int = FaultCode.NONE
         self.tick: int | None = None
         self.last_status: Status | None = None
@@ -155,6 +159,24 @@ class BoardLink:
         self.on_message: Callable[[Message], None] | None = None
         self.on_row: Callable[[dict[str, Any]], None] | None = None
         self.on_acked: Callable[[Outstanding], None] | None = None  # each frame ACKed
+
+    @property
+    def state(self) -> int | None:
+        """The board's state as its last frame that carried one reported it."""
+        return self._state
+
+    @state.setter
+    def state(self, value: int | None) -> None:
+        if value != self._state:
+            self.state_changes += 1
+        self._state = value
+
+    def joints_since_state(self, n: int) -> bool:
+        """Whether joints ``0..n-1`` were each reported (JOINTS) after the board's state last
+        changed: the board sends its frames in order, so such a row is of the state the
+        board is in now (the setpoint it holds once a move ended in HOLD), not of the move
+        it reported before (CREDITS and ACKs bring a HOLD ahead of the next JOINTS)."""
+        return all(self._joints_epoch.get(j) == self.state_changes for j in range(n))
 
     # -- opening ------------------------------------------------------------------------
 
@@ -360,6 +382,7 @@ class BoardLink:
             self.reports += 1
             for k, j in enumerate(msg.joints):
                 self.last_joints[msg.joint_first + k] = j
+                self._joints_epoch[msg.joint_first + k] = self.state_changes
             if self.telemetry is not None:
                 row = self.telemetry.add(self.now(), msg, self.state)
                 if row is not None and self.on_row is not None:

@@ -98,9 +98,11 @@ class StreamResult:
 
 def check_start(link: BoardLink, pieces: Sequence[FixedPiece], wait: float = 0.5) -> None:
     """Refuse a move whose first setpoint is more than one count from the pose the board
-    holds (from its JOINTS telemetry; skipped when none arrives within ``wait`` s)."""
+    holds (from JOINTS telemetry sent in the state the board is in now, not from a row of
+    the move before, which ended between two rows; skipped when none arrives within
+    ``wait`` s: the board checks the start itself)."""
     n = len(pieces[0].diffs)
-    if not link.wait_for(lambda: all(j in link.last_joints for j in range(n)), wait):
+    if not link.wait_for(lambda: link.joints_since_state(n), wait):
         return
 
     bad = [j for j in range(n)
