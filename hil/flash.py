@@ -1,6 +1,8 @@
 """Flashing through the bootloader with avrdude: a real board on a serial port, or the
 emulated Uno of the simavr rig, which runs Optiboot and takes avrdude over its pty
-exactly as a real Uno takes it over USB.
+exactly as a real Uno takes it over USB. The rig has no bootloader for the emulated Mega
+(application mode only): its program is stored as the Intel hex the rig runs from reset
+(:func:`store_emulated`).
 
 ``avrdude -c arduino -p m328p -b 115200 -P PORT -U flash:w:FILE:i`` writes the hex
 and reads it back to verify (avrdude's own verify). On a real Uno opening the port
@@ -19,8 +21,10 @@ from pathlib import Path
 from typing import Any
 
 from armloop.codegen.toolchain import require
-from armloop.hil.simavr_rig import RigOptions, SimavrRig, default_flash_file
+from armloop.hil.rig_build import hex_ranges
+from armloop.hil.simavr_rig import BOARD_MODE_MCU, RigOptions, SimavrRig, default_flash_file
 from armloop.host.model.errors import ArmloopError
+from armloop.host.model.files import write_text_atomic
 
 UNO_BAUD = 115200  # Optiboot on the Uno
 UNO_MCU = "m328p"
@@ -146,3 +150,28 @@ def flash_emulated(hex_file: str | Path, flash_file: str | Path | None = None,
         if not report.ok or not flash.is_file():
             raise FlashError(f"the emulated Uno failed after flashing: {report.describe()}")
         return _result(rig.pty, hex_path, last_rc, last_log, t0, True, flash)
+
+
+def store_emulated(hex_file: str | Path, mcu: str, flash_bytes: int,
+                   program_file: str | Path | None = None) -> FlashResult:
+    """Store ``hex_file`` as the program of the emulated ``mcu`` that runs applications only
+    (the Mega: no bootloader in the rig): written atomically to ``program_file`` (default
+    :func:`armloop.hil.simavr_rig.default_flash_file` of ``mcu``) and read back, every data
+    byte within the board's ``flash_bytes``. The emulated port runs it from reset."""
+    if mcu == BOARD_MODE_MCU:
+        raise FlashError(f"the emulated {mcu} is flashed through its bootloader: "
+                         "flash_emulated")
+    hex_path = _check_hex(hex_file)
+    t0 = time.monotonic()
+    ranges = hex_ranges(hex_path)
+    size = sum(b - a for a, b in ranges)
+    if not ranges or ranges[-1][1] > flash_bytes:
+        raise FlashError(f"{hex_path} does not fit the {mcu}'s {flash_bytes} bytes of "
+                         "application flash" if ranges else f"{hex_path} holds no data")
+    target = Path(program_file) if program_file else default_flash_file(mcu)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    text = hex_path.read_text()
+    write_text_atomic(target, text)
+    verified = size if target.read_text() == text else 0
+    return FlashResult("emulated", hex_path, size, verified, time.monotonic() - t0, True,
+                       f"stored as {target}", target)

@@ -1,20 +1,27 @@
-"""Which serial port the board is on: real boards by USB id, or the emulated Uno.
+"""Which serial port the board is on: real boards by USB id, or the emulated board.
 
 :func:`find_boards` lists the ports whose USB vendor/product id is an Arduino's or a
 common USB-serial bridge's (CH340, FTDI, CP210x) via ``serial.tools.list_ports``.
 :func:`board_port` resolves a ``--port`` value for ``armloop stream`` and
 ``armloop monitor``: a path is used as given; ``emulated`` starts the simavr rig's
-emulated Uno (``armloop.hil.simavr_rig``, board mode, paced to real time — the firmware is
-what ``armloop flash`` wrote to its flash file) for as long as the context lasts, with
-the arm co-simulated at its pins (:class:`EmulatedArm`) when the command gives the model,
-else the chip alone (reset when the port opens); without a value, the one real board
-found, else the emulated Uno if its flash file exists, else a clear error.
+emulated board for as long as the context lasts, paced to real time: the chip of the
+board the arm is wired for (``armloop.codegen.firmware_build.wired_board``), running
+what ``armloop flash`` stored for it (the Uno and the Nano: the ATmega328P in board mode,
+booting its flash file through Optiboot; the Mega: the ATmega2560 in application mode,
+the stored hex run from reset, the rig having no bootloader for it), with the arm
+co-simulated at its pins (:class:`EmulatedArm`) when the command gives the model, else
+the chip alone (reset when the port opens); without a value, the one real board found,
+else the emulated board if its program exists, else a clear error.
+
+Each command powers its emulated board up: the boot banner it reads is that power-up,
+expected, not a restart to warn about (:func:`powered_up_here`).
 """
 
 from __future__ import annotations
 
 import math
 import statistics
+import tempfile
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -24,9 +31,11 @@ from typing import Any
 
 from serial.tools import list_ports
 
+from armloop.codegen.firmware_build import Board, load_board
 from armloop.hil.cosim import CosimError, PinLoop, PinPlant, start_rig
 from armloop.hil.moves import start_pose
 from armloop.hil.simavr_rig import (
+    BOARD_MODE_MCU,
     EMULATED_LINK_TIMEOUT_S,
     RigError,
     RigOptions,
@@ -86,38 +95,55 @@ def find_boards(ports: list | None = None) -> list[BoardPort]:
     return sorted(out, key=lambda b: b.device)
 
 
-def emulated_flash_file() -> Path:
-    """The emulated Uno's flash image (``armloop flash`` writes it)."""
+def emulated_flash_file(board: str = "uno") -> Path:
+    """The emulated ``board``'s stored program (``armloop flash`` writes it): the Uno's flash
+    image, the Mega's hex (:func:`armloop.hil.simavr_rig.default_flash_file`)."""
 
-    return default_flash_file()
+    return default_flash_file(load_board(board).mcu)
 
 
 def link_options(port: str) -> dict:
     """Options for :meth:`BoardLink.open` on ``port``: an emulated board started here gets
-    the longer wall-clock silence timeout (its heartbeats count emulated time)."""
+    the longer silence timeout and the host's timers on its emulated clock (the rig's
+    ``--clock-file``, as the rig's sessions run: the chip and its plant may run slower
+    than real time on a loaded machine, and on wall time the host would time out a board
+    that had no time to answer)."""
     if port in _EMULATED_PTYS:
 
-        return {"link_timeout": EMULATED_LINK_TIMEOUT_S}
+        return {"link_timeout": EMULATED_LINK_TIMEOUT_S, "clock": _EMULATED_PTYS[port]}
     return {}
 
 
-_EMULATED_PTYS: set[str] = set()
+def powered_up_here(port: str) -> bool:
+    """Whether ``port`` is an emulated board this process powered up (:func:`board_port`):
+    its boot at the port's open is the power-up, not a restart."""
+    return port in _EMULATED_PTYS
+
+
+#: pty of each emulated board started here -> its emulated clock (s)
+_EMULATED_PTYS: dict[str, Callable[[], float]] = {}
 
 
 class EmulatedArm:
-    """The emulated Uno with the arm at its pins, running: the rig in board mode (the
-    firmware ``armloop flash`` wrote) paced to real time, in lockstep with the plant of
-    ``model`` (:class:`armloop.hil.cosim.PinPlant`, powered up at
-    :func:`armloop.hil.moves.start_pose`) served by a :class:`armloop.hil.cosim.PinLoop` in
-    a thread of its own, as the rig's closed-loop scenarios run it. The board powers up
-    when this starts, which is what a Uno's reset at the port's open does.
+    """The emulated ``board`` with the arm at its pins, running what ``armloop flash``
+    stored (``program``: the Uno's flash file, booted through Optiboot; the Mega's hex, run
+    from reset) paced to real time, in lockstep with the plant of ``model``
+    (:class:`armloop.hil.cosim.PinPlant`, powered up at :func:`armloop.hil.moves.start_pose`)
+    served by a :class:`armloop.hil.cosim.PinLoop` in a thread of its own, as the rig's
+    closed-loop scenarios run it. The board powers up when this starts, which is what a
+    Uno's reset at the port's open does.
     """
 
-    def __init__(self, model: ArmModel, flash_file: Path) -> None:
+    def __init__(self, model: ArmModel, program: Path, board: str = "uno") -> None:
         self.model = model
-        self.plant = PinPlant(model, start_pose(model))
-        self.rig = start_rig(model, None, self.plant, flash_file=flash_file,
-                             rig_options={"realtime": True})
+        self.board = board
+        self.plant = PinPlant(model, start_pose(model), board=board)
+        boots = load_board(board).mcu == BOARD_MODE_MCU
+        self._tmp = tempfile.TemporaryDirectory(prefix="armloop-emulated-")
+        self.rig = start_rig(model, None if boots else program, self.plant, board=board,
+                             flash_file=program if boots else None,
+                             rig_options={"realtime": True,
+                                          "clock_file": Path(self._tmp.name) / "clock"})
         self.loop = PinLoop(model, self.rig, self.plant, EMULATED_TICKS, on_tick=self._trim)
         self._thread = threading.Thread(target=self._serve, name="emulated-arm", daemon=True)
         self._thread.start()
@@ -147,7 +173,7 @@ class EmulatedArm:
         PWM write delay after each tick's start (cycles, min and median over the last
         :data:`KEEP_TICKS` ticks)."""
         delay = self.loop.rec["delay"]
-        return {"plant": "co-simulated at the pins", "ticks": self.loop.k,
+        return {"plant": "co-simulated at the pins", "board": self.board, "ticks": self.loop.k,
                 "start_pose_deg": [round(math.degrees(x), 4) for x in self.plant.q_boot],
                 "pose_deg": [round(math.degrees(x), 4) for x in self.plant.plant.q],
                 "first_tick_cycle": self.loop.rec.get("first_tick_cycle"),
@@ -164,6 +190,7 @@ class EmulatedArm:
                 self.rig.quit()
         finally:
             self.rig.close()
+            self._tmp.cleanup()
         if self.loop.error is not None and not isinstance(self.loop.error, RigError):
             raise CosimError(f"the emulated arm: {self.loop.error}")
 
@@ -173,48 +200,58 @@ EMULATED_TICKS = 86_400_000
 KEEP_TICKS = 1000  # per-tick records the emulated arm keeps
 
 
-def _flash_file(flash_file: str | Path | None) -> Path:
-    flash = Path(flash_file) if flash_file else emulated_flash_file()
-    if not flash.is_file():
-        raise ArmloopError(f"the emulated Uno has no firmware yet ({flash} is missing): "
-                           f"flash it with `armloop flash ARM.toml`")
-    return flash
+def _program(flash_file: str | Path | None, b: Board) -> Path:
+    program = Path(flash_file) if flash_file else emulated_flash_file(b.name)
+    if not program.is_file():
+        how = ("flash it" if b.mcu == BOARD_MODE_MCU else
+               "store its program (the rig runs the ATmega2560 from reset, no bootloader)")
+        raise ArmloopError(f"the emulated {b.name} has no firmware yet ({program} is "
+                           f"missing): {how} with `armloop flash ARM.toml`")
+    return program
 
 
 @contextmanager
 def emulated_board(flash_file: str | Path | None = None, model: ArmModel | None = None,
-                   on_start: Callable[[EmulatedArm], None] | None = None) -> Iterator[str]:
-    """Start the emulated Uno; its pty. With ``model``: the arm at its pins
-    (:class:`EmulatedArm`, ``on_start`` is given it); without: the chip alone (board mode,
-    real time, a DTR reset when the port opens, as a Uno)."""
+                   on_start: Callable[[EmulatedArm], None] | None = None,
+                   board: str = "uno") -> Iterator[str]:
+    """Start the emulated ``board``; its pty. With ``model``: the arm at its pins
+    (:class:`EmulatedArm`, ``on_start`` is given it); without: the chip alone (real time, a
+    DTR reset when the port opens, as a Uno)."""
 
-    flash = _flash_file(flash_file)
+    b = load_board(board)
+    program = _program(flash_file, b)
     if model is not None:
-        arm = EmulatedArm(model, flash)
-        _EMULATED_PTYS.add(arm.pty)
+        arm = EmulatedArm(model, program, board)
+        _EMULATED_PTYS[arm.pty] = arm.rig.clock
         try:
             if on_start is not None:
                 on_start(arm)
             yield arm.pty
         finally:
-            _EMULATED_PTYS.discard(arm.pty)
+            _EMULATED_PTYS.pop(arm.pty, None)
             arm.close()
         return
-    with SimavrRig(board=True, flash_file=flash,
-                   options=RigOptions(realtime=True, reset_on_open=True)) as rig:
-        _EMULATED_PTYS.add(rig.pty)
-        try:
-            yield rig.pty
-        finally:
-            _EMULATED_PTYS.discard(rig.pty)
+    with tempfile.TemporaryDirectory(prefix="armloop-emulated-") as tmp:
+        options = RigOptions(mcu=b.mcu, realtime=True, reset_on_open=True,
+                             clock_file=Path(tmp) / "clock")
+        rig = (SimavrRig(board=True, flash_file=program, options=options)
+               if b.mcu == BOARD_MODE_MCU else SimavrRig(program, options=options))
+        with rig:
+            _EMULATED_PTYS[rig.pty] = rig.clock
+            try:
+                yield rig.pty
+            finally:
+                _EMULATED_PTYS.pop(rig.pty, None)
 
 
 @contextmanager
 def board_port(port: str | None, ports: list | None = None, model: ArmModel | None = None,
-               on_emulated: Callable[[EmulatedArm], None] | None = None) -> Iterator[str]:
+               on_emulated: Callable[[EmulatedArm], None] | None = None,
+               board: str = "uno") -> Iterator[str]:
     """Resolve ``--port``: a path as given, ``emulated``, or the default (see module doc).
     ``model``: the emulated board runs with this arm at its pins (None: the chip alone);
-    ``on_emulated`` is given the :class:`EmulatedArm` once it runs."""
+    ``on_emulated`` is given the :class:`EmulatedArm` once it runs; ``board``: the board
+    emulated (the one the arm is wired for)."""
     if port and port != EMULATED:
         yield port
         return
@@ -227,10 +264,10 @@ def board_port(port: str | None, ports: list | None = None, model: ArmModel | No
             listing = ", ".join(f"{b.device} ({b.kind})" for b in boards)
             raise ArmloopError(f"several boards are connected: {listing}; choose one with "
                                f"--port")
-        if not emulated_flash_file().is_file():
+        if not emulated_flash_file(board).is_file():
             raise ArmloopError("no board found (no Arduino, CH340, FTDI or CP210x USB serial "
                                "port): connect one and pass --port PORT, or flash the "
-                               "emulated Uno with `armloop flash ARM.toml` and pass "
+                               f"emulated {board} with `armloop flash ARM.toml` and pass "
                                "--port emulated")
-    with emulated_board(model=model, on_start=on_emulated) as pty:
+    with emulated_board(model=model, on_start=on_emulated, board=board) as pty:
         yield pty

@@ -7,7 +7,7 @@ object per line on stdout and takes one command per line on stdin (docs/hil.md).
 :meth:`SimavrRig.wait_event` waits for one, and the last event, ``exit``, becomes a
 :class:`RigReport` (status, exit code, cycles, tick statistics).
 
-Two modes: an application ELF run from reset (``elf=``, either chip), or a board
+Two modes: an application ELF (or Intel hex) run from reset (``elf=``, either chip), or a board
 (``board=True``, the Uno only): Optiboot as the reset vector and the flash kept in
 ``flash_file`` across restarts, flashed with avrdude over the pty (:mod:`armloop.hil.flash`).
 """
@@ -189,7 +189,8 @@ class SimavrRig:
     """One emulated board (the Uno unless ``options.mcu`` says otherwise). Use as a context
     manager; :attr:`pty` is its serial port.
 
-    ``elf``: run that application from reset. ``board=True``: Optiboot + the flash in
+    ``elf``: run that application (an ELF, or an Intel hex by its ``.hex`` suffix) from
+    reset. ``board=True``: Optiboot + the flash in
     ``flash_file`` (created erased when absent). Raises :class:`RigError` if the rig
     does not come up.
     """
@@ -229,7 +230,8 @@ class SimavrRig:
             boot = self.bootloader or optiboot_hex()
             cmd += ["--board", "--bootloader", str(boot), "--flash", str(self.flash_file)]
         else:
-            cmd += ["--elf", str(self.elf)]
+            assert self.elf is not None
+            cmd += ["--hex" if self.elf.suffix.lower() == ".hex" else "--elf", str(self.elf)]
         return cmd + self.options.argv()
 
     def start(self) -> SimavrRig:
@@ -433,11 +435,16 @@ def run_elf(elf: str | Path, timeout: float = 120.0, **options: Any) -> RigRepor
         return rig.wait_exit(timeout)
 
 
-def default_flash_file() -> Path:
-    """The emulated Uno's flash: ``$ARMLOOP_EMULATED_FLASH``, else emulated-uno/flash.bin in
-    the build cache."""
+def default_flash_file(mcu: str = BOARD_MODE_MCU) -> Path:
+    """The emulated board's stored program. The Uno's (board mode) is its flash image:
+    ``$ARMLOOP_EMULATED_FLASH``, else emulated-uno/flash.bin in the build cache. Another
+    chip's (application mode: no bootloader in the rig) is the Intel hex ``armloop flash``
+    stored, which the rig runs from reset: beside the Uno's flash file as
+    ``<stem>-<mcu>.hex`` when ``$ARMLOOP_EMULATED_FLASH`` is set, else
+    emulated-<mcu>/firmware.hex in the build cache."""
     env = os.environ.get("ARMLOOP_EMULATED_FLASH")
+    if mcu == BOARD_MODE_MCU:
+        return Path(env) if env else build_dir() / "emulated-uno" / "flash.bin"
     if env:
-        return Path(env)
-
-    return build_dir() / "emulated-uno" / "flash.bin"
+        return Path(env).with_name(f"{Path(env).stem}-{mcu}.hex")
+    return build_dir() / f"emulated-{mcu}" / "firmware.hex"

@@ -121,9 +121,11 @@ def test_cli_flash_errors_are_clean(tmp_path: Path, capsys):
     assert code == 2
     assert "--hex" in (err := capsys.readouterr().err) and "no such file" in err
     (tmp_path / "x.hex").write_text(":00000001FF\n")
-    code = main(["flash", str(SEED_ARM), "--board", "mega", "--hex", str(tmp_path / "x.hex")])
+    code = main(["flash", str(SEED_ARM), "--board", "mega", "--hex", str(tmp_path / "x.hex"),
+                 "--flash-file", str(tmp_path / "mega.hex")])
     assert code == 2
-    assert "give its --port" in capsys.readouterr().err
+    assert "holds no data" in (err := capsys.readouterr().err) and "Traceback" not in err
+    assert not (tmp_path / "mega.hex").exists()
 
 
 @pytest.mark.board

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from armloop.hil.ports import powered_up_here
 from armloop.host.link.homing import pose_deg
 from armloop.host.link.resets import BoardMemory, Restart
 from armloop.host.link.session import BoardLink
@@ -338,7 +339,8 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
     """``--port``, ``--baud`` and ``--no-reset``: the options of every command that talks to
     a board."""
     p.add_argument("--port", metavar="PORT",
-                   help="serial port, or 'emulated' for the simavr Uno (default: find one)")
+                   help="serial port, or 'emulated' for the simavr rig's board the arm is "
+                   "wired for (default: find one)")
     p.add_argument("--baud", type=BAUD, default=250000,
                    help="baud rate (default 250000, the firmware's)")
     add_no_reset_argument(p)
@@ -353,16 +355,21 @@ def add_bare_argument(p: argparse.ArgumentParser) -> None:
 
 def check_restart(port: str, link: BoardLink) -> Restart | None:
     """Whether the board on ``port`` restarted since this host last talked to it (its boot
-    id differs from the one remembered) or as the port opened (its boot banner came)."""
+    id differs from the one remembered) or as the port opened (its boot banner came).
+    None for an emulated board this command powered up: its boot is the power-up (a
+    restart later in the session still ends it, :class:`BoardLink`'s reset detection)."""
     assert link.banner is not None
+    if powered_up_here(port):
+        return None
     return BoardMemory().check(port, link.banner, bool(link.boot_banners))
 
 
 def remember_board(port: str, link: BoardLink, model: ArmModel | None = None,
                    pose_lost: bool | None = None) -> None:
     """Keep the board's boot id and last tick (with ``model``: the arm's measured pose) for
-    the next session on ``port``."""
-    if link.banner is not None:
+    the next session on ``port``; nothing for an emulated board this command powered up
+    (the next command powers up another)."""
+    if link.banner is not None and not powered_up_here(port):
         pose = None if model is None else pose_deg(link, model)
         BoardMemory().remember(port, link.banner.boot_id, link.tick, link.banner.reset_cause,
                                pose, pose_lost)

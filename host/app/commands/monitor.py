@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from armloop.codegen.firmware_build import wired_board
 from armloop.hil.ports import EMULATED, board_port, link_options
 from armloop.host.app.commands._common import (
     BAUD,
@@ -61,7 +62,9 @@ def register(sub) -> None:
         "and values are in degrees and N·m; without, in encoder counts.",
         example="armloop monitor --port /dev/ttyACM0 --duration 5 --csv run.csv --plot run.png",
     )
-    p.add_argument("--port", metavar="PORT", help="serial port, or 'emulated'")
+    p.add_argument("--port", metavar="PORT",
+                   help="serial port, or 'emulated': the simavr rig's board the --model arm "
+                   "is wired for (Uno or Mega; the Uno with --bare and no --model)")
     p.add_argument("--baud", type=BAUD, default=250000,
                    help="baud rate (default 250000, the firmware's)")
     add_no_reset_argument(p)
@@ -246,7 +249,8 @@ def run(args: argparse.Namespace) -> int:
         raise ArmloopError("--port emulated runs the arm at the board's pins from its model: "
                            "give --model ARM.toml (the arm `armloop flash` wrote the firmware "
                            "for), or --bare for the chip alone")
-    with board_port(args.port, model=None if args.bare else model) as port:
+    with board_port(args.port, model=None if args.bare else model,
+                    board=wired_board(model) if model is not None else "uno") as port:
         log = monitor(port, model, Path(args.model).name if args.model else "the model",
                       args.baud, args.duration, None if args.quiet else sys.stdout,
                       no_reset=args.no_reset)

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from armloop.codegen.firmware_build import wired_board
 from armloop.codegen.streaming import board_pieces, default_figures
 from armloop.hil.ports import board_port, link_options
 from armloop.host.app.commands._common import (
@@ -74,9 +75,10 @@ def register(sub) -> None:
         "board's BANNER must match this arm (protocol version, model hash, joints, rate), "
         "else the command says how to fix it. Pieces go out with sequence numbers, are "
         "retransmitted on loss, and are kept flowing by the board's queue credits. "
-        "Without --port: the one Arduino/CH340/FTDI board connected, else the emulated Uno "
-        "(`--port emulated`, flashed with `armloop flash`, with the arm co-simulated at its "
-        "pins in real time; --bare for the chip alone). The port is this command's "
+        "Without --port: the one Arduino/CH340/FTDI board connected, else the emulated board "
+        "(`--port emulated`: the board the arm is wired for, Uno or Mega, running what "
+        "`armloop flash` stored for it, with the arm co-simulated at its pins in real time; "
+        "--bare for the chip alone). The port is this command's "
         "alone while it runs. Ctrl-C stops the move (STOP) and waits until the board is at "
         "rest; a second Ctrl-C sends ESTOP.",
         example="armloop stream examples/seed_arm.toml --port /dev/ttyACM0 --from 0,0 --to 90,0 "
@@ -363,7 +365,7 @@ def run(args: argparse.Namespace) -> int:
     name = Path(args.model).name
     emulated: list[Any] = []
     with board_port(args.port, model=None if args.bare else model,
-                    on_emulated=emulated.append) as port:
+                    on_emulated=emulated.append, board=wired_board(model)) as port:
         link = BoardLink.open(port, model, name, baud=args.baud, telemetry=log,
                               no_reset=args.no_reset, **link_options(port))
         try:
@@ -425,7 +427,7 @@ def run(args: argparse.Namespace) -> int:
                       model.joint_names, tracking["peak_deg"], tracking["final_deg"],
                       strict=True)))
     if emulated:
-        print(f"emulated board: the arm co-simulated at its pins from "
+        print(f"emulated {emulated[0].board}: the arm co-simulated at its pins from "
               f"{emulated[0].figures()['start_pose_deg']}° (--bare: the chip alone)")
     if args.telemetry:
         print(f"wrote {args.telemetry} ({len(log.rows)} telemetry rows)")
