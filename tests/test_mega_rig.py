@@ -3,11 +3,15 @@ taken from the arm's wiring, and the product firmware's UART path while a move s
 
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 
+import numpy as np
 import pytest
 
 from armloop.codegen.firmware_build import wired_board
+from armloop.hil.moves import joint_target, start_pose
 from armloop.hil.rig_build import build_rig, build_test_firmware
 from armloop.hil.scenarios import run_scenario
 from armloop.hil.simavr_rig import RigError, RigOptions, SimavrRig
@@ -131,3 +135,80 @@ def test_peek_and_the_emulated_clock_while_the_chip_runs(tmp_path):
         assert rig.clock() >= t0
     with pytest.raises(RigError, match="without a clock file"):
         SimavrRig(fw.elf).clock()
+
+
+#: A generated Mega-wired arm (`armloop generate-arm --seed 5 --joints 2 --board mega`):
+#: a 9-bit potentiometer and a 10-bit quadrature encoder at 200 Hz, nothing skipped
+MEGA_ARM = ("--seed", "5", "--joints", "2", "--board", "mega")
+
+
+@pytest.fixture(scope="module")
+def mega_arm_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("mega") / "arm.toml"
+    assert main(["generate-arm", *MEGA_ARM, "-o", str(path)]) == 0
+    assert wired_board(load_model(path)) == "mega"
+    return path
+
+
+@pytest.mark.simavr
+def test_a_generated_mega_arm_runs_the_scenarios_as_predicted(mega_arm_file, capsys):
+    """`armloop hil --target simavr` on a generated Mega-wired arm of mixed encoders: the
+    board comes from the wiring; the boot hold, the streamed joint move and the STOP within
+    one count of the prediction at every tick (the rest: ARMLOOP_ARM_SCENARIOS=full)."""
+    names = [] if os.environ.get("ARMLOOP_ARM_SCENARIOS") == "full" else [
+        "boot-hold", "stream-seed-move", "stop"]
+    args = ["hil", str(mega_arm_file), "--target", "simavr", "--json", "--vectors", "300"]
+    for n in names:
+        args += ["--scenario", n]
+    rc = main(args)
+    out = json.loads(capsys.readouterr().out)
+    bad = {s["scenario"]: {k: v for k, v in s["checks"].items() if not v}
+           for s in out["scenarios"] if s["verdict"] != "PASS"}
+    assert rc == 0 and not bad and out["failed"] == [], (bad, out["failed"])
+    assert out["board"] == "mega" and out["mcu"] == "atmega2560"
+    for s in out["scenarios"]:
+        assert s["figures"]["max_count_diff"] <= 1 and s["figures"]["max_duty_diff"] == 0
+    assert out["pil"]["mismatches"] == 0
+
+
+@pytest.mark.simavr
+def test_stream_on_the_emulated_port_runs_the_mega_arm(mega_arm_file, tmp_path, capsys,
+                                                       monkeypatch):
+    """`armloop flash` stores the Mega's hex (no bootloader in the rig), `stream --port
+    emulated` runs it from reset on the ATmega2560 with the arm at its pins: the move ends
+    holding, the potentiometer joint started where it reads, and the board this command
+    powered up is not warned about as a restart, the second time either."""
+    m = load_model(mega_arm_file)
+    monkeypatch.setenv("ARMLOOP_EMULATED_FLASH", str(tmp_path / "flash.bin"))
+    assert main(["flash", str(mega_arm_file), "--json"]) == 0
+    stored = json.loads(capsys.readouterr().out)
+    assert stored["board"] == "mega" and not stored["through_bootloader"]
+    assert stored["verified"] and stored["flash_file"].endswith("flash-atmega2560.hex")
+    q0, q1 = start_pose(m), joint_target(m)
+    for _ in range(2):
+        rc = main(["stream", str(mega_arm_file), "--port", "emulated", "--from",
+                   ",".join(f"{x:.9f}" for x in q0), "--to", ",".join(f"{x:.9f}" for x in q1),
+                   "--json"])
+        cap = capsys.readouterr()
+        assert rc == 0, cap.err
+        assert "restarted" not in cap.err and "warning" not in cap.err, cap.err
+        out = json.loads(cap.out)
+        assert out["final_state"] == "HOLD" and out["restart"] is None
+        board = out["emulated_board"]
+        assert board["board"] == "mega" and board["ticks"] > 0
+        assert board["start_pose_deg"] == pytest.approx(np.degrees(q0), abs=1e-3)
+        # the arm went there: within the telemetry's final tracking error and a count
+        for j, name in enumerate(m.joint_names):
+            count = 360.0 / m.joints[j].encoder.counts
+            assert abs(board["pose_deg"][j] - np.degrees(q1[j])) <= (
+                abs(out["tracking"]["final_deg"][j]) + 2 * count + 0.5), name
+
+
+def test_the_emulated_mega_without_its_program_says_how_to_store_it(tmp_path, capsys,
+                                                                     monkeypatch):
+    monkeypatch.setenv("ARMLOOP_EMULATED_FLASH", str(tmp_path / "flash.bin"))
+    assert main(["stream", str(SIX_ARM), "--port", "emulated", "--from", "0,0,0,0,0,0",
+                 "--to", "1,0,0,0,0,0", "--deg"]) == 2
+    err = capsys.readouterr().err
+    assert "the emulated mega has no firmware yet" in err and "armloop flash" in err
+    assert "Traceback" not in err
