@@ -6,7 +6,6 @@ from __future__ import annotations
 import copy
 import os
 import queue
-import random
 import subprocess
 import sys
 import threading
@@ -64,44 +63,6 @@ def raw_pty() -> tuple[int, int, str]:
 def generated_arm(seed: int, joints: int | None = None) -> ArmModel:
     """The product's seeded arm (``armloop.codegen.arm_generator.unwired_arm``), no pins."""
     return unwired_arm(seed, joints)
-
-
-def generated_arm_data(seed: int, joints: int | None = None) -> dict:
-    """The arms the scenario tests picked their seeds from, as the plain dict a TOML file
-    holds (quadrature of 10-16 bits homed at rest at 0°, 10-bit potentiometers, 1-4 joints,
-    100 Hz to 1 kHz, gains spread over decades). New tests take :func:`generated_arm`, the
-    product's generator."""
-    rng = random.Random(seed)
-    n = joints or rng.randint(1, 4)
-    out = []
-    for i in range(n):
-        lo = -rng.uniform(20.0, 170.0)
-        hi = rng.uniform(20.0, 170.0)
-        quad = rng.random() < 0.75
-        torque = rng.uniform(0.5, 30.0)
-        out.append({
-            "name": f"j{i}",
-            "link": {"length": rng.uniform(0.05, 0.5), "mass": rng.uniform(0.02, 2.0)},
-            "limits": {"position_min_deg": lo, "position_max_deg": hi,
-                       "v_max": rng.uniform(0.2, 6.0), "a_max": rng.uniform(0.5, 40.0),
-                       "j_max": rng.uniform(5.0, 400.0)},
-            "drive": {"inertia": rng.uniform(0.002, 0.3), "viscous": rng.uniform(0.0, 0.5),
-                      "torque_limit": torque},
-            "encoder": ({"kind": "quadrature", "bits": rng.randint(10, 16)} if quad
-                        else {"kind": "potentiometer", "bits": 10}),
-            "gains": {"kp": rng.uniform(2.0, 200.0), "ki": rng.uniform(0.0, 20.0),
-                      "kd": rng.uniform(0.0, 5.0), "i_limit": torque / 2},
-        })
-        if quad:  # the user's statement that the joint powers up at rest at 0°
-            out[-1]["homing"] = {"method": "rest"}
-    data = {"name": f"generated-{seed}", "tip": {"gripper_mass": rng.uniform(0.0, 0.3)},
-            "control": {"rate_hz": rng.choice([100.0, 200.0, 500.0, 1000.0])}, "joint": out}
-    return data
-
-
-#: Uno wiring for the first three joints of any arm: (quadrature A, B, potentiometer, PWM,
-#: dir); the third on Timer2's OC2B (D3)
-UNO_JOINT_PINS = ((2, 4, "A2", 5, 7), ("A0", "A1", "A3", 6, 8), (12, 13, "A4", 3, 11))
 
 
 def six_arm_first_joints(n: int) -> ArmModel:
@@ -166,54 +127,3 @@ def wait_running(rec: Path, timeout: float = 60.0, after_s: float = 0.4) -> None
             return
         time.sleep(0.02)
     raise AssertionError("the board never ran the move")
-
-
-def uno_pins_data(data: dict) -> dict:
-    """:func:`on_uno_pins` on an arm's plain dict (at most two joints): a copy with
-    ``[joint.pins]``."""
-    data = copy.deepcopy(data)
-    if len(data["joint"]) > len(UNO_JOINT_PINS):
-        raise ValueError(f"{len(data['joint'])} joints: the test wiring covers "
-                         f"{len(UNO_JOINT_PINS)}")
-    for j, (a, b, pot, pwm, dr) in zip(data["joint"], UNO_JOINT_PINS, strict=False):
-        j["pins"] = ({"analog": pot, "pwm": pwm, "dir": dr}
-                     if j["encoder"]["kind"] == "potentiometer"
-                     else {"encoder_a": a, "encoder_b": b, "pwm": pwm, "dir": dr})
-    return data
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"no TOML form for {v!r}")
-
-
-def _toml_table(lines: list[str], prefix: str, table: dict) -> None:
-    for k, v in table.items():
-        if not isinstance(v, dict) and not (isinstance(v, list) and v
-                                            and isinstance(v[0], dict)):
-            lines.append(f"{k} = {_toml_value(v)}")
-    for k, v in table.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, dict):
-            lines += ["", f"[{name}]"]
-            _toml_table(lines, name + ".", v)
-        elif isinstance(v, list) and v and isinstance(v[0], dict):
-            for item in v:
-                lines += ["", f"[[{name}]]"]
-                _toml_table(lines, name + ".", item)
-
-
-def write_arm_toml(data: dict, path: Path) -> Path:
-    """An arm's plain dict (nested tables, ``joint`` an array of tables) as a TOML file."""
-    lines: list[str] = []
-    _toml_table(lines, "", data)
-    path.write_text("\n".join(lines) + "\n")
-    assert model_from_dict(tomllib.loads(path.read_text()), str(path)) is not None
-    return path

@@ -1,21 +1,23 @@
 """The rig, its scenarios, the demo and the emulated port on arms nobody tuned them to.
 
-Generated arms wired to the Uno's pins (tests/support.py): a one-joint potentiometer arm at
-500 Hz, a one-joint 16-bit quadrature arm at 500 Hz, a two-joint arm at 1 kHz mixing an
-11-bit quadrature joint with a 10-bit potentiometer, and a one-joint potentiometer arm at
-100 Hz. The scenarios' times and bands come from each arm (armloop.hil.arm_timing); what
-an arm cannot run is skipped with the reason before anything is built.
+The product's generated arms wired to the Uno's pins
+(``armloop.codegen.arm_generator.generated_arm_dict``, what ``armloop generate-arm
+--board uno`` writes), each seed found by searching the seeds for what the arm is: a
+one-joint potentiometer arm at 500 Hz, a one-joint 16-bit quadrature arm at 250 Hz, a
+two-joint arm at 1 kHz mixing an 11-bit quadrature joint with an 8-bit potentiometer,
+and a one-joint potentiometer arm at 100 Hz. The generator makes only arms that can
+hold and follow their moves; the unfit ones (an unstable loop, a drive too weak to
+hold or to follow) are generated arms with one property changed. The scenarios' times
+and bands come from each arm (armloop.hil.arm_timing); what an arm cannot run is
+skipped with the reason before anything is built.
 
-``armloop hil --target simavr`` runs the default scenarios: 28 s of scenarios on the
-potentiometer arm, 26 s on the 16-bit arm, 30 s on the two-joint arm on a quiet machine
-(63 s, 15 s and 65 s with the build and PIL on a loaded one). The suite runs the whole
-default set on the one-joint potentiometer arm and a subset on the others (the file:
-70 s quiet, 2 min loaded); ``ARMLOOP_ARM_SCENARIOS=full`` runs every default scenario on
-all three.
+The suite runs the whole default set on the one-joint potentiometer arm and a subset
+on the others; ``ARMLOOP_ARM_SCENARIOS=full`` runs every default scenario on all three.
 """
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -24,6 +26,7 @@ import os
 import numpy as np
 import pytest
 
+from armloop.codegen.arm_generator import generated_arm_dict
 from armloop.codegen.firmware_build import build_firmware
 from armloop.hil.arm_timing import arm_timing, hold_band_counts
 from armloop.hil.moves import MoveUnavailable, joint_target, start_pose, task_line
@@ -33,35 +36,80 @@ from armloop.host.app.cli import main
 from armloop.host.link.streamer import fixed_pieces
 from armloop.host.model.arm import load_model, model_from_dict
 from armloop.host.model.closed_loop import headline_table
+from armloop.host.model.dynamics import gravity_torque
+from armloop.host.model.generator import toml_text
 from armloop.host.model.trajectory.planner import plan_move
-from tests.support import SEED_ARM, generated_arm_data, uno_pins_data, write_arm_toml
+from tests.support import SEED_ARM
 
 FULL = os.environ.get("ARMLOOP_ARM_SCENARIOS") == "full"
-#: (seed, joints) of generated arms: what each one is
-POT_500 = (25, 1)  # potentiometer, 500 Hz
-QUAD16_500 = (14, 1)  # 16-bit quadrature, 500 Hz
-MIXED_1K = (13, 2)  # 11-bit quadrature + 10-bit potentiometer, 1 kHz
-POT_100 = (11, 1)  # potentiometer, 100 Hz
-UNSTABLE = (4, 1)  # its sampled loop is unstable at 100 Hz
-TOO_HEAVY = (2, 1)  # gravity needs more than its drive gives
-TOO_WEAK_FOR_ITS_MOVES = (18, 2)  # holds, but lags its own v_max/a_max beyond the watch
-#: follows its move, but not with the first joint blocked (on simavr: RUNAWAY on the second,
-#: dragged by the coupling, 38 ticks after START)
-COUPLED_BLOCK = (35, 2)
+#: (seed, joints) of generated arms on the Uno: what each one is
+POT_500 = (120, 1)  # 10-bit potentiometer, 500 Hz
+#: 16-bit quadrature, 250 Hz; the headline move's demand would collapse its supply
+QUAD16_250 = (3, 1)
+MIXED_1K = (26, 2)  # 11-bit quadrature + 8-bit potentiometer, 1 kHz
+POT_100 = (23, 1)  # 8-bit potentiometer, 100 Hz
+FINE_HOLD = (74, 1)  # 16-bit quadrature, 100 Hz: half a duty step is 3.95 counts
+#: follows its move, but not with the first joint blocked: the second joint, dragged by
+#: the coupling, leaves the drive watch's bound
+COUPLED_BLOCK = (33, 2)
 
 
-def arm_data(which):
-    return uno_pins_data(generated_arm_data(*which))
+def _unstable(data: dict) -> dict:
+    """Kp raised 30-fold on the first joint: its sampled loop is unstable at the rate."""
+    data["joint"][0]["gains"]["kp"] *= 30
+    return data
+
+
+def _too_heavy(data: dict) -> dict:
+    """The first joint's torque limit 0.8 x the gravity at its start pose."""
+    m = model_from_dict(data, "generated")
+    need = 0.8 * abs(float(gravity_torque(m, start_pose(m))[0]))
+    jd = data["joint"][0]
+    jd["drive"]["torque_limit"] = need
+    jd["gains"]["i_limit"] = min(jd["gains"]["i_limit"], need)
+    return data
+
+
+def _too_weak(data: dict) -> dict:
+    """Every torque limit a sixth of the generated one (which brakes at a_max with a margin
+    of 1.3-2.5), and at least 1.5 x the gravity at the start pose: the arm holds, but lags
+    its own v_max/a_max beyond the drive watch."""
+    m = model_from_dict(data, "generated")
+    g = np.abs(gravity_torque(m, start_pose(m)))
+    for jd, gj in zip(data["joint"], g, strict=True):
+        limit = max(jd["drive"]["torque_limit"] / 6, 1.5 * float(gj))
+        jd["drive"]["torque_limit"] = limit
+        jd["gains"]["i_limit"] = min(jd["gains"]["i_limit"], limit)
+    return data
+
+
+#: arms the generator never makes, each a generated arm with one property changed
+UNSTABLE = (_unstable, POT_100)  # its sampled loop is unstable at 100 Hz
+TOO_HEAVY = (_too_heavy, QUAD16_250)  # gravity needs more than its drive gives
+TOO_WEAK_FOR_ITS_MOVES = (_too_weak, (5, 2))  # holds, but lags its own v_max/a_max
+
+
+def arm_data(which) -> dict:
+    if callable(which[0]):
+        return which[0](copy.deepcopy(arm_data(which[1])))
+    return generated_arm_dict(*which, board="uno")[0]
+
+
+def _name(which) -> str:
+    return (f"{which[0].__name__.strip('_')}-{_name(which[1])}" if callable(which[0])
+            else f"{which[0]}-{which[1]}")
 
 
 def arm(which):
-    return model_from_dict(arm_data(which), f"generated{which}")
+    return model_from_dict(arm_data(which), f"generated {_name(which)}")
 
 
 @pytest.fixture
 def arm_file(tmp_path):
     def make(which):
-        return write_arm_toml(arm_data(which), tmp_path / f"arm-{which[0]}-{which[1]}.toml")
+        path = tmp_path / f"arm-{_name(which)}.toml"
+        path.write_text(toml_text(arm_data(which)))
+        return path
     return make
 
 
@@ -70,11 +118,13 @@ def arm_file(tmp_path):
 
 def test_the_arm_test_set_is_what_it_claims():
     kinds = {w: [(j.encoder.kind, j.encoder.bits) for j in arm(w).joints]
-             for w in (POT_500, QUAD16_500, MIXED_1K, POT_100)}
+             for w in (POT_500, QUAD16_250, MIXED_1K, POT_100, FINE_HOLD)}
     assert kinds[POT_500] == [("potentiometer", 10)] and arm(POT_500).control.rate_hz == 500
-    assert kinds[QUAD16_500] == [("quadrature", 16)]
-    assert kinds[MIXED_1K] == [("quadrature", 11), ("potentiometer", 10)]
+    assert kinds[QUAD16_250] == [("quadrature", 16)] and arm(QUAD16_250).control.rate_hz == 250
+    assert kinds[MIXED_1K] == [("quadrature", 11), ("potentiometer", 8)]
     assert arm(MIXED_1K).control.rate_hz == 1000 and arm(POT_100).control.rate_hz == 100
+    assert kinds[POT_100] == [("potentiometer", 8)]
+    assert kinds[FINE_HOLD] == [("quadrature", 16)] and arm(FINE_HOLD).control.rate_hz == 100
 
 
 def test_the_seed_arm_keeps_the_seed_articles_moves():
@@ -84,7 +134,8 @@ def test_the_seed_arm_keeps_the_seed_articles_moves():
     assert np.degrees(s.q[0]) == pytest.approx([0.0, 0.0], abs=1e-9)
 
 
-@pytest.mark.parametrize("which", [POT_500, QUAD16_500, MIXED_1K, POT_100, (0, 2), (7, 2)])
+@pytest.mark.parametrize("which", [POT_500, QUAD16_250, MIXED_1K, POT_100, (0, 2), (7, 2)],
+                         ids=_name)
 def test_every_scenario_is_derived_from_the_arm_and_stays_within_it(which):
     """Moves within the limits from the start pose (a potentiometer joint where it reads,
     the middle of its range); the block shorter than the drive watch's times; every length
@@ -125,8 +176,9 @@ def test_what_an_arm_cannot_run_is_skipped_with_the_reason():
     assert "cannot follow the joint move" in skipped["stop"]
     assert "drive watch" in skipped["stop"] and "a_max" in skipped["stop"]
     _, skipped = plan_scenarios(arm(COUPLED_BLOCK))
-    assert set(skipped) == {"stream-task-line", "stream-blocked-release"}
+    assert set(skipped) == {"stream-blocked-release"}
     assert "with the first joint blocked" in skipped["stream-blocked-release"]
+    assert skipped["stream-blocked-release"].startswith("joint 'j1'")  # the dragged one
     _, skipped = plan_scenarios(arm(TOO_HEAVY))
     assert set(skipped) == set(DEFAULT_SCENARIOS)
     assert "cannot hold" in skipped["boot-hold"] and "torque_limit" in skipped["boot-hold"]
@@ -134,16 +186,16 @@ def test_what_an_arm_cannot_run_is_skipped_with_the_reason():
 
 def test_hold_bands_come_from_the_drive_resolution():
     """Half a duty step of proportional torque: under a count on the seed arm (the old
-    two-count band stands), three counts on the 16-bit arm."""
+    two-count band stands), three counts on a 16-bit arm at 100 Hz."""
     seed = load_model(SEED_ARM)
     assert hold_band_counts(seed, 0) < 1.0
-    assert 3.0 < hold_band_counts(arm(QUAD16_500), 0) < 4.0
+    assert 3.0 < hold_band_counts(arm(FINE_HOLD), 0) < 4.0
 
 
 def test_the_headline_uses_the_arms_own_figures():
     """The seed arm's 90° move and 3 N·m supply stay; an arm whose supply would collapse
     under the move's demand, or cannot carry its load, gets no supply row, and says why."""
-    rows = headline_table(arm(QUAD16_500), step=1e-3, duration=1.5)
+    rows = headline_table(arm(QUAD16_250), step=1e-3, duration=1.5)
     labels = [r.label for r in rows]
     assert "full stack + supply" not in labels and "collapse" in rows.notes[0]
     rows = headline_table(arm(TOO_HEAVY), step=1e-3, duration=1.0)
@@ -194,27 +246,40 @@ def test_hil_simavr_default_scenarios_on_a_one_joint_potentiometer_arm(arm_file,
 @pytest.mark.simavr
 def test_hil_simavr_on_a_16_bit_one_joint_arm(arm_file, capsys):
     subset = None if FULL else ["boot-hold", "stream-seed-move", "stop"]
-    rc, out = _hil(arm_file(QUAD16_500), capsys, subset)
+    rc, out = _hil(arm_file(QUAD16_250), capsys, subset)
     assert rc == 0
     _passed(out)
 
 
+#: The block the derivation judges followable (the float closed loop lags 9.7° of a 10°
+#: bound) but the firmware, and its integer prediction with it (0 counts apart), lag
+#: 20.3° and stop with TRACKING on j0: the float model of a blocked joint is not the
+#: firmware's loop; open.
+BLOCK_MISJUDGED = "the block's derivation misjudges this arm (TRACKING on j0): open"
+
+
 @pytest.mark.simavr
-def test_hil_simavr_on_a_two_joint_arm_of_mixed_encoders(arm_file, capsys):
-    """An 11-bit encoder beside a 10-bit potentiometer at 1 kHz: the pieces in each joint's
+@pytest.mark.parametrize("subset", [
+    ["stream-task-line"],
+    pytest.param(["stream-blocked-release"],
+                 marks=pytest.mark.xfail(strict=True, reason=BLOCK_MISJUDGED))],
+    ids=["task-line", "blocked-release"])
+def test_hil_simavr_on_a_two_joint_arm_of_mixed_encoders(subset, arm_file, capsys):
+    """An 11-bit encoder beside an 8-bit potentiometer at 1 kHz: the pieces in each joint's
     counts, the tip line and the block derived from the arm."""
-    subset = None if FULL else ["stream-task-line", "stream-blocked-release"]
+    if FULL and subset == ["stream-task-line"]:  # every default, the block apart
+        subset = [n for n in DEFAULT_SCENARIOS if n != "stream-blocked-release"]
     rc, out = _hil(arm_file(MIXED_1K), capsys, subset)
     assert rc == 0 and out["skipped"] == {}
     _passed(out)
-    line = next(s for s in out["scenarios"] if s["scenario"] == "stream-task-line")
-    assert line["figures"]["streamer"] == "ok"
+    for line in (s for s in out["scenarios"] if s["scenario"] == "stream-task-line"):
+        assert line["figures"]["streamer"] == "ok"
     assert out["pil"]["mismatches"] == 0
 
 
 @pytest.mark.simavr
 def test_demo_on_a_one_joint_arm(arm_file, tmp_path, capsys):
-    rc = main(["demo", str(arm_file(QUAD16_500)), "--out", str(tmp_path / "demo"), "--quiet"])
+    rc = main(["demo", str(arm_file(QUAD16_250)), "--out", str(tmp_path / "demo"), "--quiet"])
     assert rc == 0
     report = (tmp_path / "demo" / "report.md").read_text()
     assert "On the emulated Arduino Uno" in report and "**FAIL**" not in report
@@ -289,7 +354,11 @@ def test_stream_on_the_emulated_port_runs_the_arm_and_tracks_as_predicted(
                      "0.6", "--quiet", "--csv", str(mon)]) == 0
         with mon.open() as f:
             held = list(csv.DictReader(f))
-        assert held and all(r["state"] == "HOLD" for r in held[1:])
+        # the board boots LIMP and holds from its boot hold on; the host's timers on the
+        # emulated clock open the session within the boot, so the first rows may be LIMP
+        first = next(i for i, r in enumerate(held) if r["state"] == "HOLD")
+        assert {r["state"] for r in held[:first]} <= {"LIMP"}
+        assert all(r["state"] == "HOLD" for r in held[first:]) and len(held) - first > 10
         band = (2 + math.floor(hold_band_counts(m, 0))) / (m.joints[0].encoder.counts
                                                            / (2 * math.pi))
         assert all(abs(float(r[f"{m.joint_names[0]}.q"]) - q0[0]) <= band for r in held)
