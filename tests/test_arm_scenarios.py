@@ -12,7 +12,8 @@ and bands come from each arm (armloop.hil.arm_timing); what an arm cannot run is
 skipped with the reason before anything is built.
 
 The suite runs the whole default set on the one-joint potentiometer arm and a subset
-on the others; ``ARMLOOP_ARM_SCENARIOS=full`` runs every default scenario on all three.
+on the others (the file: 2 min 39 s and 3 min 24 s in two runs on a loaded machine);
+``ARMLOOP_ARM_SCENARIOS=full`` runs every default scenario on all three.
 """
 
 from __future__ import annotations
