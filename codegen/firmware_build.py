@@ -569,7 +569,12 @@ def _envelope_lines(model: ArmModel) -> list[str]:
             "#define RT_CLAMP_VELOCITIES(v) do { " + " ".join(vel) + " } while (0)",
             "/* the drive watch (armloop.codegen.monitor): rt_monitor_joint_t per joint */",
             f"#define RT_RUNAWAY_TICKS {RUNAWAY_TICKS}u",
-            f"#define RT_MONITOR_JOINTS {{ {', '.join(mon)} }}"]
+            f"#define RT_MONITOR_JOINTS {{ {', '.join(mon)} }}",
+            "/* the same numbers as constants, for the unrolled watch: X(joint, error_q8, "
+            "torque_limit, push, track_ticks, stuck_ticks) */",
+            "#define RT_MONITOR_ALL(X) " + " ".join(
+                f"X({j}, {m.error_q8}L, {m.torque_limit}L, {m.push}L, {m.track_ticks}u, "
+                f"{m.stuck_ticks}u)" for j, m in enumerate(monitor(model, f)))]
 
 
 def _homing_lines(model: ArmModel, board: Board, quad: list[tuple[int, JointWiring]]

@@ -625,65 +625,73 @@ void safety_shift_joint(uint8_t j, int32_t d)
     mon_anchor[j] = fx_add_wrap32(mon_anchor[j], d);
 }
 
+/* Joint j's three watches this tick (q its count, t its torque); its constants (those of
+ * monitor_c) as arguments: inlined into safety_monitor once per joint with constants
+ * (RT_MONITOR_ALL), so they are immediates and the joint's variables fixed addresses. */
+static inline __attribute__((always_inline)) void monitor_joint(
+    uint8_t j, int32_t q, int32_t t, int32_t err, int32_t lim, int32_t push, uint16_t track,
+    uint16_t stuck)
+{
+    int32_t e = fx_sub_wrap32(rt_in.q_des[j], fx_shl_wrap32(q, 8));
+    int32_t dq = fx_sub_wrap32(q, mon_prev[j]);
+    mon_prev[j] = q;
+    /* |e| > err, err within 0..2^31-1 */
+    if (e > err || e < -err) {
+        /* a quarter of the torque pushes to close the error, the joint moves the other
+         * way; a tick without a count (a runaway slower than a count a tick) keeps the
+         * run, a tick moving with the torque or not pushing ends it */
+        if ((e > 0 && t >= push) || (e < 0 && t <= -push)) {
+            if (e > 0 ? dq < 0 : dq > 0) {
+                if (++mon_run[j] >= RT_RUNAWAY_TICKS) {
+                    mon_run[j] = 0;
+                    mon_track[j] = 0;
+                    mon_sat[j] = 0;
+                    drive_fault(RT_FAULT_RUNAWAY, j);
+                    return;
+                }
+            } else if (dq != 0) {
+                mon_run[j] = 0;
+            }
+        } else {
+            mon_run[j] = 0;
+        }
+        if (++mon_track[j] >= track) {
+            mon_track[j] = 0;
+            tracking_fault(j);
+        }
+    } else {
+        mon_track[j] = 0;
+        mon_run[j] = 0;
+    }
+    if (t >= lim || t <= -lim) {
+        int32_t moved = fx_sub_wrap32(q, mon_anchor[j]);
+        if (mon_sat[j] == 0 || moved > 1 || moved < -1) {
+            mon_anchor[j] = q;
+            mon_sat[j] = 1;
+        } else if (++mon_sat[j] >= stuck) {
+            mon_sat[j] = 0;
+            drive_fault(RT_FAULT_STUCK, j);
+        }
+    } else {
+        mon_sat[j] = 0;
+    }
+}
+
+/* The state is read again for every joint: a fault of an earlier joint ends HOMING. */
+#define MON_JOINT(j, err, lim, push, track, stuck)                                        \
+    if (rt_s.state == RT_STATE_HOMING && (j) == rt_home_joint) {                          \
+        mon_prev[j] = rt_in.q_meas[j]; /* the search's own watch: homing_watch */         \
+    } else {                                                                              \
+        monitor_joint((j), rt_in.q_meas[j], torque[j], (err), (lim), (push), (track),     \
+                      (stuck));                                                           \
+    }
+
 void safety_monitor(const int32_t *torque)
 {
-    uint8_t j;
     if (rt_s.state == RT_STATE_LIMP) {
         return;
     }
-    for (j = 0; j < ARMLOOP_N_JOINTS; j++) {
-        int32_t q = rt_in.q_meas[j];
-        if (rt_s.state == RT_STATE_HOMING && j == rt_home_joint) {
-            mon_prev[j] = q; /* the search's own watch: homing_watch */
-            continue;
-        }
-        int32_t lim = MON_I32(j, torque_limit);
-        int32_t e = fx_sub_wrap32(rt_in.q_des[j], fx_shl_wrap32(q, 8));
-        int32_t t = torque[j];
-        int32_t dq = fx_sub_wrap32(q, mon_prev[j]);
-        uint32_t ae = e < 0 ? 0u - (uint32_t)e : (uint32_t)e;
-        mon_prev[j] = q;
-        if (ae > (uint32_t)MON_I32(j, error_q8)) {
-            /* a quarter of the torque pushes to close the error, the joint moves the other
-             * way; a tick without a count (a runaway slower than a count a tick) keeps the
-             * run, a tick moving with the torque or not pushing ends it */
-            int32_t push = MON_I32(j, push);
-            if ((e > 0 && t >= push) || (e < 0 && t <= -push)) {
-                if (e > 0 ? dq < 0 : dq > 0) {
-                    if (++mon_run[j] >= RT_RUNAWAY_TICKS) {
-                        mon_run[j] = 0;
-                        mon_track[j] = 0;
-                        mon_sat[j] = 0;
-                        drive_fault(RT_FAULT_RUNAWAY, j);
-                        continue;
-                    }
-                } else if (dq != 0) {
-                    mon_run[j] = 0;
-                }
-            } else {
-                mon_run[j] = 0;
-            }
-            if (++mon_track[j] >= MON_U16(j, track_ticks)) {
-                mon_track[j] = 0;
-                tracking_fault(j);
-            }
-        } else {
-            mon_track[j] = 0;
-            mon_run[j] = 0;
-        }
-        if (t >= lim || t <= -lim) {
-            int32_t moved = fx_sub_wrap32(q, mon_anchor[j]);
-            if (mon_sat[j] == 0 || moved > 1 || moved < -1) {
-                mon_anchor[j] = q;
-                mon_sat[j] = 1;
-            } else if (++mon_sat[j] >= MON_U16(j, stuck_ticks)) {
-                mon_sat[j] = 0;
-                drive_fault(RT_FAULT_STUCK, j);
-            }
-        } else {
-            mon_sat[j] = 0;
-        }
-    }
+    RT_MONITOR_ALL(MON_JOINT)
     if (rt_s.state == RT_STATE_HOMING) {
         homing_watch(rt_in.q_meas);
     }
