@@ -49,29 +49,102 @@ void uart_init(void)
     UCSR0B = (uint8_t)(_BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0));
 }
 
-ISR(UART0_RX_VECT)
+/* The two handlers nest inside the control tick (a byte each way every 40 us at 250000
+ * baud), so they are written out: the C above each is what it does, the assembler saves
+ * only the four registers and SREG it uses (gcc's prologue also saves r0, r1, RAMPZ and
+ * more; ~30 cycles a byte each). The index arithmetic is 8-bit: sizes of at most 128.
+ *
+ * RX:  b = UDR0; h = rx_head;
+ *      if ((uint8_t)(h - rx_tail) < UART_RX_SIZE) { rx_buf[h & (SIZE-1)] = b; rx_head = h + 1; }
+ *      else if (uart_rx_dropped != 0xFF) uart_rx_dropped++;   (a full ring drops the byte:
+ *      the CRC sees it) */
+ISR(UART0_RX_VECT, ISR_NAKED)
 {
-    uint8_t b = UDR0;
-    uint8_t h = rx_head;
-    if ((uint8_t)(h - rx_tail) < UART_RX_SIZE) { /* a full ring drops the byte: the CRC sees it */
-        rx_buf[h & (UART_RX_SIZE - 1u)] = b;
-        UART_BARRIER();
-        rx_head = (uint8_t)(h + 1u);
-    } else if (uart_rx_dropped != 0xFFu) {
-        uart_rx_dropped++;
-    }
+    __asm__ __volatile__(
+        "push r24\n\t"
+        "in r24, __SREG__\n\t"
+        "push r24\n\t"
+        "push r25\n\t"
+        "push r30\n\t"
+        "push r31\n\t"
+        "lds r25, %[udr]\n\t"
+        "lds r30, %[head]\n\t"
+        "lds r24, %[tail]\n\t"
+        "mov r31, r30\n\t"
+        "sub r31, r24\n\t"
+        "cpi r31, %[size]\n\t"
+        "brsh 1f\n\t"
+        "mov r24, r30\n\t"
+        "subi r24, 0xFF\n\t"
+        "andi r30, %[mask]\n\t"
+        "ldi r31, 0\n\t"
+        "subi r30, lo8(-(%[buf]))\n\t"
+        "sbci r31, hi8(-(%[buf]))\n\t"
+        "st Z, r25\n\t"
+        "sts %[head], r24\n\t"
+        "rjmp 2f\n"
+        "1:\n\t"
+        "lds r24, %[dropped]\n\t"
+        "cpi r24, 0xFF\n\t"
+        "breq 2f\n\t"
+        "subi r24, 0xFF\n\t"
+        "sts %[dropped], r24\n"
+        "2:\n\t"
+        "pop r31\n\t"
+        "pop r30\n\t"
+        "pop r25\n\t"
+        "pop r24\n\t"
+        "out __SREG__, r24\n\t"
+        "pop r24\n\t"
+        "reti"
+        :
+        : [udr] "n"(_SFR_MEM_ADDR(UDR0)), [head] "i"(&rx_head), [tail] "i"(&rx_tail),
+          [buf] "i"(rx_buf), [dropped] "i"(&uart_rx_dropped), [size] "M"(UART_RX_SIZE),
+          [mask] "M"(UART_RX_SIZE - 1u));
 }
 
-ISR(UART0_UDRE_VECT)
+/* UDRE: t = tx_tail;
+ *       if (t == tx_head) UCSR0B &= ~_BV(UDRIE0);   (nothing to send: the kick re-enables)
+ *       else { UDR0 = tx_buf[t & (SIZE-1)]; tx_tail = t + 1; } */
+ISR(UART0_UDRE_VECT, ISR_NAKED)
 {
-    uint8_t t = tx_tail;
-    if (t == tx_head) {
-        UCSR0B = (uint8_t)(UCSR0B & ~_BV(UDRIE0));
-        return;
-    }
-    UDR0 = tx_buf[t & (UART_TX_SIZE - 1u)];
-    UART_BARRIER();
-    tx_tail = (uint8_t)(t + 1u);
+    __asm__ __volatile__(
+        "push r24\n\t"
+        "in r24, __SREG__\n\t"
+        "push r24\n\t"
+        "push r25\n\t"
+        "push r30\n\t"
+        "push r31\n\t"
+        "lds r30, %[tail]\n\t"
+        "lds r24, %[head]\n\t"
+        "cp r30, r24\n\t"
+        "breq 1f\n\t"
+        "mov r24, r30\n\t"
+        "subi r24, 0xFF\n\t"
+        "andi r30, %[mask]\n\t"
+        "ldi r31, 0\n\t"
+        "subi r30, lo8(-(%[buf]))\n\t"
+        "sbci r31, hi8(-(%[buf]))\n\t"
+        "ld r25, Z\n\t"
+        "sts %[udr], r25\n\t"
+        "sts %[tail], r24\n\t"
+        "rjmp 2f\n"
+        "1:\n\t"
+        "lds r24, %[ucsrb]\n\t"
+        "andi r24, %[noudrie]\n\t"
+        "sts %[ucsrb], r24\n"
+        "2:\n\t"
+        "pop r31\n\t"
+        "pop r30\n\t"
+        "pop r25\n\t"
+        "pop r24\n\t"
+        "out __SREG__, r24\n\t"
+        "pop r24\n\t"
+        "reti"
+        :
+        : [udr] "n"(_SFR_MEM_ADDR(UDR0)), [ucsrb] "n"(_SFR_MEM_ADDR(UCSR0B)),
+          [noudrie] "n"(0xFF & ~_BV(UDRIE0)), [head] "i"(&tx_head), [tail] "i"(&tx_tail),
+          [buf] "i"(tx_buf), [mask] "M"(UART_TX_SIZE - 1u));
 }
 
 static void tx_kick(void)
