@@ -577,11 +577,17 @@ static void clear_stats(void)
     excl_max = excl_sum = excl_count = nested_max = 0;
     unmatched = 0;
     {
-        uint64_t period = tick.period;
-        int given = tick.period_given;
+        /* kept: the period, and the last tick's start and the pending compare match, which
+         * the hang watch and the lockstep's next exchange read (zeroed, a rig in lockstep
+         * or with --hang-periods took the next tick for a hang) */
+        uint64_t period = tick.period, last = tick.last, match = tick.match;
+        int given = tick.period_given, match_valid = tick.match_valid;
         memset(&tick, 0, sizeof tick);
         tick.period = period;
         tick.period_given = given;
+        tick.last = last;
+        tick.match = match;
+        tick.match_valid = match_valid;
     }
 }
 
