@@ -91,7 +91,7 @@ def test_six_joints_at_1khz_on_the_mega_lose_no_frame():
     receive ring drops no byte, so the board sends no NAK."""
     from armloop.hil.product_bench import stream_on_rig
 
-    r = stream_on_rig(load_model(SIX_ARM), "mega")
+    r = stream_on_rig(load_model(SIX_ARM), "mega", arm=False)  # the chip alone
     assert r["final_state"] == "HOLD" and r["stream_error"] is None
     assert r["link"]["naks"] == {} and r["ring_drops"] == 0
     assert r["link"]["board_frames_lost"] == 0

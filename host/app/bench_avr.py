@@ -312,10 +312,11 @@ def bench_avr_product(quick: bool, boards: dict[str, tuple[int, ...]] | None = N
     out["table"] = product_table(out, counts)
     out["figures"] = (
         "worst_cycles: the control tick's worst span, first instruction of its vector to "
-        "reti, with the interrupt handlers that nest inside it (the UART's receive and "
-        "transmit, pin changes); exclusive_worst_cycles: the same less those handlers; "
-        "over every tick from the handshake's end to the end of a trapezoid move streamed "
-        "by the host with the default telemetry on; cpu_share: worst_cycles over the "
+        "reti, with the interrupt handlers that nest inside it (the UART's receiver, the "
+        "encoders' pin changes; the transmitter waits for the tick's end); "
+        "exclusive_worst_cycles: the same less those handlers; over every tick from the "
+        "handshake's end to the end of a trapezoid move streamed by the host with the "
+        "default telemetry on, the arm at the pins (arm_at_pins); cpu_share: worst_cycles over the "
         "arm's tick period; max_rate_hz_within_40pct: the rate at which worst_cycles is "
         f"{CPU_SHARE_LIMIT:.0%} of the period; flash/RAM from avr-size; queue_depth: "
         "piece slots; link: the host's counters (NAKs, retransmissions); ring_drops: "
