@@ -633,10 +633,11 @@ static inline __attribute__((always_inline)) void monitor_joint(
     uint16_t stuck)
 {
     int32_t e = fx_sub_wrap32(rt_in.q_des[j], fx_shl_wrap32(q, 8));
-    int32_t dq = fx_sub_wrap32(q, mon_prev[j]);
-    mon_prev[j] = q;
     /* |e| > err, err within 0..2^31-1 */
     if (e > err || e < -err) {
+        /* the last count is read only here, where the run needs the motion */
+        int32_t dq = fx_sub_wrap32(q, mon_prev[j]);
+        mon_prev[j] = q;
         /* a quarter of the torque pushes to close the error, the joint moves the other
          * way; a tick without a count (a runaway slower than a count a tick) keeps the
          * run, a tick moving with the torque or not pushing ends it */
@@ -660,6 +661,7 @@ static inline __attribute__((always_inline)) void monitor_joint(
             tracking_fault(j);
         }
     } else {
+        mon_prev[j] = q;
         mon_track[j] = 0;
         mon_run[j] = 0;
     }
