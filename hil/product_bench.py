@@ -162,7 +162,8 @@ def stream_on_rig(model: ArmModel, board: str | None = None,
     link_stats.pop("rtt_samples", None)
     return {
         "board": b.name, "mcu": b.mcu, "joints": model.n, "rate_hz": model.control.rate_hz,
-        "arm_at_pins": arm, "profile": profile, "pieces": len(pieces), "move_ticks": sum(p.ticks for p in pieces),
+        "arm_at_pins": arm, "profile": profile, "pieces": len(pieces),
+        "move_ticks": sum(p.ticks for p in pieces),
         "flash_bytes": fw.flash, "ram_bytes": fw.ram, "flash_budget": fw.flash_budget,
         "ram_budget": fw.ram_budget, "queue_depth": fw.queue_depth,
         "ticks": tick.get("count"), "tick_cycles": round(period),
