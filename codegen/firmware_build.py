@@ -390,7 +390,7 @@ def env_states_per_poll(model: ArmModel, board: Board) -> int:
 
 def link_flags(model: ArmModel, board: Board) -> list[str]:
     """The link layer's build settings for the model on the board (``-D`` flags)."""
-    return ["-DBOARD_LINK_UART=1", f"-DUART_RX_SIZE={uart_rx_size(model, board)}u",
+    return [f"-DUART_RX_SIZE={uart_rx_size(model, board)}u",
             f"-DLINK_HOLD_FRAMES={hold_frames(board)}",
             f"-DRT_ENV_STATES_PER_RUN={env_states_per_poll(model, board)}u"]
 

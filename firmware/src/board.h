@@ -12,8 +12,6 @@
  *                                          (interrupts off); cycles = counts << BOARD_STAMP_SHIFT
  *   board_tick_pending()                   the next tick is already due (nonzero)
  *   board_tick_irq_off(), _on()            mask / unmask the tick's own interrupt
- *   board_tx_hold(), board_tx_release(s)   the link's transmit interrupt off while the
- *                                          tick computes (interrupts off), and back
  *   board_watchdog_kick()                  feed the watchdog
  *   BOARD_ROM, board_rom_*                 constant tables in flash (board_rom.h)
  *   BOARD_RESET_*                          the reset cause bits (rt_safety_init)

@@ -40,25 +40,6 @@ typedef uint8_t board_irq_t;
 #define board_tick_irq_off() timer_tick_irq_off()
 #define board_tick_irq_on() timer_tick_irq_on()
 
-/* The link's transmit interrupt held off while the tick computes (BOARD_LINK_UART: built
- * with the serial link, firmware_build.link_flags): the next byte waits in the transmit
- * ring, never lost, instead of its handler nesting in the tick (at 250000 baud a byte
- * every 640 cycles, ~40 cycles each). With interrupts off: hold returns whether it was on,
- * release puts that back (the main loop, which switches it on, does not run in between;
- * the receive handler, which does nest, does not touch it). */
-#ifdef BOARD_LINK_UART
-static inline uint8_t board_tx_hold(void)
-{
-    uint8_t on = (uint8_t)(UCSR0B & _BV(UDRIE0));
-    UCSR0B = (uint8_t)(UCSR0B & (uint8_t)~_BV(UDRIE0));
-    return on;
-}
-#define board_tx_release(on) (UCSR0B = (uint8_t)(UCSR0B | (on)))
-#else
-#define board_tx_hold() ((uint8_t)0)
-#define board_tx_release(on) ((void)(on))
-#endif
-
 /* Span markers for simavr's cycle runner (GPIOR0 opens span id, GPIOR1 closes it). */
 #define board_mark_begin(id) (GPIOR0 = (id))
 #define board_mark_end(id) (GPIOR1 = (id))

@@ -28,8 +28,6 @@ extern volatile uint8_t hal_native_pins[12];
 #define board_tick_pending() ((uint8_t)0)
 #define board_tick_irq_off() ((void)0)
 #define board_tick_irq_on() ((void)0)
-#define board_tx_hold() ((uint8_t)0)
-#define board_tx_release(on) ((void)(on))
 
 #define board_mark_begin(id) ((void)(id))
 #define board_mark_end(id) ((void)(id))

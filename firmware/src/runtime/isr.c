@@ -5,10 +5,9 @@
  *
  * The sensors are read with interrupts off (one consistent snapshot); then the
  * tick's own interrupt is masked and interrupts are re-enabled, so the encoders'
- * pin changes, the ADC and the UART's receiver are served during the computation and
- * no edge or received byte waits for a whole tick; the link's transmit interrupt stays
- * off until the tick's end (board_tx_hold: an outgoing byte can wait, and its handler
- * nests no more). The actuators are written and the exit stamp taken with interrupts off; the overrun and cycle bookkeeping run with them on;
+ * pin changes, the ADC and the UART are served during the computation and no edge
+ * or byte waits for a whole tick. The actuators are written and the exit stamp
+ * taken with interrupts off; the overrun and cycle bookkeeping run with them on;
  * the tick's interrupt is unmasked with them off again, just before the return.
  * A tick still running when the next is due is an overrun: counted, and the late
  * tick runs as soon as this one returns.
@@ -66,11 +65,10 @@ void rt_tick(void)
 {
     uint16_t t0 = board_stamp();
     uint16_t t1;
-    uint8_t f0, f1, j, tx;
+    uint8_t f0, f1, j;
 
     HAL_READ_SENSORS(rt_in.q_meas);
     board_tick_irq_off();
-    tx = board_tx_hold();
     board_irq_on();
 
     rt_tick_count++;
@@ -148,7 +146,6 @@ void rt_tick(void)
         }
     }
     board_irq_off();
-    board_tx_release(tx);
     board_tick_irq_on();
     RT_MARK_END(5);
 }
