@@ -88,14 +88,14 @@ LIMIT_MARGIN_DEG = 2.0  # measured position beyond a limit by more than this: fa
 #: The product firmware's worst control tick while a move streams, measured on simavr with
 #: the arm at the pins (``armloop bench --only avr_product``, docs/firmware.md; the first n
 #: joints of six_joint_arm at 1 kHz on the Uno and the Mega): exclusive of nested
-#: interrupts, the line with the slope from one joint to six (909 cycles a joint) raised
-#: to lie on or above every measured count (1,400 at one joint, 3,580 at three, 5,942 at
+#: interrupts, the line with the slope from one joint to six (918 cycles a joint) raised
+#: to lie on or above every measured count (1,389 at one joint, 3,597 at three, 5,976 at
 #: six on the Mega; the Uno's 1-4 below it); and the interrupts that nest in a streaming
-#: tick (the UART's receiver, pin changes; the transmitter waits for the tick's end): at
-#: most 470 cycles, six joints on the ATmega2560.
-TICK_CYCLES_ONE_JOINT = 1762
-TICK_CYCLES_PER_JOINT = 909
-NESTED_UART_CYCLES = 470
+#: tick (the UART's receive and transmit, pin changes): at most 920 cycles, six joints on
+#: the ATmega2560.
+TICK_CYCLES_ONE_JOINT = 1761
+TICK_CYCLES_PER_JOINT = 918
+NESTED_UART_CYCLES = 920
 #: The share of the control period beyond which ``armloop build`` refuses the rate: the
 #: main loop serves the link and checks the queued pieces in what the tick leaves.
 TICK_SHARE_REFUSED = 0.80
