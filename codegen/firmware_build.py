@@ -85,13 +85,17 @@ SLOT_INDEX_BYTES = 1
 #: The deepest queue built: past it more slots only add latency to a STOP's flush.
 QUEUE_MAX_DEPTH = 16
 LIMIT_MARGIN_DEG = 2.0  # measured position beyond a limit by more than this: fault
-#: The product firmware's worst control tick, measured on simavr (ATmega328P, ``armloop
-#: bench --only avr``, docs/firmware.md): one joint, and each joint more; and the UART
-#: interrupts that nest in a streaming tick (7,083 - 5,819 cycles: six joints streaming at
-#: 1 kHz on the ATmega2560, docs/firmware.md).
-TICK_CYCLES_ONE_JOINT = 1513
-TICK_CYCLES_PER_JOINT = 1381
-NESTED_UART_CYCLES = 1264
+#: The product firmware's worst control tick while a move streams, measured on simavr with
+#: the arm at the pins (``armloop bench --only avr_product``, docs/firmware.md; the first n
+#: joints of six_joint_arm at 1 kHz on the Uno and the Mega): exclusive of nested
+#: interrupts, the line with the slope from one joint to six (918 cycles a joint) raised
+#: to lie on or above every measured count (1,389 at one joint, 3,597 at three, 5,976 at
+#: six on the Mega; the Uno's 1-4 below it); and the interrupts that nest in a streaming
+#: tick (the UART's receive and transmit, pin changes): at most 920 cycles, six joints on
+#: the ATmega2560.
+TICK_CYCLES_ONE_JOINT = 1761
+TICK_CYCLES_PER_JOINT = 918
+NESTED_UART_CYCLES = 920
 #: The share of the control period beyond which ``armloop build`` refuses the rate: the
 #: main loop serves the link and checks the queued pieces in what the tick leaves.
 TICK_SHARE_REFUSED = 0.80
@@ -601,7 +605,12 @@ def _envelope_lines(model: ArmModel) -> list[str]:
             "#define RT_CLAMP_VELOCITIES(v) do { " + " ".join(vel) + " } while (0)",
             "/* the drive watch (armloop.codegen.monitor): rt_monitor_joint_t per joint */",
             f"#define RT_RUNAWAY_TICKS {RUNAWAY_TICKS}u",
-            f"#define RT_MONITOR_JOINTS {{ {', '.join(mon)} }}"]
+            f"#define RT_MONITOR_JOINTS {{ {', '.join(mon)} }}",
+            "/* the same numbers as constants, for the unrolled watch: X(joint, error_q8, "
+            "torque_limit, push, track_ticks, stuck_ticks) */",
+            "#define RT_MONITOR_ALL(X) " + " ".join(
+                f"X({j}, {m.error_q8}L, {m.torque_limit}L, {m.push}L, {m.track_ticks}u, "
+                f"{m.stuck_ticks}u)" for j, m in enumerate(monitor(model, f)))]
 
 
 def _homing_lines(model: ArmModel, board: Board, quad: list[tuple[int, JointWiring]]
