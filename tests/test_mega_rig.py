@@ -4,6 +4,7 @@ taken from the arm's wiring, and the product firmware's UART path while a move s
 from __future__ import annotations
 
 import subprocess
+import time
 
 import pytest
 
@@ -120,10 +121,14 @@ def test_the_seed_arm_wired_to_the_mega_streams_as_predicted():
 @pytest.mark.simavr
 def test_peek_and_the_emulated_clock_while_the_chip_runs(tmp_path):
     """``peek`` reads data-space bytes of a running chip; the clock file's emulated time
-    advances with it."""
+    advances with it. The firmware sets Timer1 after its 16-byte banner (about 9,600
+    cycles at 250 kbaud) and the rig answers a command at its first housekeeping (from
+    cycle 3 on, every 4,000): the peek waits for the first tick the rig counts."""
     fw = build_test_firmware(["TICK"], "tick")
     with SimavrRig(fw.elf, options=RigOptions(clock_file=tmp_path / "clock")) as rig:
-        rig.stats()
+        deadline = time.monotonic() + 30.0
+        while rig.stats()["tick"]["count"] == 0:
+            assert time.monotonic() < deadline, "no tick within 30 s"
         t0 = rig.clock()
         assert rig.peek(0x81)[0] & 0x08  # TCCR1B: Timer1 in CTC mode (WGM12), the 1 kHz tick
         assert len(rig.peek(0x100, 64)) == 64
