@@ -11,7 +11,6 @@ reference; the emulated part runs the scenarios (``wiring-*`` in
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -21,13 +20,11 @@ from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.quantize import quantize
 from armloop.codegen.runtime_ref import FAULT, RUNAWAY, STOPPING, STUCK, TRACKING, Runtime
 from armloop.hil.cosim import PinPlant, duty_torque
-from armloop.hil.moves import start_pose
 from armloop.hil.prediction import predict
-from armloop.hil.scenarios import SCENARIOS, fault_start, run_scenario
+from armloop.hil.scenarios import SCENARIOS, fault_start, for_arm, run_scenario
 from armloop.hil.simavr_rig import F_CPU
 from armloop.hil.wiring import Wiring, runaway_bound, tracking_stop_bound
 from armloop.host.model.arm import load_model
-from armloop.host.model.closed_loop import trapezoid_reference
 from armloop.host.model.errors import ArmloopError
 from tests.support import SEED_ARM, generated_arm, on_uno_pins
 
@@ -150,29 +147,11 @@ def test_the_runaway_bound_holds_on_generated_arms():
 # ----------------------------------------------------------------------------- emulated
 
 
-def joint_move(model):
-    """The first joint's trapezoid from the rig's start pose (a potentiometer joint where it
-    reads, the middle of its range) 60 % of the way to its upper limit, the others still."""
-    q0 = start_pose(model)
-    q1 = q0.copy()
-    q1[0] += 0.6 * (model.joints[0].limits.q_max - q0[0])
-    return trapezoid_reference(model, q0, q1)
-
-
 def _case(arm: str, fault: str):
-    """The scenario for ``arm``: the seed's own, or adapted (the move, when it breaks)."""
-    sc = SCENARIOS[f"wiring-{fault}"]
-    model = ARMS[arm]
-    if arm == "seed":
-        return model, sc
-    if fault == "reversed":
-        return model, dataclasses.replace(sc, seconds=0.15 if arm == "gen1" else 0.12)
-    t_mid = 2 * model.control.dt + joint_move(model).duration / 2
-    kw = ({"block": ((0,), t_mid, math.inf)} if fault == "blocked"
-          else {"wiring": Wiring(dead_encoder=(0,), dead_at=t_mid)})
-    # the stop ends before the stuck time runs out: TRACKING latches
-    return model, dataclasses.replace(sc, move=joint_move, seconds=t_mid + 0.3,
-                                      expect_fault=TRACKING, **kw)
+    """The scenario as it runs on ``arm``: the seed's own, a generated arm's derived from it
+    (:func:`armloop.hil.scenarios.for_arm`: the move, the fault half-way into it, the
+    expected fault and the run's length from the arm's dynamics and drive watch)."""
+    return ARMS[arm], for_arm(ARMS[arm], SCENARIOS[f"wiring-{fault}"])
 
 
 CASES = [("seed", "blocked"), ("seed", "dead-encoder"), ("seed", "reversed"),
