@@ -29,7 +29,7 @@ from armloop.host.model.errors import ArmloopError
 from tests.support import SEED_ARM, generated_arm, on_uno_pins
 
 SEED = load_model(SEED_ARM)
-#: a 9-bit potentiometer joint at 200 Hz
+#: a 9-bit potentiometer joint at 200 Hz: its stop ends before the stuck time runs out
 GEN = on_uno_pins(generated_arm(5, 1))
 #: a 10-bit potentiometer joint at 1 kHz: a runaway slower than a count a tick at first
 GEN_FAST = on_uno_pins(generated_arm(29, 1))
@@ -199,6 +199,8 @@ def test_a_joint_that_stops_following_is_stopped_in_the_time_derived(arm, fault)
     joint stopped following; then STUCK latches in the stop (the seed: the stop, v/a_max =
     0.5 s, outlasts the stuck time) or the stop ends first and TRACKING latches."""
     r = result(arm, fault)
+    if arm == "gen1":  # the case the arm is here for: its stop ends before the stuck time
+        assert r.scenario.expect_fault == TRACKING
     mon, e, c, err, beyond = _watch(r)
     dt = r.model.control.dt
     k_t = e.tick_state.index(STOPPING)
@@ -267,6 +269,8 @@ def test_a_reversed_motor_is_cut_before_it_moves_the_joint_beyond_the_bound(arm)
     assert all(c[k] == c[k - 1] or k in moved_against for k in range(k_e, k_f + 1))
     if arm == "seed":
         assert k_f == k_e + RUNAWAY_TICKS - 1
+    if arm == "gen23":  # the case the arm is here for: slower than a count a tick at first
+        assert k_f > k_e + RUNAWAY_TICKS - 1
     # the cut takes effect with the next tick's duty, written delay cycles into it
     t_cut = e.tick_t[k_f + 1] + e.tick_delay[k_f + 1] / F_CPU
     upto = e.t <= t_cut
