@@ -125,6 +125,7 @@ class Scenario:
     derive: Callable[[Scenario, ArmModel, ArmTiming], Scenario] | None = None
     pull_after_s: float = 0.8  # "pull": emulated s after the tick that took START
     block_from_start: bool = False  # ``block`` times count from the streamed START
+    boot_s: float = 0.0  # streamed: emulated s of boot hold before the host opens the port
 
 
 class ScenarioSkipped(ArmloopError):
@@ -287,10 +288,17 @@ def _wiring_boot(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
 
 
 def _stream_wiring(sc: Scenario, m: ArmModel, t: ArmTiming) -> Scenario:
-    """An encoder dead in the boot hold, before the host opens the port: STUCK once the
-    streamed move leaves the frozen reading (the stop outlasts the stuck time) or TRACKING."""
+    """An encoder dead in the boot hold once it has settled (the arm's settling time: the
+    frozen reading's constant duty then holds the arm, where in the power-up transient the
+    blind joint drifts on for as long as the host takes to START), before the host opens
+    the port: STUCK once the streamed move leaves the frozen reading (the stop outlasts the
+    stuck time) or TRACKING."""
+    t.require_settling(m)
     fault, stuck_s = _drive_fault(m, t)
-    return replace(sc, seconds=t.stop_s + 2 * stuck_s, expect_fault=fault)
+    dead_at = t.settle_s
+    return replace(sc, seconds=t.stop_s + 2 * stuck_s, expect_fault=fault,
+                   wiring=replace(sc.wiring, dead_at=dead_at),
+                   boot_s=dead_at + MIN_SETTLE_TICKS * m.control.dt)
 
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
@@ -342,10 +350,10 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              wiring=Wiring(reversed_motor=(0,)), expect_fault=RUNAWAY, expect_fault_joint=0,
              derive=_wiring_boot),
     Scenario("stream-wiring-dead-encoder", "the joint move streamed to the product firmware "
-             "with the first joint's encoder unplugged in the boot hold (40 ms after "
-             "power-up, before the host opens the port): nothing shows until the move leaves "
+             "with the first joint's encoder unplugged in the boot hold (once it has settled, "
+             "before the host opens the port): nothing shows until the move leaves "
              "the frozen reading, then TRACKING's stop and STUCK", 0.0, joint_move,
-             stream="full", wiring=Wiring(dead_encoder=(0,), dead_at=0.04), expect_fault=STUCK,
+             stream="full", wiring=Wiring(dead_encoder=(0,)), expect_fault=STUCK,
              expect_fault_joint=0, expect_error="BoardFaultError", derive=_stream_wiring),
 )}
 #: The scenarios ``armloop hil --target simavr`` runs by default: the product path where it
@@ -526,7 +534,8 @@ def run_streamed(model: ArmModel, sc: Scenario, board: str = "uno",
     block = None if sc.block is None else Block(tuple(sc.block[0]), *sc.block[1:])
     s = run_session(model, [mv], board=board, flash=flash, block=block, wiring=sc.wiring,
                     settle_s=sc.seconds if settle is None else settle,
-                    q0=start_pose(model), block_from_start=sc.block_from_start)
+                    q0=start_pose(model), block_from_start=sc.block_from_start,
+                    boot_s=sc.boot_s)
     t_pred = time.perf_counter()
     predicted, drv = predict_session(s)
     predict_s = time.perf_counter() - t_pred

@@ -261,7 +261,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
                 q0: Sequence[float] | None = None, block: Block | None = None,
                 wiring: Wiring | None = None, settle_s: float = SETTLE_S, max_seconds: float = 60.0,
                 progress: Callable[[str], None] | None = None,
-                block_from_start: bool = False) -> SessionResult:
+                block_from_start: bool = False, boot_s: float = BOOT_S) -> SessionResult:
     """Stream ``moves`` to the product firmware on the emulated board with the plant at its
     pins; the session's records (see :class:`SessionResult`).
 
@@ -271,7 +271,8 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     still during a window (an obstacle); ``wiring``: faults in the cables to the arm
     (:class:`armloop.hil.wiring.Wiring`), which the prediction then sees too;
     ``block_from_start``: the block's times count from the tick that took the first START
-    (the session's :attr:`SessionResult.block` is then the block in plant time). After the last
+    (the session's :attr:`SessionResult.block` is then the block in plant time); ``boot_s``:
+    emulated s of boot hold before the host opens the port. After the last
     move the loop runs ``settle_s`` more; ``max_seconds`` (emulated) bounds the whole
     session.
     """
@@ -319,7 +320,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     banner: dict[str, Any] = {}
     stats: dict[str, Any] = {}
     try:
-        _wait_ticks(loop, round(BOOT_S * rate), 30.0)
+        _wait_ticks(loop, round(max(boot_s, BOOT_S) * rate), 30.0 + 10.0 * boot_s)
         port = rig.pty
         noise = next((m for m in moves if m.noise is not None), None)
         if noise is not None:
