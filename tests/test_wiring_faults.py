@@ -11,7 +11,6 @@ reference; the emulated part runs the scenarios (``wiring-*`` in
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -21,18 +20,16 @@ from armloop.codegen.monitor import RUNAWAY_TICKS, monitor
 from armloop.codegen.quantize import quantize
 from armloop.codegen.runtime_ref import FAULT, RUNAWAY, STOPPING, STUCK, TRACKING, Runtime
 from armloop.hil.cosim import PinPlant, duty_torque
-from armloop.hil.moves import start_pose
 from armloop.hil.prediction import predict
-from armloop.hil.scenarios import SCENARIOS, fault_start, run_scenario
+from armloop.hil.scenarios import SCENARIOS, fault_start, for_arm, run_scenario
 from armloop.hil.simavr_rig import F_CPU
 from armloop.hil.wiring import Wiring, runaway_bound, tracking_stop_bound
 from armloop.host.model.arm import load_model
-from armloop.host.model.closed_loop import trapezoid_reference
 from armloop.host.model.errors import ArmloopError
 from tests.support import SEED_ARM, generated_arm, on_uno_pins
 
 SEED = load_model(SEED_ARM)
-#: a 9-bit potentiometer joint at 200 Hz
+#: a 9-bit potentiometer joint at 200 Hz: its stop ends before the stuck time runs out
 GEN = on_uno_pins(generated_arm(5, 1))
 #: a 10-bit potentiometer joint at 1 kHz: a runaway slower than a count a tick at first
 GEN_FAST = on_uno_pins(generated_arm(29, 1))
@@ -150,29 +147,11 @@ def test_the_runaway_bound_holds_on_generated_arms():
 # ----------------------------------------------------------------------------- emulated
 
 
-def joint_move(model):
-    """The first joint's trapezoid from the rig's start pose (a potentiometer joint where it
-    reads, the middle of its range) 60 % of the way to its upper limit, the others still."""
-    q0 = start_pose(model)
-    q1 = q0.copy()
-    q1[0] += 0.6 * (model.joints[0].limits.q_max - q0[0])
-    return trapezoid_reference(model, q0, q1)
-
-
 def _case(arm: str, fault: str):
-    """The scenario for ``arm``: the seed's own, or adapted (the move, when it breaks)."""
-    sc = SCENARIOS[f"wiring-{fault}"]
-    model = ARMS[arm]
-    if arm == "seed":
-        return model, sc
-    if fault == "reversed":
-        return model, dataclasses.replace(sc, seconds=0.15 if arm == "gen1" else 0.12)
-    t_mid = 2 * model.control.dt + joint_move(model).duration / 2
-    kw = ({"block": ((0,), t_mid, math.inf)} if fault == "blocked"
-          else {"wiring": Wiring(dead_encoder=(0,), dead_at=t_mid)})
-    # the stop ends before the stuck time runs out: TRACKING latches
-    return model, dataclasses.replace(sc, move=joint_move, seconds=t_mid + 0.3,
-                                      expect_fault=TRACKING, **kw)
+    """The scenario as it runs on ``arm``: the seed's own, a generated arm's derived from it
+    (:func:`armloop.hil.scenarios.for_arm`: the move, the fault half-way into it, the
+    expected fault and the run's length from the arm's dynamics and drive watch)."""
+    return ARMS[arm], for_arm(ARMS[arm], SCENARIOS[f"wiring-{fault}"])
 
 
 CASES = [("seed", "blocked"), ("seed", "dead-encoder"), ("seed", "reversed"),
@@ -220,6 +199,8 @@ def test_a_joint_that_stops_following_is_stopped_in_the_time_derived(arm, fault)
     joint stopped following; then STUCK latches in the stop (the seed: the stop, v/a_max =
     0.5 s, outlasts the stuck time) or the stop ends first and TRACKING latches."""
     r = result(arm, fault)
+    if arm == "gen1":  # the case the arm is here for: its stop ends before the stuck time
+        assert r.scenario.expect_fault == TRACKING
     mon, e, c, err, beyond = _watch(r)
     dt = r.model.control.dt
     k_t = e.tick_state.index(STOPPING)
@@ -288,6 +269,8 @@ def test_a_reversed_motor_is_cut_before_it_moves_the_joint_beyond_the_bound(arm)
     assert all(c[k] == c[k - 1] or k in moved_against for k in range(k_e, k_f + 1))
     if arm == "seed":
         assert k_f == k_e + RUNAWAY_TICKS - 1
+    if arm == "gen23":  # the case the arm is here for: slower than a count a tick at first
+        assert k_f > k_e + RUNAWAY_TICKS - 1
     # the cut takes effect with the next tick's duty, written delay cycles into it
     t_cut = e.tick_t[k_f + 1] + e.tick_delay[k_f + 1] / F_CPU
     upto = e.t <= t_cut
