@@ -14,8 +14,9 @@ The refill of a piece of ``M`` ticks takes ``T_refill(M)`` at worst (:func:`refi
   at the baud rate;
 * **board** -- the main loop may be behind one control tick, then checks the piece's
   motion envelope over every state of every joint (``(M + 1)·n`` states, at most
-  :data:`ENVELOPE_CYCLES_PER_JOINT_STATE` cycles each, measured on the emulated Uno) with
-  what the control tick leaves of the CPU (at least ``1 -`` :data:`TICK_CPU_SHARE`); a
+  :data:`ENVELOPE_CYCLES_PER_JOINT_STATE` main-loop cycles each, measured in the product
+  firmware on the emulated Mega) with what the control tick of the model's joints at its
+  rate leaves of the CPU (:func:`check_seconds_per_joint_state`); a
   piece of degree 0 or 1 is checked at its first and last states only.
 
 The latencies sum to :data:`WORST_ROUND_TRIP_S`, the one round trip of a clean line.
@@ -64,11 +65,14 @@ from armloop.codegen.firmware_build import (
     PIECE_BYTES,
     SLOT_INDEX_BYTES,
     SLOT_OVERHEAD,
+    TICK_SHARE_REFUSED,
     Board,
     PinConflict,
     board_names,
     load_board,
+    hold_frames,
     queue_ram,
+    tick_cycles_estimate,
     wired_board,
 )
 from armloop.codegen.pieces_fixed import (
@@ -100,15 +104,24 @@ BAUD = P.CONSTANTS_BY_NAME["BAUD"]
 BITS_PER_BYTE = 10  # 8N1
 #: Bytes a frame adds on the wire besides its payload: header, CRC, COBS code, delimiter.
 FRAME_OVERHEAD = P.HEADER_SIZE + P.CRC_SIZE + 2
-#: Cycles of the board's envelope check per joint and state of a piece, an upper bound:
-#: ``armloop.hil.envelope_check.avr_check_cycles`` measures 822 on the first three joints
-#: of six_joint_arm, 641 on the seed arm, 1,006 on generated_arm(1, 3) and 1,306 on
-#: generated_arm(4, 2) (the probe's own copying included: a per-piece cost that short
-#: moves, 2,258 joint-states there, spread over few states).
-ENVELOPE_CYCLES_PER_JOINT_STATE = 1400
-#: The share of the CPU the control tick (nested interrupts included) may take: the
-#: budget every build is held to (docs/firmware.md); the main loop has the rest.
-TICK_CPU_SHARE = 0.40
+#: Main-loop cycles the board's piece check takes per joint and state, worst case, on a
+#: board where no frame arrives during a check (the host sends nothing behind a PIECE frame
+#: until its ACK): the probe run one state a call as the product does (``RT_ENV_STATES_PER_RUN``
+#: = 1), a piece held in every joint's brake zone so the 64-bit stop-distance product runs
+#: at every state: 1,873 cycles on six_joint_arm, 1,854 on the seed arm (1,748 and 1,113
+#: away from the limits); ``avr_check_cycles`` (16 states a call) gives 831 on the
+#: planned moves.
+ENVELOPE_CYCLES_PER_JOINT_STATE = 1900
+#: The share of the CPU the link takes serving the bytes of frames that arrive during a
+#: check, on a board that keeps them (``armloop.codegen.firmware_build.hold_frames``, the
+#: Mega): the ACK(CHECKING) -> ACK times of the six-joint S-curve streamed at 1 kHz to the
+#: emulated Mega give 0.64 ms (10,240 cycles) a joint-state in RUN; of them the check takes
+#: 1,900 (18.6 %) and the tick ``tick_cycles_estimate(6)`` = 9,682 a period (60.5 %):
+#: 1 - 0.605 - 0.186 = 0.209, about 134 cycles a byte at the full 25,000 bytes/s.
+RECEIVE_CPU_SHARE_HELD = 0.21
+#: The most of the CPU the control tick is counted at when it leaves the rest to the
+#: check (``armloop.codegen.firmware_build.cpu_budget`` refuses builds beyond it).
+TICK_CPU_SHARE = TICK_SHARE_REFUSED
 #: How far (encoder counts of each joint) a merged piece may deviate from the plan: one
 #: count, the resolution at which the board sees the joint at all (a hold dithers within
 #: it); half a count refused or slowed most S-curve waypoint moves of generated arms.
@@ -139,6 +152,22 @@ class RefillTime:
         return max(self.wire, self.board_fixed + self.board_per_tick * (ticks + 1))
 
 
+def check_seconds_per_joint_state(n_joints: int, rate_hz: float, held: bool = False) -> float:
+    """Seconds of the board's piece check per joint and state: the main loop's
+    :data:`ENVELOPE_CYCLES_PER_JOINT_STATE` at what the control tick of ``n_joints`` at
+    ``rate_hz`` (``tick_cycles_estimate``, counted at most :data:`TICK_CPU_SHARE`) and, if
+    ``held`` (the board keeps frames arriving during a check), the link's reception
+    (:data:`RECEIVE_CPU_SHARE_HELD`) leave of the CPU; infinite if they leave none."""
+    tick_share = min(tick_cycles_estimate(n_joints) * rate_hz / F_CPU, TICK_CPU_SHARE)
+    left = 1.0 - tick_share - (RECEIVE_CPU_SHARE_HELD if held else 0.0)
+    return ENVELOPE_CYCLES_PER_JOINT_STATE / (F_CPU * left) if left > 0 else math.inf
+
+
+def holds_frames(board: Board | str) -> bool:
+    """Whether ``board``'s firmware keeps the frames that arrive during a piece check."""
+    return hold_frames(load_board(board) if isinstance(board, str) else board) > 0
+
+
 def frame_bytes(name: str, items: int = 0) -> int:
     """Bytes on the wire of one frame of message ``name`` with ``items`` items."""
     m = P.message(name)
@@ -163,30 +192,29 @@ def credits_report_bytes(n_joints: int) -> int:
 
 
 def refill_time(n_joints: int, rate_hz: float, baud: int = BAUD,
-                degree: int = MAX_DEGREE, round_trip_s: float = WORST_ROUND_TRIP_S
-                ) -> RefillTime:
+                degree: int = MAX_DEGREE, round_trip_s: float = WORST_ROUND_TRIP_S,
+                held: bool = False) -> RefillTime:
     """Worst time from a slot freeing to the next piece committed in it (module docstring);
     ``round_trip_s`` splits as :data:`WORST_ROUND_TRIP_S` does (adapter, USB frame, poll)."""
     byte_s = BITS_PER_BYTE / baud
     scale = round_trip_s / WORST_ROUND_TRIP_S
     notice = ADAPTER_LATENCY_S * scale + credits_report_bytes(n_joints) * byte_s
     wire = piece_frame_bytes(n_joints, degree) * byte_s
-    check = (n_joints * ENVELOPE_CYCLES_PER_JOINT_STATE
-             / (F_CPU * (1.0 - TICK_CPU_SHARE)))
+    check = n_joints * check_seconds_per_joint_state(n_joints, rate_hz, held)
     return RefillTime(notice, HOST_POLL_S * scale, USB_FRAME_S * scale + wire,
                       1.0 / rate_hz, check, wire)
 
 
-def min_piece_ticks(depth: int, rate_hz: float, n_joints: int) -> int:
+def min_piece_ticks(depth: int, rate_hz: float, n_joints: int, held: bool = False) -> int:
     """The shortest piece (ticks) that keeps a ``depth``-slot queue from running dry.
 
     The smallest L with ``(depth - 1)·L / rate >= T_refill(2·L)`` and ``L / rate >=
     T_busy(L)``: behind pieces of L ticks the board can check a piece of 2·L, so any
     longer piece splits into parts the queue covers (:func:`split_for_refill`), and the
     wire and the check keep up with pieces of L and more. :class:`StreamingError` when
-    there is none.
+    there is none (``held``: see :func:`check_seconds_per_joint_state`).
     """
-    rt = refill_time(n_joints, rate_hz)
+    rt = refill_time(n_joints, rate_hz, held=held)
     if depth < 2:
         raise StreamingError(
             f"a queue of {depth} slot cannot be refilled while its piece runs: every move "
@@ -248,8 +276,8 @@ class Streamability:
 
 
 def streamability(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
-                  baud: int = BAUD, round_trip_s: float = WORST_ROUND_TRIP_S
-                  ) -> Streamability:
+                  baud: int = BAUD, round_trip_s: float = WORST_ROUND_TRIP_S,
+                  held: bool = False) -> Streamability:
     """Step the stream of ``pieces`` on a clean line with :func:`refill_time`'s parts;
     time 0 is the tick START runs the move at, with the first ``depth`` pieces queued
     (the streamer starts only with the queue full or holding the whole move). The slot of
@@ -272,7 +300,7 @@ def streamability(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
     for i in range(depth, len(pieces)):
         p = pieces[i]
         if p.degree not in times:
-            times[p.degree] = refill_time(n_joints, rate_hz, baud, p.degree, round_trip_s)
+            times[p.degree] = refill_time(n_joints, rate_hz, baud, p.degree, round_trip_s, held)
         rt = times[p.degree]
         freed = ends[i - depth] / rate_hz
         sent = max(freed + rt.credit_notice + rt.host, wire_free)
@@ -288,17 +316,17 @@ def streamability(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
 
 
 def refill_shortfalls(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
-                      baud: int = BAUD) -> list[int]:
+                      baud: int = BAUD, held: bool = False) -> list[int]:
     """Indices of the pieces :func:`streamability` finds committed too late."""
-    return streamability(pieces, depth, rate_hz, baud).late
+    return streamability(pieces, depth, rate_hz, baud, held=held).late
 
 
 def split_for_refill(pp: PiecewisePolynomial, depth: int, rate_hz: float, n_joints: int,
-                     min_ticks: int) -> PiecewisePolynomial:
+                     min_ticks: int, held: bool = False) -> PiecewisePolynomial:
     """``pp`` (every piece at least ``min_ticks`` long) with each curved piece longer than
     the pieces ahead of it cover (:func:`longest_next_piece`) split, exactly, into parts
     of at least ``min_ticks`` that grow from one to the next."""
-    rt = refill_time(n_joints, rate_hz)
+    rt = refill_time(n_joints, rate_hz, held=held)
     out: list[FloatPiece] = []
     least = min_ticks + 0.01  # a part this long (in ticks) holds at least min_ticks ticks
     for p in pp.pieces:
@@ -382,8 +410,8 @@ def streaming_figures(model: ArmModel, board: Board | str) -> StreamingFigures:
     rate = model.control.rate_hz
     ticks, problem, refill = None, None, None
     try:
-        ticks = min_piece_ticks(depth, rate, model.n)
-        refill = refill_time(model.n, rate).total(ticks) * 1e3
+        ticks = min_piece_ticks(depth, rate, model.n, holds_frames(b))
+        refill = refill_time(model.n, rate, held=holds_frames(b)).total(ticks) * 1e3
     except StreamingError as exc:
         problem = str(exc)
     return StreamingFigures(b.name, model.n, rate, slot, depth,
@@ -398,7 +426,7 @@ def merge_tolerance(model: ArmModel) -> np.ndarray:
 
 
 def merge_for_board(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int,
-                    depth: int) -> MergeResult:
+                    depth: int, held: bool = False) -> MergeResult:
     """``pp`` merged (or re-timed) so that every piece lasts at least ``min_ticks`` ticks
     at the model's rate, and long curved pieces split so a ``depth``-slot queue refills in
     time (:func:`split_for_refill`); merged pieces stay within :func:`merge_tolerance` and
@@ -406,7 +434,7 @@ def merge_for_board(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int,
     rate = model.control.rate_hz
 
     def split(traj: PiecewisePolynomial) -> PiecewisePolynomial:
-        return split_for_refill(traj, depth, rate, model.n, min_ticks)
+        return split_for_refill(traj, depth, rate, model.n, min_ticks, held)
 
     def accept(traj: PiecewisePolynomial) -> str | None:
         try:
@@ -416,7 +444,7 @@ def merge_for_board(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int,
         refusal = check_pieces(model, pieces)
         if refusal is not None:
             return f"the board would refuse it: {refusal.describe()}"
-        late = refill_shortfalls(pieces, depth, rate)
+        late = refill_shortfalls(pieces, depth, rate, held=held)
         return None if not late else f"piece {late[0]} could not be refilled in time"
 
     # 0.01 tick more: a span of L ticks' duration holds L or L + 1 tick instants, and
@@ -484,15 +512,16 @@ def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None
     fig = default_figures(model) if board is None else streaming_figures(model, board)
     if depth is None:
         depth = fig.queue_depth
-    if min_ticks is None:
-        try:
-            min_ticks = min_piece_ticks(depth, model.control.rate_hz, model.n)
-        except StreamingError as exc:
-            raise StreamingError(f"{exc}: {fig.warning()}") from None
+    held = holds_frames(fig.board)
     whole = _quantized(model, pp)
     if len(whole) <= depth:  # the queue takes the whole move before START: no refill
         return whole, MergeResult(pp, 1.0, 0, np.zeros(model.n))
-    merged = merge_for_board(model, pp, min_ticks, depth)
+    if min_ticks is None:
+        try:
+            min_ticks = min_piece_ticks(depth, model.control.rate_hz, model.n, held)
+        except StreamingError as exc:
+            raise StreamingError(f"{exc}: {fig.warning()}") from None
+    merged = merge_for_board(model, pp, min_ticks, depth, held)
     pieces = _quantized(model, merged.trajectory)
     bad = short_pieces(pieces, min_ticks)
     if bad:
@@ -500,7 +529,7 @@ def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None
         raise PlanningError(
             f"piece {bad[0]} (ticks {p.start_tick}..{p.start_tick + p.ticks - 1}) lasts "
             f"{p.ticks} ticks, shorter than the {min_ticks} the board's queue needs")
-    late = refill_shortfalls(pieces, depth, model.control.rate_hz)
+    late = refill_shortfalls(pieces, depth, model.control.rate_hz, held=held)
     if late:
         p = pieces[late[0]]
         raise PlanningError(
@@ -512,6 +541,10 @@ def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None
 __all__ = [
     "ADAPTER_LATENCY_S",
     "ENVELOPE_CYCLES_PER_JOINT_STATE",
+    "RECEIVE_CPU_SHARE_HELD",
+    "holds_frames",
+    "TICK_CPU_SHARE",
+    "check_seconds_per_joint_state",
     "HOST_POLL_S",
     "MERGE_TOLERANCE_COUNTS",
     "RefillTime",

@@ -9,8 +9,6 @@ import pytest
 
 from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.streaming import (
-    ENVELOPE_CYCLES_PER_JOINT_STATE,
-    TICK_CPU_SHARE,
     WORST_ROUND_TRIP_S,
     streamability,
 )
@@ -52,7 +50,8 @@ def test_slack_by_hand():
     report = (wire_size(Joints(0, 0, ((0, 0, 0),) * 2)) + wire_size(Status(0, 0, 0, 0, 0))
               + wire_size(Credits(0, 0))) * byte_s
     frame = sum(wire_size(m) for m in piece_messages(pieces[2], last=True)) * byte_s
-    check = 1 / 200 + 2 * 2 * ENVELOPE_CYCLES_PER_JOINT_STATE / (16e6 * (1 - TICK_CPU_SHARE))
+    # 1,900 cycles a joint-state beside a 2-joint tick of 4,158 cycles a 200 Hz period
+    check = 1 / 200 + 2 * 2 * 1900 / (16e6 * (1 - 4158 * 200 / 16e6))
     s = streamability(pieces, depth=2, rate_hz=200.0)
     want = 17 / 200 - (9 / 200 + report + WORST_ROUND_TRIP_S + frame + check)
     assert s.worst == 2 and s.slack_s[2] == pytest.approx(want)

@@ -58,7 +58,8 @@ def test_min_piece_ticks_is_the_smallest_that_outlasts_a_refill(depth, rate, n):
         need = S.min_piece_ticks(depth, rate, n)
     except S.StreamingError:
         rt = S.refill_time(n, rate)
-        assert (depth - 1) / rate <= 2 * rt.board_per_tick  # checked slower than half
+        # checked slower than half the queue's time, or than the piece runs
+        assert (depth - 1) / rate <= 2 * rt.board_per_tick or 1 / rate <= rt.board_per_tick
         return
     rt = S.refill_time(n, rate)
     # behind pieces of `need` ticks a piece of twice that is checked in time, and neither
@@ -87,7 +88,10 @@ def test_refill_time_parts_are_the_stated_figures():
     assert S.piece_frame_bytes(6, 2) == 3 * 66  # two joints a frame
     assert rt.down == pytest.approx(0.001 + 198 * byte) and rt.wire == pytest.approx(198 * byte)
     assert rt.board_fixed == pytest.approx(0.001)
-    assert rt.board_per_tick == pytest.approx(3 * 1400 / (16e6 * 0.6))
+    # the check's 1,900 cycles a joint-state beside a 3-joint tick of 5,539 cycles a period
+    assert rt.board_per_tick == pytest.approx(3 * 1900 / (16e6 * (1 - 5539 / 16000)))
+    held = S.refill_time(3, 1000.0, held=True)  # and the link's reception on the Mega
+    assert held.board_per_tick == pytest.approx(3 * 1900 / (16e6 * (1 - 5539 / 16000 - 0.21)))
     # no probe period: the latencies are the one round trip the link check counts
     assert rt.credit_notice + rt.host + rt.down - (report + 198) * byte == pytest.approx(
         S.WORST_ROUND_TRIP_S)
@@ -103,12 +107,16 @@ def test_figures_of_the_example_and_generated_arms():
     f = S.streaming_figures(SIX3, "uno")
     assert (f.queue_depth, f.slot_bytes) == (3, 154)
     assert f.firmware_ram <= f.ram_budget == 1664 and f.firmware_ram + 155 > f.ram_budget
-    assert f.min_piece_ticks == S.min_piece_ticks(3, 1000.0, 3) == 29
+    assert f.min_piece_ticks == S.min_piece_ticks(3, 1000.0, 3) == 36
     assert f.warning() is None
     m = S.streaming_figures(with_board_pins(six_arm_first_joints(3), "mega"), "mega")
-    assert m.queue_depth == 16 and m.min_piece_ticks == 8 and m.warning() is None
+    assert m.queue_depth == 16 and m.min_piece_ticks == 10 and m.warning() is None
     six = S.streaming_figures(load_model(SIX_ARM), "mega")
-    assert six.queue_depth == 16 and six.min_piece_ticks == 16 and six.problem is None
+    # six joints at 1 kHz: the tick (60 %) and the held frames' bytes (21 %) leave the
+    # check 19 % of the CPU, 0.64 ms a joint-state: a curved piece is checked 3.9 times
+    # slower than it runs, so only a move the queue holds whole can stream
+    assert six.queue_depth == 16 and six.min_piece_ticks is None
+    assert six.problem == "the board checks a piece of 6 joints slower than it runs at 1000 Hz"
     for s in range(5):
         arm = generated_arm(s, 3)
         for b in ("uno", "mega"):
@@ -118,7 +126,8 @@ def test_figures_of_the_example_and_generated_arms():
                 continue
             assert fig.queue_depth == queue_depth(arm, load_board(b))
             assert fig.min_piece_ticks == S.min_piece_ticks(fig.queue_depth,
-                                                            arm.control.rate_hz, 3)
+                                                            arm.control.rate_hz, 3,
+                                                            S.holds_frames(b))
 
 
 @pytest.mark.avr
@@ -197,7 +206,7 @@ def test_merged_pieces_are_long_enough_and_close_to_the_plan(arm_seed, joints, p
 def test_six3_scurve_and_friends_merge(profile):
     plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile=profile).trajectory
     pieces, merged = S.board_pieces(SIX3, plan)
-    _check_merged(SIX3, plan, pieces, merged, 29)
+    _check_merged(SIX3, plan, pieces, merged, 36)
     if profile == "quintic":  # one long piece per error budget: nothing to merge
         assert merged.stretch == 1 and merged.merged == 0
 
@@ -210,11 +219,11 @@ def test_waypoints_and_task_line_merge():
     for prof in ("trapezoid", "scurve"):
         plan = plan_waypoints_for_model(SIX3, poses, profile=prof).trajectory
         pieces, merged = S.board_pieces(SIX3, plan)
-        _check_merged(SIX3, plan, pieces, merged, 29)
+        _check_merged(SIX3, plan, pieces, merged, 36)
     line = plan_move(SIX3, np.zeros(3), np.array([0.5, -0.5, 0.3]), space="task").trajectory
     assert min(p.duration for p in line.pieces) < 0.01  # knots a few ms apart
     pieces, merged = S.board_pieces(SIX3, line)
-    _check_merged(SIX3, line, pieces, merged, 29)
+    _check_merged(SIX3, line, pieces, merged, 36)
 
 
 def test_a_merge_that_cannot_fit_is_refused_with_the_reason():
@@ -228,7 +237,7 @@ def test_short_pieces_are_refused_before_start():
 
     plan = plan_move(SIX3, np.zeros(3), SCURVE_TO, profile="scurve").trajectory
     raw = quantize_trajectory(plan, 4096 / (2 * math.pi), 1000.0)  # the planner's slivers
-    with pytest.raises(UnstreamableMoveError, match="stream pieces of at least 29 ticks"):
+    with pytest.raises(UnstreamableMoveError, match="stream pieces of at least 36 ticks"):
         check_streamable(raw, 3, 1000.0)
     check_streamable(raw, len(raw), 1000.0)  # fits the queue whole: no refill
     # long enough, but a long curved piece behind short ones: its check takes too long

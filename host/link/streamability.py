@@ -35,12 +35,13 @@ class UnstreamableMoveError(ArmloopError):
 
 
 def check_streamable(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
-                     baud: int = BAUD, round_trip_s: float = WORST_ROUND_TRIP_S
-                     ) -> Streamability:
+                     baud: int = BAUD, round_trip_s: float = WORST_ROUND_TRIP_S,
+                     held: bool = False) -> Streamability:
     """:func:`streamability`, raising :class:`UnstreamableMoveError` for a move that would
-    underrun: it names the late piece, the short pieces before it, the queue depth, the
+    underrun (``held``: the board keeps frames arriving during a check,
+    ``armloop.codegen.streaming.holds_frames``): it names the late piece, the short pieces before it, the queue depth, the
     time missing and the fixes."""
-    s = streamability(pieces, depth, rate_hz, baud, round_trip_s)
+    s = streamability(pieces, depth, rate_hz, baud, round_trip_s, held)
     if s.ok:
         return s
     i = s.worst
@@ -58,7 +59,7 @@ def check_streamable(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
                  f"{names}) before the board needs it")
     n_joints = len(pieces[0].diffs)
     try:
-        need = min_piece_ticks(depth, rate_hz, n_joints)
+        need = min_piece_ticks(depth, rate_hz, n_joints, held)
         aim = (f"pieces of at least {need} ticks, which armloop's planner makes "
                f"(armloop.host.link.streamer.fixed_pieces merges short pieces and splits "
                f"long ones)")

@@ -252,7 +252,8 @@ def stream_move(link: BoardLink, pieces: Sequence[FixedPiece],
 
     if link.model is not None:  # what the board would refuse, named before anything moves
         require_within(link.model, pieces)
-    check_streamable(pieces, link.banner.queue_depth, rate, _baud(link), round_trip)
+    held = bool(board_hold_frames(link))
+    check_streamable(pieces, link.banner.queue_depth, rate, _baud(link), round_trip, held)
     link.check_fault()
     if check_pose:
         check_start(link, pieces)
