@@ -5,15 +5,20 @@ from __future__ import annotations
 
 import subprocess
 
+import numpy as np
 import pytest
 
 from armloop.codegen.firmware_build import wired_board
+from armloop.codegen.streaming import StreamingError
+from armloop.hil.product_bench import bench_target
 from armloop.hil.rig_build import build_rig, build_test_firmware
 from armloop.hil.scenarios import run_scenario
 from armloop.hil.simavr_rig import RigError, RigOptions, SimavrRig
 from armloop.host.app.bench_avr import bench_avr_product, wired_sub_arm
 from armloop.host.app.cli import main
+from armloop.host.link.streamer import fixed_pieces
 from armloop.host.model.arm import load_model
+from armloop.host.model.trajectory.sync import plan_for_model
 from tests.support import SEED_ARM, SIX_ARM, build_model, generated_arm, on_uno_pins
 
 TIMEOUT = 120
@@ -94,20 +99,29 @@ def _no_frame_lost(r):
 
 @pytest.mark.simavr
 def test_six_joints_at_1khz_on_the_mega_lose_no_frame():
-    """Six joints at 1 kHz stream an S-curve (one joint per cubic PIECE frame, the longest
-    envelope checks) to the emulated ATmega2560, the host on the board's clock: the check
-    serves the receive ring after every state (no byte dropped), frames behind a checked
-    one wait in the frame hold (no NAK), and the ACK(CHECKING) keeps the host's timer from
-    resending a frame under check (no retransmission)."""
+    """Six joints at 1 kHz stream a move to the emulated ATmega2560, the host on the board's
+    clock: the check serves the receive ring after every state (no byte dropped), frames
+    behind a checked one wait in the frame hold (no NAK), and the ACK(CHECKING) keeps the
+    host's timer from resending a frame under check (no retransmission). The trapezoid's 13
+    pieces fit the 16-slot queue: the move must complete."""
     from armloop.hil.product_bench import stream_on_rig
 
-    r = stream_on_rig(load_model(SIX_ARM), "mega", profile="scurve")
+    r = stream_on_rig(load_model(SIX_ARM), "mega", profile="trapezoid")
+    assert r["final_state"] == "HOLD" and r["stream_error"] is None, r
+    assert r["pieces"] <= r["queue_depth"], r
     _no_frame_lost(r)
-    # The board's envelope check of six cubic joints runs slower than the move (every
-    # state of every joint, thousands of cycles each beside a 1 kHz tick of ~9,000): the
-    # queue may run dry, which must then be reported as the underrun it is.
-    if r["stream_error"] is not None:
-        assert "UNDERRUN" in r["stream_error"], r["stream_error"]
+
+
+def test_six_joints_at_1khz_on_the_mega_refuse_an_s_curve_they_cannot_check_in_time():
+    """The S-curve's 25 pieces outgrow the 16-slot queue, and the board checks six cubic
+    joints 3.9 times slower than they run (0.64 ms a joint-state beside the 1 kHz tick and
+    the held frames' bytes): re-timing cannot help (the states grow with the duration), so
+    the planner refuses the move with the cause instead of streaming it into an underrun."""
+    m = load_model(SIX_ARM)
+    pp = plan_for_model(m, np.zeros(m.n), bench_target(m), "scurve").to_pieces()
+    with pytest.raises(StreamingError, match="checks a piece of 6 joints slower than it runs "
+                                             "at 1000 Hz.*a lower control rate"):
+        fixed_pieces(m, pp)
 
 
 @pytest.mark.simavr

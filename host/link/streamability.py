@@ -39,8 +39,8 @@ def check_streamable(pieces: Sequence[FixedPiece], depth: int, rate_hz: float,
                      held: bool = False) -> Streamability:
     """:func:`streamability`, raising :class:`UnstreamableMoveError` for a move that would
     underrun (``held``: the board keeps frames arriving during a check,
-    ``armloop.codegen.streaming.holds_frames``): it names the late piece, the short pieces before it, the queue depth, the
-    time missing and the fixes."""
+    ``armloop.codegen.streaming.holds_frames``): it names the late piece, the short
+    pieces before it, the queue depth, the time missing and the fixes."""
     s = streamability(pieces, depth, rate_hz, baud, round_trip_s, held)
     if s.ok:
         return s
