@@ -484,10 +484,12 @@ def short_pieces(pieces: Sequence[FixedPiece], min_ticks: int) -> list[int]:
 def default_figures(model: ArmModel) -> StreamingFigures:
     """The figures pieces are made for when the board is not known yet: those of the board
     the arm's pins are wired for (``armloop.codegen.firmware_build.wired_board``); if its
-    queue cannot be refilled, the first other board the pins wire to whose queue can."""
+    queue cannot be refilled, the first other board the pins wire to whose queue can; if
+    none can, the one of the deepest queue (the longest move it holds whole)."""
     wired = streaming_figures(model, wired_board(model))
     if wired.problem is None:
         return wired
+    deepest = wired
     for b in board_names():
         if b == wired.board:
             continue
@@ -497,7 +499,9 @@ def default_figures(model: ArmModel) -> StreamingFigures:
             continue
         if fig.problem is None:
             return fig
-    return wired
+        if fig.queue_depth > deepest.queue_depth:
+            deepest = fig
+    return deepest
 
 
 def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None = None,
@@ -520,6 +524,11 @@ def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None
         try:
             min_ticks = min_piece_ticks(depth, model.control.rate_hz, model.n, held)
         except StreamingError as exc:
+            if held and depth >= 2:
+                # the board checks curved pieces slower than they run while it receives
+                # frames: no piece length helps; the move goes out whole and the
+                # streamer's check (streamability) says before START whether it streams
+                return whole, MergeResult(pp, 1.0, 0, np.zeros(model.n))
             raise StreamingError(f"{exc}: {fig.warning()}") from None
     merged = merge_for_board(model, pp, min_ticks, depth, held)
     pieces = _quantized(model, merged.trajectory)

@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 from armloop.codegen.firmware_build import wired_board
-from armloop.codegen.streaming import StreamingError
+from armloop.codegen.streaming import streamability
 from armloop.hil.product_bench import bench_target
 from armloop.hil.rig_build import build_rig, build_test_firmware
 from armloop.hil.scenarios import run_scenario
 from armloop.hil.simavr_rig import RigError, RigOptions, SimavrRig
 from armloop.host.app.bench_avr import bench_avr_product, wired_sub_arm
 from armloop.host.app.cli import main
+from armloop.host.link.streamability import UnstreamableMoveError, check_streamable
 from armloop.host.link.streamer import fixed_pieces
 from armloop.host.model.arm import load_model
 from armloop.host.model.trajectory.sync import plan_for_model
@@ -113,15 +114,19 @@ def test_six_joints_at_1khz_on_the_mega_lose_no_frame():
 
 
 def test_six_joints_at_1khz_on_the_mega_refuse_an_s_curve_they_cannot_check_in_time():
-    """The S-curve's 25 pieces outgrow the 16-slot queue, and the board checks six cubic
+    """The S-curve's pieces outgrow the 16-slot queue, and the board checks six cubic
     joints 3.9 times slower than they run (0.64 ms a joint-state beside the 1 kHz tick and
     the held frames' bytes): re-timing cannot help (the states grow with the duration), so
-    the planner refuses the move with the cause instead of streaming it into an underrun."""
+    the streamer's check refuses the move before START instead of streaming it into an
+    underrun, naming the late piece and the fixes."""
     m = load_model(SIX_ARM)
     pp = plan_for_model(m, np.zeros(m.n), bench_target(m), "scurve").to_pieces()
-    with pytest.raises(StreamingError, match="checks a piece of 6 joints slower than it runs "
-                                             "at 1000 Hz.*a lower control rate"):
-        fixed_pieces(m, pp)
+    pieces = fixed_pieces(m, pp)
+    assert len(pieces) > 16
+    assert streamability(pieces, 16, 1000.0).ok  # the Uno's figures would let it through
+    with pytest.raises(UnstreamableMoveError, match="the move cannot be streamed without an "
+                                                    "underrun.*a lower control rate"):
+        check_streamable(pieces, 16, 1000.0, held=True)
 
 
 @pytest.mark.simavr
