@@ -39,6 +39,7 @@ import numpy as np
 from armloop.codegen.fixed import mulhi_s32_u16, mulhi_s32_u16_np, wrap, wrap_np
 from armloop.host.model.errors import PlanningError
 from armloop.host.model.trajectory.pieces import PiecewisePolynomial, polyval_derivs
+from armloop.host.model.trajectory.ticks import TICK_SLACK
 
 FD_FRAC_BITS = 40
 SETPOINT_FRAC_BITS = 8  # the int32 setpoint is D0 >> (FD_FRAC_BITS - SETPOINT_FRAC_BITS)
@@ -372,8 +373,10 @@ def tick_ranges(pp: PiecewisePolynomial, rate_hz: float) -> list[tuple[int, int,
 
     Tick j (at j / rate_hz, compared exactly) belongs to the piece with
     ``break_i <= t < break_{i+1}``; the last piece also owns the tick at its end if the
-    duration is a whole number of ticks, and the tick before it otherwise, so the final
-    tick is the last one not after the end.
+    duration is a whole number of ticks (up to :data:`TICK_SLACK` of a tick of float
+    rounding in the breaks' sum), and the tick before it otherwise, so the final tick is
+    the last one not after the end. The planners end every move on a whole tick
+    (:mod:`armloop.host.model.trajectory.ticks`), so that tick is the target.
     """
     rate = Fraction(rate_hz)
     if rate <= 0:
@@ -385,7 +388,7 @@ def tick_ranges(pp: PiecewisePolynomial, rate_hz: float) -> list[tuple[int, int,
 
     out = []
     last = len(pp.pieces) - 1
-    end_tick = (breaks[-1] * rate.numerator) // rate.denominator  # floor
+    end_tick = math.floor(breaks[-1] * rate + TICK_SLACK)
     for i in range(len(pp.pieces)):
         j0 = first_tick_at_or_after(breaks[i])
         j1 = end_tick + 1 if i == last else first_tick_at_or_after(breaks[i + 1])

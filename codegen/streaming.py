@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -74,6 +74,7 @@ from armloop.host.model.trajectory.pieces import (
     PiecewisePolynomial,
     shift_polynomial,
 )
+from armloop.host.model.trajectory.ticks import on_whole_ticks
 
 #: A USB-serial adapter holds received bytes up to its latency timer (FTDI and CH340
 #: default: 16 ms) before it sends them on; counted in each direction.
@@ -309,7 +310,8 @@ def merge_for_board(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int,
     # 0.01 tick more: a span of L ticks' duration holds L or L + 1 tick instants, and
     # float breaks may fall a hair short of the duration they sum to
     merged = merge_short_pieces(pp, (min_ticks + 0.01) / rate, merge_tolerance(model),
-                                model.v_max, model.a_max, model.j_max, accept=accept)
+                                model.v_max, model.a_max, model.j_max, accept=accept,
+                                tick_hz=rate)
     return MergeResult(split(merged.trajectory), merged.stretch, merged.merged,
                        merged.deviation)
 
@@ -353,7 +355,10 @@ def default_figures(model: ArmModel) -> StreamingFigures:
 def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None = None,
                  board: Board | str | None = None, depth: int | None = None
                  ) -> tuple[list[FixedPiece], MergeResult]:
-    """A trajectory (rad, s) as the pieces to stream to a ``depth``-slot queue: merged so
+    """A trajectory (rad, s) as the pieces to stream to a ``depth``-slot queue: run up to
+    a tick slower so it ends on a whole tick (its last setpoint is its end,
+    :func:`armloop.host.model.trajectory.ticks.on_whole_ticks`; the returned stretch
+    includes it), merged so
     none is shorter than ``min_ticks``, long curved ones split so each is refilled in
     time, quantized in each joint's counts, the widths checked. ``depth`` and ``min_ticks``
     default to :func:`streaming_figures` of ``board``, or without one to
@@ -367,10 +372,13 @@ def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None
             min_ticks = min_piece_ticks(depth, model.control.rate_hz, model.n)
         except StreamingError as exc:
             raise StreamingError(f"{exc}: {fig.warning()}") from None
+    plan, pp = pp, on_whole_ticks(pp, model.control.rate_hz)  # its last tick its end
+    on_grid = pp.duration / plan.duration if pp is not plan else 1.0
     whole = _quantized(model, pp)
     if len(whole) <= depth:  # the queue takes the whole move before START: no refill
-        return whole, MergeResult(pp, 1.0, 0, np.zeros(model.n))
+        return whole, MergeResult(pp, on_grid, 0, np.zeros(model.n))
     merged = merge_for_board(model, pp, min_ticks, depth)
+    merged = replace(merged, stretch=merged.stretch * on_grid)
     pieces = _quantized(model, merged.trajectory)
     bad = short_pieces(pieces, min_ticks)
     if bad:

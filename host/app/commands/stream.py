@@ -51,6 +51,7 @@ from armloop.host.model.errors import ArmloopError
 from armloop.host.model.trajectory.pieces import FloatPiece, PiecewisePolynomial
 from armloop.host.model.trajectory.planner import SPACES, plan_move
 from armloop.host.model.trajectory.profile import PROFILE_NAMES
+from armloop.host.model.trajectory.ticks import whole_ticks
 from armloop.host.model.trajectory.waypoints import plan_waypoints_for_model
 
 PROFILES = PROFILE_NAMES
@@ -353,7 +354,8 @@ def run(args: argparse.Namespace) -> int:
     model = model_from_args(args)
     pp, what = trajectory_from_args(args, model)
     pieces, merged = board_pieces(model, pp)
-    if merged.stretch != 1.0 and not args.json:
+    if (merged.trajectory.duration > whole_ticks(pp.duration, model.control.rate_hz)
+            * (1 + 1e-9) and not args.json):  # more than the end's rounding to a tick
         warn(f"the move is re-timed {merged.stretch:.3g} times slower ({pp.duration:.3f} -> "
              f"{merged.trajectory.duration:.3f} s): its pieces could not otherwise all last "
              f"the {default_figures(model).min_piece_ticks} ticks the board's queue needs "

@@ -42,7 +42,9 @@ from armloop.host.model.trajectory.pieces import (
     PiecewisePolynomial,
     polyval_derivs,
     shift_polynomial,
+    stretch_trajectory,
 )
+from armloop.host.model.trajectory.ticks import whole_ticks
 
 #: A merged span may grow to this many times the minimum duration before the move is
 #: re-timed instead.
@@ -112,13 +114,6 @@ def fit_quintic(t: float, start: np.ndarray, end: np.ndarray, tau: np.ndarray,
         sol = np.linalg.solve(kkt, np.concatenate([2 * basis.T @ q[j], rhs]))
         out[j] = sol[:6] / t ** np.arange(6)
     return out
-
-
-def stretch_trajectory(pp: PiecewisePolynomial, s: float) -> PiecewisePolynomial:
-    """``q(t / s)``: the same path ``s`` times slower (every piece ``s`` times longer)."""
-    k = np.arange(pp.degree + 1)
-    return PiecewisePolynomial([FloatPiece(p.duration * s, p.coeffs / s**k)
-                                for p in pp.pieces])
 
 
 class _Plan:
@@ -256,8 +251,8 @@ def _merge(pp: PiecewisePolynomial, min_duration: float, tol: np.ndarray,
 
 def merge_short_pieces(pp: PiecewisePolynomial, min_duration: float, tolerance: np.ndarray,
                        v_max: np.ndarray, a_max: np.ndarray, j_max: np.ndarray,
-                       accept: Callable[[PiecewisePolynomial], str | None] | None = None
-                       ) -> MergeResult:
+                       accept: Callable[[PiecewisePolynomial], str | None] | None = None,
+                       tick_hz: float | None = None) -> MergeResult:
     """``pp`` with every piece at least ``min_duration`` s long (see the module docstring).
 
     ``tolerance`` (rad, per joint): how far a merged piece may deviate from the plan;
@@ -265,6 +260,8 @@ def merge_short_pieces(pp: PiecewisePolynomial, min_duration: float, tolerance: 
     ``accept(trajectory)``: a further check of a merged trajectory (the board's envelope,
     from the layers that know it), the reason it fails or None; a refused merge is tried
     again at the next stretch. A move shorter than ``min_duration`` becomes one piece.
+    With ``tick_hz`` a re-timed move still lasts a whole number of control ticks
+    (:func:`armloop.host.model.trajectory.ticks.whole_ticks`), so it ends on its target.
     Raises :class:`PlanningError` when even re-timed by the largest of :data:`STRETCHES`
     no merge fits.
     """
@@ -274,6 +271,8 @@ def merge_short_pieces(pp: PiecewisePolynomial, min_duration: float, tolerance: 
     if pp.duration <= 0.0 or all(p.duration >= min_duration for p in pp.pieces):
         return MergeResult(pp, 1.0, 0, np.zeros(pp.n_joints))
     def attempt(s: float) -> MergeResult | str:
+        if tick_hz is not None and s != 1.0:
+            s = whole_ticks(pp.duration * s, tick_hz) / pp.duration
         got = _merge(stretch_trajectory(pp, s) if s != 1.0 else pp, min_duration, tol, limits)
         if isinstance(got, str):
             return got

@@ -126,3 +126,10 @@ class PiecewisePolynomial:
     @staticmethod
     def concatenate(parts: Sequence[PiecewisePolynomial]) -> PiecewisePolynomial:
         return PiecewisePolynomial([p for part in parts for p in part.pieces])
+
+
+def stretch_trajectory(pp: PiecewisePolynomial, s: float) -> PiecewisePolynomial:
+    """``q(t / s)``: the same path ``s`` times slower (every piece ``s`` times longer)."""
+    k = np.arange(pp.degree + 1)
+    return PiecewisePolynomial([FloatPiece(p.duration * s, p.coeffs / s**k)
+                                for p in pp.pieces])
