@@ -5,8 +5,12 @@ After the control step of every tick but in LIMP (``firmware/src/runtime/safety.
 
 * **TRACKING** -- the following error ``|q_des - q_meas|`` above ``error_q8`` for
   ``track_ticks`` ticks in a row. The bound is the error at which the P term alone asks
-  for half the torque limit, ``torque_limit / (2 kp)``, at least 8 counts and at most 10°
-  (``[joint.safety] tracking_error_deg`` overrides it); the time ``tracking_time``
+  for half the torque limit, ``torque_limit / (2 kp)``, at least 8 counts and at most 10°,
+  and never less than :data:`LAG_TICKS` ticks of motion at ``v_max`` (the error of a
+  perfect actuator: the count a tick reads is where the previous tick's setpoint took
+  the joint, and the drive's torque acts a tick after it is computed -- a smaller bound
+  faults a move the arm follows exactly) (``[joint.safety] tracking_error_deg``
+  overrides it); the time ``tracking_time``
   (0.1 s). Reaction: a controlled stop (in RUN), then hold, fault latched with the joint.
 * **STUCK** -- the torque at its limit for ``stuck_ticks`` ticks (``stuck_time``, 0.25 s)
   while the joint moves by no more than one count: a blocked joint, a dead or unplugged
@@ -36,6 +40,10 @@ MIN_ERROR_COUNTS = 8
 #: tick moving with it in between.
 RUNAWAY_TICKS = 3
 MAX_ERROR_DEG = 10.0
+#: Ticks of motion at v_max the derived following-error bound always covers: one of
+#: read-back (the count read at a tick's start is where the previous tick's setpoint took
+#: the joint at best) and one of the drive's lag (the torque acts during the next tick).
+LAG_TICKS = 2
 
 
 @dataclass(frozen=True)
@@ -50,14 +58,22 @@ class JointMonitor:
     limp: bool  # on_drive_fault = "limp"
 
 
-def tracking_error(joint) -> float:
-    """The following-error bound of ``joint``, rad (the TOML's, else derived)."""
+def lag_error(joint, rate_hz: float) -> float:
+    """The following error (rad) of a perfect actuator at ``v_max``: :data:`LAG_TICKS`
+    ticks of motion at ``rate_hz``."""
+    return LAG_TICKS * joint.limits.v_max / rate_hz
+
+
+def tracking_error(joint, rate_hz: float) -> float:
+    """The following-error bound of ``joint`` at ``rate_hz``, rad (the TOML's, else
+    derived; see the module docstring)."""
     if joint.safety.tracking_error is not None:
         return joint.safety.tracking_error
     cpr = joint.encoder.counts / (2 * math.pi)
     derived = (joint.drive.torque_limit / (2 * joint.gains.kp) if joint.gains.kp > 0
                else math.inf)
-    return min(max(derived, MIN_ERROR_COUNTS / cpr), math.radians(MAX_ERROR_DEG))
+    bound = min(max(derived, MIN_ERROR_COUNTS / cpr), math.radians(MAX_ERROR_DEG))
+    return max(bound, lag_error(joint, rate_hz))
 
 
 def monitor(model: ArmModel, formats: Formats) -> tuple[JointMonitor, ...]:
@@ -67,7 +83,8 @@ def monitor(model: ArmModel, formats: Formats) -> tuple[JointMonitor, ...]:
     for j, jf in zip(model.joints, formats.joints, strict=True):
         cpr = j.encoder.counts / (2 * math.pi)
         out.append(JointMonitor(
-            error_q8=min((1 << 31) - 1, max(256, round(tracking_error(j) * cpr * 256))),
+            error_q8=min((1 << 31) - 1,
+                         max(256, round(tracking_error(j, rate) * cpr * 256))),
             track_ticks=min(0xFFFF, max(1, math.ceil(j.safety.tracking_time * rate))),
             stuck_ticks=min(0xFFFF, max(2, math.ceil(j.safety.stuck_time * rate))),
             torque_limit=jf.torque_limit,
@@ -76,4 +93,4 @@ def monitor(model: ArmModel, formats: Formats) -> tuple[JointMonitor, ...]:
     return tuple(out)
 
 
-__all__ = ["RUNAWAY_TICKS", "JointMonitor", "monitor", "tracking_error"]
+__all__ = ["LAG_TICKS", "RUNAWAY_TICKS", "JointMonitor", "lag_error", "monitor", "tracking_error"]

@@ -116,7 +116,7 @@ def runaway_bound(model: ArmModel, joint: int) -> RunawayBound:
     ``2·v·dt + 2·A·dt²``.
     """
     j = model.joints[joint]
-    e = tracking_error(j)
+    e = tracking_error(j, model.control.rate_hz)
     c = 2 * math.pi / j.encoder.counts
     a = peak_acceleration(model, joint)
     dt = model.control.dt
