@@ -23,6 +23,7 @@ import dataclasses
 import random
 import re
 
+from armloop.codegen.encoder_rate import edge_rate_limit, joint_edge_rates
 from armloop.codegen.firmware_build import (
     TICK_SHARE_TARGET,
     Board,
@@ -130,10 +131,25 @@ def representable(data: dict) -> dict:
     raise GeneratorError(f"{data['name']}: no representable integral gain")
 
 
+def within_encoder_rate(data: dict) -> dict:
+    """``data`` with the fastest quadrature encoder one bit coarser at a time while the
+    encoders' edges at ``v_max`` exceed what the board's decoder follows
+    (:func:`armloop.codegen.encoder_rate.check_encoder_rates`, which ``build`` refuses)."""
+    data = copy.deepcopy(data)
+    for _ in range(64):
+        model = model_from_dict(data, "generated")
+        if sum(joint_edge_rates(model)) <= edge_rate_limit(model):
+            return data
+        rates = joint_edge_rates(model)
+        k = max(range(model.n), key=lambda i: rates[i])
+        data["joint"][k]["encoder"]["bits"] -= 1
+    raise GeneratorError(f"{data['name']}: no encoder resolution within the decoder's rate")
+
+
 def unwired_arm(seed: int, joints: int | None = None, max_rate_hz: float = 1000.0
                 ) -> ArmModel:
     """The model generator's arm for ``seed`` (no pins), representable in fixed point."""
-    data = representable(random_arm_dict(seed, joints, max_rate_hz))
+    data = representable(within_encoder_rate(random_arm_dict(seed, joints, max_rate_hz)))
     return model_from_dict(data, f"generated({seed})")
 
 
@@ -147,7 +163,8 @@ def generated_arm_dict(seed: int, joints: int | None = None,
     if board is None:
         board = rng.choice(BOARDS) if joints <= MAX_JOINTS_328P else "mega"
     b = load_board(board)
-    data = representable(random_arm_dict(seed, joints, sustained_rate_hz(b, joints)))
+    data = representable(within_encoder_rate(
+        random_arm_dict(seed, joints, sustained_rate_hz(b, joints))))
     wired = copy.deepcopy(data)
     for jd, pins in zip(wired["joint"], wire_joints(wired["joint"], b, rng), strict=True):
         jd["pins"] = pins

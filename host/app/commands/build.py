@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from armloop.codegen.encoder_rate import check_encoder_rates
 from armloop.codegen.firmware_build import (
     build_firmware,
     check_isr_code,
@@ -69,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     # Built in the build cache and copied into --out only once every check has passed: a
     # build that fails (over budget, a forbidden routine in the tick) leaves --out as it was.
     cpu_budget(model, board)  # a rate the estimate already refuses: before compiling
+    check_encoder_rates(model)  # edges faster than the decoder follows
     fw = build_firmware(model, board)
     isr = check_isr_code(fw.elf)
     report: dict[str, Any] = {"model": model.name, "model_hash": model.model_hash(),
