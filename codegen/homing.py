@@ -31,7 +31,10 @@ the others holding with gravity feedforward:
 Defaults: speed ``min(v_max / 4, 1/2 count per tick)`` but at least 3 counts per stall
 time (so a free joint never looks stalled); torque the larger of a quarter of the torque
 limit and 1.2 × (the gravity bound of the joint + its static friction), at most the
-limit. The gravity bound is the torque of every outboard mass at full lever arm.
+limit. The gravity bound is the torque of every outboard mass at full lever arm. The lead
+is half the tracking bound, but at least the error at which the P term reaches that
+torque plus the gravity bound (:func:`push_lead_q8`): the feedforward of an unhomed
+joint is the gravity of the pose its count claims, which may push the wrong way.
 """
 
 from __future__ import annotations
@@ -99,6 +102,20 @@ def search_speed(model: ArmModel, i: int) -> float:
     return max(floor, min(j.limits.v_max / 4, 0.5 * rate / cpr))
 
 
+def push_lead_q8(model: ArmModel, i: int) -> int:
+    """The lead (counts Q8) at which the P term alone reaches the search's torque clamp
+    against the largest gravity feedforward: an unhomed joint's feedforward is computed
+    at the pose its count claims, not the one it is at, and may push up to the gravity
+    bound the wrong way; a shorter lead lets it and the true gravity hold the joint off
+    the stop (or push it away), and the search latches a stall that is not the stop."""
+    j = model.joints[i]
+    if j.gains.kp <= 0:
+        return 0
+    cpr = j.encoder.counts / (2 * math.pi)
+    return math.ceil((search_torque(model, i) + gravity_bound(model, i)) / j.gains.kp
+                     * cpr * 256)
+
+
 def homing(model: ArmModel, formats: Formats) -> tuple[JointHoming, ...]:
     """Every joint's :class:`JointHoming` for ``model`` in ``formats``."""
     rate = model.control.rate_hz
@@ -118,7 +135,7 @@ def homing(model: ArmModel, formats: Formats) -> tuple[JointHoming, ...]:
         out.append(JointHoming(
             method=0 if absolute else METHODS[h.method], position=position,
             boot_counts=0 if absolute else boot, step_q8=step * h.direction,
-            lead_q8=max(256, mon.error_q8 // 2), torque=tq,
+            lead_q8=max(256, mon.error_q8 // 2, push_lead_q8(model, i)), torque=tq,
             duty=min(formats.pwm_top, abs(jf.duty.apply(tq))),
             stall_ticks=mon.stuck_ticks, travel_ticks=math.ceil(span / step),
             active=h.active, absolute=absolute))
@@ -132,4 +149,4 @@ def boot_homed(model: ArmModel) -> int:
 
 
 __all__ = ["ACTION_AT_REST", "ACTION_SEARCH", "METHODS", "JointHoming", "boot_homed",
-           "gravity_bound", "homing", "search_speed", "search_torque"]
+           "gravity_bound", "homing", "push_lead_q8", "search_speed", "search_torque"]

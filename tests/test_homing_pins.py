@@ -108,14 +108,14 @@ def test_the_estop_input_at_the_pins_latches_at_once(reaction):
         assert em.tick_duty[1:, 0].any()  # holding against gravity
 
 
-@pytest.mark.parametrize("seed", [pytest.param(15, marks=pytest.mark.xfail(
-    strict=True, reason="powered up at -144.9°, 5° above the stop, the search latches the "
-    "stop 206 counts (9°) from the true one: the joint is pushed away from the stop, not "
-    "into it (an open fault of the hard-stop search on an arm whose gravity there is 82 % "
-    "of its bound)")), 9])
+@pytest.mark.parametrize("seed", [15, 9])
 def test_generated_arms_home_on_a_hard_stop_within_one_count(seed):
     """One-joint generated arms (13- and 15-bit encoders at 200 Hz, unlike the seed's) wired to the
-    Uno: a hard stop 2° inside the lower limit, power-up 5° above it."""
+    Uno: a hard stop 2° inside the lower limit, power-up 5° above it. Seed 15 is the hard
+    case: powered up at -144.9°, where gravity is 82 % of its bound, its feedforward (of
+    the pose the boot count claims, 0°) and gravity both push away from the stop; with a
+    lead of half the tracking bound (13.6 counts) the P term could not beat them and the
+    search latched a stall 206 counts off the stop (armloop.codegen.homing.push_lead_q8)."""
     import dataclasses
 
     from armloop.codegen.homing import search_speed
