@@ -40,33 +40,19 @@ NATIVE_VECTORS = 2000
 
 #: Failures known today, by stage and a pattern of the output: (stage, pattern, reason).
 KNOWN: tuple[tuple[str, str, str], ...] = (
-    ("native board", r"PinConflict", "board_native is built with the Uno's pins: Mega- and "
-     "Nano-A6/A7-wired arms wait for `hil --board`"),
-    ("stream", r"UNDERRUN", "stream underruns: queue depth and minimum piece length not yet "
-     "derived from the model"),
-    ("stream", r"DISCONTINUOUS", "the queue (2 slots) ran dry while a piece was checked: "
-     "the board drops it as an orphan and answers DISCONTINUOUS, an underrun the message "
-     "does not name"),
-    ("stream", r"but the board holds", "a trapezoid's last tick falls before its end: its "
-     "pieces end up to ~2 counts from the end pose (fine encoders, low rates), and the "
-     "next move from that pose is refused"),
-    ("stream", r"fault TRACKING", "board_native's ideal plant reads back the previous "
-     "tick's setpoint: one tick of v_max is more than the tracking bound torque_limit/(2 kp) "
-     "of a fast joint with a fine encoder (the model tracks it within a few counts)"),
-    ("simavr", r"emulates the ATmega328P|atmega2560|the uno has no pin",
-     "the simavr rig is the Uno: Mega and Nano A6/A7 pins wait for `hil --board`"),
-    ("simavr", r"same encoder resolution on every joint", "the emulated board's moves need "
-     "one encoder resolution on every joint"),
-    ("simavr", r"is outside its limits|outside the limits", "scenario moves are the seed "
-     "arm's, not derived from the arm"),
-    ("simavr", r"FAIL", "scenario thresholds and windows are the seed arm's"),
-    ("simavr", r"could not broadcast|index \d+ is out of bounds", "scenarios assume two "
-     "joints (traceback on a one-joint arm)"),
-    ("demo", r"is outside its limits|outside the limits|could not broadcast|UNDERRUN",
-     "demo's moves are the seed arm's"),
+    ("stream", r"UNDERRUN", "the board's piece queue ran dry mid-move (UNDERRUN): the "
+     "pieces' refill on a shallow queue is not yet kept ahead of the ticks"),
+    ("stream", r"DISCONTINUOUS", "the queue ran dry while a piece was being checked: the "
+     "board dropped it as an orphan and answered DISCONTINUOUS, an underrun by another "
+     "name"),
+    ("simavr", r"(?m)^  \S+\s+FAIL\s+\d+ ticks  max Δcount [01]  ", "a scenario fails its "
+     "band or window while the emulated board equals the model's prediction within a "
+     "count: the thresholds are not yet derived from the arm's closed loop (generated "
+     "seed 1000: boot-hold's band 3 counts, the prediction 19 after settling)"),
+    ("demo", r"UNDERRUN", "the demo's stream underran (see the stream's UNDERRUN)"),
     ("demo", r"fault ENCODER", "a fine quadrature encoder at speed gives edges faster than "
      "the board decodes them (a missed edge latches ENCODER); `build` does not refuse it"),
-    ("demo", r"fault RUNAWAY", "demo's seed-arm move on the emulated board latches RUNAWAY "
+    ("demo", r"fault RUNAWAY", "demo's move on the emulated board latches RUNAWAY "
      "(open, seen on a 4-joint arm at 100 Hz)"),
 )
 

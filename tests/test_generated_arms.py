@@ -2,8 +2,8 @@
 
 Each arm (``armloop generate-arm``'s generator, :mod:`armloop.codegen.arm_generator`) goes
 through plan, generate, build, the native tiers and streams to the native board; the
-first :data:`SIMAVR_ARMS` of those wired to an ATmega328P board also through ``hil
---target simavr`` and ``demo`` (tests/generated_tier.py). An arm passes, or is refused
+first :data:`SIMAVR_ARMS` also through ``hil --target simavr`` and ``demo`` (on the
+arm's own chip) (tests/generated_tier.py). An arm passes, or is refused
 by ``generate``/``build`` with a message; a failure known today is an expected failure
 naming its reason; a traceback anywhere, or any other failure, fails the tier.
 ``ARMLOOP_GENERATED=N`` and ``ARMLOOP_GENERATED_SIMAVR=K`` change the sample's size.
@@ -18,7 +18,6 @@ import time
 
 import pytest
 
-from armloop.codegen.arm_generator import generated_arm_dict
 from tests import generated_tier
 from tests.conftest import tier_missing
 
@@ -26,22 +25,12 @@ ARMS = int(os.environ.get("ARMLOOP_GENERATED", "30"))
 SIMAVR_ARMS = int(os.environ.get("ARMLOOP_GENERATED_SIMAVR", "2"))
 #: The sample's first seed: seeds are consecutive from here.
 FIRST_SEED = 1000
-#: The boards whose chip the simavr rig emulates (the ATmega328P); a Mega-wired arm's
-#: simavr and demo stages are skipped, and its row says so, until the rig runs the
-#: ATmega2560.
-SIMAVR_BOARDS = ("uno", "nano")
-MEGA_SKIP = "simavr and demo skipped: the rig emulates the ATmega328P, not the Mega's chip"
 
 
 def _simavr_seeds() -> set[int]:
-    """The first SIMAVR_ARMS seeds of the sample with an ATmega328P board (the rig's
-    chip; Mega-wired arms wait for a Mega rig)."""
-    out = []
-    for s in range(FIRST_SEED, FIRST_SEED + ARMS):
-        _, board = generated_arm_dict(s)
-        if board in SIMAVR_BOARDS and len(out) < SIMAVR_ARMS:
-            out.append(s)
-    return set(out)
+    """The first SIMAVR_ARMS seeds of the sample (the rig runs each arm's own chip, the
+    ATmega328P or the ATmega2560)."""
+    return set(range(FIRST_SEED, FIRST_SEED + min(ARMS, SIMAVR_ARMS)))
 
 
 SIMAVR_SEEDS = _simavr_seeds()
@@ -58,8 +47,6 @@ def test_generated_arm_through_the_pipeline(seed, tmp_path, request):
     t0 = time.monotonic()
     run = generated_tier.run_arm(seed, tmp_path, simavr=simavr)
     run.seconds = time.monotonic() - t0
-    if run.board not in SIMAVR_BOARDS:
-        run.notes.append(MEGA_SKIP)
     generated_tier.RESULTS.append(run)
     if run.result == "FAIL":
         pytest.fail(f"seed {seed} at {run.stage}: {run.reason}", pytrace=False)
