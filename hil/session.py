@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from armloop.codegen.firmware_build import CLONE_SUFFIX, build_firmware, load_board
+from armloop.codegen.firmware_build import CLONE_SUFFIX, build_firmware, load_board, wired_board
 from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.toolchain import require
 from armloop.hil.cosim import CosimError, CosimResult, PinLoop, PinPlant, build_result, start_rig
@@ -545,7 +545,8 @@ def _demo_plot(s: SessionResult, p: CosimResult, out_dir: Path) -> list[Path]:
 def run_emulated_demo(model: ArmModel, out_dir: str | Path,
                       progress: Callable[[str], None] | None = None,
                       line: bool = True) -> dict[str, Any]:
-    """Build, flash the emulated Uno through Optiboot + avrdude, start the rig with the plant
+    """Build, flash the emulated board the arm is wired for (Uno or Mega) through Optiboot +
+    avrdude, start the rig with the plant
     at the pins and stream the seed's moves (:func:`demo_moves`); then predict the run and
     compare. Returns the figures (tracking, max count difference, ISR cycles and jitter,
     emulation speed, flash/RAM) and the PNG plots written to ``out_dir``."""
@@ -554,7 +555,10 @@ def run_emulated_demo(model: ArmModel, out_dir: str | Path,
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
     say("building the product firmware")
-    s = run_session(model, demo_moves(model, line), flash=True, settle_s=0.5, progress=say)
+    board = wired_board(model)
+    # through the bootloader where the rig emulates one (the Uno's chip), else from reset
+    s = run_session(model, demo_moves(model, line), board=board,
+                    flash=load_board(board).mcu == "atmega328p", settle_s=0.5, progress=say)
     say("predicting the same run in Python")
     t_pred = time.perf_counter()
     p, drv = predict_session(s)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from armloop.codegen.firmware_build import build_firmware, check_isr_code, load_board
+from armloop.codegen.firmware_build import build_firmware, check_isr_code, load_board, wired_board
 from armloop.hil.flash import flash_port
 from armloop.hil.moves import joint_target, start_pose
 from armloop.hil.runtime_sim import measure_model
@@ -189,11 +189,12 @@ def step_analysis(model: ArmModel, out: Path, report: Report) -> str:
 
 def step_firmware(model: ArmModel, out: Path, report: Report) -> str:
 
-    board = load_board("uno")
+    board = load_board(wired_board(model))
     fw = build_firmware(model, board, out / "firmware")
     isr_code = check_isr_code(fw.elf)
-    isr = measure_model(model)
-    report.section("Generated firmware for an Arduino Uno")
+    # the probe bench runs the ATmega328P's; the Mega's tick is measured in the emulated run
+    isr = measure_model(model, board=board.name) if board.mcu == "atmega328p" else None
+    report.section(f"Generated firmware for the board the arm is wired for ({board.name})")
     clean = not (isr_code["forbidden"] or isr_code["indirect"] or isr_code["allocators"])
     report.add(f"Generated from the model and built with avr-gcc (`-Wall -Wextra -Werror`): "
                f"`{Path(fw.elf).name}`, `{Path(fw.hex).name}` in `firmware/`.", "")
@@ -202,10 +203,13 @@ def step_firmware(model: ArmModel, out: Path, report: Report) -> str:
         ["RAM (static)", f"{fw.ram} / {fw.ram_budget} bytes"],
         ["piece queue", f"{fw.queue_depth} slots"],
         ["control tick", "no float, no division, no allocation" if clean else "**PROBLEM**"],
-        ["worst tick on simavr", f"{isr['worst_cycles']} cycles ({isr['cpu_share']:.1%} of a "
-                                 f"{isr['rate_hz']:g} Hz tick)"],
-        ["overruns", str(isr["overruns"])],
+        *([["worst tick on simavr", f"{isr['worst_cycles']} cycles ({isr['cpu_share']:.1%} "
+                                    f"of a {isr['rate_hz']:g} Hz tick)"],
+           ["overruns", str(isr["overruns"])]] if isr is not None else
+          [["worst tick on simavr", "in the emulated board's run below"]]),
     ])
+    if isr is None:
+        return f"flash {fw.flash} B, RAM {fw.ram} B"
     return (f"flash {fw.flash} B, RAM {fw.ram} B, worst tick {isr['worst_cycles']} cycles "
             f"({isr['cpu_share']:.1%})")
 
