@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from armloop.codegen import streaming as S
 from armloop.codegen.arm_generator import with_board_pins
-from armloop.codegen.firmware_build import load_board, queue_depth
+from armloop.codegen.firmware_build import load_board, queue_depth, tick_cycles_estimate
 from armloop.codegen.pieces_fixed import evaluate_ticks
 from armloop.hil.targets import native_board
 from armloop.host.link.messages import Credits, Joints, Status, piece_messages, wire_size
@@ -88,10 +88,13 @@ def test_refill_time_parts_are_the_stated_figures():
     assert S.piece_frame_bytes(6, 2) == 3 * 66  # two joints a frame
     assert rt.down == pytest.approx(0.001 + 198 * byte) and rt.wire == pytest.approx(198 * byte)
     assert rt.board_fixed == pytest.approx(0.001)
-    # the check's 1,900 cycles a joint-state beside a 3-joint tick of 5,539 cycles a period
-    assert rt.board_per_tick == pytest.approx(3 * 1900 / (16e6 * (1 - 5539 / 16000)))
+    # the check's 1,900 cycles a joint-state beside the 3-joint tick's estimate (4,517
+    # cycles of the 16,000-cycle period from the product bench's figures)
+    tick = tick_cycles_estimate(3)
+    assert tick == 1761 + 2 * 918 + 920
+    assert rt.board_per_tick == pytest.approx(3 * 1900 / (16e6 * (1 - tick / 16000)))
     held = S.refill_time(3, 1000.0, held=True)  # and the link's reception on the Mega
-    assert held.board_per_tick == pytest.approx(3 * 1900 / (16e6 * (1 - 5539 / 16000 - 0.21)))
+    assert held.board_per_tick == pytest.approx(3 * 1900 / (16e6 * (1 - tick / 16000 - 0.21)))
     # no probe period: the latencies are the one round trip the link check counts
     assert rt.credit_notice + rt.host + rt.down - (report + 198) * byte == pytest.approx(
         S.WORST_ROUND_TRIP_S)
