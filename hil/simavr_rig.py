@@ -85,6 +85,12 @@ class RigReport:
         freed the core: a halt)."""
         return {int(k): v for k, v in self.raw.get("peek", {}).items()}
 
+    @property
+    def stack_bytes(self) -> int:
+        """The application's deepest stack (bytes below the top of RAM) over the run: the
+        rig reads SP after every instruction (0 if the application never ran)."""
+        return int(self.raw.get("stack", {}).get("depth", 0))
+
     def describe(self) -> str:
         what = FAILURES.get(self.status, self.status)
         extra = self.reason or (f"exit code {self.raw.get('exit_code')}"

@@ -158,6 +158,9 @@ static uint64_t resets_external, resets_watchdog, resets_other;
 static int allow_watchdog;
 static uint64_t app_start; /* cycle at which the application started after the last reset */
 static int app_running;
+/* The application's lowest stack pointer since the rig started (0xFFFF: none seen yet):
+ * checked after every instruction, so every push and vectoring is in it. */
+static uint16_t stack_min_sp = 0xFFFFu;
 
 static uint64_t hang_periods, first_tick_cycles, stall_cycles, max_cycles;
 static uint32_t stall_pc = 0xFFFFFFFFu;
@@ -412,7 +415,8 @@ static void print_stats(const char *event, const char *extra)
                  "\"latency_min\":%llu,\"latency_max\":%llu,\"latency_mean\":%.1f,"
                  "\"exclusive_worst_cycles\":%llu,\"exclusive_mean_cycles\":%.1f,"
                  "\"nested_worst_cycles\":%llu},"
-                 "\"realtime\":%s,\"lag_max_us\":%.1f}\n",
+                 "\"realtime\":%s,\"lag_max_us\":%.1f,"
+                 "\"stack\":{\"ramend\":%u,\"min_sp\":%u,\"depth\":%d}}\n",
             tick_span, (unsigned long long)ts->count, (unsigned long long)tick.period,
             (unsigned long long)ts->max, ts->count ? (double)ts->sum / (double)ts->count : 0.0,
             tick.period ? (double)ts->max / (double)tick.period : 0.0,
@@ -424,7 +428,9 @@ static void print_stats(const char *event, const char *extra)
             (unsigned long long)tick.lat_min, (unsigned long long)tick.lat_max,
             tick.lat_n ? (double)tick.lat_sum / (double)tick.lat_n : 0.0,
             (unsigned long long)excl_max, excl_count ? (double)excl_sum / (double)excl_count : 0.0,
-            (unsigned long long)nested_max, realtime ? "true" : "false", (double)lag_max_ns / 1000.0);
+            (unsigned long long)nested_max, realtime ? "true" : "false", (double)lag_max_ns / 1000.0,
+            (unsigned)avr->ramend, (unsigned)stack_min_sp,
+            stack_min_sp == 0xFFFFu ? 0 : (int)avr->ramend - (int)stack_min_sp);
     fflush(ctl);
 }
 
@@ -794,6 +800,12 @@ static int run(int ino)
             continue;
         }
         state = avr_run(avr);
+        if (!board_mode || avr->pc < BOOT_START) {
+            uint16_t sp = (uint16_t)(avr->data[R_SPL] | (avr->data[R_SPH] << 8));
+            if (sp < stack_min_sp) {
+                stack_min_sp = sp;
+            }
+        }
         if (core_reset_seen && !our_reset) {
             /* a reset from inside the chip: the watchdog (WDRF) or another source */
             int wd = (avr->data[ADDR_MCUSR] & MCUSR_WDRF) != 0;
