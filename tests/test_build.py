@@ -147,7 +147,7 @@ def test_queue_depth_is_the_most_slots_the_measured_ram_leaves():
     from armloop.hil.runtime_sim import bench_model
 
     uno, mega = load_board("uno"), load_board("mega")
-    assert [queue_depth(bench_model(n), uno) for n in (1, 2, 3, 4)] == [15, 6, 3, 2]
+    assert [queue_depth(bench_model(n), uno) for n in (1, 2, 3, 4)] == [12, 5, 2, 1]
     assert queue_depth(bench_model(6), mega) == QUEUE_MAX_DEPTH
     for n, board in ((3, uno), (4, uno), (2, mega)):
         model = bench_model(n)
