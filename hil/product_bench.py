@@ -94,7 +94,8 @@ def stream_on_rig(model: ArmModel, board: str | None = None,
             finally:
                 link.close()
             emulated = rig.clock()
-            drops = rig.quit().peeks.get(drop_addr)
+            report = rig.quit()
+            drops = report.peeks.get(drop_addr)
     tick = stats.get("tick", {})
     period = F_CPU / model.control.rate_hz
     link_stats = dict(result.get("stats", {}))
@@ -114,6 +115,8 @@ def stream_on_rig(model: ArmModel, board: str | None = None,
         "skipped_periods": tick.get("skipped_periods"),
         "final_state": result.get("final_state"), "stream_error": error,
         "ring_drops": drops,
+        # the deepest stack of the run (SP after every instruction) and the RAM kept for it
+        "stack_bytes": report.stack_bytes, "stack_reserve": b.stack_reserve,
         "link": {k: link_stats.get(k) for k in ("frames_sent", "bytes_sent", "sequenced_sent",
                                                  "retransmissions", "timeouts",
                                                  "report_retransmits", "copies_sent",

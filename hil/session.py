@@ -593,6 +593,9 @@ def run_emulated_demo(model: ArmModel, out_dir: str | Path,
         "flash": {"flash_bytes": fw["flash_bytes"], "flash_budget": fw["flash_budget"],
                   "ram_bytes": fw["ram_bytes"], "ram_budget": fw["ram_budget"],
                   "flashed": s.flash},
+        # the deepest stack of the run (the rig's SP watch) and the RAM the board keeps for it
+        "stack": {"bytes": e.report.stack_bytes if e.report is not None else 0,
+                  "reserve": load_board("uno").stack_reserve},
         "link": s.link_stats,
         "plots": [str(x) for x in plots],
     }

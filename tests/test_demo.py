@@ -24,4 +24,5 @@ def test_demo_writes_report_and_plots(tmp_path, capsys):
         assert f"({png})" in report, png
     assert (out / "firmware" / "armloop.hex").exists()
     assert "0 counts, 0 duty steps" in report  # the emulated board equals the prediction
+    assert "| stack (deepest of the run) |" in report  # within the reserve, or the step fails
     assert "report:" in capsys.readouterr().out

@@ -245,11 +245,17 @@ def step_emulated_board(model: ArmModel, out: Path, report: Report) -> str:
                            f"jitter {r['isr']['jitter_pp']} cycles p-p"],
             ["flash / RAM", f"{r['flash']['flash_bytes']} / {r['flash']['flash_budget']} B, "
                             f"{r['flash']['ram_bytes']} / {r['flash']['ram_budget']} B"],
+            ["stack (deepest of the run)", f"{r['stack']['bytes']} of the "
+                                           f"{r['stack']['reserve']} B kept for it"],
             ["emulation speed", f"{r['speed']:.2f}× real time "
                                 f"({r['emulated_s']:.1f} s emulated)"]]
     report.table(["figure", "value"], rows)
     report.add("", *(f"![]({Path(p).name})" for p in r["plots"]))
     bad = [m for m in r["moves"] if m["error"]]
+    if r["stack"]["bytes"] > r["stack"]["reserve"]:
+        raise ArmloopError(f"the stack reached {r['stack']['bytes']} B, more than the "
+                           f"{r['stack']['reserve']} B the Uno keeps for it (stack_reserve in "
+                           "firmware/boards/uno.toml): measure it again and raise the reserve")
     if bad or r["max_count_diff"] > 1:
 
         raise ArmloopError(f"the emulated board did not match the model: {bad or r}")
