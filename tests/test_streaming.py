@@ -99,12 +99,13 @@ def test_one_slot_cannot_be_refilled_in_time():
 
 
 def test_figures_of_the_example_and_generated_arms():
-    # three joints on the Uno: three slots fit the RAM the firmware leaves (avr-size)
+    # three joints on the Uno: two slots fit the RAM the firmware leaves (avr-size) besides
+    # the measured stack reserve; a 2-slot queue needs long pieces, and says so
     f = S.streaming_figures(SIX3, "uno")
-    assert (f.queue_depth, f.slot_bytes) == (3, 154)
-    assert f.firmware_ram <= f.ram_budget == 1664 and f.firmware_ram + 155 > f.ram_budget
-    assert f.min_piece_ticks == S.min_piece_ticks(3, 1000.0, 3) == 29
-    assert f.warning() is None
+    assert (f.queue_depth, f.slot_bytes) == (2, 154)
+    assert f.firmware_ram <= f.ram_budget == 2048 - 568 and f.firmware_ram + 155 > f.ram_budget
+    assert f.min_piece_ticks == S.min_piece_ticks(2, 1000.0, 3) == 258
+    assert "258 ticks" in f.warning()
     m = S.streaming_figures(with_board_pins(six_arm_first_joints(3), "mega"), "mega")
     assert m.queue_depth == 16 and m.min_piece_ticks == 8 and m.warning() is None
     six = S.streaming_figures(load_model(SIX_ARM), "mega")
