@@ -66,7 +66,8 @@ def stream_on_rig(model: ArmModel, board: str | None = None,
     cycles at 16 MHz, over the ticks from the handshake's end to the move's end). A move
     the board ends early (an underrun of a queue too short for the pieces, a refusal) is
     reported in ``stream_error`` with the figures up to there; ``ring_drops``: bytes the
-    UART receive ring had no room for (``uart_rx_dropped``)."""
+    UART receive ring had no room for (``uart_rx_dropped``); ``stack_bytes``: the deepest
+    stack of the whole run (bytes below the top of RAM), ``stack_reserve`` the board's."""
     board = board or wired_board(model)
     b = load_board(board)
     m = without_arm(model)
