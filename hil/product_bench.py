@@ -99,7 +99,8 @@ def stream_on_rig(model: ArmModel, board: str | None = None,
     end to the move's end). A move the board ends early (an underrun of a queue too short
     for the pieces, a refusal) is reported in ``stream_error`` with the figures up to
     there; ``ring_drops``: bytes the UART receive ring had no room for
-    (``uart_rx_dropped``)."""
+    (``uart_rx_dropped``); ``stack_bytes``: the deepest stack of the whole run (bytes
+    below the top of RAM), ``stack_reserve`` the board's."""
     board = board or wired_board(model)
     b = load_board(board)
     m = model if arm else without_arm(model)
@@ -176,6 +177,8 @@ def stream_on_rig(model: ArmModel, board: str | None = None,
         "skipped_periods": tick.get("skipped_periods"),
         "final_state": result.get("final_state"), "stream_error": error,
         "ring_drops": drops,
+        # the deepest stack of the run (SP after every instruction) and the RAM kept for it
+        "stack_bytes": report.stack_bytes, "stack_reserve": b.stack_reserve,
         "link": {k: link_stats.get(k) for k in ("frames_sent", "bytes_sent", "sequenced_sent",
                                                  "retransmissions", "timeouts",
                                                  "report_retransmits", "copies_sent",
