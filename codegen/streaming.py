@@ -545,7 +545,7 @@ def board_pieces(model: ArmModel, pp: PiecewisePolynomial, min_ticks: int | None
         p = pieces[bad[0]]
         raise PlanningError(
             f"piece {bad[0]} (ticks {p.start_tick}..{p.start_tick + p.ticks - 1}) lasts "
-            f"{p.ticks} ticks, shorter than the {min_ticks} the board's queue needs")
+            f"{p.ticks} ticks: the board's queue needs pieces of at least {min_ticks} ticks")
     late = refill_shortfalls(pieces, depth, model.control.rate_hz, held=held)
     if late:
         p = pieces[late[0]]

@@ -399,12 +399,13 @@ def test_isr_check_reads_targets_by_address_and_drops_clone_suffixes():
 
 @pytest.fixture(scope="module")
 def cycles():
-    # five joints: the most the Uno's RAM holds with the drive watch (six need the Mega)
-    return {n: measure_isr(n, stages=(n == 5), stop=(n == 5)) for n in (1, 2, 4, 5)}
+    # three joints: the most whose queue of two slots the Uno's RAM holds beside the
+    # measured stack reserve (four get one slot: a move of more than one piece underruns)
+    return {n: measure_isr(n, stages=(n == 3), stop=(n == 3)) for n in (1, 2, 3)}
 
 
 @pytest.mark.simavr
-def test_isr_cycles_for_1_2_4_5_joints(cycles):
+def test_isr_cycles_for_1_2_3_joints(cycles):
     for m in cycles.values():
         assert m["start_result"] == 0 and m["final_state"] == "HOLD"
         assert m["piece_degree"] == 5 and m["ticks"] > 1000
@@ -413,7 +414,7 @@ def test_isr_cycles_for_1_2_4_5_joints(cycles):
         # the chip's own stamp starts at the compare match and stops before the epilogue
         assert 0 < m["worst_cycles"] - m["chip_worst_cycles"] < 300
         assert m["ram_bytes"] <= m["ram_budget"] and m["flash_bytes"] <= m["flash_budget"]
-    worst = [cycles[n]["worst_cycles"] for n in (1, 2, 4, 5)]
+    worst = [cycles[n]["worst_cycles"] for n in (1, 2, 3)]
     assert worst == sorted(worst)
 
 
@@ -421,7 +422,7 @@ def test_isr_cycles_for_1_2_4_5_joints(cycles):
 def test_isr_cycles_of_a_stopped_move(cycles):
     """The move stopped halfway decelerates to HOLD without an overrun; the stop's ticks
     are measured like the move's."""
-    m = cycles[5]
+    m = cycles[3]
     assert m["stop_final_state"] == "HOLD" and m["stop_overruns"] == 0
     assert m["worst_cycles"] // 2 < m["stop_worst_cycles"] < m["tick_cycles"]
     assert m["stop_cpu_share"] == round(m["stop_worst_cycles"] / m["tick_cycles"], 4)
@@ -430,6 +431,6 @@ def test_isr_cycles_of_a_stopped_move(cycles):
 @pytest.mark.simavr
 def test_runtime_share_of_the_tick_per_joint(cycles):
     """Everything but the generated control step stays within 1,000 cycles per joint."""
-    m = cycles[5]
+    m = cycles[3]
     runtime = m["worst_cycles"] - m["stages"]["control_step"]["worst"]
-    assert runtime <= 1000 * 5
+    assert runtime <= 1000 * 3

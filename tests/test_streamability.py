@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import pytest
 
+from armloop.codegen.firmware_build import tick_cycles_estimate
 from armloop.codegen.pieces_fixed import FixedPiece
 from armloop.codegen.streaming import (
     WORST_ROUND_TRIP_S,
@@ -50,8 +51,8 @@ def test_slack_by_hand():
     report = (wire_size(Joints(0, 0, ((0, 0, 0),) * 2)) + wire_size(Status(0, 0, 0, 0, 0))
               + wire_size(Credits(0, 0))) * byte_s
     frame = sum(wire_size(m) for m in piece_messages(pieces[2], last=True)) * byte_s
-    # 1,900 cycles a joint-state beside a 2-joint tick of 4,158 cycles a 200 Hz period
-    check = 1 / 200 + 2 * 2 * 1900 / (16e6 * (1 - 4158 * 200 / 16e6))
+    # 1,900 cycles a joint-state beside the 2-joint tick's estimate in a 200 Hz period
+    check = 1 / 200 + 2 * 2 * 1900 / (16e6 * (1 - tick_cycles_estimate(2) * 200 / 16e6))
     s = streamability(pieces, depth=2, rate_hz=200.0)
     want = 17 / 200 - (9 / 200 + report + WORST_ROUND_TRIP_S + frame + check)
     assert s.worst == 2 and s.slack_s[2] == pytest.approx(want)
