@@ -579,7 +579,9 @@ class FrameLink:
         ``NAK(QUEUE_FULL)`` that leaves it unconsumed."""
         seq = (self.seq + 1) & 0xFFFF
         self.write(encode_frame(Header(type_, 0, seq), payload))
-        ans = self.wait(lambda m: (isinstance(m, Ack) and m.seq == seq) or (
+        # ACK(CHECKING) only says the piece is being checked: its answer follows
+        ans = self.wait(lambda m: (isinstance(m, Ack) and m.seq == seq
+                                   and m.status != AckStatus.CHECKING) or (
             isinstance(m, Nak) and m.expected == seq and m.reason == NakReason.QUEUE_FULL),
             f"answer to seq {seq}", tries)
         if isinstance(ans, Ack):
@@ -802,7 +804,7 @@ class SimavrTarget:
         n = model.n
         mem = list(ev.get("mem", []))
         size = sum(w[2] for w in RAM_WATCH)
-        inputs = TickInputs.decode(mem[:size])
+        inputs = TickInputs.decode(mem[:size], self.depth)
         vals = np.array(struct.unpack(f"<{4 * n}i", bytes(mem[size:])), dtype=np.int64)
         q_meas = vals[:n]
         delay = round(16e6 * model.control.dt) - int(ev["window"])

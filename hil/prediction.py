@@ -85,13 +85,16 @@ class TickInputs:
     fault: int
 
     @classmethod
-    def decode(cls, mem: Sequence[int]) -> TickInputs:
+    def decode(cls, mem: Sequence[int], depth: int = 128) -> TickInputs:
+        """From the watched bytes; ``depth``: the queue's slots (its head and tail count
+        modulo twice the depth, ``queue.c``)."""
         if len(mem) != sum(w[2] for w in RAM_WATCH):
             raise ValueError(f"{len(mem)} watched bytes, {sum(w[2] for w in RAM_WATCH)} "
                              "expected (RAM_WATCH)")
         req = frozenset(r for r, b in zip(_REQUESTS, mem[:6], strict=True) if b)
         tick = int.from_bytes(bytes(mem[8:12]), "little")
-        return cls(req, (mem[6] - mem[7]) & 0xFF, tick, STATE_CODES.get(mem[12], "?"), mem[13])
+        used = (mem[6] - mem[7]) % (2 * depth)
+        return cls(req, used, tick, STATE_CODES.get(mem[12], "?"), mem[13])
 
 
 @dataclass

@@ -398,7 +398,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     if report.status not in ("ok", "done") or not report.ok:
         raise CosimError(f"co-simulation: the firmware {report.describe()}")
     rec = loop.records(report, time.perf_counter() - wall0)
-    inputs = [TickInputs.decode(m) for m in rec["mem"]]
+    inputs = [TickInputs.decode(m, fw.queue_depth) for m in rec["mem"]]
     # the state each tick left is what the next tick found
     rec["state"] = [x.state for x in inputs[1:]]
     emulated = build_result(pp, None, None, 0.0, "product firmware (simavr)", rec)
