@@ -34,7 +34,7 @@ from armloop.codegen.firmware_build import (
 from armloop.codegen.quantize import UnrepresentableModel, quantize
 from armloop.host.model.arm import ArmModel, Pins, model_from_dict
 from armloop.host.model.errors import ArmloopError
-from armloop.host.model.generator import GeneratorError, random_arm_dict
+from armloop.host.model.generator import GeneratorError, random_arm_dict, redesign_gains
 
 BOARDS = ("uno", "nano", "mega")
 #: Joints an ATmega328P board can wire: one PWM pin each on Timer0 and Timer2's four.
@@ -136,13 +136,17 @@ def within_encoder_rate(data: dict) -> dict:
     encoders' edges at ``v_max`` exceed what the board's decoder follows
     (:func:`armloop.codegen.encoder_rate.check_encoder_rates`, which ``build`` refuses)."""
     data = copy.deepcopy(data)
+    coarser: set[int] = set()
     for _ in range(64):
         model = model_from_dict(data, "generated")
         if sum(joint_edge_rates(model)) <= edge_rate_limit(model):
-            return data
+            # a coarser count changes what the derivative gain may be: designed again
+            return (redesign_gains(data, coarser, f"gains-{data['name']}")
+                    if coarser else data)
         rates = joint_edge_rates(model)
         k = max(range(model.n), key=lambda i: rates[i])
         data["joint"][k]["encoder"]["bits"] -= 1
+        coarser.add(k)
     raise GeneratorError(f"{data['name']}: no encoder resolution within the decoder's rate")
 
 

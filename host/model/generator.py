@@ -143,13 +143,24 @@ def _motor(torque: float, speed: float, rng: random.Random) -> dict:
             "gear_ratio": float(max(1, gear))}
 
 
-def _design_gains(data: dict, rng: random.Random) -> None:
-    """PD(+I) gains per joint, checked on the sampled loop (see the module docstring)."""
+def redesign_gains(data: dict, joints: set[int], seed: str) -> dict:
+    """``data`` with the gains of ``joints`` designed again (after a change to their
+    encoders, say), from a random stream of its own (``seed``)."""
+    data = copy.deepcopy(data)
+    _design_gains(data, random.Random(seed), joints)
+    return data
+
+
+def _design_gains(data: dict, rng: random.Random, only: set[int] | None = None) -> None:
+    """PD(+I) gains per joint (or of the joints in ``only``), checked on the sampled loop
+    (see the module docstring)."""
     model = model_from_dict(data, "generated")
     rate = model.control.rate_hz
     dt = 1.0 / rate
     delay = model.control.computation_delay / dt
     for j, jd in enumerate(data["joint"]):
+        if only is not None and j not in only:
+            continue
         plant = analysis.linear_plant(model, j)
         limit = jd["drive"]["torque_limit"]
         count = 2 * math.pi / 2 ** jd["encoder"]["bits"]
