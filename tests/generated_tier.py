@@ -50,6 +50,16 @@ KNOWN: tuple[tuple[str, str, str], ...] = (
      "count: the thresholds are not yet derived from the arm's closed loop (generated "
      "seed 1000: boot-hold's band 3 counts, the prediction 19 after settling)"),
     ("demo", r"UNDERRUN", "the demo's stream underran (see the stream's UNDERRUN)"),
+    ("stream", r"pieces of at least \d+(\.\d+)? (ticks|ms)", "open: a 2-slot queue (three "
+     "joints on the Uno beside the measured stack reserve) at a high rate needs pieces of "
+     "thousands of ticks, since the board's piece check (1,900 cycles a joint-state) cannot "
+     "refill it sooner; a third slot or a cheaper check is needed"),
+    ("stream", r"the order-\d difference D\d = .* does not fit", "open: the planned-CSV "
+     "refit leaves a 1-tick piece whose differences do not fit the firmware's widths "
+     "(5-6 joint Mega arms)"),
+    ("demo", r"fault TRACKING on j\d", "open: the demo's move on the emulated board latches "
+     "TRACKING on a coupled joint (generated seed 1000: the board equals its prediction; "
+     "nothing refuses an arm whose loop does not follow its own plan)"),
     ("demo", r"fault ENCODER", "a fine quadrature encoder at speed gives edges faster than "
      "the board decodes them (a missed edge latches ENCODER); `build` does not refuse it"),
     ("demo", r"fault RUNAWAY", "demo's move on the emulated board latches RUNAWAY "

@@ -98,6 +98,12 @@ def run(args: argparse.Namespace) -> int:
                                     f"{board.mcu}"}
     measured = report.get("isr", {}).get("worst_cycles")
     report["cpu"] = cpu_budget(model, board, measured)  # BudgetError beyond the limit
+    if fw.queue_depth < 2:  # a lone slot is never refilled while its piece runs
+        problems.append(
+            f"the {board.name}'s RAM leaves a piece queue of {fw.queue_depth} slot beside "
+            f"the firmware and its measured stack reserve ({board.stack_reserve} B), and "
+            f"one slot cannot be refilled while its piece runs, so no move of more than "
+            f"one piece streams; drive fewer joints from this board or use the Mega")
     if not problems:
         fw = publish_firmware(fw, out)
         report.update(elf=str(fw.elf), hex=str(fw.hex))
