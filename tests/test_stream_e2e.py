@@ -71,7 +71,8 @@ def test_seed_move_setpoints_equal_the_integer_reference(board_exe, seed_model, 
             link.close()
     ref = reference_q8(pieces)
     got = executed(rec, 2)
-    assert got.shape == ref.shape == (415, 2)  # 2.0708 s at 200 Hz: ticks 0..414
+    # 2.0708 s at 200 Hz run to the next whole tick (its last tick at the end pose): 0..415
+    assert got.shape == ref.shape == (416, 2)
     assert np.array_equal(got, ref)  # 0 LSB
     assert result.final_state == "HOLD"
     # a clean line: nothing refused, corrupted or lost; a retransmission can only be an
