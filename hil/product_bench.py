@@ -38,7 +38,7 @@ from armloop.codegen.firmware_build import build_firmware, load_board, wired_boa
 from armloop.hil.cosim import CosimError, PinLoop, PinPlant, start_rig
 from armloop.hil.moves import start_pose
 from armloop.hil.runtime_sim import without_arm
-from armloop.hil.session import elf_symbols
+from armloop.hil.session import elf_symbols, run_quietly, wait_ticks
 from armloop.hil.simavr_rig import F_CPU, RigOptions, SimavrRig
 from armloop.host.link.session import BoardLink
 from armloop.host.link.streamer import fixed_pieces, stream_move
@@ -67,23 +67,6 @@ def bench_target(model: ArmModel, reach: float = 1.0,
         room = j.limits.q_max - base if up else base - j.limits.q_min
         out.append(base + (1 if up else -1) * max(0.0, min(reach, 0.5 * room)))
     return out
-
-
-def _wait_ticks(loop: PinLoop, k: int) -> None:
-    deadline = time.monotonic() + LOOP_WAIT_S
-    while loop.k < k and loop.error is None and not loop.ended:
-        if time.monotonic() > deadline:
-            raise CosimError(f"the emulated board did not reach tick {k} in {LOOP_WAIT_S:.0f} s")
-        time.sleep(0.005)
-    if loop.error is not None:
-        raise CosimError(f"co-simulation: {loop.error}")
-
-
-def _serve(loop: PinLoop) -> None:
-    try:
-        loop.run()
-    except BaseException:  # kept in loop.error for the bench to raise
-        pass
 
 
 def stream_on_rig(model: ArmModel, board: str | None = None,
@@ -117,7 +100,7 @@ def stream_on_rig(model: ArmModel, board: str | None = None,
             rig = start_rig(m, fw.elf, pp, board=board,
                             rig_options={"clock_file": clock, "peek": (drop_addr,)})
             loop = PinLoop(m, rig, pp, 1 << 40)
-            thread = threading.Thread(target=_serve, args=(loop,), name="pin-loop",
+            thread = threading.Thread(target=run_quietly, args=(loop,), name="pin-loop",
                                       daemon=True)
             thread.start()
         else:
@@ -127,7 +110,7 @@ def stream_on_rig(model: ArmModel, board: str | None = None,
             loop = thread = None
         try:
             if loop is not None:
-                _wait_ticks(loop, round(BOOT_S * m.control.rate_hz))
+                wait_ticks(loop, round(BOOT_S * m.control.rate_hz), LOOP_WAIT_S)
             link = BoardLink.open(rig.pty, m, model.name, clock=rig.clock,
                                   handshake_timeout=HANDSHAKE_S)
             error = None

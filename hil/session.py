@@ -310,7 +310,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     pacer = _HostPacer()
     starts = _AtStart(pp, block if block_from_start else None, pacer.on_tick)
     loop = PinLoop(model, rig, pp, round(max_seconds * rate), on_tick=starts)
-    thread = threading.Thread(target=_run_quietly, args=(loop,), name="pin-loop", daemon=True)
+    thread = threading.Thread(target=run_quietly, args=(loop,), name="pin-loop", daemon=True)
     thread.start()
     outcomes: list[MoveOutcome] = []
     sent: list[tuple[FixedPiece, bool]] = []
@@ -320,7 +320,7 @@ def run_session(model: ArmModel, moves: Sequence[StreamMove], *, board: str = "u
     banner: dict[str, Any] = {}
     stats: dict[str, Any] = {}
     try:
-        _wait_ticks(loop, round(max(boot_s, BOOT_S) * rate), 30.0 + 10.0 * boot_s)
+        wait_ticks(loop, round(max(boot_s, BOOT_S) * rate), 30.0 + 10.0 * boot_s)
         port = rig.pty
         noise = next((m for m in moves if m.noise is not None), None)
         if noise is not None:
@@ -439,14 +439,17 @@ class _AtStart:
         self.then(k, ev)
 
 
-def _run_quietly(loop: PinLoop) -> None:
+def run_quietly(loop: PinLoop) -> None:
+    """Run the plant loop; its failure stays in ``loop.error`` for the owner to raise."""
     try:
         loop.run()
     except BaseException:  # kept in loop.error for the session's owner
         pass
 
 
-def _wait_ticks(loop: PinLoop, k: int, timeout: float) -> None:
+def wait_ticks(loop: PinLoop, k: int, timeout: float) -> None:
+    """Wait until the plant loop has run tick ``k`` (:class:`SessionError` after
+    ``timeout`` s; the loop's own failure as :class:`CosimError`)."""
     deadline = time.monotonic() + timeout
     while loop.k < k and loop.error is None and not loop.ended:
         if time.monotonic() > deadline:
